@@ -12,7 +12,7 @@ import dataclasses
 import hashlib
 import time
 from collections import defaultdict
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import mujoco
 import numpy as np
@@ -125,7 +125,9 @@ class CheckReport:
         return [r for r in self.results if r.problems]
 
 
-def check_task(task: str, steps: int = 100, seed: int = 0, source_fingerprint: str | None = None) -> TaskCheck:
+def check_task(
+    task: str, steps: int = 100, seed: int = 0, source_fingerprint: str | None = None
+) -> TaskCheck:
     start = time.perf_counter()
     spec = get_task(task)
     problems = []
@@ -145,14 +147,18 @@ def check_task(task: str, steps: int = 100, seed: int = 0, source_fingerprint: s
     finally:
         env.close()
     if (obs_dim, act_dim) != (spec.robot_spec.obs_dim, spec.robot_spec.act_dim):
-        problems.append(f"dims {obs_dim}/{act_dim}, expected {spec.robot_spec.obs_dim}/{spec.robot_spec.act_dim}")
+        problems.append(
+            f"dims {obs_dim}/{act_dim}, expected {spec.robot_spec.obs_dim}/{spec.robot_spec.act_dim}"
+        )
     changed = len(task_diff(task))
     if changed == 0:
         problems.append("the shift does not change the compiled model")
     fingerprint = dynamics_fingerprint(compiled_model(task), frame_skip)
     if source_fingerprint is not None and fingerprint == source_fingerprint:
         problems.append("target rollouts are identical to the source robot's")
-    return TaskCheck(task, obs_dim, act_dim, changed, steps, time.perf_counter() - start, fingerprint, problems)
+    return TaskCheck(
+        task, obs_dim, act_dim, changed, steps, time.perf_counter() - start, fingerprint, problems
+    )
 
 
 def check_tasks(

@@ -15,7 +15,7 @@ import hashlib
 import os
 import tempfile
 import xml.etree.ElementTree as ET
-from typing import Callable
+from collections.abc import Callable
 
 import gymnasium
 import mujoco
@@ -100,9 +100,7 @@ def get_task(name: str) -> Task:
         return _TASKS[key]
     close = difflib.get_close_matches(key, list(_TASKS), n=3, cutoff=0.6)
     hint = f"; did you mean {', '.join(close)}?" if close else ""
-    raise UnknownTaskError(
-        f"unknown task {name!r}{hint} (`mobody envs list` shows all {len(_TASKS)})"
-    )
+    raise UnknownTaskError(f"unknown task {name!r}{hint} (`mobody envs list` shows all {len(_TASKS)})")
 
 
 # --- models ---
@@ -251,7 +249,7 @@ def _register_locomotion_tasks() -> None:
                         shift="morph",
                         variant=variant,
                         level=level,
-                        description=f"{shifts.MORPH_DESCRIPTIONS[robot, variant]} ({level})",
+                        description=shifts.MORPH_DESCRIPTIONS[robot, variant],
                         edits=lambda root, r=robot, v=variant, lv=level: shifts.morph_edits(r, v, lv),
                     )
                 )

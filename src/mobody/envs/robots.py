@@ -51,7 +51,9 @@ class _ODRLParity:
 class HalfCheetah(HalfCheetahEnv):
     def __init__(self, xml_file: str, healthy_reward: str = "v3", **kwargs):
         if healthy_reward not in HEALTHY_REWARD_SEMANTICS:  # no healthy reward; still validate
-            raise MobodyError(f"healthy_reward must be one of {HEALTHY_REWARD_SEMANTICS}, not {healthy_reward!r}")
+            raise MobodyError(
+                f"healthy_reward must be one of {HEALTHY_REWARD_SEMANTICS}, not {healthy_reward!r}"
+            )
         super().__init__(xml_file=xml_file, **kwargs)
 
 

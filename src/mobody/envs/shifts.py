@@ -33,10 +33,9 @@ class Edit:
 
 
 def _find(root: ET.Element, tag: str, name: str | None) -> ET.Element:
-    if name is None:  # the first element of that tag (e.g. <option>)
-        found = root.find(f".//{tag}")
-    else:
-        found = root.find(f".//{tag}[@name='{name}']")
+    # no name: the first element of that tag (e.g. <option>)
+    path = f".//{tag}" if name is None else f".//{tag}[@name='{name}']"
+    found = root.find(path)
     if found is None:
         raise LookupError(f"base model has no <{tag} name={name!r}>")
     return found
@@ -237,8 +236,8 @@ KINEMATIC_DESCRIPTIONS = {
 }
 
 MORPH_DESCRIPTIONS = {
-    ("halfcheetah", "torso"): "shorter torso, head and thighs moved in (total mass 14 kept)",
-    ("halfcheetah", "thigh"): "shorter thighs (by level) and shins (all levels)",
+    ("halfcheetah", "torso"): "shorter torso, head and hips moved in (mass 14 kept)",
+    ("halfcheetah", "thigh"): "shorter thighs; shins shorter at every level",
     ("hopper", "foot"): "shorter, thinner foot (x0.8 / x0.6 / x0.4)",
     ("hopper", "torso"): "longer, thicker torso (heavier)",
     ("walker2d", "leg"): "knees lower on both legs: longer thighs, shorter shins",

@@ -18,7 +18,8 @@ termination functions share this limit; random and learned policies do not reach
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

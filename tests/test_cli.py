@@ -1,0 +1,66 @@
+"""The `mobody` command: output a person can read, one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from mobody.cli import main
+
+
+def test_envs_list(capsys):
+    assert main(["envs", "list"]) == 0
+    out = capsys.readouterr().out
+    assert "80 ODRL tasks" in out
+    assert "walker2d-kinematic-thighjnt-hard" in out and "ant-morph-halflegs-easy" in out
+
+
+def test_envs_list_filters(capsys):
+    assert main(["envs", "list", "--robot", "hopper", "--shift", "friction"]) == 0
+    out = capsys.readouterr().out
+    assert "4 ODRL tasks" in out and "hopper-friction-0.1" in out and "walker2d" not in out
+    assert main(["envs", "list", "--robot", "cheetah"]) == 2
+
+
+def test_envs_show_lists_changed_parameters(capsys):
+    assert main(["envs", "show", "hopper-kinematic-legjnt-medium"]) == 0
+    out = capsys.readouterr().out
+    assert "jnt_range" in out and "leg_joint" in out and "-75 0 deg" in out
+    assert main(["envs", "show", "ant-gravity-0.1", "--xml"]) == 0
+    assert 'gravity="0 0 -0.981"' in capsys.readouterr().out
+
+
+def test_envs_check_subset(capsys):
+    assert (
+        main(["envs", "check", "--tasks", "hopper-friction-0.1", "hopper-friction-0.5", "--steps", "5"]) == 0
+    )
+    out = capsys.readouterr().out
+    assert "2/2 tasks built" in out
+    assert "warning" in out and "hopper-friction-0.1 and hopper-friction-0.5" in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["envs", "show", "walker-friction-0.5"],
+        ["envs", "check", "--tasks", "nope"],
+        ["envs", "check", "--steps", "0"],
+    ],
+)
+def test_bad_input_is_one_line_exit_2(argv, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mobody: error:") and "\n" not in err and "Traceback" not in err
+
+
+def test_console_script_runs():
+    result = subprocess.run(
+        [sys.executable, "-m", "mobody.cli", "envs", "show", "hopper-gravity-O.5"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2
+    assert "did you mean hopper-gravity-0.5" in result.stderr
+    assert "Traceback" not in result.stderr
