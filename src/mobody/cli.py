@@ -30,6 +30,8 @@ class EnvsList:
     """Only this robot's tasks (halfcheetah, hopper, walker2d, ant)."""
     shift: str | None = None
     """Only this shift (gravity, friction, kinematic, morph)."""
+    markdown: bool = False
+    """Print a Markdown table (for docs) instead of a terminal table."""
 
     def run(self) -> int:
         from mobody import envs
@@ -46,6 +48,15 @@ class EnvsList:
             raise MobodyError(
                 f"no task has shift {self.shift!r}; choose gravity, friction, kinematic or morph"
             )
+        if self.markdown:
+            print("| task | robot | shift | level | what changes | random | expert |")
+            print("|---|---|---|---|---|---:|---:|")
+            for task in selected:
+                print(
+                    f"| `{task.name}` | {task.robot} | {task.shift_name} | {task.level} | {task.description}"
+                    f"{' (' + task.note + ')' if task.note else ''} | {task.ref_random:g} | {task.ref_expert:g} |"
+                )
+            return 0
         table = Table(title=f"{len(selected)} ODRL tasks (target = shifted robot, source = unchanged)")
         table.add_column("task", no_wrap=True)
         for column in ("robot", "shift", "level"):
