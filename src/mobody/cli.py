@@ -52,9 +52,10 @@ class EnvsList:
             print("| task | robot | shift | level | what changes | random | expert |")
             print("|---|---|---|---|---|---:|---:|")
             for task in selected:
+                changes = task.description + (f" ({task.note})" if task.note else "")
                 print(
-                    f"| `{task.name}` | {task.robot} | {task.shift_name} | {task.level} | {task.description}"
-                    f"{' (' + task.note + ')' if task.note else ''} | {task.ref_random:g} | {task.ref_expert:g} |"
+                    f"| `{task.name}` | {task.robot} | {task.shift_name} | {task.level} | {changes}"
+                    f" | {task.ref_random:g} | {task.ref_expert:g} |"
                 )
             return 0
         table = Table(title=f"{len(selected)} ODRL tasks (target = shifted robot, source = unchanged)")
