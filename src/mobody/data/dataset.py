@@ -98,4 +98,5 @@ class Dataset:
 
     def select(self, rows: np.ndarray) -> Dataset:
         """A dataset of some rows (same metadata)."""
-        return Dataset(**{name: getattr(self, name)[rows] for name in ARRAY_FIELDS}, metadata=dict(self.metadata))
+        arrays = {name: getattr(self, name)[rows] for name in ARRAY_FIELDS}
+        return Dataset(**arrays, metadata=dict(self.metadata))

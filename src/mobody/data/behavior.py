@@ -1,0 +1,213 @@
+"""Train a behaviour policy online with SAC until it reaches a target level ("medium").
+
+The loop alternates host and device: `chunk` env steps with the current policy (host, one
+jitted action call per step), then `chunk` SAC updates in one jitted `lax.scan` that samples
+its batches from a device-resident replay buffer. Every `eval_every` steps the policy is
+evaluated with *sampled* actions (the way it will collect data); each evaluated actor is
+kept, and training stops at the first evaluation inside the target band, or when one
+overshoots it, or at the step budget. The chosen checkpoint is the evaluated one closest to
+the target (the first inside the band when there is one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mobody.algos import sac
+from mobody.envs import make
+from mobody.envs.robots import EPISODE_STEPS
+from mobody.evaluate import VectorRollout
+
+
+@dataclasses.dataclass(frozen=True)
+class BehaviorConfig:
+    max_env_steps: int = 300_000
+    """Step budget of online training."""
+    random_steps: int = 5_000
+    """Uniform-random actions before the first update (skipped when warm-starting)."""
+    chunk: int = 1_000
+    """Env steps collected, then updates done, per dispatch."""
+    eval_every: int = 5_000
+    """Evaluate the policy every this many env steps."""
+    eval_episodes: int = 5
+    """Episodes per evaluation (sampled actions, run in parallel)."""
+    batch_size: int = 256
+    """SAC mini-batch."""
+    sac: sac.Config = dataclasses.field(default_factory=sac.Config)
+    """SAC hyperparameters."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Level:
+    """Where to stop: a target return and the band around it that counts as reached."""
+
+    target_return: float
+    low: float
+    high: float
+    definition: str
+
+
+@dataclasses.dataclass
+class Evaluation:
+    env_steps: int
+    mean_return: float
+    returns: list[float]
+
+
+@dataclasses.dataclass
+class BehaviorResult:
+    sac: sac.SAC
+    state: sac.State
+    """Training state at the chosen checkpoint (actor params are what collects data)."""
+    evaluations: list[Evaluation]
+    chosen: Evaluation
+    in_band: bool
+    env_steps: int
+    seconds: float
+
+
+def _update_chunk(agent: sac.SAC, batch_size: int, steps: int):
+    """K scanned SAC updates, sampling uniformly from buffer rows [0, size)."""
+
+    def run(state, buffer, size, key):
+        def one(state, key):
+            sample_key, update_key = jax.random.split(key)
+            rows = jax.random.randint(sample_key, (batch_size,), 0, size)
+            batch = {k: v[rows] for k, v in buffer.items()}
+            return agent.update(state, batch, update_key)
+
+        state, metrics = jax.lax.scan(one, state, jax.random.split(key, steps))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    return jax.jit(run)
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _insert(buffer: dict, rows: dict, position: jax.Array) -> dict:
+    return {k: jax.lax.dynamic_update_slice_in_dim(buffer[k], rows[k], position, axis=0) for k in buffer}
+
+
+def train_behavior(
+    task: str,
+    domain: str,
+    level: Level,
+    config: BehaviorConfig,
+    seed: int,
+    warm_start: sac.State | None = None,
+    progress: Callable[[int, Evaluation | None, dict], None] | None = None,
+    **env_kwargs,
+) -> BehaviorResult:
+    """Online SAC in one domain of a task until `level` is reached (see module doc)."""
+    start = time.perf_counter()
+    env = make(task, domain, **env_kwargs)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    agent = sac.SAC(config.sac, obs_dim, act_dim)
+    key = jax.random.PRNGKey(seed)
+    key, init_key = jax.random.split(key)
+    state = warm_start if warm_start is not None else agent.init(init_key)
+    random_steps = 0 if warm_start is not None else config.random_steps
+    evaluator = VectorRollout(task, domain, config.eval_episodes, **env_kwargs)
+    rng = np.random.default_rng(seed)
+
+    capacity = max(config.max_env_steps, 1)
+    buffer = {
+        "observations": jnp.zeros((capacity, obs_dim), jnp.float32),
+        "actions": jnp.zeros((capacity, act_dim), jnp.float32),
+        "rewards": jnp.zeros((capacity,), jnp.float32),
+        "next_observations": jnp.zeros((capacity, obs_dim), jnp.float32),
+        "terminals": jnp.zeros((capacity,), jnp.float32),
+    }
+    update_chunk = _update_chunk(agent, config.batch_size, config.chunk)
+
+    def evaluate(step: int) -> Evaluation:
+        nonlocal key
+        key, eval_key = jax.random.split(key)
+        policy = sampling_policy(agent, state.actor_params, eval_key)
+        returns = evaluator.returns(policy, seed=seed + 10_000 + step)
+        return Evaluation(step, float(np.mean(returns)), [float(r) for r in returns])
+
+    evaluations = [evaluate(0)] if warm_start is not None else []
+    kept_states = [state] if warm_start is not None else []
+    obs, _ = env.reset(seed=seed)
+    episode_steps, steps, metrics = 0, 0, {}
+    while not _should_stop(evaluations, level) and steps < config.max_env_steps:
+        n = min(config.chunk, config.max_env_steps - steps)
+        rows = {k: np.zeros((n,) + v.shape[1:], np.float32) for k, v in buffer.items()}
+        key, act_key = jax.random.split(key)
+        for i in range(n):
+            if steps + i < random_steps:
+                action = rng.uniform(-1.0, 1.0, act_dim)
+            else:
+                action = np.asarray(act_at(agent, state.actor_params, obs[None], act_key, i))[0]
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            episode_steps += 1
+            rows["observations"][i], rows["actions"][i], rows["rewards"][i] = obs, action, reward
+            rows["next_observations"][i], rows["terminals"][i] = next_obs, float(terminated)
+            obs = next_obs
+            if terminated or truncated or episode_steps >= EPISODE_STEPS:
+                obs, _ = env.reset()
+                episode_steps = 0
+        buffer = _insert(buffer, {k: jnp.asarray(v) for k, v in rows.items()}, steps)
+        steps += n
+        if steps >= random_steps:
+            key, update_key = jax.random.split(key)
+            state, metrics = update_chunk(state, buffer, steps, update_key)
+            metrics = {k: float(v) for k, v in metrics.items()}
+        evaluation = None
+        if steps % config.eval_every == 0 or steps >= config.max_env_steps:
+            evaluation = evaluate(steps)
+            evaluations.append(evaluation)
+            kept_states.append(state)
+        if progress is not None:
+            progress(steps, evaluation, metrics)
+    env.close()
+    evaluator.close()
+    if not evaluations:  # a budget smaller than one chunk and no evaluation yet
+        evaluations.append(evaluate(steps))
+        kept_states.append(state)
+    index, in_band = _choose(evaluations, level)
+    return BehaviorResult(
+        sac=agent,
+        state=kept_states[index],
+        evaluations=evaluations,
+        chosen=evaluations[index],
+        in_band=in_band,
+        env_steps=steps,
+        seconds=time.perf_counter() - start,
+    )
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def act_at(agent: sac.SAC, actor_params, observations, key: jax.Array, counter):
+    """Sampled actions with the noise of call number `counter` (one dispatch per call)."""
+    return agent.act(actor_params, observations, jax.random.fold_in(key, counter))
+
+
+def sampling_policy(agent: sac.SAC, actor_params, key: jax.Array):
+    """A host policy `obs[n, d] -> actions[n, a]` drawing fresh noise on every call."""
+    calls = iter(range(2**31 - 1))
+
+    def policy(observations: np.ndarray) -> np.ndarray:
+        obs = jnp.asarray(observations, jnp.float32)
+        return np.asarray(act_at(agent, actor_params, obs, key, next(calls)))
+
+    return policy
+
+
+def _should_stop(evaluations: list[Evaluation], level: Level) -> bool:
+    return bool(evaluations) and evaluations[-1].mean_return >= level.low
+
+
+def _choose(evaluations: list[Evaluation], level: Level) -> tuple[int, bool]:
+    for i, e in enumerate(evaluations):
+        if level.low <= e.mean_return <= level.high:
+            return i, True
+    distances = [abs(e.mean_return - level.target_return) for e in evaluations]
+    return int(np.argmin(distances)), False

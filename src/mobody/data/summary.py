@@ -1,0 +1,53 @@
+"""A dataset at a glance: sizes, episode statistics and value ranges, as plain JSON values."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mobody.data.dataset import Dataset
+from mobody.data.validate import DatasetError
+
+
+def summarize(dataset: Dataset) -> dict[str, Any]:
+    """Statistics to print and to log with runs; std is over episodes (ddof 0).
+
+    A trailing episode without an end flag (an unvalidated dataset) still counts as an episode.
+    """
+    if len(dataset) == 0:
+        raise DatasetError("cannot summarize an empty dataset")
+    returns = dataset.episode_returns()
+    ends = dataset.episode_ends
+    if len(ends) == 0 or ends[-1] != len(dataset) - 1:
+        ends = np.append(ends, len(dataset) - 1)
+    lengths = np.diff(np.concatenate([[-1], ends]))
+    return {
+        "size": len(dataset),
+        "obs_dim": dataset.obs_dim,
+        "act_dim": dataset.act_dim,
+        "episodes": len(returns),
+        "episode_return": {
+            "mean": float(returns.mean()),
+            "std": float(returns.std()),
+            "min": float(returns.min()),
+            "max": float(returns.max()),
+        },
+        "episode_length": {
+            "mean": float(lengths.mean()),
+            "min": int(lengths.min()),
+            "max": int(lengths.max()),
+        },
+        "terminals": int(dataset.terminals.sum()),
+        "timeouts": int(dataset.timeouts.sum()),
+        "next_observation_missing": int(dataset.next_observation_missing.sum()),
+        "obs_min": dataset.observations.min(axis=0).tolist(),
+        "obs_max": dataset.observations.max(axis=0).tolist(),
+        "action_min": dataset.actions.min(axis=0).tolist(),
+        "action_max": dataset.actions.max(axis=0).tolist(),
+        "reward": {
+            "min": float(dataset.rewards.min()),
+            "max": float(dataset.rewards.max()),
+            "mean": float(dataset.rewards.mean(dtype=np.float64)),
+        },
+    }

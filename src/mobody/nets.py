@@ -1,0 +1,79 @@
+"""Networks shared by the algorithms: MLPs, critic ensembles (vmapped), actors."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class MLP(nn.Module):
+    hidden_dims: Sequence[int]
+    output_dim: int | None = None
+    activation: Callable[[jax.Array], jax.Array] = nn.relu
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden_dims:
+            x = self.activation(nn.Dense(width)(x))
+        if self.output_dim is not None:
+            x = nn.Dense(self.output_dim)(x)
+        return x
+
+
+class Critic(nn.Module):
+    """Q(s, a) -> (...,)."""
+
+    hidden_dims: Sequence[int]
+
+    @nn.compact
+    def __call__(self, observations: jax.Array, actions: jax.Array) -> jax.Array:
+        x = jnp.concatenate([observations, actions], axis=-1)
+        return MLP(self.hidden_dims, output_dim=1)(x)[..., 0]
+
+
+class CriticEnsemble(nn.Module):
+    """`num` independent critics evaluated in one vmapped call -> (num, ...)."""
+
+    hidden_dims: Sequence[int]
+    num: int = 2
+
+    @nn.compact
+    def __call__(self, observations: jax.Array, actions: jax.Array) -> jax.Array:
+        ensemble = nn.vmap(
+            Critic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num,
+        )
+        return ensemble(self.hidden_dims)(observations, actions)
+
+
+class TanhGaussianActor(nn.Module):
+    """pi(a|s) = tanh(N(mean(s), std(s))): returns (mean, log_std) of the pre-tanh Gaussian."""
+
+    hidden_dims: Sequence[int]
+    action_dim: int
+
+    @nn.compact
+    def __call__(self, observations: jax.Array) -> tuple[jax.Array, jax.Array]:
+        x = MLP(self.hidden_dims)(observations)
+        mean = nn.Dense(self.action_dim)(x)
+        log_std = jnp.clip(nn.Dense(self.action_dim)(x), LOG_STD_MIN, LOG_STD_MAX)
+        return mean, log_std
+
+
+def sample_tanh_gaussian(mean: jax.Array, log_std: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """A reparameterised sample a = tanh(u) and its log-probability (summed over action dims)."""
+    noise = jax.random.normal(key, mean.shape, mean.dtype)
+    pre_tanh = mean + jnp.exp(log_std) * noise
+    gaussian_log_prob = -0.5 * (noise**2 + jnp.log(2 * jnp.pi)) - log_std
+    # log(1 - tanh(u)^2), in a form that is stable for large |u|
+    log_det = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    return jnp.tanh(pre_tanh), jnp.sum(gaussian_log_prob - log_det, axis=-1)
