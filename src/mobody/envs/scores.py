@@ -60,3 +60,14 @@ def reference_returns(robot: str, shift: str, level: str) -> tuple[float, float]
     """(random, expert) reference returns of one ODRL task."""
     expert = LEVEL_EXPERT_RETURN.get((robot, shift, level), DEFAULT_EXPERT_RETURN[robot])
     return RANDOM_RETURN[robot], expert
+
+
+# D4RL's own reference returns (`d4rl/gym_mujoco/__init__.py`) and the normalized score of its
+# medium-v2 datasets (spec `odrl-envs.md` §5.3): what "medium" means for locally built source data.
+D4RL_REFERENCE_RETURNS = {
+    "halfcheetah": (-280.178953, 12135.0),
+    "hopper": (-20.272305, 3234.3),
+    "walker2d": (1.629008, 4592.3),
+    "ant": (-325.6, 3879.7),
+}
+D4RL_MEDIUM_SCORE = {"halfcheetah": 40.7, "hopper": 44.3, "walker2d": 62.1, "ant": 80.0}

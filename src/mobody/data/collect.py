@@ -1,0 +1,105 @@
+"""Collect a dataset of exactly `size` transitions with a policy on several envs in lockstep.
+
+Each env's episode is kept in its own buffer and appended to the dataset when it ends, so rows
+stay grouped by episode. The last episode is cut to fit `size`; its last row gets
+`timeouts=True` (its next observation is real, so nothing crosses a boundary). Episodes still
+running when the dataset is full are discarded.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from mobody.data.dataset import Dataset
+from mobody.envs import make
+from mobody.envs.robots import EPISODE_STEPS
+from mobody.evaluate import Policy
+
+
+class _Episode:
+    def __init__(self, obs_dim: int, act_dim: int):
+        self.observations = np.empty((EPISODE_STEPS, obs_dim), np.float32)
+        self.actions = np.empty((EPISODE_STEPS, act_dim), np.float32)
+        self.rewards = np.empty(EPISODE_STEPS, np.float32)
+        self.next_observations = np.empty((EPISODE_STEPS, obs_dim), np.float32)
+        self.length = 0
+
+    def rows(self, terminated: bool) -> dict[str, np.ndarray]:
+        n = self.length
+        terminals = np.zeros(n, bool)
+        timeouts = np.zeros(n, bool)
+        if terminated:
+            terminals[-1] = True
+        else:
+            timeouts[-1] = True
+        return {
+            "observations": self.observations[:n].copy(),
+            "actions": self.actions[:n].copy(),
+            "rewards": self.rewards[:n].copy(),
+            "next_observations": self.next_observations[:n].copy(),
+            "terminals": terminals,
+            "timeouts": timeouts,
+        }
+
+
+def collect(
+    task: str,
+    domain: str,
+    policy: Policy,
+    size: int,
+    num_envs: int = 16,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+    **env_kwargs,
+) -> Dataset:
+    """`size` transitions of `policy` in one domain of a task (see module doc)."""
+    if size < 1:
+        raise ValueError("size must be at least 1")
+    start = time.perf_counter()
+    envs = [make(task, domain, **env_kwargs) for _ in range(num_envs)]
+    obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]).astype(np.float32)
+    obs_dim, act_dim = obs.shape[1], envs[0].action_space.shape[0]
+    running = [_Episode(obs_dim, act_dim) for _ in envs]
+    finished: list[dict[str, np.ndarray]] = []
+    rows, returns = 0, []
+    while rows < size:
+        actions = np.asarray(policy(obs), dtype=np.float32)
+        for i, env in enumerate(envs):
+            next_obs, reward, terminated, truncated, _ = env.step(actions[i])
+            episode = running[i]
+            t = episode.length
+            episode.observations[t], episode.actions[t] = obs[i], actions[i]
+            episode.rewards[t], episode.next_observations[t] = reward, next_obs
+            episode.length += 1
+            obs[i] = next_obs
+            if terminated or truncated:
+                finished.append(episode.rows(terminated))
+                returns.append(float(episode.rewards[: episode.length].sum()))
+                rows += episode.length
+                episode.length = 0
+                obs[i] = env.reset()[0]
+                if progress is not None:
+                    progress(min(rows, size))
+                if rows >= size:
+                    break
+    for env in envs:
+        env.close()
+    arrays = {k: np.concatenate([e[k] for e in finished])[:size] for k in finished[0]}
+    if not (arrays["terminals"][-1] or arrays["timeouts"][-1]):
+        arrays["timeouts"][-1] = True  # the cut: the next observation is still the real one
+    metadata = {
+        "task": task,
+        "domain": domain,
+        "collection": {
+            "episodes": len(finished),
+            "num_envs": num_envs,
+            "seed": seed,
+            "episode_return_mean": float(np.mean(returns)),
+            "episode_return_std": float(np.std(returns)),
+            "seconds": time.perf_counter() - start,
+        },
+    }
+    return Dataset(**arrays, metadata=metadata)

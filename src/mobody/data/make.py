@@ -1,0 +1,299 @@
+"""Build a task's source and target datasets locally (`mobody data make TASK`).
+
+What "medium" means here (also written into every dataset's metadata):
+
+- **source** (D4RL `<robot>-medium-v2` equivalent): SAC trained online on the unchanged robot;
+  the first evaluated checkpoint whose mean return (sampled actions) is within +-5 points of
+  the normalized score of D4RL's medium-v2 data for that robot (halfcheetah 40.7, hopper 44.3,
+  walker2d 62.1, ant 80; D4RL reference returns), else the checkpoint closest to it.
+- **target** (ODRL `<task>_medium` equivalent): SAC on the shifted robot, warm-started from
+  the source policy (documented shortcut; `warm_start=False` trains from scratch); the first
+  checkpoint at 50 +- 10 ODRL normalized score for the task, else the closest.
+
+Datasets are collected with sampled actions, exactly `size` transitions. Behaviour policies
+are saved beside the datasets; when one exists, `make` only re-collects (minutes). Same seed,
+same machine -> the same dataset (checksum).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import flax.serialization
+import jax
+
+from mobody.algos import sac
+from mobody.data import store
+from mobody.data.behavior import BehaviorConfig, BehaviorResult, Level, sampling_policy, train_behavior
+from mobody.data.collect import collect
+from mobody.data.dataset import Dataset
+from mobody.data.hdf5 import load_hdf5, save_hdf5
+from mobody.envs import get_task
+from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS
+from mobody.errors import MobodyError
+from mobody.versions import package_versions
+
+
+@dataclasses.dataclass(frozen=True)
+class MakeConfig:
+    source_size: int = 1_000_000
+    """Transitions in the source dataset."""
+    target_size: int = 5_000
+    """Transitions in the target dataset."""
+    source_training: BehaviorConfig = BehaviorConfig(max_env_steps=400_000)
+    """Online SAC for the source behaviour policy."""
+    target_training: BehaviorConfig = BehaviorConfig(max_env_steps=200_000)
+    """Online SAC for the target behaviour policy."""
+    warm_start: bool = True
+    """Start the target policy from the source one."""
+    source_band: float = 5.0
+    """Accepted distance from D4RL's medium score, in normalized points."""
+    target_score: float = 50.0
+    """Target behaviour level: ODRL normalized score (50 = half of expert)."""
+    target_band: float = 10.0
+    """Accepted distance from `target_score`, in normalized points."""
+    num_envs: int = 16
+    """Parallel envs for collection."""
+
+
+PRESETS = {
+    "medium": MakeConfig(),
+    "quick": MakeConfig(
+        source_size=50_000,
+        target_size=5_000,
+        source_training=BehaviorConfig(
+            max_env_steps=20_000, random_steps=2_000, eval_every=2_000, eval_episodes=3
+        ),
+        target_training=BehaviorConfig(
+            max_env_steps=4_000, random_steps=0, eval_every=2_000, eval_episodes=3
+        ),
+    ),
+}
+
+
+def source_level(robot: str, config: MakeConfig) -> Level:
+    random, expert = D4RL_REFERENCE_RETURNS[robot]
+    score = D4RL_MEDIUM_SCORE[robot]
+
+    def to_return(s: float) -> float:
+        return random + s / 100.0 * (expert - random)
+
+    return Level(
+        target_return=to_return(score),
+        low=to_return(score - config.source_band),
+        high=to_return(score + config.source_band),
+        definition=f"D4RL medium-v2 level of {robot}: normalized {score} +- {config.source_band}"
+        " (D4RL reference returns)",
+    )
+
+
+def target_level(task: str, config: MakeConfig) -> Level:
+    spec = get_task(task)
+
+    def to_return(s: float) -> float:
+        return spec.ref_random + s / 100.0 * (spec.ref_expert - spec.ref_random)
+
+    return Level(
+        target_return=to_return(config.target_score),
+        low=to_return(config.target_score - config.target_band),
+        high=to_return(config.target_score + config.target_band),
+        definition=f"ODRL normalized {config.target_score} +- {config.target_band} on {task}",
+    )
+
+
+@dataclasses.dataclass
+class MadeDatasets:
+    source_path: Path
+    target_path: Path
+    source: Dataset
+    target: Dataset
+    built: list[str]
+    """What this call did: 'source policy', 'source data', 'target policy', 'target data'."""
+
+
+Reporter = Callable[[str, int, int, str], None]
+"""reporter(phase, done, total, info): progress of one phase."""
+
+
+def dataset_name(preset: str, seed: int, config: MakeConfig) -> tuple[str, str]:
+    """(source name, target name) in the store; sizes that differ from the preset are spelled out."""
+    base = PRESETS.get(preset, MakeConfig())
+    source = f"{preset}-s{seed}" + (
+        "" if config.source_size == base.source_size else f"-n{config.source_size}"
+    )
+    target = f"{preset}-s{seed}" + (
+        "" if config.target_size == base.target_size else f"-n{config.target_size}"
+    )
+    return source, target
+
+
+def make_datasets(
+    task: str,
+    preset: str = "medium",
+    seed: int = 0,
+    config: MakeConfig | None = None,
+    force: bool = False,
+    reporter: Reporter | None = None,
+) -> MadeDatasets:
+    """Find or build the source and target datasets of a task (see module doc)."""
+    spec = get_task(task)
+    if config is None:
+        if preset not in PRESETS:
+            raise MobodyError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+        config = PRESETS[preset]
+    if config.source_size < 1 or config.target_size < 1:
+        raise MobodyError("dataset sizes must be at least 1")
+    source_name, target_name = dataset_name(preset, seed, config)
+    built: list[str] = []
+
+    def report(phase: str):
+        if reporter is None:
+            return None
+        return lambda done, total, info="": reporter(phase, done, total, info)
+
+    source_path = store.dataset_path(spec.name, spec.robot, "source", source_name)
+    source_policy_path = store.policy_path(spec.name, spec.robot, "source", f"{preset}-s{seed}")
+    source_state = None
+    if source_path.exists() and not force:
+        source = load_hdf5(source_path, task=spec.name)
+    else:
+        source_state, source_behavior = _policy(
+            spec.name, "source", source_policy_path, source_level(spec.robot, config), config.source_training,
+            seed, None, force, built, report("source policy"),
+        )  # fmt: skip
+        source = _collect(spec.name, "source", source_state, config.source_training, config.source_size,
+                          config.num_envs, seed, source_behavior, report("source data"))  # fmt: skip
+        source.metadata["dataset_name"] = source_name
+        save_hdf5(source, source_path)
+        built.append("source data")
+
+    target_path = store.dataset_path(spec.name, spec.robot, "target", target_name)
+    target_policy_path = store.policy_path(spec.name, spec.robot, "target", f"{preset}-s{seed}")
+    if target_path.exists() and not force:
+        target = load_hdf5(target_path, task=spec.name)
+    else:
+        warm = None
+        if config.warm_start and not (target_policy_path.exists() and not force):
+            if source_state is None:
+                source_state, _ = _policy(
+                    spec.name, "source", source_policy_path, source_level(spec.robot, config),
+                    config.source_training, seed, None, force, built, report("source policy"),
+                )  # fmt: skip
+            warm = source_state
+        target_state, target_behavior = _policy(
+            spec.name, "target", target_policy_path, target_level(spec.name, config), config.target_training,
+            seed + 1, warm, force, built, report("target policy"),
+        )  # fmt: skip
+        target = _collect(spec.name, "target", target_state, config.target_training, config.target_size,
+                          config.num_envs, seed + 1, target_behavior, report("target data"))  # fmt: skip
+        target.metadata["dataset_name"] = target_name
+        target.metadata["behavior"]["warm_started_from_source"] = warm is not None or target_behavior.get(
+            "warm_started_from_source", False
+        )
+        save_hdf5(target, target_path)
+        built.append("target data")
+    return MadeDatasets(source_path, target_path, source, target, built)
+
+
+def _policy(task, domain, path, level, training, seed, warm_start, force, built, progress):
+    """The behaviour policy of one domain: loaded from the store, or trained and saved."""
+    spec = get_task(task)
+    agent = sac.SAC(training.sac, spec.robot_spec.obs_dim, spec.robot_spec.act_dim)
+    if path.exists() and not force:
+        return _load_policy(agent, path)
+    result = train_behavior(
+        task,
+        domain,
+        level,
+        training,
+        seed,
+        warm_start=warm_start,
+        progress=None if progress is None else _training_progress(progress, training.max_env_steps),
+    )
+    behavior = _behavior_metadata(result, level, task, domain, warm_start is not None)
+    _save_policy(result.state, behavior, path)
+    built.append(f"{domain} policy")
+    return result.state, behavior
+
+
+def _training_progress(progress, total):
+    best = {"return": None}
+
+    def on_step(steps: int, evaluation, metrics):
+        if evaluation is not None:
+            best["return"] = evaluation.mean_return
+        info = "" if best["return"] is None else f"eval return {best['return']:.0f}"
+        progress(steps, total, info)
+
+    return on_step
+
+
+def _behavior_metadata(result: BehaviorResult, level: Level, task: str, domain: str, warm: bool) -> dict:
+    spec = get_task(task)
+    if domain == "source":
+        random, expert = D4RL_REFERENCE_RETURNS[spec.robot]
+    else:
+        random, expert = spec.ref_random, spec.ref_expert
+    return {
+        "algorithm": "sac",
+        "level_definition": level.definition,
+        "target_return": level.target_return,
+        "accepted_returns": [level.low, level.high],
+        "return": result.chosen.mean_return,
+        "normalized_score": 100.0 * (result.chosen.mean_return - random) / (expert - random),
+        "reference_returns": [random, expert],
+        "in_band": result.in_band,
+        "checkpoint_env_steps": result.chosen.env_steps,
+        "trained_env_steps": result.env_steps,
+        "training_seconds": result.seconds,
+        "evaluations": [[e.env_steps, e.mean_return] for e in result.evaluations],
+        "warm_started_from_source": warm,
+    }
+
+
+def _save_policy(state: sac.State, behavior: dict, path: Path) -> None:
+    import json
+
+    payload = {"state": flax.serialization.to_state_dict(state), "behavior": json.dumps(behavior)}
+    with store.atomic_path(path) as tmp:
+        tmp.write_bytes(flax.serialization.msgpack_serialize(payload))
+
+
+def _load_policy(agent: sac.SAC, path: Path) -> tuple[sac.State, dict]:
+    import json
+
+    try:
+        payload = flax.serialization.msgpack_restore(path.read_bytes())
+        state = flax.serialization.from_state_dict(agent.init(jax.random.PRNGKey(0)), payload["state"])
+    except Exception as error:  # a file we did not write, or another network size
+        raise MobodyError(f"{path}: not a behaviour policy for this task and config ({error})") from None
+    return state, json.loads(payload["behavior"])
+
+
+def _collect(task, domain, state, training, size, num_envs, seed, behavior, progress) -> Dataset:
+    agent = sac.SAC(training.sac, get_task(task).robot_spec.obs_dim, get_task(task).robot_spec.act_dim)
+    policy = sampling_policy(agent, state.actor_params, jax.random.PRNGKey(seed + 7))
+    start = time.perf_counter()
+    dataset = collect(
+        task,
+        domain,
+        policy,
+        size,
+        num_envs=min(num_envs, size),
+        seed=seed + 20_000,
+        progress=None if progress is None else (lambda done: progress(done, size)),
+    )
+    dataset.metadata.update(
+        {
+            "origin": "made",
+            "robot": get_task(task).robot,
+            "behavior": dict(behavior),
+            "collection_seconds": time.perf_counter() - start,
+            "seed": seed,
+            "versions": package_versions(),
+        }
+    )
+    return dataset
