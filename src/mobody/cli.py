@@ -224,12 +224,16 @@ class DataMake:
             TextColumn("{task.fields[info]}"),
         )
         with Progress(*columns, console=err_console) as progress:
-            bars = {}
+            bars, last_info = {}, {}
 
             def reporter(phase, done, total, info=""):
                 if phase not in bars:
                     bars[phase] = progress.add_task(phase, total=total, info="")
                 progress.update(bars[phase], completed=done, info=info)
+                # without a terminal (a log file) the bar is not drawn: log each new evaluation
+                if not err_console.is_terminal and (info != last_info.get(phase) or done == total):
+                    last_info[phase] = info
+                    err_console.print(f"{phase}: {done}/{total} {info}", highlight=False)
 
             made = make_datasets(
                 task.name, self.preset, self.seed, config=config, force=self.force, reporter=reporter

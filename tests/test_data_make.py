@@ -1,0 +1,191 @@
+"""Local dataset builds: SAC pieces, vectorised collection, `make` determinism and the store."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mobody.algos import sac
+from mobody.cli import main
+from mobody.data import load_hdf5, validate
+from mobody.data.behavior import BehaviorConfig, Level, _choose, sampling_policy
+from mobody.data.collect import collect
+from mobody.data.make import MakeConfig, make_datasets, source_level, target_level
+from mobody.nets import sample_tanh_gaussian
+
+TASK = "hopper-gravity-2.0"
+TINY_SAC = sac.Config(hidden_dims=(16, 16))
+TINY = MakeConfig(
+    source_size=900,
+    target_size=300,
+    source_training=BehaviorConfig(
+        max_env_steps=400,
+        random_steps=200,
+        chunk=100,
+        eval_every=200,
+        eval_episodes=2,
+        batch_size=32,
+        sac=TINY_SAC,
+    ),
+    target_training=BehaviorConfig(
+        max_env_steps=200,
+        random_steps=0,
+        chunk=100,
+        eval_every=100,
+        eval_episodes=2,
+        batch_size=32,
+        sac=TINY_SAC,
+    ),
+    num_envs=3,
+)
+
+
+@pytest.fixture
+def data_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    return tmp_path / "store"
+
+
+def test_tanh_gaussian_log_prob_matches_change_of_variables():
+    mean = jnp.array([[0.3, -1.2], [2.0, 0.0]])
+    log_std = jnp.array([[-0.5, 0.2], [0.1, -2.0]])
+    key = jax.random.PRNGKey(0)
+    action, log_prob = sample_tanh_gaussian(mean, log_std, key)
+    noise = np.asarray(jax.random.normal(key, mean.shape))
+    u = np.asarray(mean) + np.exp(np.asarray(log_std)) * noise
+    std = np.exp(np.asarray(log_std))
+    normal = -0.5 * ((u - np.asarray(mean)) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+    expected = (normal - np.log(1 - np.tanh(u) ** 2)).sum(-1)
+    np.testing.assert_allclose(np.asarray(action), np.tanh(u), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(log_prob), expected, rtol=1e-4, atol=1e-4)
+
+
+def test_sac_update_moves_every_parameter_and_temperature_direction():
+    agent = sac.SAC(TINY_SAC, 4, 2)
+    state = agent.init(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    batch = {
+        "observations": jnp.asarray(rng.normal(size=(32, 4)), jnp.float32),
+        "actions": jnp.asarray(rng.uniform(-1, 1, (32, 2)), jnp.float32),
+        "rewards": jnp.asarray(rng.normal(size=32), jnp.float32),
+        "next_observations": jnp.asarray(rng.normal(size=(32, 4)), jnp.float32),
+        "terminals": jnp.zeros(32),
+    }
+    new, metrics = jax.jit(agent.update)(state, batch, jax.random.PRNGKey(1))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    for name in ("actor_params", "critic_params", "target_critic_params"):
+        before, after = jax.tree.leaves(getattr(state, name)), jax.tree.leaves(getattr(new, name))
+        assert all(not np.allclose(a, b) for a, b in zip(before, after, strict=True)), name
+    # a fresh policy's entropy is above the target -|A| = -2, so the temperature must fall
+    assert float(metrics["entropy"]) > -2.0 and float(new.log_alpha) < float(state.log_alpha)
+
+
+def test_choose_prefers_the_first_checkpoint_in_band_else_the_closest():
+    level = Level(target_return=100.0, low=90.0, high=110.0, definition="test")
+    evals = [dataclasses.make_dataclass("E", ["mean_return"])(r) for r in (10.0, 95.0, 105.0)]
+    assert _choose(evals, level) == (1, True)
+    evals = [dataclasses.make_dataclass("E", ["mean_return"])(r) for r in (10.0, 80.0, 130.0)]
+    assert _choose(evals, level) == (1, False)
+
+
+def test_levels_follow_the_documented_definitions():
+    level = source_level("hopper", MakeConfig())
+    assert level.target_return == pytest.approx(-20.272305 + 0.443 * (3234.3 + 20.272305))
+    assert level.low < level.target_return < level.high
+    target = target_level("walker2d-friction-0.5", MakeConfig())
+    assert target.target_return == pytest.approx(10.079455055289959 + 0.5 * (4229.348 - 10.079455055289959))
+    assert target.low == pytest.approx(10.079455055289959 + 0.4 * (4229.348 - 10.079455055289959))
+
+
+def test_collect_exact_size_grouped_episodes_and_real_terminations():
+    agent = sac.SAC(TINY_SAC, 11, 3)
+    state = agent.init(jax.random.PRNGKey(0))
+    policy = sampling_policy(agent, state.actor_params, jax.random.PRNGKey(1))
+    dataset = collect(TASK, "target", policy, size=700, num_envs=4, seed=3)
+    assert len(dataset) == 700
+    validate(dataset, TASK)  # grouped episodes: next_obs[i] == obs[i+1] inside every episode
+    assert dataset.terminals.sum() > 0, "a random hopper falls"
+    assert dataset.terminals[-1] or dataset.timeouts[-1]
+    assert not dataset.next_observation_missing.any()
+    fresh_policy = sampling_policy(agent, state.actor_params, jax.random.PRNGKey(1))
+    again = collect(TASK, "target", fresh_policy, size=700, num_envs=4, seed=3)
+    assert again.checksum() == dataset.checksum()  # same policy noise and env seeds, same data
+
+
+def test_make_is_deterministic_and_uses_the_store(data_dir):
+    first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    assert first.built == ["source policy", "source data", "target policy", "target data"]
+    assert (len(first.source), len(first.target)) == (900, 300)
+    assert first.source_path.exists() and first.target_path.exists()
+    meta = first.target.metadata
+    assert meta["origin"] == "made" and meta["domain"] == "target" and meta["task"] == TASK
+    assert meta["behavior"]["warm_started_from_source"] is True
+    assert "ODRL normalized 50" in meta["behavior"]["level_definition"]
+    assert meta["checksum"] == first.target.checksum()
+
+    again = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    assert again.built == []  # everything found in the store
+    checksums = (first.source.checksum(), first.target.checksum())
+
+    # regenerate from the saved behaviour policies only: same data, no training
+    first.source_path.unlink()
+    first.target_path.unlink()
+    regenerated = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    assert regenerated.built == ["source data", "target data"]
+    assert (regenerated.source.checksum(), regenerated.target.checksum()) == checksums
+
+    # a full rebuild with the same seed gives the same datasets
+    rebuilt = make_datasets(TASK, preset="tiny", seed=0, config=TINY, force=True)
+    assert (rebuilt.source.checksum(), rebuilt.target.checksum()) == checksums
+    other = make_datasets(TASK, preset="tiny", seed=1, config=TINY)
+    assert other.source.checksum() != checksums[0]
+
+
+def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, capsys):
+    argv = ["data", "make", TASK, "--preset", "quick", "--source-size", "500", "--target-size", "200"]
+    argv += ["--source-steps", "300", "--target-steps", "100"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "source: 500 transitions" in out and "target: 200 transitions" in out
+    target = data_dir / "datasets" / TASK / "target-quick-s0-n200.hdf5"
+    assert target.exists()
+    assert main(["data", "list"]) == 0
+    assert "target-quick-s0-n200.hdf5" in capsys.readouterr().out
+    assert main(["data", "inspect", str(target)]) == 0
+    out = capsys.readouterr().out
+    assert "200 transitions, obs 11, act 3" in out and "terminals" in out
+    assert main(["data", "validate", str(target), "--task", TASK]) == 0
+    assert main(["data", "validate", str(target), "--task", "ant-gravity-0.5"]) == 2
+    assert "expects" in capsys.readouterr().err
+
+
+def test_cli_import_odrl_file(data_dir, tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    n = 30
+    obs = rng.normal(size=(n, 11)).astype(np.float32)
+    terminals = np.zeros(n, bool)
+    timeouts = np.zeros(n, bool)
+    terminals[9], timeouts[19] = True, True  # episodes: 0-9 terminal, 10-19 timeout, 20-29 cut by file end
+    path = tmp_path / "hopper_gravity_2.0_medium.hdf5"
+    with h5py.File(path, "w") as f:
+        f["observations"], f["actions"] = obs, rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+        f["rewards"], f["terminals"], f["timeouts"] = np.ones(n, np.float32), terminals, timeouts
+    assert main(["data", "import", str(path), "--task", TASK, "--domain", "target"]) == 0
+    out = capsys.readouterr().out
+    assert "imported 28 transitions" in out  # the timeout row and the last row have no next obs
+    stored = load_hdf5(data_dir / "datasets" / TASK / "target-imported.hdf5")
+    assert len(stored) == 28 and stored.next_observation_missing.sum() == 1
+    assert main(["data", "import", str(path), "--task", TASK, "--domain", "sideways"]) == 2
+
+
+def test_cli_rejects_bad_make_options(data_dir, capsys):
+    assert main(["data", "make", TASK, "--preset", "huge"]) == 2
+    assert main(["data", "make", "hopper-gravity-3.0"]) == 2
+    assert main(["data", "make", TASK, "--source-size", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("mobody: error:") == 3
