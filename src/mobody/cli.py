@@ -5,13 +5,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 
 import numpy as np
 import tyro
 from rich.console import Console
 from rich.table import Table
 
+from mobody.algos.dara import Config as DARAConfig
+from mobody.algos.iql import Config as IQLConfig
+from mobody.algos.td3bc import Config as TD3BCConfig
 from mobody.errors import MobodyError
 
 console = Console()
@@ -411,6 +414,144 @@ class Data:
         return self.command.run()
 
 
+def _train_presets():
+    from mobody.algos import ALGORITHMS
+    from mobody.train import TrainConfig
+
+    def tiny(algo_config):
+        # every hidden_dims field (nested configs too) becomes 32x32
+        changes = {}
+        for field in dataclasses.fields(algo_config):
+            value = getattr(algo_config, field.name)
+            if field.name.endswith("hidden_dims"):
+                changes[field.name] = (32, 32)
+            elif dataclasses.is_dataclass(value):
+                changes[field.name] = tiny(value)
+        return dataclasses.replace(algo_config, **changes)
+
+    smoke_train = TrainConfig(steps=200, eval_every=100, eval_episodes=2, final_eval_episodes=2)
+    return {
+        "default": (lambda c: c, TrainConfig(), "medium"),
+        "smoke": (tiny, smoke_train, "smoke"),
+    }, ALGORITHMS
+
+
+@dataclasses.dataclass(frozen=True)
+class Train:
+    """Train an offline algorithm on a task's source + target data; evaluate in the target domain."""
+
+    algo: Literal["td3bc", "iql", "dara"] | None = None
+    """Algorithm."""
+    task: str | None = None
+    """Task (see `mobody envs list`)."""
+    steps: int | None = None
+    """Gradient steps (default: the preset's; 1M for default)."""
+    seed: int = 0
+    """Seed of initialisation, sampling and evaluation."""
+    out: str | None = None
+    """Run directory (default runs/<algo>-<task>-s<seed>)."""
+    preset: Literal["default", "smoke"] = "default"
+    """default: the paper's configuration; smoke: tiny networks, data and budget (tests)."""
+    eval_every: int | None = None
+    """Evaluate and checkpoint every this many steps (default 5,000)."""
+    eval_episodes: int | None = None
+    """Episodes per evaluation (default 10)."""
+    final_eval_episodes: int | None = None
+    """Episodes of the final evaluation (default 50)."""
+    data: str | None = None
+    """Dataset pair in the store (default: imported if present, else the preset's, built if missing)."""
+    resume: str | None = None
+    """Continue the interrupted run in this directory (other options are read from its config.json)."""
+    overwrite: bool = False
+    """Replace an existing run directory."""
+    logger: Literal["none", "tensorboard", "wandb"] = "none"
+    """Also log to TensorBoard or W&B."""
+    td3bc: TD3BCConfig = TD3BCConfig()
+    iql: IQLConfig = IQLConfig()
+    dara: DARAConfig = DARAConfig()
+
+    def run(self) -> int:
+        from pathlib import Path
+
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        from mobody.data.make import training_datasets
+        from mobody.envs import get_task
+        from mobody.train import Run, fresh_run_dir
+
+        presets, _ = _train_presets()
+        shrink, train_config, data_preset = presets[self.preset]
+        if self.resume is not None:
+            saved = json.loads(_read_config(self.resume))
+            datasets = training_datasets(saved["task"], data_preset, saved["seed"], self.data)
+            run = Run.resume(Path(self.resume), datasets)
+        else:
+            if self.algo is None or self.task is None:
+                raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
+            task = get_task(self.task)
+            overrides = {
+                k: getattr(self, k)
+                for k in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
+                if getattr(self, k) is not None
+            }
+            if any(v < 1 for v in overrides.values()):
+                raise MobodyError("steps, eval_every and episode counts must be at least 1")
+            train_config = dataclasses.replace(train_config, seed=self.seed, logger=self.logger, **overrides)
+            algo_config = shrink(getattr(self, self.algo))
+            out = Path(self.out or f"runs/{self.algo}-{task.name}-s{self.seed}")
+            datasets = training_datasets(
+                task.name, data_preset, self.seed if self.preset == "smoke" else 0, self.data
+            )
+            run = Run(
+                fresh_run_dir(out, self.overwrite), self.algo, task.name, algo_config, train_config, datasets
+            )
+        columns = (
+            TextColumn(f"{run.algo_name} {run.task}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} steps"),
+            TextColumn("{task.fields[speed]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[score]}"),
+        )
+        with Progress(*columns, console=err_console) as progress:
+            bar = progress.add_task("train", total=run.train_config.steps, speed="", score="")
+            started = {"time": None, "step": None}
+
+            def on_chunk(step, total, evaluation):
+                import time
+
+                now = time.perf_counter()
+                if started["time"] is None:
+                    started["time"], started["step"] = now, step
+                    speed = ""
+                else:
+                    speed = f"{(step - started['step']) / max(now - started['time'], 1e-9):.0f} steps/s"
+                score = f"score {evaluation['eval_score']:.1f}"
+                progress.update(bar, completed=step, speed=speed, score=score)
+                if not err_console.is_terminal:
+                    err_console.print(f"step {step}/{total} {speed} {score}", highlight=False)
+
+            result = run.run(progress=on_chunk)
+        console.print(
+            f"{run.algo_name} on {run.task}: final normalized score {result.final_score:.1f}"
+            f" ({len(result.final_returns)} episodes),"
+            f" mean of the last 5 evaluations {result.last5_score:.1f}\n"
+            f"run directory: {result.run_dir}",
+            highlight=False,
+        )
+        return 0
+
+
+def _read_config(run_dir: str) -> str:
+    from pathlib import Path
+
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise MobodyError(f"{run_dir}: not a run directory (no config.json)")
+    return path.read_text()
+
+
 @dataclasses.dataclass(frozen=True)
 class Version:
     """Print the versions of mobody and the packages its results depend on."""
@@ -423,7 +564,9 @@ class Version:
         return 0
 
 
-Command = Union[_cmd(Envs, "envs"), _cmd(Data, "data"), _cmd(Version, "version")]  # noqa: UP007
+Command = Union[  # noqa: UP007
+    _cmd(Envs, "envs"), _cmd(Data, "data"), _cmd(Train, "train"), _cmd(Version, "version")
+]
 
 
 def main(argv: list[str] | None = None) -> int:

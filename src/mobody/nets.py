@@ -55,17 +55,30 @@ class CriticEnsemble(nn.Module):
         return ensemble(self.hidden_dims)(observations, actions)
 
 
-class TanhGaussianActor(nn.Module):
-    """pi(a|s) = tanh(N(mean(s), std(s))): returns (mean, log_std) of the pre-tanh Gaussian."""
+class DeterministicActor(nn.Module):
+    """a = tanh(MLP(s))."""
 
     hidden_dims: Sequence[int]
     action_dim: int
 
     @nn.compact
+    def __call__(self, observations: jax.Array) -> jax.Array:
+        return jnp.tanh(MLP(self.hidden_dims, output_dim=self.action_dim)(observations))
+
+
+class TanhGaussianActor(nn.Module):
+    """pi(a|s) = tanh(N(mean(s), std(s))): returns (mean, log_std) of the pre-tanh Gaussian."""
+
+    hidden_dims: Sequence[int]
+    action_dim: int
+    log_std_min: float = LOG_STD_MIN
+    log_std_max: float = LOG_STD_MAX
+
+    @nn.compact
     def __call__(self, observations: jax.Array) -> tuple[jax.Array, jax.Array]:
         x = MLP(self.hidden_dims)(observations)
         mean = nn.Dense(self.action_dim)(x)
-        log_std = jnp.clip(nn.Dense(self.action_dim)(x), LOG_STD_MIN, LOG_STD_MAX)
+        log_std = jnp.clip(nn.Dense(self.action_dim)(x), self.log_std_min, self.log_std_max)
         return mean, log_std
 
 
@@ -77,3 +90,12 @@ def sample_tanh_gaussian(mean: jax.Array, log_std: jax.Array, key: jax.Array) ->
     # log(1 - tanh(u)^2), in a form that is stable for large |u|
     log_det = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
     return jnp.tanh(pre_tanh), jnp.sum(gaussian_log_prob - log_det, axis=-1)
+
+
+def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, actions: jax.Array) -> jax.Array:
+    """log pi(a|s) of given actions in (-1, 1) under tanh(N(mean, std)) (summed over dims)."""
+    actions = jnp.clip(actions, -1.0 + 1e-5, 1.0 - 1e-5)
+    pre_tanh = jnp.arctanh(actions)
+    z = (pre_tanh - mean) * jnp.exp(-log_std)
+    gaussian_log_prob = -0.5 * (z**2 + jnp.log(2 * jnp.pi)) - log_std
+    return jnp.sum(gaussian_log_prob - jnp.log1p(-(actions**2)), axis=-1)

@@ -61,6 +61,15 @@ class MakeConfig:
 
 PRESETS = {
     "medium": MakeConfig(),
+    # for tests and smoke runs: random behaviour (the budget ends before the first update)
+    "smoke": MakeConfig(
+        source_size=2_000,
+        target_size=500,
+        source_training=BehaviorConfig(max_env_steps=200, random_steps=1_000, chunk=200, eval_episodes=1),
+        target_training=BehaviorConfig(max_env_steps=200, random_steps=1_000, chunk=200, eval_episodes=1),
+        warm_start=False,
+        num_envs=4,
+    ),
     "quick": MakeConfig(
         source_size=50_000,
         target_size=5_000,
@@ -297,3 +306,35 @@ def _collect(task, domain, state, training, size, num_envs, seed, behavior, prog
         }
     )
     return dataset
+
+
+def training_datasets(
+    task: str,
+    data_preset: str = "medium",
+    seed: int = 0,
+    name: str | None = None,
+    reporter: Reporter | None = None,
+) -> dict[str, Dataset]:
+    """The source and target datasets a training run of `task` uses: `name` from the store if
+    given (e.g. "imported"), else an imported pair if present, else the preset's (built when
+    missing)."""
+    spec = get_task(task)
+    candidates = [name] if name is not None else ["imported", f"{data_preset}-s{seed}"]
+    for candidate in candidates:
+        source_path = store.dataset_path(spec.name, spec.robot, "source", candidate)
+        target_path = store.dataset_path(spec.name, spec.robot, "target", candidate)
+        if source_path.exists() and target_path.exists():
+            return _with_paths(load_hdf5(source_path, task=spec.name), source_path, load_hdf5(
+                target_path, task=spec.name), target_path)  # fmt: skip
+    if name is not None:
+        raise MobodyError(
+            f"no dataset pair named {name!r} for {spec.name} in the store"
+            " (`mobody data list` shows what is there)"
+        )
+    made = make_datasets(spec.name, data_preset, seed, reporter=reporter)
+    return _with_paths(made.source, made.source_path, made.target, made.target_path)
+
+
+def _with_paths(source: Dataset, source_path: Path, target: Dataset, target_path: Path) -> dict[str, Dataset]:
+    source.metadata["path"], target.metadata["path"] = str(source_path), str(target_path)
+    return {"source": source, "target": target}

@@ -1,0 +1,46 @@
+"""What every offline algorithm file shares: the env spec, batch helpers, small pure utilities.
+
+An algorithm module (td3bc, iql, dara, ...) defines `Config` (frozen dataclass), `State`
+(a flax PyTreeNode), `draws(config)`, `init(config, spec, key)`, `update(config, state, batch,
+key)` and `act(config, state, observations)`. The trainer owns sampling, scanning,
+evaluation, logging and checkpoints; `draws` tells it which buffers to sample per step:
+`{"source": ("source", 128), "target": ("target", 128)}` gives `batch["source"]` with 128 rows
+of the source buffer and `batch["target"]` with 128 of the target buffer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+
+Batch = dict[str, jax.Array]
+"""observations, actions, rewards, next_observations, terminals (float 0/1)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    obs_dim: int
+    act_dim: int
+    total_steps: int
+    """Gradient steps of the whole run (cosine schedules span it)."""
+
+
+def concat(*batches: Batch) -> Batch:
+    return {k: jnp.concatenate([b[k] for b in batches]) for k in batches[0]}
+
+
+def soft_update(params, target_params, tau: float):
+    return optax.incremental_update(params, target_params, tau)
+
+
+def adam_step(tx: optax.GradientTransformation, grads, opt_state, params):
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def cosine_adam(lr: float, total_steps: int) -> optax.GradientTransformation:
+    """Adam with the learning rate annealed to 0 over the run (PyTorch CosineAnnealingLR)."""
+    return optax.adam(optax.cosine_decay_schedule(lr, max(total_steps, 1)))

@@ -1,0 +1,398 @@
+"""The training engine shared by every offline algorithm.
+
+Source and target buffers live on device; every step samples the algorithm's `draws` (e.g. 128
+source + 128 target rows) inside one jitted `lax.scan` over `chunk` steps, so a chunk is one
+dispatch and one host sync. Between chunks: a finiteness check (NaN guard), evaluation in the
+**target** domain (vectorised envs, jitted deterministic policy), a metrics line and an orbax
+checkpoint. The key of chunk c is `fold_in(key(seed), c)` and evaluation seeds depend on the step
+only, so a resumed run reproduces an uninterrupted one exactly.
+
+A run directory holds `config.json` (resolved configs, seed, data checksums, package versions,
+git revision), `metrics.jsonl`, `checkpoints/` and, at the end, `result.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import resource
+import shutil
+import subprocess
+import time
+import typing
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from mobody.algos import ALGORITHMS
+from mobody.algos.base import Spec
+from mobody.data.dataset import Dataset
+from mobody.envs import get_task, normalized_score
+from mobody.errors import MobodyError
+from mobody.evaluate import VectorRollout
+from mobody.versions import package_versions
+
+BUFFER_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1_000_000
+    """Gradient steps."""
+    eval_every: int = 5_000
+    """Evaluate (and checkpoint) every this many steps; also the length of one compiled chunk."""
+    eval_episodes: int = 10
+    """Target-domain episodes per evaluation."""
+    final_eval_episodes: int = 50
+    """Episodes of the final evaluation (their returns are saved)."""
+    seed: int = 0
+    """Seed of initialisation, sampling and evaluation."""
+    keep_checkpoints: int = 2
+    """Checkpoints kept in the run directory."""
+    logger: typing.Literal["none", "tensorboard", "wandb"] = "none"
+    """Also log metrics to TensorBoard (tensorboardX) or Weights & Biases."""
+
+
+class TrainingDiverged(MobodyError):
+    """A loss or parameter became NaN/inf."""
+
+
+@dataclasses.dataclass
+class RunResult:
+    run_dir: Path
+    final_score: float
+    last5_score: float
+    final_returns: list[float]
+    evaluations: list[dict]
+
+
+def buffers_from(datasets: dict[str, Dataset]) -> dict[str, dict[str, jax.Array]]:
+    """Device arrays of each named dataset (terminals as float 0/1)."""
+    buffers = {}
+    for name, dataset in datasets.items():
+        arrays = {field: getattr(dataset, field) for field in BUFFER_FIELDS}
+        arrays["terminals"] = arrays["terminals"].astype(np.float32)
+        buffers[name] = {k: jnp.asarray(v) for k, v in arrays.items()}
+    return buffers
+
+
+def make_step(algo, config, spec: Spec) -> Callable:
+    """(state, buffers, key) -> (state, metrics): sample the algorithm's draws, update once."""
+    draws = algo.draws(config)
+
+    def sample(buffers, key):
+        keys = jax.random.split(key, len(draws))
+        batch = {}
+        for k, (name, (buffer, size)) in zip(keys, draws.items(), strict=True):
+            arrays = buffers[buffer]
+            rows = jax.random.randint(k, (size,), 0, arrays["rewards"].shape[0])
+            batch[name] = {field: array[rows] for field, array in arrays.items()}
+        return batch
+
+    def step(state, buffers, key):
+        sample_key, update_key = jax.random.split(key)
+        return algo.update(config, spec, state, sample(buffers, sample_key), update_key)
+
+    return step
+
+
+def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
+    """jit(state, buffers, key) -> (state, mean metrics): `length` scanned steps, the i-th with
+    key `split(key, length)[i]` (so a chunk equals the same steps done one by one)."""
+    step = make_step(algo, config, spec)
+
+    def chunk(state, buffers, key):
+        def body(state, step_key):
+            return step(state, buffers, step_key)
+
+        state, metrics = jax.lax.scan(body, state, jax.random.split(key, length))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    return jax.jit(chunk)
+
+
+def all_finite(tree) -> bool:
+    leaves = [
+        jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
+    return bool(jnp.all(jnp.stack(leaves))) if leaves else True
+
+
+# --- configs to and from JSON ---
+
+
+def to_jsonable(config) -> dict:
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls, values: dict):
+    """Rebuild a (nested) frozen config dataclass from `dataclasses.asdict` output."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for field in dataclasses.fields(cls):
+        if field.name not in values:
+            continue
+        value, hint = values[field.name], hints[field.name]
+        if dataclasses.is_dataclass(hint):
+            value = from_dict(hint, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[field.name] = value
+    return cls(**kwargs)
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
+        )
+        return out.stdout.strip() if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+# --- the run ---
+
+
+class Run:
+    """One training run in a run directory: fresh, or resumed from its last checkpoint."""
+
+    def __init__(
+        self,
+        run_dir: Path,
+        algo_name: str,
+        task: str,
+        algo_config,
+        train_config: TrainConfig,
+        datasets: dict[str, Dataset],
+        data_info: dict | None = None,
+    ):
+        if algo_name not in ALGORITHMS:
+            raise MobodyError(f"unknown algorithm {algo_name!r}; choose from {', '.join(ALGORITHMS)}")
+        if train_config.steps < 1 or train_config.eval_every < 1:
+            raise MobodyError("steps and eval_every must be at least 1")
+        self.run_dir = Path(run_dir)
+        self.algo, self.algo_name = ALGORITHMS[algo_name], algo_name
+        self.task = get_task(task).name
+        self.config, self.train_config = algo_config, train_config
+        first = next(iter(datasets.values()))
+        self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps)
+        self.datasets = datasets
+        self.data_info = data_info or {
+            name: {"checksum": d.checksum(), "size": len(d), "path": d.metadata.get("path")}
+            for name, d in datasets.items()
+        }
+        self.checkpoints = ocp.CheckpointManager(
+            (self.run_dir / "checkpoints").absolute(),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=train_config.keep_checkpoints, enable_async_checkpointing=False, create=True
+            ),
+        )
+
+    # config.json
+    def resolved_config(self) -> dict:
+        return {
+            "algo": self.algo_name,
+            "task": self.task,
+            "algo_config": to_jsonable(self.config),
+            "train": to_jsonable(self.train_config),
+            "seed": self.train_config.seed,
+            "data": self.data_info,
+            "versions": package_versions(),
+            "git_revision": git_revision(),
+        }
+
+    @classmethod
+    def resume(cls, run_dir: Path, datasets: dict[str, Dataset]) -> Run:
+        config_path = Path(run_dir) / "config.json"
+        if not config_path.exists():
+            raise MobodyError(f"{run_dir}: not a run directory (no config.json)")
+        saved = json.loads(config_path.read_text())
+        algo = ALGORITHMS.get(saved["algo"])
+        if algo is None:
+            raise MobodyError(f"{config_path}: unknown algorithm {saved['algo']!r}")
+        for name, dataset in datasets.items():
+            if dataset.checksum() != saved["data"][name]["checksum"]:
+                raise MobodyError(f"{run_dir}: the {name} dataset changed since the run started (checksum)")
+        return cls(
+            run_dir,
+            saved["algo"],
+            saved["task"],
+            from_dict(algo.Config, saved["algo_config"]),
+            from_dict(TrainConfig, saved["train"]),
+            datasets,
+            data_info=saved["data"],
+        )
+
+    def run(self, progress: Callable[[int, int, dict], None] | None = None) -> RunResult:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        config_path = self.run_dir / "config.json"
+        if not config_path.exists():
+            config_path.write_text(json.dumps(self.resolved_config(), indent=2))
+        train = self.train_config
+        key = jax.random.PRNGKey(train.seed)
+        init_key, chunk_key = jax.random.split(key)
+        state = self.algo.init(self.config, self.spec, init_key)
+        step = 0
+        latest = self.checkpoints.latest_step()
+        if latest is not None:
+            state = self.checkpoints.restore(latest, args=ocp.args.StandardRestore(state))
+            step = latest
+        evaluations = self._read_metrics(upto=step)
+        buffers = buffers_from(self.datasets)
+        chunks: dict[int, Callable] = {}
+        policy = jax.jit(lambda s, obs: self.algo.act(self.config, self.spec, s, obs))
+        evaluator = VectorRollout(self.task, "target", train.eval_episodes)
+        logger = _external_logger(train.logger, self.run_dir, self.resolved_config())
+        timings = {"train_seconds": 0.0, "eval_seconds": 0.0, "compile_seconds": 0.0}
+        try:
+            if step == 0:
+                evaluations.append(
+                    self._log(0, {}, self._evaluate(policy, state, evaluator, 0, timings), logger)
+                )
+            while step < train.steps:
+                length = min(train.eval_every, train.steps - step)
+                if length not in chunks:
+                    chunks[length] = make_chunk(self.algo, self.config, self.spec, length)
+                    start = time.perf_counter()
+                    chunks[length] = chunks[length].lower(state, buffers, chunk_key).compile()
+                    timings["compile_seconds"] += time.perf_counter() - start
+                start = time.perf_counter()
+                new_state, metrics = chunks[length](state, buffers, jax.random.fold_in(chunk_key, step))
+                metrics = {k: float(v) for k, v in metrics.items()}
+                timings["train_seconds"] += time.perf_counter() - start
+                if not (all(np.isfinite(list(metrics.values()))) and all_finite(new_state)):
+                    good = self.checkpoints.latest_step()
+                    where = f"{self.run_dir / 'checkpoints' / str(good)}" if good is not None else "none"
+                    bad = [k for k, v in metrics.items() if not np.isfinite(v)]
+                    raise TrainingDiverged(
+                        f"non-finite {'losses ' + ', '.join(bad) if bad else 'parameters'} in steps"
+                        f" {step + 1}-{step + length}; last good checkpoint: {where}"
+                    )
+                state, step = new_state, step + length
+                evaluation = self._evaluate(policy, state, evaluator, step, timings)
+                evaluations.append(self._log(step, metrics, evaluation, logger))
+                self.checkpoints.save(step, args=ocp.args.StandardSave(state))
+                if progress is not None:
+                    progress(step, train.steps, evaluations[-1])
+            result = self._finish(policy, state, evaluations, timings)
+        finally:
+            evaluator.close()
+            self.checkpoints.close()
+            if logger is not None:
+                logger.close()
+        return result
+
+    def _evaluate(self, policy, state, evaluator: VectorRollout, step: int, timings: dict) -> dict:
+        start = time.perf_counter()
+
+        def act(obs):
+            return np.asarray(policy(state, jnp.asarray(obs, jnp.float32)))
+
+        returns = evaluator.returns(act, seed=self.train_config.seed + 100 + step)
+        timings["eval_seconds"] += time.perf_counter() - start
+        return {
+            "eval_return": float(np.mean(returns)),
+            "eval_score": float(np.mean(normalized_score(self.task, returns))),
+        }
+
+    def _log(self, step: int, metrics: dict, evaluation: dict, logger) -> dict:
+        line = {"step": step, **evaluation, **metrics}
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+        if logger is not None:
+            logger.log(step, line)
+        return line
+
+    def _read_metrics(self, upto: int) -> list[dict]:
+        """Metrics of the steps a resumed run keeps; later lines (after the checkpoint) are dropped."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.exists():
+            return []
+        lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        kept = [line for line in lines if line["step"] <= upto] if upto > 0 else []
+        path.write_text("".join(json.dumps(line) + "\n" for line in kept))
+        return kept
+
+    def _finish(self, policy, state, evaluations: list[dict], timings: dict) -> RunResult:
+        train = self.train_config
+        final_env = VectorRollout(self.task, "target", min(train.final_eval_episodes, 25))
+        start = time.perf_counter()
+        returns = final_env.returns(
+            lambda obs: np.asarray(policy(state, jnp.asarray(obs, jnp.float32))),
+            seed=train.seed + 1_000_000,
+            episodes=train.final_eval_episodes,
+        )
+        timings["final_eval_seconds"] = time.perf_counter() - start
+        final_env.close()
+        scores = normalized_score(self.task, returns)
+        last5 = [e["eval_score"] for e in evaluations[-5:]]
+        timings["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        result = {
+            "algo": self.algo_name,
+            "task": self.task,
+            "seed": train.seed,
+            "steps": train.steps,
+            "final_score": float(np.mean(scores)),
+            "final_score_std": float(np.std(scores)),
+            "last5_score": float(np.mean(last5)),
+            "final_returns": [float(r) for r in returns],
+            "timings": timings,
+        }
+        (self.run_dir / "result.json").write_text(json.dumps(result, indent=2))
+        return RunResult(
+            self.run_dir, result["final_score"], result["last5_score"], result["final_returns"], evaluations
+        )
+
+
+class _TensorBoard:
+    def __init__(self, run_dir: Path):
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            raise MobodyError("TensorBoard logging needs tensorboardX: pip install 'mobody[wandb]'") from None
+        self.writer = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def log(self, step: int, values: dict) -> None:
+        for k, v in values.items():
+            if k != "step" and isinstance(v, float):
+                self.writer.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class _WandB:
+    def __init__(self, run_dir: Path, config: dict):
+        try:
+            import wandb
+        except ImportError:
+            raise MobodyError("W&B logging needs wandb: pip install 'mobody[wandb]'") from None
+        self.run = wandb.init(project="mobody", config=config, dir=str(run_dir), name=run_dir.name)
+
+    def log(self, step: int, values: dict) -> None:
+        self.run.log({k: v for k, v in values.items() if k != "step"}, step=step)
+
+    def close(self) -> None:
+        self.run.finish()
+
+
+def _external_logger(kind: str, run_dir: Path, config: dict):
+    if kind == "tensorboard":
+        return _TensorBoard(run_dir)
+    if kind == "wandb":
+        return _WandB(run_dir, config)
+    return None
+
+
+def fresh_run_dir(path: Path, overwrite: bool) -> Path:
+    path = Path(path)
+    if path.exists() and any(path.iterdir()):
+        if not overwrite:
+            raise MobodyError(f"{path} already holds a run; use --resume {path} to continue or --overwrite")
+        shutil.rmtree(path)
+    return path
