@@ -1,0 +1,133 @@
+"""The training engine: scan == loop, determinism, resume equality, NaN guard, smoke runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from mobody.algos import ALGORITHMS, iql, td3bc
+from mobody.algos.base import Spec
+from mobody.cli import main
+from mobody.data.dataset import Dataset
+from mobody.train import Run, TrainConfig, TrainingDiverged, buffers_from, make_chunk, make_step
+
+TASK = "hopper-gravity-2.0"  # obs 11, act 3
+TINY = td3bc.Config(hidden_dims=(16, 16), source_batch=16, target_batch=16)
+
+
+def synthetic(n: int, seed: int, episode: int = 50) -> Dataset:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n + 1, 11)).astype(np.float32)
+    ends = (np.arange(n) % episode) == episode - 1
+    ends[-1] = True
+    next_obs = obs[1:].copy()
+    return Dataset(
+        observations=obs[:-1],
+        actions=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+        rewards=rng.normal(size=n).astype(np.float32),
+        next_observations=next_obs,
+        terminals=np.zeros(n, bool),
+        timeouts=ends,
+    )
+
+
+DATA = {"source": synthetic(400, 0), "target": synthetic(100, 1)}
+FAST = TrainConfig(steps=30, eval_every=10, eval_episodes=1, final_eval_episodes=2)
+
+
+def test_scanned_chunk_equals_step_by_step():
+    spec = Spec(11, 3, 100)
+    buffers = buffers_from(DATA)
+    state = td3bc.init(TINY, spec, jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(5)
+    chunked, _ = make_chunk(td3bc, TINY, spec, 4)(state, buffers, key)
+    step = jax.jit(make_step(td3bc, TINY, spec))
+    looped = state
+    for step_key in jax.random.split(key, 4):
+        looped, _ = step(looped, buffers, step_key)
+    for a, b in zip(jax.tree.leaves(chunked), jax.tree.leaves(looped), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
+def metrics_of(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_same_seed_gives_identical_metrics(tmp_path):
+    a = Run(tmp_path / "a", "td3bc", TASK, TINY, FAST, DATA).run()
+    b = Run(tmp_path / "b", "td3bc", TASK, TINY, FAST, DATA).run()
+    assert metrics_of(a.run_dir) == metrics_of(b.run_dir)
+    assert a.final_returns == b.final_returns
+    c = Run(tmp_path / "c", "td3bc", TASK, TINY, dataclasses.replace(FAST, seed=1), DATA).run()
+    assert metrics_of(c.run_dir) != metrics_of(a.run_dir)
+
+
+def test_resume_matches_an_uninterrupted_run(tmp_path):
+    whole = Run(tmp_path / "whole", "iql", TASK, iql.Config(hidden_dims=(16, 16)), FAST, DATA).run()
+
+    class Interrupt(Exception):
+        pass
+
+    def stop_after_20(step, total, evaluation):
+        if step == 20:
+            raise Interrupt
+
+    interrupted = Run(tmp_path / "cut", "iql", TASK, iql.Config(hidden_dims=(16, 16)), FAST, DATA)
+    with pytest.raises(Interrupt):
+        interrupted.run(progress=stop_after_20)
+    assert not (tmp_path / "cut" / "result.json").exists()
+    resumed = Run.resume(tmp_path / "cut", DATA).run()
+    assert metrics_of(resumed.run_dir) == metrics_of(whole.run_dir)
+    assert resumed.final_returns == whole.final_returns
+    config = json.loads((tmp_path / "cut" / "config.json").read_text())
+    assert config["data"]["source"]["checksum"] == DATA["source"].checksum()
+    assert {"versions", "git_revision", "seed", "algo_config", "train"} <= set(config)
+
+
+def test_resume_refuses_changed_data(tmp_path):
+    Run(tmp_path / "r", "td3bc", TASK, TINY, dataclasses.replace(FAST, steps=10), DATA).run()
+    with pytest.raises(Exception, match="changed"):
+        Run.resume(tmp_path / "r", {"source": synthetic(400, 9), "target": DATA["target"]})
+
+
+def test_nan_guard_names_the_last_good_checkpoint(tmp_path):
+    broken = dataclasses.replace(TINY, critic_lr=float("nan"))
+    with pytest.raises(TrainingDiverged, match="last good checkpoint: none") as info:
+        Run(tmp_path / "nan", "td3bc", TASK, broken, FAST, DATA).run()
+    assert "steps 1-10" in str(info.value)
+
+
+def test_result_json(tmp_path):
+    result = Run(tmp_path / "r", "td3bc", TASK, TINY, FAST, DATA).run()
+    saved = json.loads((tmp_path / "r" / "result.json").read_text())
+    assert saved["final_score"] == pytest.approx(result.final_score)
+    assert len(saved["final_returns"]) == 2
+    assert [m["step"] for m in metrics_of(result.run_dir)] == [0, 10, 20, 30]
+    assert saved["last5_score"] == pytest.approx(
+        np.mean([m["eval_score"] for m in metrics_of(result.run_dir)[-5:]])
+    )
+    assert {"train_seconds", "eval_seconds", "max_rss_mb"} <= set(saved["timings"])
+
+
+@pytest.mark.parametrize("algo", list(ALGORITHMS))
+def test_smoke_run_end_to_end(algo, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    out = tmp_path / algo
+    assert main(["train", "--algo", algo, "--task", TASK, "--preset", "smoke", "--out", str(out)]) == 0
+    assert "final normalized score" in capsys.readouterr().out
+    assert (out / "result.json").exists() and (out / "config.json").exists()
+
+
+def test_train_cli_errors(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    assert main(["train", "--task", TASK]) == 2
+    assert main(["train", "--resume", str(tmp_path / "nowhere")]) == 2
+    assert main(["train", "--algo", "td3bc", "--task", "hopper-gravity-9", "--preset", "smoke"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("mobody: error:") == 3
+    with pytest.raises(SystemExit):  # tyro refuses an unknown algorithm with its own message
+        main(["train", "--algo", "cql", "--task", TASK])
