@@ -553,6 +553,102 @@ def _read_config(run_dir: str) -> str:
 
 
 @dataclasses.dataclass(frozen=True)
+class BenchSpeed:
+    """Time an algorithm's compiled update loop alone on synthetic data of a task's dimensions."""
+
+    algo: str | None = None
+    """Algorithm (td3bc, iql, dara)."""
+    task: str = "walker2d-friction-0.5"
+    """Task whose observation/action dims are used."""
+    steps: int = 5_000
+    """Timed update steps (after compilation and a warm-up chunk)."""
+    all: bool = False
+    """Every algorithm, as a table."""
+    json: bool = False
+    """Print one JSON line per algorithm."""
+
+    def run(self) -> int:
+        from mobody.algos import ALGORITHMS
+        from mobody.bench.speed import measure
+
+        if self.steps < 1:
+            raise MobodyError("--steps must be at least 1")
+        if self.all:
+            names = list(ALGORITHMS)
+        elif self.algo in ALGORITHMS:
+            names = [self.algo]
+        else:
+            raise MobodyError(
+                f"--algo must be one of {', '.join(ALGORITHMS)} (or use --all), not {self.algo!r}"
+            )
+        results = [measure(name, self.task, self.steps) for name in names]
+        if self.json:
+            for result in results:
+                print(json.dumps(result))
+            return 0
+        table = Table(title=f"update throughput on {results[0]['task']} dims ({jax_backend()})")
+        for column in ("algo", "obs/act", "batch", "steps/s"):
+            table.add_column(column)
+        for r in results:
+            table.add_row(
+                r["algo"], f"{r['obs_dim']}/{r['act_dim']}", str(r["batch"]), f"{r['steps_per_sec']:.0f}"
+            )
+        console.print(table)
+        return 0
+
+
+def jax_backend() -> str:
+    import jax
+
+    return jax.default_backend()
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchCost:
+    """Peak memory and evaluation share of a default run (1M-row synthetic source data)."""
+
+    algo: Literal["td3bc", "iql", "dara"] = "iql"
+    """Algorithm."""
+    task: str = "halfcheetah-gravity-0.5"
+    """Task (HalfCheetah never terminates: every evaluation episode runs 1,000 steps)."""
+    steps: int = 20_000
+    """Training steps (evaluated every 5,000, as a default run)."""
+    source_rows: int = 1_000_000
+    """Size of the synthetic source dataset."""
+    json: bool = False
+    """Print one JSON line."""
+
+    def run(self) -> int:
+        from mobody.bench.speed import run_cost
+
+        if self.steps < 1 or self.source_rows < 1:
+            raise MobodyError("--steps and --source-rows must be at least 1")
+        result = run_cost(self.algo, self.task, self.steps, self.source_rows)
+        if self.json:
+            print(json.dumps(result))
+            return 0
+        total = result["train_seconds"] + result["eval_seconds"]
+        console.print(
+            f"{result['algo']} on {result['task']}, {result['source_rows']} source rows,"
+            f" {result['steps']} steps: peak memory {result['max_rss_mb']:.0f} MB;"
+            f" evaluation {100 * result['eval_share']:.1f}% of train + eval time"
+            f" ({result['eval_seconds']:.1f} s of {total:.1f} s)",
+            highlight=False,
+        )
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Bench:
+    """Benchmarks."""
+
+    command: Union[_cmd(BenchSpeed, "speed"), _cmd(BenchCost, "cost")]  # noqa: UP007
+
+    def run(self) -> int:
+        return self.command.run()
+
+
+@dataclasses.dataclass(frozen=True)
 class Version:
     """Print the versions of mobody and the packages its results depend on."""
 
@@ -565,7 +661,11 @@ class Version:
 
 
 Command = Union[  # noqa: UP007
-    _cmd(Envs, "envs"), _cmd(Data, "data"), _cmd(Train, "train"), _cmd(Version, "version")
+    _cmd(Envs, "envs"),
+    _cmd(Data, "data"),
+    _cmd(Train, "train"),
+    _cmd(Bench, "bench"),
+    _cmd(Version, "version"),
 ]
 
 

@@ -1,0 +1,1 @@
+"""Benchmarks: update-loop throughput (`speed`); the grid runner and report come later."""

@@ -1,0 +1,124 @@
+"""Throughput of an algorithm's compiled update loop alone, on synthetic data of a task's dims.
+
+Mirrors `shared/bench/torch_policy_step.py`: 200,000 source and 5,000 target rows, the
+algorithm's default batch composition, default networks. Timing starts after compilation and
+a warm-up chunk, and covers whole scanned chunks, so it is what a training run sustains
+between evaluations.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import jax
+import numpy as np
+
+from mobody.algos import ALGORITHMS
+from mobody.algos.base import Spec
+from mobody.envs import get_task
+from mobody.train import make_chunk
+
+SOURCE_ROWS, TARGET_ROWS = 200_000, 5_000
+
+
+def synthetic_buffers(obs_dim: int, act_dim: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+
+    def rows(n):
+        return {
+            "observations": jax.numpy.asarray(rng.normal(size=(n, obs_dim)), np.float32),
+            "actions": jax.numpy.asarray(rng.uniform(-1, 1, (n, act_dim)), np.float32),
+            "rewards": jax.numpy.asarray(rng.normal(size=n), np.float32),
+            "next_observations": jax.numpy.asarray(rng.normal(size=(n, obs_dim)), np.float32),
+            "terminals": jax.numpy.zeros(n, np.float32),
+        }
+
+    return {"source": rows(SOURCE_ROWS), "target": rows(TARGET_ROWS)}
+
+
+def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, config=None) -> dict:
+    """steps/s of the scanned update loop (after compilation and one warm-up chunk)."""
+    algo = ALGORITHMS[algo_name]
+    config = algo.Config() if config is None else config
+    robot = get_task(task).robot_spec
+    spec = Spec(robot.obs_dim, robot.act_dim, total_steps=1_000_000)
+    buffers = synthetic_buffers(spec.obs_dim, spec.act_dim)
+    state = algo.init(config, spec, jax.random.PRNGKey(0))
+    chunk = min(chunk, steps)
+    run = make_chunk(algo, config, spec, chunk)
+    start = time.perf_counter()
+    state, metrics = run(state, buffers, jax.random.PRNGKey(1))
+    jax.block_until_ready(state)
+    compile_seconds = time.perf_counter() - start
+    chunks = max(1, steps // chunk)
+    start = time.perf_counter()
+    for i in range(chunks):
+        state, metrics = run(state, buffers, jax.random.PRNGKey(2 + i))
+    jax.block_until_ready(state)
+    seconds = time.perf_counter() - start
+    batch = sum(size for _, size in algo.draws(config).values())
+    return {
+        "algo": algo_name,
+        "impl": "mobody-jax",
+        "task": get_task(task).name,
+        "obs_dim": spec.obs_dim,
+        "act_dim": spec.act_dim,
+        "batch": batch,
+        "steps": chunks * chunk,
+        "steps_per_sec": chunks * chunk / seconds,
+        "compile_and_first_chunk_seconds": compile_seconds,
+        "backend": jax.default_backend(),
+    }
+
+
+def run_cost(
+    algo_name: str, task: str, steps: int = 20_000, source_rows: int = 1_000_000, seed: int = 0
+) -> dict:
+    """Peak memory and evaluation share of a default-configured training run.
+
+    Trains `algo_name` with its default config and the default evaluation schedule (10 target
+    episodes every 5,000 steps) on a synthetic source dataset of `source_rows` transitions
+    (1M = D4RL size) plus 5,000 target rows, in a temporary run directory.
+    """
+    import tempfile
+
+    from mobody.data.dataset import Dataset
+    from mobody.train import Run, TrainConfig
+
+    robot = get_task(task).robot_spec
+    rng = np.random.default_rng(seed)
+
+    def dataset(n: int) -> Dataset:
+        obs = rng.normal(size=(n + 1, robot.obs_dim)).astype(np.float32)
+        timeouts = (np.arange(n) % 1000) == 999
+        timeouts[-1] = True
+        return Dataset(
+            observations=obs[:-1],
+            actions=rng.uniform(-1, 1, (n, robot.act_dim)).astype(np.float32),
+            rewards=rng.normal(size=n).astype(np.float32),
+            next_observations=obs[1:],
+            terminals=np.zeros(n, bool),
+            timeouts=timeouts,
+        )
+
+    datasets = {"source": dataset(source_rows), "target": dataset(TARGET_ROWS)}
+    algo = ALGORITHMS[algo_name]
+    train = TrainConfig(steps=steps, final_eval_episodes=10, seed=seed)
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as directory:
+        result = Run(directory + "/run", algo_name, task, algo.Config(), train, datasets).run()
+        timings = json.loads((result.run_dir / "result.json").read_text())["timings"]
+    wall = time.perf_counter() - start
+    periodic = timings["train_seconds"] + timings["eval_seconds"]
+    return {
+        "algo": algo_name,
+        "task": get_task(task).name,
+        "source_rows": source_rows,
+        "steps": steps,
+        "wall_seconds": wall,
+        "train_seconds": timings["train_seconds"],
+        "eval_seconds": timings["eval_seconds"],
+        "eval_share": timings["eval_seconds"] / periodic,
+        "max_rss_mb": timings["max_rss_mb"],
+    }
