@@ -1,0 +1,427 @@
+"""Training the latent ensemble on source and target data (spec §4), with early stopping on the target holdout.
+
+`train_dynamics(config, source, target, seed)`:
+
+1. rows whose next observation is missing are left out; each domain is split into training rows
+   and a holdout of min(ratio N, cap) rows (caps 1000 source, 500 target);
+2. each member draws its own bootstrap of each domain's training rows, once;
+3. an epoch (the authors' default `train_together=0` branch) is one pass of source batches (source
+   loss, psi_src) and then `target_passes` passes of target batches (target loss, psi_trg), each
+   member's rows reshuffled once per epoch (the target passes share that order, as the authors).
+   Each block of passes is one jitted `lax.scan` over the pre-shuffled index batches;
+4. after each epoch, every member's next-state MSE on the target holdout in inference mode
+   (z = mu); a member whose MSE drops by more than 1% of its best gets a snapshot of all its
+   blocks; training stops after 5 epochs with no member improving (or at `max_epochs`);
+5. the snapshots are restored and the 5 members with the lowest best holdout MSE are the elites.
+
+The variants (`Config.train_domains`): `target_only` runs only the target block; `combined` runs
+one pass per epoch over the union of both domains' training rows, all with the target loss and
+the target action encoder; `pretrain_finetune` runs a source-only phase (early stopping on the
+source holdout), then copies psi_src into psi_trg (separate encoders) and runs a target-only phase
+with a fresh optimiser state (early stopping on the target holdout, which picks the elites).
+
+Deliberate deviations from the authors' code (DYN:731-978):
+
+- the short last batch of a pass is padded and masked (losses.py) instead of being a smaller batch;
+- holdout split, bootstrap and shuffles use NumPy/JAX generators seeded from `seed`, so a run is
+  deterministic for a seed (the authors seed torch globally);
+- the source-holdout MSE (logged only, as the authors) is taken after the first block of an epoch;
+- no DARA-based source augmentation (`train_with_src_threshold`, off by default in the authors' code).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mobody.data.dataset import Dataset
+from mobody.dynamics.latent import Config, LatentModel, Params
+from mobody.dynamics.losses import batch_loss, draw_noise
+
+Progress = Callable[[dict[str, Any]], None]
+INITIAL_BEST = 1e10
+"""The authors' initial 'best' holdout loss: the first finite epoch always improves."""
+DATA_FIELDS = ("observations", "actions", "next_observations", "rewards")
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsInfo:
+    """What training produced besides the parameters: elites, validation history, speed."""
+
+    config: Config
+    obs_dim: int
+    act_dim: int
+    seed: int
+    elites: tuple[int, ...]
+    """Members `step` samples from, best first."""
+    best_holdout_mse: tuple[float, ...]
+    """Per member: best target-holdout next-state MSE (that of the restored snapshot)."""
+    epochs: int
+    """Epochs of the final phase (the only phase unless pretrain_finetune)."""
+    stop_reason: str
+    """early_stop or max_epochs."""
+    grad_steps: int
+    """Ensemble gradient steps in all (each updates every member)."""
+    train_seconds: float
+    steps_per_second: float
+    """Ensemble gradient steps per second, over the pass calls that did not compile."""
+    target_val_history: tuple[tuple[float, ...], ...]
+    """Per epoch, per member target-holdout MSE (final phase)."""
+    source_val_history: tuple[tuple[float, ...], ...]
+    """Per epoch, per member source-holdout MSE (logged only; empty without source data)."""
+    source_holdout: tuple[int, ...]
+    """Dataset rows of the source holdout."""
+    target_holdout: tuple[int, ...]
+    """Dataset rows of the target holdout."""
+    pretrain_epochs: int = 0
+    """Epochs of the source phase of pretrain_finetune."""
+
+    def to_dict(self) -> dict[str, Any]:
+        values = dataclasses.asdict(self)
+        values["config"] = self.config.to_dict()
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> DynamicsInfo:
+        values = dict(values)
+        values["config"] = Config.from_dict(values["config"])
+        for name in ("elites", "best_holdout_mse", "source_holdout", "target_holdout"):
+            values[name] = tuple(values[name])
+        for name in ("target_val_history", "source_val_history"):
+            values[name] = tuple(tuple(row) for row in values[name])
+        return cls(**values)
+
+
+def split_holdout(
+    rows: np.ndarray, ratio: float, cap: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(training rows, holdout rows): a random holdout of min(int(ratio N), cap) rows."""
+    size = min(int(len(rows) * ratio), cap)
+    perm = rng.permutation(len(rows))
+    return rows[perm[size:]], rows[perm[:size]]
+
+
+def usable_rows(dataset: Dataset) -> np.ndarray:
+    """Rows with a real next observation (the others cannot teach a transition)."""
+    return np.flatnonzero(~dataset.next_observation_missing)
+
+
+def device_arrays(dataset: Dataset, rows: np.ndarray) -> dict[str, jax.Array]:
+    return {name: jnp.asarray(getattr(dataset, name)[rows]) for name in DATA_FIELDS}
+
+
+@functools.partial(jax.jit, static_argnames=("model", "domain"))
+def holdout_mse(model: LatentModel, params: Params, data: dict[str, jax.Array], domain: str) -> jax.Array:
+    """Per-member next-state MSE in inference mode (z = mu), (E,): the early-stopping metric."""
+    prediction = model.predict(params, data["observations"], data["actions"], domain)
+    return jnp.mean((prediction - data["next_observations"]) ** 2, axis=(1, 2))
+
+
+@jax.jit
+def shuffle_rows(key: jax.Array, order: jax.Array) -> jax.Array:
+    """An independent permutation of each member's row order (E, N)."""
+    return jax.vmap(jax.random.permutation)(jax.random.split(key, order.shape[0]), order)
+
+
+@jax.jit
+def take_improved(best: Params, params: Params, improved: jax.Array) -> Params:
+    """Snapshot: members with improved=True take their current parameters, the others keep best."""
+
+    def pick(b, p):
+        return jnp.where(improved.reshape((-1,) + (1,) * (p.ndim - 1)), p, b)
+
+    return jax.tree.map(pick, best, params)
+
+
+def num_batches(rows: int, batch_size: int) -> int:
+    return math.ceil(rows / batch_size)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "domain", "passes"))
+def train_passes(
+    model: LatentModel,
+    params: Params,
+    opt_state: optax.OptState,
+    data: dict[str, jax.Array],
+    order: jax.Array,
+    key: jax.Array,
+    domain: str,
+    passes: int,
+) -> tuple[Params, optax.OptState, dict[str, jax.Array]]:
+    """`passes` passes over one domain's rows in each member's order (E, N): one scan of Adam steps.
+
+    Returns the new parameters, optimiser state and the per-step metrics averaged.
+    """
+    e, n = order.shape
+    bs = model.config.batch_size
+    nb = num_batches(n, bs)
+    idx = jnp.pad(order, ((0, 0), (0, nb * bs - n))).reshape(e, nb, bs).transpose(1, 0, 2)
+    mask = (jnp.arange(nb * bs) < n).reshape(nb, bs).astype(jnp.float32)
+    idx, mask = jnp.tile(idx, (passes, 1, 1)), jnp.tile(mask, (passes, 1))
+    keys = jax.random.split(key, nb * passes)
+    tx = optax.adam(model.config.lr)
+
+    def loss_fn(p, batch, noise):
+        return batch_loss(model, p, batch, noise, domain)
+
+    def body(carry, xs):
+        p, opt = carry
+        rows, row_mask, k = xs
+        batch = {name: data[name][rows] for name in DATA_FIELDS}
+        batch["mask"] = row_mask
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, draw_noise(k, model, bs))
+        updates, opt = tx.update(grads, opt, p)
+        return (optax.apply_updates(p, updates), opt), metrics
+
+    (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), (idx, mask, keys))
+    return params, opt_state, jax.tree.map(jnp.mean, metrics)
+
+
+@dataclasses.dataclass
+class _Block:
+    """One domain's share of an epoch: its rows on device, each member's order, passes."""
+
+    data: dict[str, jax.Array]
+    order: jax.Array
+    domain: str
+    passes: int
+
+
+class _Clock:
+    """Counts gradient steps and times the pass calls; calls that compiled are kept apart."""
+
+    def __init__(self) -> None:
+        self.seen: set = set()
+        self.steps = 0
+        self.seconds = 0.0
+        self.timed_steps = 0
+        self.timed_seconds = 0.0
+
+    def run(self, model: LatentModel, params, opt_state, block: _Block, key):
+        signature = (block.domain, block.passes, block.order.shape)
+        start = time.perf_counter()
+        out = train_passes(model, params, opt_state, block.data, block.order, key, block.domain, block.passes)
+        jax.block_until_ready(out)
+        seconds = time.perf_counter() - start
+        steps = block.passes * num_batches(block.order.shape[1], model.config.batch_size)
+        self.steps += steps
+        self.seconds += seconds
+        if signature in self.seen:
+            self.timed_steps += steps
+            self.timed_seconds += seconds
+        self.seen.add(signature)
+        return out
+
+    @property
+    def rate(self) -> float:
+        if self.timed_steps:
+            return self.timed_steps / self.timed_seconds
+        return self.steps / self.seconds if self.seconds else 0.0
+
+
+@dataclasses.dataclass
+class _PhaseResult:
+    params: Params
+    best: np.ndarray
+    epochs: int
+    stop_reason: str
+    val_history: list[tuple[float, ...]]
+    source_history: list[tuple[float, ...]]
+
+
+def _fit(
+    model: LatentModel,
+    params: Params,
+    blocks: list[_Block],
+    val_data: dict[str, jax.Array],
+    val_domain: str,
+    source_val: dict[str, jax.Array] | None,
+    key: jax.Array,
+    clock: _Clock,
+    progress: Progress | None,
+    phase: str,
+) -> _PhaseResult:
+    """Epochs of `blocks` until early stopping on `val_data`; returns the restored snapshots."""
+    config = model.config
+    opt_state = optax.adam(config.lr).init(params)
+    best = np.full(config.num_members, INITIAL_BEST)
+    best_params = params
+    since_update, epoch = 0, 0
+    val_history, source_history = [], []
+    while True:
+        epoch += 1
+        metrics: dict[str, Any] = {}
+        for i, block in enumerate(blocks):
+            key, shuffle_key, train_key = jax.random.split(key, 3)
+            block.order = shuffle_rows(shuffle_key, block.order)
+            params, opt_state, block_metrics = clock.run(model, params, opt_state, block, train_key)
+            prefix = "combined" if phase == "combined" else block.domain
+            metrics.update({f"{prefix}/{k}": float(v) for k, v in block_metrics.items()})
+            if i == 0 and source_val is not None:
+                source_history.append(tuple(map(float, holdout_mse(model, params, source_val, "source"))))
+        val = np.asarray(holdout_mse(model, params, val_data, val_domain), dtype=np.float64)
+        val_history.append(tuple(map(float, val)))
+        with np.errstate(invalid="ignore"):
+            improved = (best - val) / best > config.improvement_threshold
+        best = np.where(improved, val, best)
+        if improved.any():
+            best_params = take_improved(best_params, params, jnp.asarray(improved))
+            since_update = 0
+        else:
+            since_update += 1
+        if progress is not None:
+            progress(
+                {
+                    "phase": phase,
+                    "epoch": epoch,
+                    "holdout_mse": val_history[-1],
+                    "improved": int(improved.sum()),
+                    "epochs_since_update": since_update,
+                    "grad_steps": clock.steps,
+                    "steps_per_second": clock.rate,
+                    **metrics,
+                }
+            )
+        if since_update >= config.max_epochs_since_update:
+            stop_reason = "early_stop"
+            break
+        if config.max_epochs is not None and epoch >= config.max_epochs:
+            stop_reason = "max_epochs"
+            break
+    return _PhaseResult(best_params, best, epoch, stop_reason, val_history, source_history)
+
+
+def _bootstrap(rng: np.random.Generator, members: int, rows: int) -> jax.Array:
+    """Each member's bootstrap: `rows` indices drawn with replacement (E, rows)."""
+    return jnp.asarray(rng.integers(0, rows, size=(members, rows)), dtype=jnp.int32)
+
+
+def train_dynamics(
+    config: Config,
+    source: Dataset | None,
+    target: Dataset,
+    seed: int,
+    progress: Progress | None = None,
+) -> tuple[Params, DynamicsInfo]:
+    """Train the ensemble; returns the restored snapshot parameters and a `DynamicsInfo`.
+
+    `source` may be None only for `train_domains="target_only"`. `progress`, if given, is called
+    after every epoch with a dict of that epoch's numbers.
+    """
+    needs_source = config.train_domains != "target_only"
+    if needs_source and source is None:
+        raise ValueError(f"train_domains={config.train_domains!r} needs source data")
+    if source is not None and (source.obs_dim, source.act_dim) != (target.obs_dim, target.act_dim):
+        raise ValueError("source and target datasets have different observation or action dims")
+    model = LatentModel(config, target.obs_dim, target.act_dim)
+    e = config.num_members
+    rng = np.random.default_rng(seed)
+    key = jax.random.PRNGKey(seed)
+    init_key, key = jax.random.split(key)
+
+    trg_train, trg_hold = split_holdout(
+        usable_rows(target), config.holdout_ratio, config.max_target_holdout, rng
+    )
+    if len(trg_hold) == 0 or len(trg_train) == 0:
+        raise ValueError(f"target data too small for a holdout split ({len(target)} rows)")
+    trg_data, trg_val = device_arrays(target, trg_train), device_arrays(target, trg_hold)
+    src_hold = np.zeros(0, dtype=np.int64)
+    src_val = src_data = None
+    if needs_source:
+        src_train, src_hold = split_holdout(
+            usable_rows(source), config.holdout_ratio, config.max_source_holdout, rng
+        )
+        if len(src_train) == 0:
+            raise ValueError(f"source data too small ({len(source)} rows)")
+        src_data = device_arrays(source, src_train)
+        src_val = device_arrays(source, src_hold) if len(src_hold) else None
+
+    params = model.init(init_key)
+    clock = _Clock()
+    start = time.perf_counter()
+    pretrain_epochs = 0
+    mode = config.train_domains
+    if mode == "both":
+        blocks = [
+            _Block(src_data, _bootstrap(rng, e, len(src_train)), "source", 1),
+            _Block(trg_data, _bootstrap(rng, e, len(trg_train)), "target", config.target_passes),
+        ]
+    elif mode == "target_only":
+        blocks = [_Block(trg_data, _bootstrap(rng, e, len(trg_train)), "target", config.target_passes)]
+    elif mode == "combined":
+        union = {k: jnp.concatenate([src_data[k], trg_data[k]]) for k in DATA_FIELDS}
+        blocks = [_Block(union, _bootstrap(rng, e, len(src_train) + len(trg_train)), "target", 1)]
+    else:  # pretrain_finetune
+        if src_val is None:
+            raise ValueError("pretrain_finetune needs a source holdout for its source phase")
+        key, phase_key = jax.random.split(key)
+        pre = _fit(
+            model,
+            params,
+            [_Block(src_data, _bootstrap(rng, e, len(src_train)), "source", 1)],
+            src_val,
+            "source",
+            None,
+            phase_key,
+            clock,
+            progress,
+            "pretrain",
+        )
+        params, pretrain_epochs = dict(pre.params), pre.epochs
+        if not config.single_action_encoder:
+            params["action_target"] = params["action_source"]
+        blocks = [_Block(trg_data, _bootstrap(rng, e, len(trg_train)), "target", config.target_passes)]
+    phase = {"pretrain_finetune": "finetune"}.get(mode, mode)
+    result = _fit(model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase)
+    elites = tuple(int(i) for i in np.argsort(result.best, kind="stable")[: config.num_elites])
+    info = DynamicsInfo(
+        config=config,
+        obs_dim=target.obs_dim,
+        act_dim=target.act_dim,
+        seed=seed,
+        elites=elites,
+        best_holdout_mse=tuple(map(float, result.best)),
+        epochs=result.epochs,
+        stop_reason=result.stop_reason,
+        grad_steps=clock.steps,
+        train_seconds=time.perf_counter() - start,
+        steps_per_second=clock.rate,
+        target_val_history=tuple(result.val_history),
+        source_val_history=tuple(result.source_history),
+        source_holdout=tuple(int(i) for i in src_hold),
+        target_holdout=tuple(int(i) for i in trg_hold),
+        pretrain_epochs=pretrain_epochs,
+    )
+    return result.params, info
+
+
+def measure_steps_per_second(
+    config: Config, obs_dim: int, act_dim: int, num_steps: int = 300, seed: int = 0
+) -> float:
+    """Ensemble gradient steps per second of one compiled pass on synthetic data (compile excluded)."""
+    model = LatentModel(config, obs_dim, act_dim)
+    rng = np.random.default_rng(seed)
+    rows = num_steps * config.batch_size
+    data = {
+        "observations": jnp.asarray(rng.normal(size=(rows, obs_dim)), jnp.float32),
+        "actions": jnp.asarray(rng.uniform(-1, 1, (rows, act_dim)), jnp.float32),
+        "next_observations": jnp.asarray(rng.normal(size=(rows, obs_dim)), jnp.float32),
+        "rewards": jnp.asarray(rng.normal(size=rows), jnp.float32),
+    }
+    params = model.init(jax.random.PRNGKey(seed))
+    opt_state = optax.adam(config.lr).init(params)
+    order = _bootstrap(rng, config.num_members, rows)
+    key = jax.random.PRNGKey(seed + 1)
+    compiled = train_passes.lower(model, params, opt_state, data, order, key, "source", 1).compile()
+    start = time.perf_counter()
+    jax.block_until_ready(compiled(params, opt_state, data, order, key))
+    return num_steps / (time.perf_counter() - start)

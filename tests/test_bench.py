@@ -1,0 +1,31 @@
+"""`mobody bench speed` and `bench cost` print what the targets are measured with."""
+
+from __future__ import annotations
+
+import json
+
+from mobody.cli import main
+
+
+def test_bench_speed_json_line(capsys):
+    assert (
+        main(["bench", "speed", "--algo", "td3bc", "--task", "hopper-gravity-0.5", "--steps", "20", "--json"])
+        == 0
+    )
+    result = json.loads(capsys.readouterr().out.strip())
+    assert {"algo", "obs_dim", "act_dim", "batch", "steps_per_sec"} <= set(result)
+    assert (result["obs_dim"], result["act_dim"], result["batch"]) == (11, 3, 256)
+    assert result["steps"] == 20 and result["steps_per_sec"] > 0
+
+
+def test_bench_cost_reports_memory_and_eval_share(capsys):
+    argv = ["bench", "cost", "--algo", "td3bc", "--task", "hopper-gravity-0.5", "--steps", "10"]
+    assert main(argv + ["--source-rows", "3000", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert result["source_rows"] == 3000 and result["max_rss_mb"] > 0
+    assert 0 < result["eval_share"] < 1
+
+
+def test_bench_rejects_unknown_algo(capsys):
+    assert main(["bench", "speed", "--algo", "sac2"]) == 2
+    assert "mobody: error:" in capsys.readouterr().err
