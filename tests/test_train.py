@@ -131,3 +131,45 @@ def test_train_cli_errors(tmp_path, monkeypatch, capsys):
     assert err.count("mobody: error:") == 3
     with pytest.raises(SystemExit):  # tyro refuses an unknown algorithm with its own message
         main(["train", "--algo", "cql", "--task", TASK])
+
+
+class CountingAlgo:
+    """A toy algorithm: `update` counts steps, `periodic` records the step it ran at."""
+
+    @staticmethod
+    def draws(config):
+        return {"source": ("source", 2)}
+
+    @staticmethod
+    def update(config, spec, state, batch, key):
+        return {"step": state["step"] + 1, "runs": state["runs"], "n": state["n"]}, {
+            "x": batch["source"]["rewards"]
+        }
+
+    @staticmethod
+    def period(config):
+        return config
+
+    @staticmethod
+    def step_count(state):
+        return state["step"]
+
+    @staticmethod
+    def periodic(config, spec, state, buffers, key):
+        runs = state["runs"].at[state["n"]].set(state["step"])
+        return {"step": state["step"], "runs": runs, "n": state["n"] + 1}
+
+
+@pytest.mark.parametrize("period", [5, 4, 10])
+def test_periodic_phase_runs_before_every_period_start(period):
+    import jax.numpy as jnp
+
+    state = {"step": jnp.zeros((), jnp.int32), "runs": -jnp.ones(8, jnp.int32), "n": jnp.zeros((), jnp.int32)}
+    buffers = buffers_from(DATA)
+    spec = Spec(11, 3, 100)
+    chunk = make_chunk(CountingAlgo, period, spec, 10)
+    for start in range(2):
+        state, _ = chunk(state, buffers, jax.random.PRNGKey(start))
+    expected = list(range(0, 20, period))
+    assert np.asarray(state["runs"][: len(expected)]).tolist() == expected
+    assert int(state["n"]) == len(expected) and int(state["step"]) == 20

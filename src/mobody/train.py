@@ -102,14 +102,48 @@ def make_step(algo, config, spec: Spec) -> Callable:
 
 def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
     """jit(state, buffers, key) -> (state, mean metrics): `length` scanned steps, the i-th with
-    key `split(key, length)[i]` (so a chunk equals the same steps done one by one)."""
-    step = make_step(algo, config, spec)
+    key `split(key, length)[i]` (so a chunk equals the same steps done one by one).
 
-    def chunk(state, buffers, key):
+    An algorithm with a periodic phase (`period(config)` steps apart, e.g. MOBODY's model
+    rollouts) gets `periodic(config, spec, state, buffers, key)` before every step whose index
+    is a multiple of the period: structurally (a scan of [periodic; inner scan]) when the period
+    divides the chunk, else by a per-step `lax.cond`. Chunks start at multiples of their length.
+    """
+    step = make_step(algo, config, spec)
+    period = algo.period(config) if hasattr(algo, "period") else None
+
+    def plain(state, buffers, keys):
         def body(state, step_key):
             return step(state, buffers, step_key)
 
-        state, metrics = jax.lax.scan(body, state, jax.random.split(key, length))
+        return jax.lax.scan(body, state, keys)
+
+    def chunk(state, buffers, key):
+        keys = jax.random.split(key, length)
+        if period is None:
+            state, metrics = plain(state, buffers, keys)
+        elif length % period == 0:
+
+            def block(state, block_keys):
+                periodic_key = jax.random.fold_in(block_keys[0], 1)
+                state = algo.periodic(config, spec, state, buffers, periodic_key)
+                return plain(state, buffers, block_keys)
+
+            state, metrics = jax.lax.scan(
+                block, state, keys.reshape(length // period, period, *keys.shape[1:])
+            )
+            metrics = jax.tree.map(lambda m: m.reshape(length, *m.shape[2:]), metrics)
+        else:
+
+            def body(state, step_key):
+                due = (algo.step_count(state) % period) == 0
+                periodic_key = jax.random.fold_in(step_key, 1)
+                state = jax.lax.cond(
+                    due, lambda s: algo.periodic(config, spec, s, buffers, periodic_key), lambda s: s, state
+                )
+                return step(state, buffers, step_key)
+
+            state, metrics = jax.lax.scan(body, state, keys)
         return state, jax.tree.map(jnp.mean, metrics)
 
     return jax.jit(chunk)
@@ -244,6 +278,10 @@ class Run:
             step = latest
         evaluations = self._read_metrics(upto=step)
         buffers = buffers_from(self.datasets)
+        if hasattr(self.algo, "setup"):  # e.g. MOBODY: relabel source rewards, attach the dynamics model
+            buffers = self.algo.setup(
+                self.config, self.spec, buffers, self.datasets, jax.random.fold_in(key, 7)
+            )
         chunks: dict[int, Callable] = {}
         policy = jax.jit(lambda s, obs: self.algo.act(self.config, self.spec, s, obs))
         evaluator = VectorRollout(self.task, "target", train.eval_episodes)
