@@ -155,77 +155,104 @@ def make_datasets(
         config = PRESETS[preset]
     if config.source_size < 1 or config.target_size < 1:
         raise MobodyError("dataset sizes must be at least 1")
+    build = _Build(spec.name, preset, seed, config, force, reporter)
     source_name, target_name = dataset_name(preset, seed, config)
-    built: list[str] = []
-
-    def report(phase: str):
-        if reporter is None:
-            return None
-        return lambda done, total, info="": reporter(phase, done, total, info)
 
     source_path = store.dataset_path(spec.name, spec.robot, "source", source_name)
-    source_policy_path = store.policy_path(spec.name, spec.robot, "source", f"{preset}-s{seed}")
     source_state = None
     if source_path.exists() and not force:
         source = load_hdf5(source_path, task=spec.name)
     else:
-        source_state, source_behavior = _policy(
-            spec.name, "source", source_policy_path, source_level(spec.robot, config), config.source_training,
-            seed, None, force, built, report("source policy"),
-        )  # fmt: skip
-        source = _collect(spec.name, "source", source_state, config.source_training, config.source_size,
-                          config.num_envs, seed, source_behavior, report("source data"))  # fmt: skip
-        source.metadata["dataset_name"] = source_name
-        save_hdf5(source, source_path)
-        built.append("source data")
+        source_state, behavior = build.policy("source")
+        source = build.collect("source", source_state, behavior, source_name, source_path)
 
     target_path = store.dataset_path(spec.name, spec.robot, "target", target_name)
-    target_policy_path = store.policy_path(spec.name, spec.robot, "target", f"{preset}-s{seed}")
     if target_path.exists() and not force:
         target = load_hdf5(target_path, task=spec.name)
     else:
         warm = None
-        if config.warm_start and not (target_policy_path.exists() and not force):
-            if source_state is None:
-                source_state, _ = _policy(
-                    spec.name, "source", source_policy_path, source_level(spec.robot, config),
-                    config.source_training, seed, None, force, built, report("source policy"),
-                )  # fmt: skip
-            warm = source_state
-        target_state, target_behavior = _policy(
-            spec.name, "target", target_policy_path, target_level(spec.name, config), config.target_training,
-            seed + 1, warm, force, built, report("target policy"),
-        )  # fmt: skip
-        target = _collect(spec.name, "target", target_state, config.target_training, config.target_size,
-                          config.num_envs, seed + 1, target_behavior, report("target data"))  # fmt: skip
-        target.metadata["dataset_name"] = target_name
-        target.metadata["behavior"]["warm_started_from_source"] = warm is not None or target_behavior.get(
-            "warm_started_from_source", False
+        if config.warm_start and not build.has_policy("target"):
+            warm = source_state if source_state is not None else build.policy("source")[0]
+        target_state, behavior = build.policy("target", warm_start=warm)
+        target = build.collect("target", target_state, behavior, target_name, target_path)
+    return MadeDatasets(source_path, target_path, source, target, build.built)
+
+
+@dataclasses.dataclass
+class _Build:
+    """One `make_datasets` call: finds or trains behaviour policies, collects and saves data."""
+
+    task: str
+    preset: str
+    seed: int
+    config: MakeConfig
+    force: bool
+    reporter: Reporter | None
+    built: list[str] = dataclasses.field(default_factory=list)
+
+    def _seed(self, domain: str) -> int:
+        return self.seed if domain == "source" else self.seed + 1
+
+    def _training(self, domain: str) -> BehaviorConfig:
+        return self.config.source_training if domain == "source" else self.config.target_training
+
+    def _report(self, phase: str):
+        if self.reporter is None:
+            return None
+        return lambda done, total, info="": self.reporter(phase, done, total, info)
+
+    def _policy_path(self, domain: str) -> Path:
+        spec = get_task(self.task)
+        return store.policy_path(spec.name, spec.robot, domain, f"{self.preset}-s{self.seed}")
+
+    def has_policy(self, domain: str) -> bool:
+        return self._policy_path(domain).exists() and not self.force
+
+    def policy(self, domain: str, warm_start: sac.State | None = None) -> tuple[sac.State, dict]:
+        """The behaviour policy of one domain: loaded from the store, or trained and saved."""
+        spec = get_task(self.task)
+        training = self._training(domain)
+        agent = sac.SAC(training.sac, spec.robot_spec.obs_dim, spec.robot_spec.act_dim)
+        path = self._policy_path(domain)
+        if self.has_policy(domain):
+            return _load_policy(agent, path)
+        level = (
+            source_level(spec.robot, self.config)
+            if domain == "source"
+            else target_level(spec.name, self.config)
         )
-        save_hdf5(target, target_path)
-        built.append("target data")
-    return MadeDatasets(source_path, target_path, source, target, built)
+        progress = self._report(f"{domain} policy")
+        result = train_behavior(
+            spec.name,
+            domain,
+            level,
+            training,
+            self._seed(domain),
+            warm_start=warm_start,
+            progress=None if progress is None else _training_progress(progress, training.max_env_steps),
+        )
+        behavior = _behavior_metadata(result, level, spec.name, domain, warm_start is not None)
+        _save_policy(result.state, behavior, path)
+        self.built.append(f"{domain} policy")
+        return result.state, behavior
 
-
-def _policy(task, domain, path, level, training, seed, warm_start, force, built, progress):
-    """The behaviour policy of one domain: loaded from the store, or trained and saved."""
-    spec = get_task(task)
-    agent = sac.SAC(training.sac, spec.robot_spec.obs_dim, spec.robot_spec.act_dim)
-    if path.exists() and not force:
-        return _load_policy(agent, path)
-    result = train_behavior(
-        task,
-        domain,
-        level,
-        training,
-        seed,
-        warm_start=warm_start,
-        progress=None if progress is None else _training_progress(progress, training.max_env_steps),
-    )
-    behavior = _behavior_metadata(result, level, task, domain, warm_start is not None)
-    _save_policy(result.state, behavior, path)
-    built.append(f"{domain} policy")
-    return result.state, behavior
+    def collect(self, domain: str, state: sac.State, behavior: dict, name: str, path: Path) -> Dataset:
+        size = self.config.source_size if domain == "source" else self.config.target_size
+        dataset = _collect(
+            self.task,
+            domain,
+            state,
+            self._training(domain),
+            size,
+            self.config.num_envs,
+            self._seed(domain),
+            behavior,
+            self._report(f"{domain} data"),
+        )
+        dataset.metadata["dataset_name"] = name
+        save_hdf5(dataset, path)
+        self.built.append(f"{domain} data")
+        return dataset
 
 
 def _training_progress(progress, total):
