@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, dara, iql, td3bc
+from mobody.algos import ALGORITHMS, dara, iql, mobody, td3bc
 from mobody.algos.base import Spec
 
 SPEC = Spec(obs_dim=5, act_dim=2, total_steps=1000)
@@ -20,6 +20,9 @@ SMALL = {
         iql=iql.Config(hidden_dims=(16, 16), source_batch=8, target_batch=8),
         classifier_hidden_dims=(16, 16),
         classifier_batch=8,
+    ),
+    "mobody": dataclasses.replace(
+        mobody.smoke(mobody.Config()), source_batch=8, target_batch=8, model_batch=4
     ),
 }
 

@@ -14,6 +14,7 @@ from rich.table import Table
 
 from mobody.algos.dara import Config as DARAConfig
 from mobody.algos.iql import Config as IQLConfig
+from mobody.algos.mobody import Config as MOBODYConfig
 from mobody.algos.td3bc import Config as TD3BCConfig
 from mobody.errors import MobodyError
 
@@ -419,7 +420,10 @@ def _train_presets():
     from mobody.train import TrainConfig
 
     def tiny(algo_config):
-        # every hidden_dims field (nested configs too) becomes 32x32
+        # every hidden_dims field (nested configs too) becomes 32x32; an algorithm may shrink more
+        module = next((m for m in ALGORITHMS.values() if isinstance(algo_config, m.Config)), None)
+        if module is not None and hasattr(module, "smoke"):
+            return module.smoke(algo_config)
         changes = {}
         for field in dataclasses.fields(algo_config):
             value = getattr(algo_config, field.name)
@@ -440,7 +444,7 @@ def _train_presets():
 class Train:
     """Train an offline algorithm on a task's source + target data; evaluate in the target domain."""
 
-    algo: Literal["td3bc", "iql", "dara"] | None = None
+    algo: Literal["td3bc", "iql", "dara", "mobody"] | None = None
     """Algorithm."""
     task: str | None = None
     """Task (see `mobody envs list`)."""
@@ -469,6 +473,7 @@ class Train:
     td3bc: TD3BCConfig = TD3BCConfig()
     iql: IQLConfig = IQLConfig()
     dara: DARAConfig = DARAConfig()
+    mobody: MOBODYConfig = MOBODYConfig()
 
     def run(self) -> int:
         from pathlib import Path
@@ -557,7 +562,7 @@ class BenchSpeed:
     """Time an algorithm's compiled update loop alone on synthetic data of a task's dimensions."""
 
     algo: str | None = None
-    """Algorithm (td3bc, iql, dara)."""
+    """Algorithm (td3bc, iql, dara, mobody)."""
     task: str = "walker2d-friction-0.5"
     """Task whose observation/action dims are used."""
     steps: int = 5_000
@@ -607,7 +612,7 @@ def jax_backend() -> str:
 class BenchCost:
     """Peak memory and evaluation share of a default run (1M-row synthetic source data)."""
 
-    algo: Literal["td3bc", "iql", "dara"] = "iql"
+    algo: Literal["td3bc", "iql", "dara", "mobody"] = "iql"
     """Algorithm."""
     task: str = "halfcheetah-gravity-0.5"
     """Task (HalfCheetah never terminates: every evaluation episode runs 1,000 steps)."""

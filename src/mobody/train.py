@@ -214,7 +214,7 @@ class Run:
         self.task = get_task(task).name
         self.config, self.train_config = algo_config, train_config
         first = next(iter(datasets.values()))
-        self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps)
+        self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps, self.task)
         self.datasets = datasets
         self.data_info = data_info or {
             name: {"checksum": d.checksum(), "size": len(d), "path": d.metadata.get("path")}

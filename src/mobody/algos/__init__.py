@@ -1,5 +1,5 @@
 """Offline RL algorithms, one file each (see `mobody.algos.base` for the shared interface)."""
 
-from mobody.algos import dara, iql, td3bc
+from mobody.algos import dara, iql, mobody, td3bc
 
-ALGORITHMS = {module.NAME: module for module in (td3bc, iql, dara)}
+ALGORITHMS = {module.NAME: module for module in (td3bc, iql, dara, mobody)}

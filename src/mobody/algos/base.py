@@ -26,6 +26,8 @@ class Spec:
     act_dim: int
     total_steps: int
     """Gradient steps of the whole run (cosine schedules span it)."""
+    task: str = ""
+    """The task (model-based algorithms pick the robot's termination rule from it)."""
 
 
 def concat(*batches: Batch) -> Batch:

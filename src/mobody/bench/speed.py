@@ -42,10 +42,14 @@ def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, c
     algo = ALGORITHMS[algo_name]
     config = algo.Config() if config is None else config
     robot = get_task(task).robot_spec
-    spec = Spec(robot.obs_dim, robot.act_dim, total_steps=1_000_000)
+    spec = Spec(robot.obs_dim, robot.act_dim, total_steps=1_000_000, task=get_task(task).name)
     buffers = synthetic_buffers(spec.obs_dim, spec.act_dim)
+    if hasattr(algo, "bench_setup"):  # e.g. MOBODY: an (untrained) dynamics model for its rollouts
+        buffers = algo.bench_setup(config, spec, buffers, jax.random.PRNGKey(3))
     state = algo.init(config, spec, jax.random.PRNGKey(0))
     chunk = min(chunk, steps)
+    if hasattr(algo, "period") and algo.period(config):
+        chunk = algo.period(config)  # a whole period per chunk: the periodic phase is amortised
     run = make_chunk(algo, config, spec, chunk)
     start = time.perf_counter()
     state, metrics = run(state, buffers, jax.random.PRNGKey(1))
@@ -57,7 +61,7 @@ def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, c
         state, metrics = run(state, buffers, jax.random.PRNGKey(2 + i))
     jax.block_until_ready(state)
     seconds = time.perf_counter() - start
-    batch = sum(size for _, size in algo.draws(config).values())
+    batch = sum(size for _, size in algo.draws(config).values()) + getattr(config, "model_batch", 0)
     return {
         "algo": algo_name,
         "impl": "mobody-jax",

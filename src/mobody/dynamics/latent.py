@@ -31,6 +31,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Params = dict[str, Any]
 """Block name -> stacked flax variables (leading member axis)."""
@@ -190,13 +191,11 @@ class LatentModel:
         return "action" if self.config.single_action_encoder else f"action_{domain}"
 
     def init(self, key: jax.Array) -> Params:
-        """Independent initialisation of every block of every member."""
-        params = {}
-        blocks = self.blocks()
-        for block_key, (name, (module, in_dim)) in zip(jax.random.split(key, len(blocks)), blocks.items()):
-            member_keys = jax.random.split(block_key, self.config.num_members)
-            params[name] = jax.vmap(lambda k, m=module, d=in_dim: m.init(k, jnp.zeros((1, d))))(member_keys)
-        return params
+        """Independent initialisation of every block of every member.
+
+        Drawn on the host from a concrete key (not traceable inside jit); deterministic in the key.
+        """
+        return _init(self, key)
 
     def apply_block(self, params: Params, name: str, x: jax.Array) -> jax.Array:
         """Block `name` of every member: (B, d) is broadcast, (E, B, d) is per member -> (E, B, out)."""
@@ -236,3 +235,38 @@ class LatentModel:
         """Inference-mode next state of every member (z_s = mu): (E, B, obs_dim)."""
         mu, _ = self.encode(params, obs)
         return self.decode(params, self.next_latent(params, mu, act, domain))
+
+
+def _truncated_normal(
+    rng: np.random.Generator, shape: tuple[int, ...], std: float, bound: float
+) -> np.ndarray:
+    """N(0, std^2) restricted to [-bound, bound], by redrawing the values outside."""
+    values = rng.normal(0.0, std, size=shape)
+    outside = np.abs(values) > bound
+    while outside.any():
+        values[outside] = rng.normal(0.0, std, size=int(outside.sum()))
+        outside = np.abs(values) > bound
+    return values
+
+
+def _init(model: LatentModel, key: jax.Array) -> Params:
+    """Stacked parameters drawn on the host (compiling dozens of truncated normals is slow on CPU).
+
+    Kernels: N(0, s^2), s = 1 / (2 sqrt(in_dim)), truncated at +-2 (PyTorch `trunc_normal_` with
+    its default absolute bounds, as the authors' EnsembleLinear); biases 0.
+    """
+    raw = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    rng = np.random.default_rng(np.asarray(raw, dtype=np.uint32).ravel().tolist())
+    e = model.config.num_members
+
+    def draw(path, leaf):
+        if getattr(path[-1], "key", None) == "bias":
+            return jnp.zeros((e, *leaf.shape), leaf.dtype)
+        std = 1.0 / (2.0 * math.sqrt(leaf.shape[0]))
+        return jnp.asarray(_truncated_normal(rng, (e, *leaf.shape), std, 2.0), leaf.dtype)
+
+    params = {}
+    for name, (module, in_dim) in model.blocks().items():
+        shapes = jax.eval_shape(module.init, jax.random.PRNGKey(0), jnp.zeros((1, in_dim)))
+        params[name] = jax.tree_util.tree_map_with_path(draw, shapes)
+    return params

@@ -16,6 +16,7 @@ ensemble std is row-wise across members, so padding rows only affect masked-out 
 
 from __future__ import annotations
 
+import itertools
 from typing import NamedTuple
 
 import jax
@@ -46,10 +47,12 @@ class Noise(NamedTuple):
 
 
 def draw_noise(key: jax.Array, model: LatentModel, batch_size: int) -> Noise:
+    """Independent standard normals for every field, from one draw (one RNG op compiles fast)."""
     e, dz = model.config.num_members, model.config.latent_dim
-    keys = jax.random.split(key, len(Noise._fields))
-    shapes = [(e, batch_size, dz)] * 6 + [(e, batch_size, model.obs_dim)]
-    return Noise(*(jax.random.normal(k, s) for k, s in zip(keys, shapes)))
+    sizes = [dz] * 6 + [model.obs_dim]
+    flat = jax.random.normal(key, (e, batch_size, sum(sizes)))
+    bounds = [0, *itertools.accumulate(sizes)]
+    return Noise(*(flat[..., lo:hi] for lo, hi in itertools.pairwise(bounds)))
 
 
 def zero_noise(model: LatentModel, batch_size: int) -> Noise:
@@ -78,93 +81,90 @@ def kl_to_standard_normal(mu: jax.Array, logvar: jax.Array, mask: jax.Array | No
     return -0.5 * member_mean(1.0 + logvar - mu**2 - jnp.exp(logvar), mask)
 
 
-def transition_loss(model: LatentModel, params: Params, batch: Batch, noise: Noise, domain: str) -> jax.Array:
-    """MSE(phi_T(z_s + psi_d(z_s, a)), s') per member, z_s sampled."""
-    mu, logvar = model.encode(params, batch["observations"])
-    z = reparameterise(mu, logvar, noise.transition)
-    prediction = model.decode(params, model.next_latent(params, z, batch["actions"], domain))
-    return member_mean((prediction - batch["next_observations"]) ** 2, batch.get("mask"))
-
-
-def encoder_loss(
-    model: LatentModel, params: Params, batch: Batch, noise: Noise, domain: str
+def loss_terms(
+    model: LatentModel, params: Params, batch: Batch, noise: Noise, domain: str, with_encoder: bool = True
 ) -> dict[str, jax.Array]:
-    """The encoder loss E_d and its parts, each (E,).
+    """Every per-member term of one domain's batch loss, each (E,).
 
-    total = w_rec (rec(s) + rec(s')) + w_kl (KL(s) + KL(s')) + MSE(z_s + psi_d(z_s, a), sg(z_s')),
-    with rec(x) = MSE(phi_T(z_x), x) and every z a fresh reparameterised sample (training mode).
+    - transition: MSE(phi_T(z_s + psi_d(z_s, a)), s'), z_s sampled;
+    - recon_s, recon_next: MSE(phi_T(z_x), x) for x = s, s';
+    - kl_s, kl_next: KL(q(z|x) || N(0, I)) averaged over rows and latent dims;
+    - representation: MSE(z_s + psi_d(z_s, a), stopgrad(z_s')), both z sampled;
+    - encoder = w_rec (recon_s + recon_next) + w_kl (kl_s + kl_next) + representation;
+    - reward_predicted: MSE(r(s, a, s'_fake), r), with s'_fake = prediction_k + eps * std_members,
+      not detached (the authors' DYN:353), so its gradient reaches phi_E, psi_d and phi_T;
+    - reward_true: MSE(r(s, a, s'), r); reward = reward_predicted + reward_true (no 1/2 factors).
+
+    Every z is its own reparameterised draw (the authors call phi_E six times per batch). phi_E of
+    s and s' is computed once and the draws share it (mu and logvar are deterministic), and the
+    blocks are applied once to the stacked inputs of all terms: the same values and gradients as
+    separate calls, in fewer, larger matmuls.
     """
     config, mask = model.config, batch.get("mask")
-    obs, next_obs = batch["observations"], batch["next_observations"]
-    mu_s, logvar_s = model.encode(params, obs)
-    mu_n, logvar_n = model.encode(params, next_obs)
-    recon_s = member_mean((model.decode(params, reparameterise(mu_s, logvar_s, noise.recon_s)) - obs) ** 2, mask)
-    recon_n = model.decode(params, reparameterise(mu_n, logvar_n, noise.recon_next))
-    recon_next = member_mean((recon_n - next_obs) ** 2, mask)
-    kl_s = kl_to_standard_normal(mu_s, logvar_s, mask)
-    kl_next = kl_to_standard_normal(mu_n, logvar_n, mask)
-    z_s = reparameterise(mu_s, logvar_s, noise.rep_s)
-    predicted = model.next_latent(params, z_s, batch["actions"], domain)
-    target = jax.lax.stop_gradient(reparameterise(mu_n, logvar_n, noise.rep_next))
-    representation = member_mean((predicted - target) ** 2, mask)
-    total = (
-        config.reconstruction_weight * (recon_s + recon_next)
-        + config.kl_weight * (kl_s + kl_next)
-        + representation
+    obs, act, next_obs = batch["observations"], batch["actions"], batch["next_observations"]
+    rows = obs.shape[1]
+    if with_encoder:
+        mu, logvar = model.encode(params, jnp.concatenate([obs, next_obs], axis=1))
+        mu_s, logvar_s, mu_n, logvar_n = mu[:, :rows], logvar[:, :rows], mu[:, rows:], logvar[:, rows:]
+    else:
+        mu_s, logvar_s = model.encode(params, obs)
+    z_s = [
+        reparameterise(mu_s, logvar_s, eps) for eps in (noise.transition, noise.reward_latent, noise.rep_s)
+    ]
+    n_latent = 3 if with_encoder else 2
+    z_next = model.next_latent(
+        params, jnp.concatenate(z_s[:n_latent], axis=1), jnp.tile(act, (1, n_latent, 1)), domain
     )
-    return {
-        "recon_s": recon_s,
-        "recon_next": recon_next,
-        "kl_s": kl_s,
-        "kl_next": kl_next,
-        "representation": representation,
-        "total": total,
-    }
+    decoder_in = [z_next[:, : 2 * rows]]
+    if with_encoder:
+        decoder_in += [
+            reparameterise(mu_s, logvar_s, noise.recon_s),
+            reparameterise(mu_n, logvar_n, noise.recon_next),
+        ]
+    decoded = model.decode(params, jnp.concatenate(decoder_in, axis=1))
+    prediction, reward_prediction = decoded[:, :rows], decoded[:, rows : 2 * rows]
+    terms = {"transition": member_mean((prediction - next_obs) ** 2, mask)}
 
+    std = jnp.std(reward_prediction, axis=0, ddof=1, keepdims=True)
+    fake_next = reward_prediction + noise.reward_next_obs * std
+    rewards = model.reward(
+        params,
+        jnp.tile(obs, (1, 2, 1)),
+        jnp.tile(act, (1, 2, 1)),
+        jnp.concatenate([fake_next, next_obs], axis=1),
+    )
+    terms["reward_predicted"] = member_mean((rewards[:, :rows] - batch["rewards"]) ** 2, mask)
+    terms["reward_true"] = member_mean((rewards[:, rows:] - batch["rewards"]) ** 2, mask)
+    terms["reward"] = terms["reward_predicted"] + terms["reward_true"]
 
-def sampled_next_state(
-    model: LatentModel, params: Params, batch: Batch, noise: Noise, domain: str
-) -> jax.Array:
-    """s'_fake = prediction_k + eps * std_members(prediction), not detached (the authors' DYN:353)."""
-    mu, logvar = model.encode(params, batch["observations"])
-    z = reparameterise(mu, logvar, noise.reward_latent)
-    prediction = model.decode(params, model.next_latent(params, z, batch["actions"], domain))
-    std = jnp.std(prediction, axis=0, ddof=1, keepdims=True)
-    return prediction + noise.reward_next_obs * std
-
-
-def reward_loss(
-    model: LatentModel, params: Params, batch: Batch, noise: Noise, domain: str
-) -> dict[str, jax.Array]:
-    """MSE(r(s, a, s'_fake), r) + MSE(r(s, a, s'), r) per member (no 1/2 factors, no domain weight)."""
-    mask, obs, act = batch.get("mask"), batch["observations"], batch["actions"]
-    fake_next = sampled_next_state(model, params, batch, noise, domain)
-    predicted = member_mean((model.reward(params, obs, act, fake_next) - batch["rewards"]) ** 2, mask)
-    true = member_mean((model.reward(params, obs, act, batch["next_observations"]) - batch["rewards"]) ** 2, mask)
-    return {"predicted": predicted, "true": true, "total": predicted + true}
+    if with_encoder:
+        terms["recon_s"] = member_mean((decoded[:, 2 * rows : 3 * rows] - obs) ** 2, mask)
+        terms["recon_next"] = member_mean((decoded[:, 3 * rows :] - next_obs) ** 2, mask)
+        terms["kl_s"] = kl_to_standard_normal(mu_s, logvar_s, mask)
+        terms["kl_next"] = kl_to_standard_normal(mu_n, logvar_n, mask)
+        target = jax.lax.stop_gradient(reparameterise(mu_n, logvar_n, noise.rep_next))
+        terms["representation"] = member_mean((z_next[:, 2 * rows :] - target) ** 2, mask)
+        terms["encoder"] = (
+            config.reconstruction_weight * (terms["recon_s"] + terms["recon_next"])
+            + config.kl_weight * (terms["kl_s"] + terms["kl_next"])
+            + terms["representation"]
+        )
+    return terms
 
 
 def batch_loss(
     model: LatentModel, params: Params, batch: Batch, noise: Noise, domain: str
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """The loss of one domain's batch: sum_k [T_k + w_E(d) E_k + w_R(d) R_k], and its parts summed.
+    """The loss of one domain's batch: sum_k [T_k + w_E(d) E_k + w_R(d) R_k], and every term summed.
 
     Source: T + 1 E + 0.01 R; target: T + 5 E + 1 R. With `cycle_loss=False` the whole E term is
     left out (the authors' `--no_vae 1`).
     """
     config = model.config
-    transition = transition_loss(model, params, batch, noise, domain)
-    reward = reward_loss(model, params, batch, noise, domain)
-    loss = jnp.sum(transition) + config.reward_weight(domain) * jnp.sum(reward["total"])
-    metrics = {
-        "transition": jnp.sum(transition),
-        "reward": jnp.sum(reward["total"]),
-        "reward_predicted": jnp.sum(reward["predicted"]),
-        "reward_true": jnp.sum(reward["true"]),
-    }
+    terms = loss_terms(model, params, batch, noise, domain, with_encoder=config.cycle_loss)
+    loss = jnp.sum(terms["transition"]) + config.reward_weight(domain) * jnp.sum(terms["reward"])
     if config.cycle_loss:
-        encoder = encoder_loss(model, params, batch, noise, domain)
-        loss = loss + config.encoder_weight(domain) * jnp.sum(encoder["total"])
-        metrics.update({f"encoder_{k}" if k != "total" else "encoder": jnp.sum(v) for k, v in encoder.items()})
+        loss = loss + config.encoder_weight(domain) * jnp.sum(terms["encoder"])
+    metrics = {name: jnp.sum(value) for name, value in terms.items()}
     metrics["loss"] = loss
     return loss, metrics

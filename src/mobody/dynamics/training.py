@@ -1,4 +1,4 @@
-"""Training the latent ensemble on source and target data (spec §4), with early stopping on the target holdout.
+"""Training the latent ensemble on source and target data, early-stopped on the target holdout (spec §4).
 
 `train_dynamics(config, source, target, seed)`:
 
@@ -13,6 +13,12 @@
    (z = mu); a member whose MSE drops by more than 1% of its best gets a snapshot of all its
    blocks; training stops after 5 epochs with no member improving (or at `max_epochs`);
 5. the snapshots are restored and the 5 members with the lowest best holdout MSE are the elites.
+
+Adam (lr 1e-3, no weight decay) keeps one state per block. A batch of one domain does not use
+the other domain's action encoder; in the authors' torch code that encoder's gradient is then
+None and Adam skips it (no update, no moment decay, its own step count), and so does
+`train_passes`. (Treating it as a zero gradient instead would keep moving it on momentum for
+~10 steps after every target block.)
 
 The variants (`Config.train_domains`): `target_only` runs only the target block; `combined` runs
 one pass per epoch over the union of both domains' training rows, all with the target loss and
@@ -42,9 +48,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
 from mobody.data.dataset import Dataset
-from mobody.dynamics.latent import Config, LatentModel, Params
+from mobody.dynamics.latent import DOMAINS, Config, LatentModel, Params
 from mobody.dynamics.losses import batch_loss, draw_noise
 
 Progress = Callable[[dict[str, Any]], None]
@@ -128,8 +135,13 @@ def holdout_mse(model: LatentModel, params: Params, data: dict[str, jax.Array], 
 
 @jax.jit
 def shuffle_rows(key: jax.Array, order: jax.Array) -> jax.Array:
-    """An independent permutation of each member's row order (E, N)."""
-    return jax.vmap(jax.random.permutation)(jax.random.split(key, order.shape[0]), order)
+    """An independent permutation of each member's row order (E, N), by sorting random keys.
+
+    The authors' `shuffle_rows` (argsort of uniforms); one sort compiles much faster than
+    `jax.random.permutation`.
+    """
+    keys = jax.random.bits(key, order.shape, jnp.uint32)
+    return jnp.take_along_axis(order, jnp.argsort(keys, axis=1), axis=1)
 
 
 @jax.jit
@@ -142,6 +154,26 @@ def take_improved(best: Params, params: Params, improved: jax.Array) -> Params:
     return jax.tree.map(pick, best, params)
 
 
+OptState = dict[str, optax.OptState]
+"""Adam state per block, over that block's raveled parameters."""
+
+
+def init_optimiser(config: Config, params: Params) -> OptState:
+    """One Adam state per block (each with its own step count, as torch's per-parameter state)."""
+    tx = optax.adam(config.lr)
+    return {name: tx.init(ravel_pytree(block)[0]) for name, block in params.items()}
+
+
+def trained_blocks(model: LatentModel, domain: str) -> tuple[str, ...]:
+    """The blocks a domain's batch loss uses: every block but the other domain's action encoder.
+
+    In the authors' code the other encoder's gradient is None on such a batch, and torch's Adam
+    skips it: no update and no moment decay. `train_passes` leaves it and its Adam state alone.
+    """
+    unused = set() if model.config.single_action_encoder else {f"action_{d}" for d in DOMAINS if d != domain}
+    return tuple(name for name in model.blocks() if name not in unused)
+
+
 def num_batches(rows: int, batch_size: int) -> int:
     return math.ceil(rows / batch_size)
 
@@ -150,16 +182,18 @@ def num_batches(rows: int, batch_size: int) -> int:
 def train_passes(
     model: LatentModel,
     params: Params,
-    opt_state: optax.OptState,
+    opt_state: OptState,
     data: dict[str, jax.Array],
     order: jax.Array,
     key: jax.Array,
     domain: str,
     passes: int,
-) -> tuple[Params, optax.OptState, dict[str, jax.Array]]:
+) -> tuple[Params, OptState, dict[str, jax.Array]]:
     """`passes` passes over one domain's rows in each member's order (E, N): one scan of Adam steps.
 
-    Returns the new parameters, optimiser state and the per-step metrics averaged.
+    Adam runs on each block's parameters raveled into one vector: elementwise, so the same update
+    as per-leaf Adam, in a few fused ops instead of several per leaf. Returns the new parameters,
+    optimiser state and the per-step metrics averaged.
     """
     e, n = order.shape
     bs = model.config.batch_size
@@ -169,21 +203,31 @@ def train_passes(
     idx, mask = jnp.tile(idx, (passes, 1, 1)), jnp.tile(mask, (passes, 1))
     keys = jax.random.split(key, nb * passes)
     tx = optax.adam(model.config.lr)
+    names = trained_blocks(model, domain)
+    raveled = {name: ravel_pytree(params[name]) for name in names}
+    unravel = {name: r[1] for name, r in raveled.items()}
 
-    def loss_fn(p, batch, noise):
-        return batch_loss(model, p, batch, noise, domain)
+    def loss_fn(flats, batch, noise):
+        full = dict(params, **{name: unravel[name](f) for name, f in flats.items()})
+        return batch_loss(model, full, batch, noise, domain)
 
     def body(carry, xs):
-        p, opt = carry
+        flats, opts = carry
         rows, row_mask, k = xs
         batch = {name: data[name][rows] for name in DATA_FIELDS}
         batch["mask"] = row_mask
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(p, batch, draw_noise(k, model, bs))
-        updates, opt = tx.update(grads, opt, p)
-        return (optax.apply_updates(p, updates), opt), metrics
+        noise = draw_noise(k, model, bs)
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(flats, batch, noise)
+        new_flats, new_opts = {}, {}
+        for name in names:
+            updates, new_opts[name] = tx.update(grads[name], opts[name], flats[name])
+            new_flats[name] = flats[name] + updates
+        return (new_flats, new_opts), metrics
 
-    (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), (idx, mask, keys))
-    return params, opt_state, jax.tree.map(jnp.mean, metrics)
+    carry = ({name: r[0] for name, r in raveled.items()}, {name: opt_state[name] for name in names})
+    (flats, opts), metrics = jax.lax.scan(body, carry, (idx, mask, keys))
+    params = dict(params, **{name: unravel[name](f) for name, f in flats.items()})
+    return params, dict(opt_state, **opts), jax.tree.map(jnp.mean, metrics)
 
 
 @dataclasses.dataclass
@@ -194,6 +238,27 @@ class _Block:
     order: jax.Array
     domain: str
     passes: int
+
+
+_SCHEDULE_FIELDS = (
+    "num_elites",
+    "holdout_ratio",
+    "max_source_holdout",
+    "max_target_holdout",
+    "max_epochs_since_update",
+    "improvement_threshold",
+    "max_epochs",
+    "target_passes",
+    "train_domains",
+)
+"""Config fields that do not enter a pass; the compiled pass is shared across their values."""
+
+
+def pass_model(model: LatentModel) -> LatentModel:
+    """The model with the schedule-only fields canonical: the static argument of the jitted passes."""
+    defaults = dataclasses.replace(Config(), num_members=model.config.num_members, num_elites=1)
+    config = dataclasses.replace(model.config, **{f: getattr(defaults, f) for f in _SCHEDULE_FIELDS})
+    return LatentModel(config, model.obs_dim, model.act_dim)
 
 
 class _Clock:
@@ -209,7 +274,9 @@ class _Clock:
     def run(self, model: LatentModel, params, opt_state, block: _Block, key):
         signature = (block.domain, block.passes, block.order.shape)
         start = time.perf_counter()
-        out = train_passes(model, params, opt_state, block.data, block.order, key, block.domain, block.passes)
+        out = train_passes(
+            pass_model(model), params, opt_state, block.data, block.order, key, block.domain, block.passes
+        )
         jax.block_until_ready(out)
         seconds = time.perf_counter() - start
         steps = block.passes * num_batches(block.order.shape[1], model.config.batch_size)
@@ -252,7 +319,7 @@ def _fit(
 ) -> _PhaseResult:
     """Epochs of `blocks` until early stopping on `val_data`; returns the restored snapshots."""
     config = model.config
-    opt_state = optax.adam(config.lr).init(params)
+    opt_state = init_optimiser(config, params)
     best = np.full(config.num_members, INITIAL_BEST)
     best_params = params
     since_update, epoch = 0, 0
@@ -267,8 +334,9 @@ def _fit(
             prefix = "combined" if phase == "combined" else block.domain
             metrics.update({f"{prefix}/{k}": float(v) for k, v in block_metrics.items()})
             if i == 0 and source_val is not None:
-                source_history.append(tuple(map(float, holdout_mse(model, params, source_val, "source"))))
-        val = np.asarray(holdout_mse(model, params, val_data, val_domain), dtype=np.float64)
+                source_mse = holdout_mse(pass_model(model), params, source_val, "source")
+                source_history.append(tuple(map(float, source_mse)))
+        val = np.asarray(holdout_mse(pass_model(model), params, val_data, val_domain), dtype=np.float64)
         val_history.append(tuple(map(float, val)))
         with np.errstate(invalid="ignore"):
             improved = (best - val) / best > config.improvement_threshold
@@ -298,6 +366,14 @@ def _fit(
             stop_reason = "max_epochs"
             break
     return _PhaseResult(best_params, best, epoch, stop_reason, val_history, source_history)
+
+
+def finetune_start(config: Config, params: Params) -> Params:
+    """pretrain_finetune: the target phase starts from the source model, psi_trg from psi_src."""
+    params = dict(params)
+    if not config.single_action_encoder:
+        params["action_target"] = params["action_source"]
+    return params
 
 
 def _bootstrap(rng: np.random.Generator, members: int, rows: int) -> jax.Array:
@@ -345,7 +421,7 @@ def train_dynamics(
         src_data = device_arrays(source, src_train)
         src_val = device_arrays(source, src_hold) if len(src_hold) else None
 
-    params = model.init(init_key)
+    params = pass_model(model).init(init_key)
     clock = _Clock()
     start = time.perf_counter()
     pretrain_epochs = 0
@@ -376,9 +452,7 @@ def train_dynamics(
             progress,
             "pretrain",
         )
-        params, pretrain_epochs = dict(pre.params), pre.epochs
-        if not config.single_action_encoder:
-            params["action_target"] = params["action_source"]
+        params, pretrain_epochs = finetune_start(config, pre.params), pre.epochs
         blocks = [_Block(trg_data, _bootstrap(rng, e, len(trg_train)), "target", config.target_passes)]
     phase = {"pretrain_finetune": "finetune"}.get(mode, mode)
     result = _fit(model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase)
@@ -418,10 +492,12 @@ def measure_steps_per_second(
         "rewards": jnp.asarray(rng.normal(size=rows), jnp.float32),
     }
     params = model.init(jax.random.PRNGKey(seed))
-    opt_state = optax.adam(config.lr).init(params)
+    opt_state = init_optimiser(config, params)
     order = _bootstrap(rng, config.num_members, rows)
     key = jax.random.PRNGKey(seed + 1)
-    compiled = train_passes.lower(model, params, opt_state, data, order, key, "source", 1).compile()
+    compiled = train_passes.lower(
+        pass_model(model), params, opt_state, data, order, key, "source", 1
+    ).compile()
     start = time.perf_counter()
     jax.block_until_ready(compiled(params, opt_state, data, order, key))
     return num_steps / (time.perf_counter() - start)

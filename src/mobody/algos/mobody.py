@@ -1,0 +1,354 @@
+"""MOBODY (Guo, Yang, Xu, Liu, ICLR 2026): model-based off-dynamics offline RL, policy phase.
+
+Follows the authors' code (spec `mobody.md` §6-§8, §10), which produced the paper's numbers:
+
+- **setup** (once, deterministic in the seed): the latent target-dynamics model of
+  `mobody.dynamics` (trained or loaded from its cache); DARA classifiers trained for 5,000
+  steps on 128 + 128 noisy rows, then every source reward relabelled once, r <- r + eta dr.
+- **every `rollout_period` steps, inside the compiled chunk**: with the current deterministic
+  actor, rollouts of the *target* model from 50,000 source states and 2,000 target states
+  (lengths 1 / 1), plus the 50,000 source (s, a) pairs relabelled by the target model
+  (`relabel_source_pairs`, not in the paper); rewards r~ = r^ - beta u; rows with u > 10
+  dropped; terminated branches stop; everything goes to a FIFO model buffer (1M).
+- **every step**: 128 relabelled source + 128 target + 64 model rows; clipped double-Q critic
+  with the *current* actor for the next action (no target actor, no noise, no delay); actor
+  loss -lambda mean Q(s, pi(s)) over all 320 rows (lambda = 2.5 / mean|Q|) + bc_coef * the
+  target-Q-weighted BC over the 256 real rows, w = min(100, exp(3 Q(s, a) / mean|Q(s, a)|)).
+
+Defaults follow the README command of the authors (penalty_type dara, beta 5, bc_coef 1,
+rollout lengths 1/1); the code's own default beta is 0.1. Variants: `q_weighted=False` (A4,
+vanilla BC), `use_rollouts=False` (no model data), the dynamics variants of
+`mobody.dynamics.variant_config` via `dynamics_variant` (A1 target-only, A3 no cycle loss, the
+Table-3 alternatives). Deviations are listed in docs/fidelity.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from mobody import dynamics as dyn
+from mobody import model_buffer
+from mobody.algos import dara
+from mobody.algos.base import Spec, adam_step, concat, soft_update
+from mobody.envs import get_task
+from mobody.nets import CriticEnsemble, DeterministicActor
+
+NAME = "mobody"
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    hidden_dims: tuple[int, ...] = (256, 256)
+    """Hidden widths of actor and critics."""
+    actor_lr: float = 3e-4
+    """Actor learning rate (Adam, no schedule)."""
+    critic_lr: float = 3e-4
+    """Critic learning rate (Adam)."""
+    discount: float = 0.99
+    """Discount factor gamma."""
+    tau: float = 0.005
+    """Polyak rate of the target critics."""
+    alpha: float = 2.5
+    """nu in lambda = nu / mean|Q(s, pi(s))|."""
+    bc_coef: float = 1.0
+    """Weight of the Q-weighted BC term (paper grid 0.05, 0.1, 1, 2)."""
+    q_weighted: bool = True
+    """Target-Q-weighted BC; False gives vanilla BC (ablation A4)."""
+    bc_temperature: float = 3.0
+    """Temperature of the BC weights exp(T Q / mean|Q|)."""
+    bc_max_weight: float = 100.0
+    """Clamp of the BC weights."""
+    source_batch: int = 128
+    """Source rows per step."""
+    target_batch: int = 128
+    """Target rows per step."""
+    model_batch: int = 64
+    """Model rows per step (0: no model data in the batch)."""
+    use_dara: bool = True
+    """Relabel source rewards with DARA's delta_r once before training (penalty_type dara)."""
+    dara: dara.Config = dara.Config(classifier="mobody")
+    """Classifier settings; `classifier="mobody"` is the authors' double softmax."""
+    dara_steps: int = 5_000
+    """Classifier training steps before the relabelling."""
+    use_rollouts: bool = True
+    """Generate model data; False trains on real data only."""
+    rollout_period: int = 5_000
+    """Steps between refreshes of the model data."""
+    source_starts: int = 50_000
+    """Source states each refresh starts rollouts from (and source pairs it relabels)."""
+    target_starts: int = 2_000
+    """Target states each refresh starts rollouts from."""
+    source_rollout_length: int = 1
+    """Model steps of rollouts from source states."""
+    target_rollout_length: int = 1
+    """Model steps of rollouts from target states."""
+    relabel_source_pairs: bool = True
+    """Push the source (s, a) pairs through the target model too (authors' code, not the paper)."""
+    penalty: float = 5.0
+    """beta in r~ = r^ - beta u (the authors' README uses 5; their code default is 0.1)."""
+    uncertainty_filter: float = 10.0
+    """Model rows with uncertainty above this are dropped."""
+    model_buffer_size: int = 1_000_000
+    """Capacity of the FIFO model buffer."""
+    dynamics: dyn.Config = dyn.Config()
+    """The latent dynamics model (see docs/dynamics.md)."""
+    dynamics_variant: str = "mobody"
+    """mobody, no_cycle (A3), target_only (A1), combined or pretrain_finetune (Table 3)."""
+    dynamics_seed: int = 0
+    """Seed of dynamics training (the model is cached per config, data and seed)."""
+
+
+class State(flax.struct.PyTreeNode):
+    actor_params: dict
+    critic_params: dict
+    target_critic_params: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    buffer: model_buffer.ModelBuffer
+    step: jax.Array
+
+
+def _nets(config: Config, spec: Spec):
+    return (
+        DeterministicActor(config.hidden_dims, spec.act_dim),
+        CriticEnsemble(config.hidden_dims, 2),
+        optax.adam(config.actor_lr),
+        optax.adam(config.critic_lr),
+    )
+
+
+def draws(config: Config) -> dict:
+    return {"source": ("source", config.source_batch), "target": ("target", config.target_batch)}
+
+
+def period(config: Config) -> int | None:
+    return config.rollout_period if config.use_rollouts else None
+
+
+def step_count(state: State) -> jax.Array:
+    return state.step
+
+
+def init(config: Config, spec: Spec, key: jax.Array) -> State:
+    actor, critic, actor_tx, critic_tx = _nets(config, spec)
+    actor_key, critic_key = jax.random.split(key)
+    obs, act = jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+    actor_params = actor.init(actor_key, obs)
+    critic_params = critic.init(critic_key, obs, act)
+    capacity = config.model_buffer_size if config.use_rollouts else 1
+    return State(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=critic_params,
+        actor_opt=actor_tx.init(actor_params),
+        critic_opt=critic_tx.init(critic_params),
+        buffer=model_buffer.empty(capacity, spec.obs_dim, spec.act_dim),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+# --- setup: dynamics model and the static DARA relabelling ---
+
+
+def dynamics_config(config: Config) -> dyn.Config:
+    return dyn.variant_config(config.dynamics_variant, config.dynamics)
+
+
+def setup(config: Config, spec: Spec, buffers: dict, datasets: dict, key: jax.Array) -> dict:
+    buffers = dict(buffers)
+    if config.use_rollouts:
+        params, info = dyn.load_or_train(
+            dynamics_config(config), datasets["source"], datasets["target"], config.dynamics_seed
+        )
+        buffers["dynamics"] = dyn.make_dynamics(params, info)
+    if config.use_dara:
+        buffers["source"] = dict(buffers["source"]) | {
+            "rewards": relabel_source_rewards(config, spec, buffers, key)
+        }
+    return buffers
+
+
+def relabel_source_rewards(config: Config, spec: Spec, buffers: dict, key: jax.Array) -> jax.Array:
+    """Train the DARA classifiers for `dara_steps`, then r_src + eta * delta_r for every source row."""
+    classifiers = dara.init(config.dara, spec, key)
+    n = config.dara.classifier_batch
+
+    def draw(buffer, k):
+        rows = jax.random.randint(k, (n,), 0, buffer["rewards"].shape[0])
+        return {field: array[rows] for field, array in buffer.items()}
+
+    @jax.jit
+    def train(classifiers, key):
+        def body(classifiers, k):
+            source_key, target_key, noise_key = jax.random.split(k, 3)
+            source, target = draw(buffers["source"], source_key), draw(buffers["target"], target_key)
+            return dara.classifier_step(config.dara, classifiers, source, target, noise_key)
+
+        classifiers, metrics = jax.lax.scan(body, classifiers, jax.random.split(key, config.dara_steps))
+        return classifiers
+
+    classifiers = train(classifiers, jax.random.fold_in(key, 1))
+    source = buffers["source"]
+
+    @jax.jit
+    def delta(obs, act, next_obs):
+        return dara.delta_reward(config.dara, classifiers, obs, act, next_obs)
+
+    chunk = 10_000
+    deltas = [
+        delta(
+            source["observations"][i : i + chunk],
+            source["actions"][i : i + chunk],
+            source["next_observations"][i : i + chunk],
+        )
+        for i in range(0, source["rewards"].shape[0], chunk)
+    ]
+    return source["rewards"] + config.dara.eta * jnp.concatenate(deltas)
+
+
+# --- periodic: model rollouts into the FIFO buffer ---
+
+
+def periodic(config: Config, spec: Spec, state: State, buffers: dict, key: jax.Array) -> State:
+    """Refresh the model data (spec §7) with the current deterministic actor."""
+    actor = _nets(config, spec)[0]
+    dynamics = buffers["dynamics"]
+    done_fn = dyn.termination(get_task(spec.task).robot)
+    source_key, target_key, rollout_key = jax.random.split(key, 3)
+    source, target = buffers["source"], buffers["target"]
+    source_rows = jax.random.randint(source_key, (config.source_starts,), 0, source["rewards"].shape[0])
+    target_rows = jax.random.randint(target_key, (config.target_starts,), 0, target["rewards"].shape[0])
+    buffer = state.buffer
+
+    def model_step(obs, act, k):
+        next_obs, reward, uncertainty = dyn.step(dynamics, obs, act, k, beta=config.penalty)
+        return next_obs, reward, uncertainty, done_fn(next_obs)
+
+    def rollout(buffer, obs, length, k):
+        alive = jnp.ones(obs.shape[0], bool)
+        for t in range(length):  # lengths are small static ints (1-3)
+            act = actor.apply(state.actor_params, obs)
+            next_obs, reward, uncertainty, done = model_step(obs, act, jax.random.fold_in(k, t))
+            keep = alive & (uncertainty <= config.uncertainty_filter)
+            rows = {"observations": obs, "actions": act, "rewards": reward, "next_observations": next_obs}
+            buffer = model_buffer.insert(buffer, rows | {"terminals": done.astype(jnp.float32)}, keep)
+            alive, obs = alive & ~done, next_obs
+        return buffer
+
+    k_source, k_target, k_pairs = jax.random.split(rollout_key, 3)
+    buffer = rollout(buffer, source["observations"][source_rows], config.source_rollout_length, k_source)
+    buffer = rollout(buffer, target["observations"][target_rows], config.target_rollout_length, k_target)
+    if config.relabel_source_pairs:
+        obs, act = source["observations"][source_rows], source["actions"][source_rows]
+        next_obs, reward, uncertainty, done = model_step(obs, act, k_pairs)
+        rows = {"observations": obs, "actions": act, "rewards": reward, "next_observations": next_obs}
+        rows["terminals"] = done.astype(jnp.float32)
+        buffer = model_buffer.insert(buffer, rows, uncertainty < config.uncertainty_filter)
+    return state.replace(buffer=buffer)
+
+
+# --- the per-step update ---
+
+
+def q_weights(config: Config, q_data: jax.Array) -> jax.Array:
+    """w = min(max_weight, exp(T * Q(s, a) / mean|Q(s, a)|)), detached (1 when not q_weighted)."""
+    if not config.q_weighted:
+        return jnp.ones_like(q_data)
+    scaled = config.bc_temperature * q_data / jnp.abs(q_data).mean()
+    return jax.lax.stop_gradient(jnp.minimum(jnp.exp(scaled), config.bc_max_weight))
+
+
+def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array) -> tuple[State, dict]:
+    actor, critic, actor_tx, critic_tx = _nets(config, spec)
+    real = concat(batch["source"], batch["target"])
+    if config.use_rollouts and config.model_batch > 0:
+        everything = concat(real, model_buffer.sample(state.buffer, key, config.model_batch))
+    else:
+        everything = real
+
+    next_actions = actor.apply(state.actor_params, everything["next_observations"])
+    next_q = critic.apply(state.target_critic_params, everything["next_observations"], next_actions).min(0)
+    target_q = everything["rewards"] + config.discount * (1.0 - everything["terminals"]) * next_q
+    target_q = jax.lax.stop_gradient(target_q)
+
+    def critic_loss_fn(params):
+        q = critic.apply(params, everything["observations"], everything["actions"])
+        return ((q - target_q) ** 2).mean(1).sum(), q.mean()
+
+    (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
+    critic_params, critic_opt = adam_step(critic_tx, grads, state.critic_opt, state.critic_params)
+
+    # BC weights from the updated (frozen) critics on the dataset actions of the real rows
+    q_data = critic.apply(critic_params, real["observations"], real["actions"]).min(0)
+    weights = q_weights(config, q_data)
+    n_real = real["rewards"].shape[0]
+
+    def actor_loss_fn(params):
+        pi = actor.apply(params, everything["observations"])
+        q = critic.apply(critic_params, everything["observations"], pi).min(0)
+        lam = config.alpha / jax.lax.stop_gradient(jnp.abs(q).mean())
+        bc = (weights[:, None] * (pi[:n_real] - real["actions"]) ** 2).mean()
+        return -lam * q.mean() + config.bc_coef * bc, bc
+
+    (actor_loss, bc_loss), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
+    actor_params, actor_opt = adam_step(actor_tx, grads, state.actor_opt, state.actor_params)
+    new_state = state.replace(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=soft_update(critic_params, state.target_critic_params, config.tau),
+        actor_opt=actor_opt,
+        critic_opt=critic_opt,
+        step=state.step + 1,
+    )
+    metrics = {
+        "critic_loss": critic_loss,
+        "actor_loss": actor_loss,
+        "bc_loss": bc_loss,
+        "q": q_mean,
+        "bc_weight": weights.mean(),
+        "model_rows": state.buffer.size.astype(jnp.float32),
+    }
+    return new_state, metrics
+
+
+def act(config: Config, spec: Spec, state: State, observations: jax.Array) -> jax.Array:
+    return _nets(config, spec)[0].apply(state.actor_params, observations)
+
+
+def smoke(config: Config) -> Config:
+    """A tiny configuration for tests and smoke runs (minutes -> seconds)."""
+    tiny_dynamics = dataclasses.replace(
+        config.dynamics,
+        encoder_hidden=(16,),
+        action_encoder_hidden=(8,),
+        transition_hidden=(16,),
+        reward_hidden=(16,),
+        max_epochs=1,
+        num_members=3,
+        num_elites=2,
+    )
+    return dataclasses.replace(
+        config,
+        hidden_dims=(32, 32),
+        dara=dataclasses.replace(config.dara, classifier_hidden_dims=(16,)),
+        dara_steps=20,
+        rollout_period=100,
+        source_starts=300,
+        target_starts=50,
+        model_buffer_size=5_000,
+        dynamics=tiny_dynamics,
+    )
+
+
+def bench_setup(config: Config, spec: Spec, buffers: dict, key: jax.Array) -> dict:
+    """What `setup` provides, without training anything: an untrained dynamics model (for speed
+    benchmarks, where the cost of a step does not depend on what the model has learned)."""
+    dynamics_cfg = dynamics_config(config)
+    model = dyn.LatentModel(dynamics_cfg, spec.obs_dim, spec.act_dim)
+    elites = jnp.arange(dynamics_cfg.num_elites, dtype=jnp.int32)
+    return dict(buffers) | {"dynamics": dyn.Dynamics(params=model.init(key), elites=elites, model=model)}

@@ -1,0 +1,83 @@
+"""Trained dynamics models on disk: `data_dir()/dynamics/<sha256>.msgpack`, keyed by what determines them.
+
+The key hashes the model config, both datasets' checksums (`Dataset.checksum()`, arrays only) and
+the seed, plus a format number bumped when training code changes results. The authors cache one
+model per task under `pretrained_dynamics/<env>/...` (T:841-880) and reload it regardless of the
+settings; keying by content means a changed config or dataset trains a new model instead.
+Files are written atomically (`atomic_path`), so an interrupted save leaves no file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from pathlib import Path
+
+import flax.serialization
+import jax
+import numpy as np
+
+from mobody.data.dataset import Dataset
+from mobody.data.store import atomic_path, data_dir
+from mobody.dynamics.latent import Config, Params
+from mobody.dynamics.training import DynamicsInfo, Progress, train_dynamics
+
+CACHE_FORMAT = 1
+"""Part of the key: bump when a code change alters what training produces."""
+
+log = logging.getLogger(__name__)
+
+
+def cache_key(config: Config, source: Dataset | None, target: Dataset, seed: int) -> str:
+    """sha256 of the config, the datasets' checksums, the seed and the cache format."""
+    identity = {
+        "format": CACHE_FORMAT,
+        "config": config.to_dict(),
+        "source": None if source is None or config.train_domains == "target_only" else source.checksum(),
+        "target": target.checksum(),
+        "seed": int(seed),
+    }
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+
+
+def cache_path(config: Config, source: Dataset | None, target: Dataset, seed: int) -> Path:
+    return data_dir() / "dynamics" / f"{cache_key(config, source, target, seed)}.msgpack"
+
+
+def save(path: str | os.PathLike, params: Params, info: DynamicsInfo) -> None:
+    """Write parameters and info to one msgpack file, atomically."""
+    state = {
+        "format": CACHE_FORMAT,
+        "info": json.dumps(info.to_dict()),
+        "params": jax.tree.map(np.asarray, params),
+    }
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(flax.serialization.msgpack_serialize(state))
+
+
+def load(path: str | os.PathLike) -> tuple[Params, DynamicsInfo]:
+    state = flax.serialization.msgpack_restore(Path(path).read_bytes())
+    if state.get("format") != CACHE_FORMAT:
+        raise ValueError(f"{path}: dynamics cache format {state.get('format')}, expected {CACHE_FORMAT}")
+    return jax.tree.map(jax.numpy.asarray, state["params"]), DynamicsInfo.from_dict(json.loads(state["info"]))
+
+
+def load_or_train(
+    config: Config,
+    source: Dataset | None,
+    target: Dataset,
+    seed: int,
+    progress: Progress | None = None,
+    retrain: bool = False,
+) -> tuple[Params, DynamicsInfo]:
+    """The cached model for these inputs, or train it and cache it (`retrain=True` always trains)."""
+    path = cache_path(config, source, target, seed)
+    if path.exists() and not retrain:
+        log.info("dynamics: loading %s", path)
+        return load(path)
+    params, info = train_dynamics(config, source, target, seed, progress)
+    save(path, params, info)
+    log.info("dynamics: saved %s", path)
+    return params, info

@@ -1,0 +1,272 @@
+"""Using a trained model (spec §5): the jittable `step`, termination with the divergence guard, model MSEs.
+
+`step(dynamics, obs, act, key)` for B rows, inference mode (z = mu), the target model by default:
+
+1. mean_k = phi_T(mu_E(s) + psi_trg(mu_E(s), a)) for all E members, (E, B, obs);
+2. std = the unbiased std over members per dim;
+3. each row takes one elite uniformly at random and that elite's noisy sample mean_k + std * eps;
+4. reward = the mean of all E members' reward heads at (s, a, s'_sample);
+5. uncertainty u = max_k || mean_k[:-1] - mean_j(mean_j[:-1]) ||_2 ("pairwise-diff", all members);
+6. returned reward r~ = r - beta u (beta 0.1 as the authors' default; 0 gives the raw reward).
+
+Deliberate deviations from the authors' code (DYN:193-265):
+
+- only the chosen elite's noise is drawn (the authors draw it for every member and keep one; the
+  same distribution);
+- `drop_last_dim=True` keeps the authors' `[..., :-1]` slice in the uncertainty (bug B3: a
+  leftover reward column), `False` uses the whole state;
+- the divergence guard of the authors' halfcheetah and walker2d termination functions (|s'| >= 100
+  in any dim ends the episode) is an option of `termination`; on by default for those robots.
+  The guard treats NaN as diverged (the authors' halfcheetah rule would not end on NaN).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mobody.data.dataset import Dataset
+from mobody.dynamics.latent import LatentModel, Params
+from mobody.dynamics.training import DynamicsInfo
+
+DEFAULT_BETA = 0.1
+"""The authors' `--env_penalty_coef` default (their README example uses 5)."""
+DIVERGENCE_BOUND = 100.0
+GUARDED_ROBOTS = frozenset({"halfcheetah", "walker2d"})
+"""Robots whose authors' termination function ends the episode when any |s'_i| >= 100."""
+
+
+class Dynamics(flax.struct.PyTreeNode):
+    """A trained model for `step`: parameters and elites (pytree leaves) plus the static blocks."""
+
+    params: Params
+    elites: jax.Array
+    """(num_elites,) int32 member indices."""
+    model: LatentModel = flax.struct.field(pytree_node=False)
+
+
+def make_dynamics(params: Params, info: DynamicsInfo) -> Dynamics:
+    model = LatentModel(info.config, info.obs_dim, info.act_dim)
+    params = jax.tree.map(jnp.asarray, params)
+    return Dynamics(params=params, elites=jnp.asarray(info.elites, dtype=jnp.int32), model=model)
+
+
+class StepDetails(NamedTuple):
+    """Everything `step` computes, for tests and diagnostics."""
+
+    means: jax.Array
+    """(E, B, obs) every member's inference-mode prediction."""
+    std: jax.Array
+    """(B, obs) unbiased std over members."""
+    member: jax.Array
+    """(B,) the elite each row sampled from."""
+    noise: jax.Array
+    """(B, obs) the standard-normal draw scaled by std."""
+    next_obs: jax.Array
+    """(B, obs) means[member] + std * noise."""
+    raw_reward: jax.Array
+    """(B,) mean over all members' reward heads at (s, a, next_obs)."""
+    uncertainty: jax.Array
+    """(B,) pairwise-diff uncertainty."""
+    reward: jax.Array
+    """(B,) raw_reward - beta * uncertainty."""
+
+
+def pairwise_diff_uncertainty(means: jax.Array, drop_last_dim: bool = True) -> jax.Array:
+    """max_k || m_k - mean_j m_j ||_2 over members of (E, B, obs) predictions -> (B,).
+
+    `drop_last_dim=True` is the authors' `[..., :-1]` slice (bug B3).
+    """
+    if drop_last_dim:
+        means = means[..., :-1]
+    deviation = means - jnp.mean(means, axis=0, keepdims=True)
+    return jnp.max(jnp.linalg.norm(deviation, axis=-1), axis=0)
+
+
+def step_details(
+    dynamics: Dynamics,
+    obs: jax.Array,
+    act: jax.Array,
+    key: jax.Array,
+    *,
+    beta: float = DEFAULT_BETA,
+    drop_last_dim: bool = True,
+    domain: str = "target",
+) -> StepDetails:
+    """`step` with its intermediate values."""
+    model, params = dynamics.model, dynamics.params
+    means = model.predict(params, obs, act, domain)
+    std = jnp.std(means, axis=0, ddof=1)
+    member_key, noise_key = jax.random.split(key)
+    rows = obs.shape[0]
+    member = dynamics.elites[jax.random.randint(member_key, (rows,), 0, dynamics.elites.shape[0])]
+    noise = jax.random.normal(noise_key, std.shape, std.dtype)
+    next_obs = means[member, jnp.arange(rows)] + std * noise
+    raw_reward = jnp.mean(model.reward(params, obs, act, next_obs), axis=0)
+    uncertainty = pairwise_diff_uncertainty(means, drop_last_dim)
+    reward = raw_reward - beta * uncertainty
+    return StepDetails(means, std, member, noise, next_obs, raw_reward, uncertainty, reward)
+
+
+def step(
+    dynamics: Dynamics,
+    obs: jax.Array,
+    act: jax.Array,
+    key: jax.Array,
+    *,
+    beta: float = DEFAULT_BETA,
+    drop_last_dim: bool = True,
+    domain: str = "target",
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """One model step for (B, obs) states and (B, act) actions -> (next_obs, penalised reward, u).
+
+    Jittable; the reward is r - beta u (beta=0 for the raw reward). `domain="source"` uses psi_src.
+    """
+    details = step_details(dynamics, obs, act, key, beta=beta, drop_last_dim=drop_last_dim, domain=domain)
+    return details.next_obs, details.reward, details.uncertainty
+
+
+def termination(
+    robot_or_task: str, divergence_guard: bool | None = None, bound: float = DIVERGENCE_BOUND
+) -> Callable[[jax.Array], jax.Array]:
+    """Jittable `done(next_obs) -> bool` for model rollouts: the env rule, optionally with |s'| >= bound.
+
+    `divergence_guard=None` follows the authors' termination functions: on for halfcheetah and
+    walker2d, off for hopper (its rule already bounds obs[1:]) and ant.
+    """
+    from mobody.envs.registry import get_task, robot_names
+    from mobody.envs.termination import termination_fn
+
+    robot = robot_or_task if robot_or_task in robot_names() else get_task(robot_or_task).robot
+    rule = termination_fn(robot, "jax")
+    guard = robot in GUARDED_ROBOTS if divergence_guard is None else divergence_guard
+    if not guard:
+        return rule
+
+    def done(next_obs: jax.Array) -> jax.Array:
+        inside = jnp.all(jnp.abs(next_obs) < bound, axis=-1)
+        return jnp.logical_or(rule(next_obs), jnp.logical_not(inside))
+
+    return done
+
+
+def _predict(dynamics: Dynamics, obs, act, key, mode: str) -> jax.Array:
+    if mode == "sample":
+        return step(dynamics, obs, act, key, beta=0.0)[0]
+    if mode == "elite_mean":
+        means = dynamics.model.predict(dynamics.params, obs, act)
+        return jnp.mean(means[dynamics.elites], axis=0)
+    raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")
+
+
+@functools.partial(jax.jit, static_argnames="mode")
+def _one_step_chunk(dynamics: Dynamics, obs, act, next_obs, key, mode: str):
+    return jnp.sum((_predict(dynamics, obs, act, key, mode) - next_obs) ** 2)
+
+
+def one_step_mse(
+    dynamics: Dynamics,
+    dataset: Dataset,
+    key: jax.Array,
+    mode: str = "sample",
+    chunk: int = 8192,
+) -> float:
+    """Next-state MSE (mean over rows and dims) on a dataset's rows with a next observation.
+
+    `mode="sample"` scores what `step` returns (a noisy elite sample, as the authors' eval
+    diagnostics); `"elite_mean"` the mean of the elites' predictions.
+    """
+    if mode not in ("sample", "elite_mean"):
+        raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")
+    rows = np.flatnonzero(~dataset.next_observation_missing)
+    total = 0.0
+    for i, start in enumerate(range(0, len(rows), chunk)):
+        part = rows[start : start + chunk]
+        total += float(
+            _one_step_chunk(
+                dynamics,
+                jnp.asarray(dataset.observations[part]),
+                jnp.asarray(dataset.actions[part]),
+                jnp.asarray(dataset.next_observations[part]),
+                jax.random.fold_in(key, i),
+                mode,
+            )
+        )
+    return total / (len(rows) * dataset.obs_dim)
+
+
+def rollout_starts(dataset: Dataset, horizon: int) -> np.ndarray:
+    """Rows i whose next `horizon` transitions i..i+h-1 stay in one episode, all with a next state."""
+    n = len(dataset)
+    if horizon < 1 or n < horizon:
+        return np.zeros(0, dtype=np.int64)
+    bad_next = np.concatenate([[0], np.cumsum(dataset.next_observation_missing)])
+    ends = np.concatenate([[0], np.cumsum(dataset.terminals | dataset.timeouts)])
+    starts = np.arange(n - horizon + 1)
+    no_missing = bad_next[starts + horizon] - bad_next[starts] == 0
+    # an episode end may only be at the window's last row
+    no_end_inside = ends[starts + horizon - 1] - ends[starts] == 0
+    return starts[no_missing & no_end_inside]
+
+
+@functools.partial(jax.jit, static_argnames="mode")
+def _rollout_chunk(dynamics: Dynamics, obs0, actions, true_next, key, mode: str):
+    """Open-loop rollout of the dataset's actions; squared error summed over (rows, dims) per step."""
+
+    def body(state, xs):
+        act, target, k = xs
+        nxt = _predict(dynamics, state, act, k, mode)
+        return nxt, jnp.sum((nxt - target) ** 2)
+
+    keys = jax.random.split(key, actions.shape[0])
+    _, errors = jax.lax.scan(body, obs0, (actions, true_next, keys))
+    return errors
+
+
+def rollout_mse(
+    dynamics: Dynamics,
+    dataset: Dataset,
+    horizon: int,
+    key: jax.Array,
+    mode: str = "sample",
+    max_starts: int | None = None,
+    chunk: int = 4096,
+) -> dict[str, np.ndarray | float | int]:
+    """Model rollouts along the dataset's own trajectories (its actions, open loop) vs its states.
+
+    From every start whose next `horizon` transitions stay in one episode (or `max_starts` of them
+    at random), the model is stepped with the logged actions; returns `mse` (mean over steps, starts
+    and dims), `per_step` (h,) and `num_starts`. Termination is ignored: the data says where the
+    real episode went. For the paper's Table 3 MSE on held-out target data.
+    """
+    if mode not in ("sample", "elite_mean"):
+        raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")
+    starts = rollout_starts(dataset, horizon)
+    if len(starts) == 0:
+        raise ValueError(f"no window of {horizon} transitions inside one episode")
+    key, pick_key = jax.random.split(key)
+    if max_starts is not None and len(starts) > max_starts:
+        picked = np.asarray(jax.random.choice(pick_key, len(starts), (max_starts,), replace=False))
+        starts = np.sort(starts[picked])
+    offsets = np.arange(horizon)
+    per_step = np.zeros(horizon)
+    for i, begin in enumerate(range(0, len(starts), chunk)):
+        part = starts[begin : begin + chunk]
+        window = part[None, :] + offsets[:, None]  # (h, M)
+        errors = _rollout_chunk(
+            dynamics,
+            jnp.asarray(dataset.observations[part]),
+            jnp.asarray(dataset.actions[window]),
+            jnp.asarray(dataset.next_observations[window]),
+            jax.random.fold_in(key, i),
+            mode,
+        )
+        per_step += np.asarray(errors, dtype=np.float64)
+    per_step /= len(starts) * dataset.obs_dim
+    return {"mse": float(per_step.mean()), "per_step": per_step, "num_starts": len(starts)}

@@ -1,0 +1,613 @@
+"""MOBODY latent dynamics: losses vs NumPy, stop-gradients, shapes, training bookkeeping, step, cache.
+
+Tiny networks and a toy linear system keep compilation and training to seconds; all training
+tests share one network config and one pair of datasets so the compiled passes are reused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mobody.data.dataset import Dataset
+from mobody.dynamics import (
+    Config,
+    Dynamics,
+    LatentModel,
+    Noise,
+    batch_loss,
+    cache,
+    holdout_mse,
+    load_or_train,
+    loss_terms,
+    make_dynamics,
+    one_step_mse,
+    pairwise_diff_uncertainty,
+    rollout_mse,
+    step,
+    step_details,
+    termination,
+    train_dynamics,
+    variant_config,
+)
+from mobody.dynamics.model import rollout_starts
+from mobody.dynamics.training import (
+    device_arrays,
+    finetune_start,
+    init_optimiser,
+    pass_model,
+    split_holdout,
+    train_passes,
+    usable_rows,
+)
+
+OBS, ACT = 3, 2
+TINY = Config(
+    num_members=3,
+    num_elites=2,
+    latent_dim=4,
+    encoder_hidden=(16,),
+    action_encoder_hidden=(8,),
+    transition_hidden=(16,),
+    reward_hidden=(16,),
+    batch_size=32,
+    max_epochs=3,
+)
+
+
+def linear_system(rows: int, seed: int, action_gain: float, episode: int = 20) -> Dataset:
+    """s' = 0.9 s + action_gain * a B, episodes of `episode` steps ending in timeouts."""
+    rng = np.random.default_rng(seed)
+    b = np.random.default_rng(99).normal(size=(ACT, OBS)) * 0.5
+    obs = np.zeros((rows, OBS))
+    next_obs = np.zeros((rows, OBS))
+    actions = rng.uniform(-1, 1, (rows, ACT))
+    state = rng.normal(size=OBS)
+    for i in range(rows):
+        if i % episode == 0:
+            state = rng.normal(size=OBS)
+        obs[i] = state
+        state = 0.9 * state + action_gain * actions[i] @ b
+        next_obs[i] = state
+    timeouts = (np.arange(rows) % episode) == episode - 1
+    rewards = -0.1 * np.sum(next_obs**2, axis=1) + actions[:, 0]
+    return Dataset(obs, actions, rewards, next_obs, np.zeros(rows, bool), timeouts)
+
+
+LOSS_TERMS = jax.jit(loss_terms, static_argnums=(0, 4, 5))
+BATCH_LOSS = jax.jit(batch_loss, static_argnums=(0, 4))
+
+SOURCE = linear_system(600, seed=0, action_gain=1.0)
+TARGET = linear_system(200, seed=1, action_gain=1.5)
+
+
+FIXTURE = dataclasses.replace(TINY, max_epochs=12)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    return train_dynamics(FIXTURE, SOURCE, TARGET, seed=0)
+
+
+def random_batch(model: LatentModel, rows: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    e = model.config.num_members
+
+    def normal(*shape):
+        return jnp.asarray(rng.normal(size=shape), jnp.float32)
+
+    return {
+        "observations": normal(e, rows, model.obs_dim),
+        "actions": jnp.asarray(rng.uniform(-1, 1, (e, rows, model.act_dim)), jnp.float32),
+        "next_observations": normal(e, rows, model.obs_dim),
+        "rewards": normal(e, rows),
+        "mask": jnp.asarray([1.0] * (rows - 2) + [0.0, 0.0]),
+    }
+
+
+def random_noise(model: LatentModel, rows: int, seed: int) -> Noise:
+    rng = np.random.default_rng(seed)
+    e, dz = model.config.num_members, model.config.latent_dim
+    fields = [rng.normal(size=(e, rows, dz)) for _ in range(6)] + [rng.normal(size=(e, rows, model.obs_dim))]
+    return Noise(*(jnp.asarray(f, jnp.float32) for f in fields))
+
+
+def masked(x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per-member mean over real rows and all features."""
+    keep = mask.astype(bool)
+    return np.stack([member[keep].mean() for member in x])
+
+
+def np_block(params, name: str, x: np.ndarray) -> np.ndarray:
+    """A block of every member in NumPy: Dense layers (x W + b) with Swish between them."""
+    layers = params[name]["params"]
+    for i in range(len(layers)):
+        kernel, bias = (np.asarray(layers[f"Dense_{i}"][k], np.float64) for k in ("kernel", "bias"))
+        x = np.einsum("ebi,eio->ebo", x, kernel) + bias[:, None, :]
+        if i < len(layers) - 1:
+            x = x / (1 + np.exp(-x))
+    return x
+
+
+def np_predict(model: LatentModel, params, obs: np.ndarray, act: np.ndarray, domain: str = "target"):
+    """Inference-mode next state of every member, (E, B, obs)."""
+    e, dz = model.config.num_members, model.config.latent_dim
+    obs, act = np.broadcast_to(obs, (e, *obs.shape)), np.broadcast_to(act, (e, *act.shape))
+    mu = np_block(params, "encoder", obs)[..., :dz]
+    effect = np_block(params, model.action_block(domain), np.concatenate([mu, act], -1))[..., :dz]
+    return np_block(params, "transition", mu + effect)
+
+
+def np_reward(params, obs, act, next_obs) -> np.ndarray:
+    """Every member's reward mean; 2-D inputs go to every member."""
+    e = len(next(iter(params["reward"]["params"].values()))["bias"])
+    parts = [np.broadcast_to(x, (e, *x.shape[-2:])) for x in (obs, act, next_obs)]
+    return np_block(params, "reward", np.concatenate(parts, -1))[..., 0]
+
+
+def numpy_terms(model: LatentModel, params, batch: dict, noise: Noise, domain: str) -> dict:
+    """The losses computed in NumPy from the parameters."""
+    o, a, n, r = (
+        np.asarray(batch[k], np.float64) for k in ("observations", "actions", "next_observations", "rewards")
+    )
+    mask = np.asarray(batch["mask"])
+    dz = model.config.latent_dim
+    enc_s, enc_n = np_block(params, "encoder", o), np_block(params, "encoder", n)
+    mu_s, lv_s, mu_n, lv_n = enc_s[..., :dz], enc_s[..., dz:], enc_n[..., :dz], enc_n[..., dz:]
+
+    def sample(mu, lv, eps):
+        return mu + np.exp(0.5 * lv) * np.asarray(eps)
+
+    def step_latent(z):
+        return z + np_block(params, model.action_block(domain), np.concatenate([z, a], -1))[..., :dz]
+
+    def decode(z):
+        return np_block(params, "transition", z)
+
+    out = {"transition": masked((decode(step_latent(sample(mu_s, lv_s, noise.transition))) - n) ** 2, mask)}
+    pred = decode(step_latent(sample(mu_s, lv_s, noise.reward_latent)))
+    fake = pred + np.asarray(noise.reward_next_obs) * np.std(pred, axis=0, ddof=1)
+    r_fake, r_true = np_reward(params, o, a, fake), np_reward(params, o, a, n)
+    out["reward_predicted"] = masked((r_fake - r) ** 2, mask)
+    out["reward_true"] = masked((r_true - r) ** 2, mask)
+    out["reward"] = out["reward_predicted"] + out["reward_true"]
+    out["recon_s"] = masked((decode(sample(mu_s, lv_s, noise.recon_s)) - o) ** 2, mask)
+    out["recon_next"] = masked((decode(sample(mu_n, lv_n, noise.recon_next)) - n) ** 2, mask)
+    out["kl_s"] = -0.5 * masked(1 + lv_s - mu_s**2 - np.exp(lv_s), mask)
+    out["kl_next"] = -0.5 * masked(1 + lv_n - mu_n**2 - np.exp(lv_n), mask)
+    rep_pred = step_latent(sample(mu_s, lv_s, noise.rep_s))
+    out["representation"] = masked((rep_pred - sample(mu_n, lv_n, noise.rep_next)) ** 2, mask)
+    c = model.config
+    out["encoder"] = (
+        c.reconstruction_weight * (out["recon_s"] + out["recon_next"])
+        + c.kl_weight * (out["kl_s"] + out["kl_next"])
+        + out["representation"]
+    )
+    return out
+
+
+# ---------------------------------------------------------------- architecture
+
+
+def test_default_blocks_have_the_authors_shapes_and_init():
+    model = LatentModel(Config(), obs_dim=17, act_dim=6)
+    params = model.init(jax.random.PRNGKey(0))
+    layers = {
+        name: [(p["kernel"].shape, p["bias"].shape) for p in params[name]["params"].values()]
+        for name in params
+    }
+    assert layers == {
+        "encoder": [((7, 17, 256), (7, 256)), ((7, 256, 256), (7, 256)), ((7, 256, 32), (7, 32))],
+        "action_source": [((7, 22, 32), (7, 32)), ((7, 32, 32), (7, 32))],
+        "action_target": [((7, 22, 32), (7, 32)), ((7, 32, 32), (7, 32))],
+        "transition": [((7, 16, 256), (7, 256)), ((7, 256, 256), (7, 256)), ((7, 256, 17), (7, 17))],
+        "reward": [((7, 40, 256), (7, 256)), ((7, 256, 256), (7, 256)), ((7, 256, 2), (7, 2))],
+    }
+    kernel = np.asarray(params["reward"]["params"]["Dense_1"]["kernel"])
+    assert kernel.std() == pytest.approx(1 / (2 * np.sqrt(256)), rel=0.02)
+    assert np.abs(kernel).max() <= 2.0
+    assert not np.allclose(kernel[0], kernel[1])  # members are initialised independently
+    assert all(float(jnp.abs(p["bias"]).max()) == 0 for p in params["encoder"]["params"].values())
+
+    # output shapes, traced only: 2-D inputs go to every member
+    obs, act = jnp.zeros((5, 17)), jnp.zeros((5, 6))
+    shapes = jax.eval_shape(
+        lambda p: (
+            model.encode(p, obs),
+            model.action_effect(p, jnp.zeros((7, 5, 16)), act, "source"),
+            model.predict(p, obs, act),
+            model.reward(p, obs, act, obs),
+        ),
+        params,
+    )
+    (mu, logvar), effect, prediction, reward = shapes
+    assert mu.shape == logvar.shape == effect.shape == (7, 5, 16)
+    assert prediction.shape == (7, 5, 17)
+    assert reward.shape == (7, 5)
+
+
+def test_single_action_encoder_shares_one_block():
+    model = LatentModel(dataclasses.replace(TINY, single_action_encoder=True), OBS, ACT)
+    assert set(model.init(jax.random.PRNGKey(0))) == {"encoder", "action", "transition", "reward"}
+    assert model.action_block("source") == model.action_block("target") == "action"
+
+
+def test_variant_configs():
+    assert variant_config("mobody") == Config()
+    assert not variant_config("no_cycle").cycle_loss
+    for name in ("target_only", "combined", "pretrain_finetune"):
+        config = variant_config(name)
+        assert (config.train_domains, config.single_action_encoder, config.cycle_loss) == (name, True, False)
+    with pytest.raises(ValueError):
+        Config(train_domains="mixed")
+    assert Config.from_dict(Config().to_dict()) == Config()
+
+
+# ---------------------------------------------------------------- losses
+
+
+@pytest.mark.parametrize("domain", ["source", "target"])
+def test_loss_terms_match_numpy(domain):
+    model = LatentModel(TINY, OBS, ACT)
+    params = model.init(jax.random.PRNGKey(1))
+    batch, noise = random_batch(model, 6, seed=2), random_noise(model, 6, seed=3)
+    terms = LOSS_TERMS(model, params, batch, noise, domain)
+    expected = numpy_terms(model, params, batch, noise, domain)
+    assert set(terms) == set(expected)
+    for name, value in expected.items():
+        np.testing.assert_allclose(np.asarray(terms[name]), value, rtol=2e-4, atol=1e-6, err_msg=name)
+    assert np.all(expected["kl_s"] > 0)
+
+    # totals: members summed; source T + 1 E + 0.01 R, target T + 5 E + 1 R
+    loss, metrics = BATCH_LOSS(model, params, batch, noise, domain)
+    w_e, w_r = (5.0, 1.0) if domain == "target" else (1.0, 0.01)
+    total = sum(expected[k].sum() * w for k, w in (("transition", 1.0), ("encoder", w_e), ("reward", w_r)))
+    assert float(loss) == pytest.approx(total, rel=1e-4)
+    assert float(metrics["transition"]) == pytest.approx(expected["transition"].sum(), rel=1e-4)
+
+    # cycle_loss=False (--no_vae 1) drops the whole encoder loss
+    no_cycle = LatentModel(dataclasses.replace(TINY, cycle_loss=False), OBS, ACT)
+    loss, metrics = BATCH_LOSS(no_cycle, params, batch, noise, domain)
+    assert float(loss) == pytest.approx(
+        expected["transition"].sum() + w_r * expected["reward"].sum(), rel=1e-4
+    )
+    assert "encoder" not in metrics
+
+
+def test_padding_rows_do_not_change_the_losses():
+    model = LatentModel(TINY, OBS, ACT)
+    params = model.init(jax.random.PRNGKey(1))
+    batch, noise = random_batch(model, 6, seed=2), random_noise(model, 6, seed=3)
+    changed = dict(batch, observations=batch["observations"].at[:, -2:].set(50.0))
+    a = LOSS_TERMS(model, params, batch, noise, "target")
+    b = LOSS_TERMS(model, params, changed, noise, "target")
+    for name in a:
+        np.testing.assert_allclose(np.asarray(a[name]), np.asarray(b[name]), rtol=1e-5, err_msg=name)
+
+
+def test_representation_term_stops_the_gradient_at_the_next_state_latent():
+    model = LatentModel(TINY, OBS, ACT)
+    params = model.init(jax.random.PRNGKey(4))
+    batch, noise = random_batch(model, 6, seed=5), random_noise(model, 6, seed=6)
+
+    def term(name, p, b):
+        return jnp.sum(loss_terms(model, p, b, noise, "target")[name])
+
+    def with_constant_target(p, b):
+        """The representation term with z_s' computed outside the differentiated function."""
+        mu_n, lv_n = model.encode(params, b["next_observations"])
+        z_target = mu_n + jnp.exp(0.5 * lv_n) * noise.rep_next
+        mu, lv = model.encode(p, b["observations"])
+        z = mu + jnp.exp(0.5 * lv) * noise.rep_s
+        mask = b["mask"][None, :, None]
+        diff = (model.next_latent(p, z, b["actions"], "target") - z_target) ** 2
+        return jnp.sum(jnp.sum(diff * mask, axis=(1, 2)) / (jnp.sum(mask) * TINY.latent_dim))
+
+    @jax.jit
+    def gradients(p, b):
+        return (
+            jax.grad(lambda x: term("representation", p, x))(b),
+            jax.grad(lambda x: term("recon_next", p, x))(b),
+            jax.grad(lambda q: term("representation", q, b))(p),
+            jax.grad(lambda q: with_constant_target(q, b))(p),
+        )
+
+    grad_inputs, recon_grad, grads, reference = gradients(params, batch)
+    assert float(jnp.abs(grad_inputs["next_observations"]).max()) == 0.0  # z_s' is a constant target
+    assert float(jnp.abs(grad_inputs["observations"]).max()) > 0.0
+    # the s' path is differentiable elsewhere (reconstruction), so the zero above is the stop-gradient
+    assert float(jnp.abs(recon_grad["next_observations"]).max()) > 0.0
+
+    norms = {k: float(sum(jnp.abs(x).sum() for x in jax.tree.leaves(v))) for k, v in grads.items()}
+    assert norms["transition"] == norms["reward"] == norms["action_source"] == 0.0
+    assert norms["encoder"] > 0 and norms["action_target"] > 0
+    # the encoder gradient equals that of the same term with z_s' precomputed as a constant
+    for got, want in zip(
+        jax.tree.leaves(grads["encoder"]), jax.tree.leaves(reference["encoder"]), strict=True
+    ):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-7)
+
+
+def test_reward_loss_is_not_detached_from_the_transition_model():
+    model = LatentModel(TINY, OBS, ACT)
+    params = model.init(jax.random.PRNGKey(7))
+    batch, noise = random_batch(model, 6, seed=8), random_noise(model, 6, seed=9)
+
+    @jax.jit
+    def transition_grads(p):
+        def grad(name):
+            return jax.grad(lambda q: jnp.sum(loss_terms(model, q, batch, noise, "source")[name]))(p)
+
+        return [sum(jnp.abs(x).sum() for x in jax.tree.leaves(grad(n)["transition"])) for n in names]
+
+    names = ("reward_predicted", "reward_true")
+    predicted, true = transition_grads(params)
+    assert float(predicted) > 0  # through s'_fake and its ensemble std
+    assert float(true) == 0
+
+
+# ---------------------------------------------------------------- inference
+
+
+def test_pairwise_diff_uncertainty_matches_numpy():
+    means = np.random.default_rng(0).normal(size=(5, 7, 4))
+    for drop_last in (True, False):
+        x = means[..., :-1] if drop_last else means
+        expected = np.linalg.norm(x - x.mean(axis=0), axis=-1).max(axis=0)
+        got = jax.jit(pairwise_diff_uncertainty, static_argnums=1)(jnp.asarray(means), drop_last)
+        np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5)
+
+
+def test_step_samples_elites_with_ensemble_std_noise():
+    model = LatentModel(TINY, OBS, ACT)
+    dynamics = Dynamics(model.init(jax.random.PRNGKey(10)), jnp.asarray([0, 2], jnp.int32), model)
+    rng = np.random.default_rng(11)
+    rows = 4000
+    obs = jnp.asarray(rng.normal(size=(rows, OBS)), jnp.float32)
+    act = jnp.asarray(rng.uniform(-1, 1, (rows, ACT)), jnp.float32)
+    key = jax.random.PRNGKey(12)
+    d = jax.jit(step_details)(dynamics, obs, act, key)
+
+    means = np_predict(model, dynamics.params, np.asarray(obs), np.asarray(act))
+    reward_heads = np_reward(dynamics.params, np.asarray(obs), np.asarray(act), np.asarray(d.next_obs))
+    np.testing.assert_allclose(np.asarray(d.means), means, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(d.std), means.std(axis=0, ddof=1), rtol=1e-4, atol=1e-6)
+    member = np.asarray(d.member)
+    assert set(np.unique(member)) == {0, 2}  # elites only, both used
+    assert abs((member == 0).mean() - 0.5) < 0.05
+    chosen = means[member, np.arange(rows)]
+    np.testing.assert_allclose(
+        np.asarray(d.next_obs), chosen + np.asarray(d.std * d.noise), rtol=1e-5, atol=1e-5
+    )
+    noise = np.asarray(d.noise)
+    assert abs(noise.mean()) < 0.03 and abs(noise.std() - 1) < 0.03
+    np.testing.assert_allclose(np.asarray(d.raw_reward), reward_heads.mean(axis=0), rtol=1e-5, atol=1e-6)
+    x = means[..., :-1]
+    u = np.linalg.norm(x - x.mean(axis=0), axis=-1).max(axis=0)
+    np.testing.assert_allclose(np.asarray(d.uncertainty), u, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(d.reward), np.asarray(d.raw_reward) - 0.1 * u, rtol=1e-5, atol=1e-6)
+
+    jit_step = jax.jit(step)
+    next_obs, reward, uncertainty = jit_step(dynamics, obs, act, key)
+    np.testing.assert_allclose(np.asarray(next_obs), np.asarray(d.next_obs), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(reward), np.asarray(d.reward), rtol=1e-5, atol=1e-6)
+    raw = jit_step(dynamics, obs, act, key, beta=0.0)[1]  # beta = 0: the raw reward
+    np.testing.assert_allclose(np.asarray(raw), np.asarray(d.raw_reward), rtol=1e-5, atol=1e-6)
+    other = jit_step(dynamics, obs, act, jax.random.PRNGKey(13))[0]
+    assert not np.allclose(np.asarray(other), np.asarray(next_obs))
+
+
+def test_termination_divergence_guard():
+    ok = jnp.asarray([[1.2, 0.1] + [0.0] * 15])
+    far = ok.at[0, 5].set(150.0)
+    walker = termination("walker2d")
+    assert not bool(walker(ok)[0]) and bool(walker(far)[0])  # the authors' |s'| < 100 bound
+    assert not bool(termination("walker2d", divergence_guard=False)(far)[0])
+    cheetah = jnp.zeros((2, 17)).at[1, 3].set(-100.0)
+    np.testing.assert_array_equal(np.asarray(termination("halfcheetah")(cheetah)), [False, True])
+    assert not bool(jnp.any(termination("halfcheetah", divergence_guard=False)(cheetah)))
+    assert not bool(jax.jit(termination("halfcheetah"))(jnp.zeros((1, 17)))[0])
+
+
+def test_step_inside_a_scanned_rollout(trained):
+    """How a policy trainer uses the model: step + termination inside jit/lax.scan."""
+    dynamics = make_dynamics(*trained)
+    done_fn = termination("halfcheetah")
+
+    @jax.jit
+    def rollout(dynamics, obs, key):
+        def body(carry, k):
+            state, alive = carry
+            act = jnp.tanh(state[:, :ACT])  # stand-in policy
+            next_obs, reward, u = step(dynamics, state, act, k, beta=0.1)
+            done = done_fn(next_obs)
+            return (next_obs, alive & ~done), (next_obs, reward, u, done)
+
+        return jax.lax.scan(body, (obs, jnp.ones(obs.shape[0], bool)), jax.random.split(key, 4))[1]
+
+    next_obs, reward, u, done = rollout(
+        dynamics, jnp.asarray(TARGET.observations[:10]), jax.random.PRNGKey(0)
+    )
+    assert next_obs.shape == (4, 10, OBS) and reward.shape == u.shape == done.shape == (4, 10)
+    assert bool(jnp.all(jnp.isfinite(next_obs))) and bool(jnp.all(u >= 0))
+
+
+def test_one_step_and_rollout_mse(trained):
+    dynamics = make_dynamics(*trained)
+    key = jax.random.PRNGKey(0)
+    one = one_step_mse(dynamics, TARGET, key, mode="elite_mean")
+    h1 = rollout_mse(dynamics, TARGET, 1, key, mode="elite_mean")
+    assert h1["num_starts"] == len(TARGET) and h1["mse"] == pytest.approx(one, rel=1e-5)
+    h5 = rollout_mse(dynamics, TARGET, 5, key, max_starts=50)
+    assert h5["num_starts"] == 50 and h5["per_step"].shape == (5,)
+
+    # windows never cross an episode end or a missing next observation
+    data = linear_system(10, seed=0, action_gain=1.0, episode=5)
+    data.next_observation_missing[7] = True
+    np.testing.assert_array_equal(rollout_starts(data, 2), [0, 1, 2, 3, 5, 8])
+
+
+# ---------------------------------------------------------------- training
+
+
+def test_holdout_split_leaves_out_rows_without_next_observation():
+    data = linear_system(100, seed=0, action_gain=1.0)
+    data.next_observation_missing[:10] = True
+    rows = usable_rows(data)
+    train, hold = split_holdout(rows, 0.2, 1000, np.random.default_rng(0))
+    assert len(hold) == 18 and len(train) == 72
+    assert set(train) | set(hold) == set(range(10, 100)) and not set(train) & set(hold)
+    assert len(split_holdout(np.arange(10_000), 0.2, 500, np.random.default_rng(0))[1]) == 500
+
+
+def replay_early_stopping(history, threshold, patience, max_epochs):
+    """The authors' bookkeeping, on the recorded per-epoch holdout MSEs."""
+    best = np.full(len(history[0]), 1e10)
+    since = 0
+    for epoch, val in enumerate(np.asarray(history), start=1):
+        improved = (best - val) / best > threshold
+        best = np.where(improved, val, best)
+        since = 0 if improved.any() else since + 1
+        if since >= patience:
+            return best, epoch, "early_stop"
+        if max_epochs is not None and epoch >= max_epochs:
+            return best, epoch, "max_epochs"
+    raise AssertionError("training ran past its stopping point")
+
+
+def test_training_restores_snapshots_and_picks_elites(trained):
+    params, info = trained
+    best, epochs, reason = replay_early_stopping(info.target_val_history, 0.01, 5, 12)
+    assert (info.epochs, info.stop_reason) == (epochs, reason)
+    # per epoch ceil(480/32) source steps + 3 passes x ceil(160/32) target steps
+    assert info.grad_steps == info.epochs * (15 + 3 * 5)
+    assert info.steps_per_second > 0 and len(info.source_val_history) == info.epochs
+    np.testing.assert_allclose(info.best_holdout_mse, best, rtol=1e-6)
+    assert info.elites == tuple(np.argsort(best, kind="stable")[:2])
+    # the restored parameters are the snapshots: they reproduce each member's best holdout MSE
+    holdout = device_arrays(TARGET, np.asarray(info.target_holdout))
+    model = LatentModel(TINY, OBS, ACT)
+    np.testing.assert_allclose(np.asarray(holdout_mse(model, params, holdout, "target")), best, rtol=1e-5)
+    assert len(info.target_holdout) == 40 and len(info.source_holdout) == 120
+    # it learned: every member beats the untrained model
+    untrained = np.asarray(holdout_mse(model, model.init(jax.random.PRNGKey(0)), holdout, "target"))
+    assert np.all(best < 0.5 * untrained.min())
+
+
+def test_early_stopping_on_a_toy_problem():
+    config = dataclasses.replace(TINY, improvement_threshold=0.3, max_epochs_since_update=2, max_epochs=30)
+    epochs = []
+    _, info = train_dynamics(config, SOURCE, TARGET, seed=0, progress=lambda m: epochs.append(m["epoch"]))
+    assert info.stop_reason == "early_stop" and info.epochs < 30
+    assert epochs == list(range(1, info.epochs + 1))
+    best, epoch, reason = replay_early_stopping(info.target_val_history, 0.3, 2, 30)
+    assert (epoch, reason) == (info.epochs, "early_stop")
+    np.testing.assert_allclose(info.best_holdout_mse, best, rtol=1e-6)
+    assert info.elites == tuple(np.argsort(best, kind="stable")[:2])
+
+
+def test_training_is_deterministic_for_a_seed():
+    config = dataclasses.replace(TINY, max_epochs=1)
+    a, info_a = train_dynamics(config, SOURCE, TARGET, seed=3)
+    b, info_b = train_dynamics(config, SOURCE, TARGET, seed=3)
+    c, _ = train_dynamics(config, SOURCE, TARGET, seed=4)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert info_a.target_val_history == info_b.target_val_history
+    assert info_a.target_holdout == info_b.target_holdout
+    assert not np.allclose(
+        np.asarray(a["encoder"]["params"]["Dense_0"]["kernel"]), c["encoder"]["params"]["Dense_0"]["kernel"]
+    )
+
+
+VARIANTS = {
+    # the schedules on the fixture's networks (the compiled passes are shared)
+    "target_only": dataclasses.replace(TINY, train_domains="target_only", max_epochs=1),
+    "combined": dataclasses.replace(TINY, train_domains="combined", max_epochs=1),
+    "pretrain_finetune": dataclasses.replace(TINY, train_domains="pretrain_finetune", max_epochs=1),
+    # the Table-3 form: one action encoder, no cycle loss
+    "table3_target_only": variant_config("target_only", dataclasses.replace(TINY, max_epochs=1)),
+}
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_variants_train_one_epoch(name):
+    config = VARIANTS[name]
+    phases = []
+    source = None if config.train_domains == "target_only" else SOURCE
+    params, info = train_dynamics(
+        config, source, TARGET, seed=0, progress=lambda m: phases.append(m["phase"])
+    )
+    assert set(params) == set(LatentModel(config, OBS, ACT).blocks())
+    assert np.all(np.isfinite(info.best_holdout_mse)) and len(info.elites) == 2
+    # target: 3 passes x 5 batches; source: 15 batches; combined: one pass over 480 + 160 rows
+    steps = {"target_only": 15, "combined": 20, "pretrain_finetune": 15 + 15, "table3_target_only": 15}
+    assert info.grad_steps == steps[name]
+    if name == "pretrain_finetune":
+        assert phases == ["pretrain", "finetune"] and info.pretrain_epochs == 1
+    else:
+        assert phases == [config.train_domains]
+    if config.train_domains == "target_only":
+        assert info.source_holdout == () and info.source_val_history == ()
+    else:
+        assert len(info.source_holdout) == 120 and len(info.source_val_history) == 1
+
+
+def test_a_source_pass_leaves_the_target_encoder_and_its_adam_state_alone(trained):
+    """torch's Adam skips parameters whose gradient is None; so does a pass for the other domain."""
+    model = pass_model(LatentModel(TINY, OBS, ACT))
+    params = model.init(jax.random.PRNGKey(0))
+    opt_state = init_optimiser(TINY, params)
+    data = device_arrays(SOURCE, np.arange(480))  # the fixture's source shapes: the pass is compiled
+    order = jnp.asarray(np.random.default_rng(0).integers(0, 480, (3, 480)), jnp.int32)
+    new_params, new_opt, metrics = train_passes(
+        model, params, opt_state, data, order, jax.random.PRNGKey(1), "source", 1
+    )
+    for name in params:
+        same = all(
+            np.array_equal(a, b)
+            for a, b in zip(jax.tree.leaves(params[name]), jax.tree.leaves(new_params[name]), strict=True)
+        )
+        assert same == (name == "action_target"), name
+    for a, b in zip(
+        jax.tree.leaves(opt_state["action_target"]), jax.tree.leaves(new_opt["action_target"]), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(new_opt["action_source"][0].count) == int(new_opt["encoder"][0].count) == 15
+    assert np.isfinite(float(metrics["loss"]))
+
+
+def test_finetune_starts_the_target_action_encoder_from_the_source_one():
+    params = LatentModel(TINY, OBS, ACT).init(jax.random.PRNGKey(0))
+    started = finetune_start(TINY, params)
+    assert started["action_target"] is params["action_source"]
+    assert started["encoder"] is params["encoder"] and params["action_target"] is not params["action_source"]
+
+
+# ---------------------------------------------------------------- cache
+
+
+def test_cache_round_trip(tmp_path, monkeypatch, trained):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path))
+    config = dataclasses.replace(TINY, max_epochs=1)
+    params, info = load_or_train(config, SOURCE, TARGET, seed=0)
+    path = cache.cache_path(config, SOURCE, TARGET, 0)
+    assert path.parent == tmp_path / "dynamics" and path.exists()
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary files left
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("should have loaded the cached model")
+
+    monkeypatch.setattr(cache, "train_dynamics", no_training)
+    loaded, loaded_info = load_or_train(config, SOURCE, TARGET, seed=0)
+    assert loaded_info == info
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(loaded), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert cache.cache_path(config, SOURCE, TARGET, 1) != path
+    assert cache.cache_path(dataclasses.replace(config, kl_weight=0.1), SOURCE, TARGET, 0) != path
+    changed = TARGET.select(np.arange(len(TARGET) - 1))
+    assert cache.cache_path(config, SOURCE, changed, 0) != path

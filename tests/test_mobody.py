@@ -1,0 +1,115 @@
+"""MOBODY's policy phase: Q-weighted BC, model rollouts into the FIFO buffer, end-to-end runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mobody import dynamics as dyn
+from mobody.algos import mobody
+from mobody.algos.base import Spec
+from mobody.data.dataset import Dataset
+from mobody.train import Run, TrainConfig, buffers_from
+
+TASK = "hopper-gravity-2.0"
+SPEC = Spec(11, 3, 1000, TASK)
+SMOKE = mobody.smoke(mobody.Config())
+
+
+def synthetic(n: int, seed: int) -> Dataset:
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n + 1, 11)).astype(np.float32)
+    obs[:, 0] += 1.25  # healthy hopper heights, so rollouts do not all terminate
+    obs[:, 1] *= 0.05
+    timeouts = (np.arange(n) % 50) == 49
+    timeouts[-1] = True
+    return Dataset(
+        observations=obs[:-1],
+        actions=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+        rewards=rng.normal(size=n).astype(np.float32),
+        next_observations=obs[1:],
+        terminals=np.zeros(n, bool),
+        timeouts=timeouts,
+    )
+
+
+DATA = {"source": synthetic(600, 0), "target": synthetic(200, 1)}
+
+
+def test_q_weights_formula_and_clamp():
+    q = jnp.array([-1.0, 0.5, 2.0, 4.0])
+    expected = np.minimum(np.exp(3.0 * np.asarray(q) / np.abs(np.asarray(q)).mean()), 100.0)
+    np.testing.assert_allclose(np.asarray(mobody.q_weights(SMOKE, q)), expected, rtol=1e-6)
+    assert float(mobody.q_weights(SMOKE, q).max()) == 100.0  # 3 * 4 / 1.875 = 6.4 -> exp > 100: clamped
+    vanilla = dataclasses.replace(SMOKE, q_weighted=False)
+    np.testing.assert_array_equal(np.asarray(mobody.q_weights(vanilla, q)), np.ones(4))
+
+
+def periodic_once(config):
+    buffers = mobody.bench_setup(config, SPEC, buffers_from(DATA), jax.random.PRNGKey(0))
+    state = mobody.init(config, SPEC, jax.random.PRNGKey(1))
+    new = jax.jit(lambda s, b, k: mobody.periodic(config, SPEC, s, b, k))(
+        state, buffers, jax.random.PRNGKey(2)
+    )
+    return buffers, new
+
+
+def test_rollouts_fill_the_buffer_with_terminals_from_the_termination_rule():
+    buffers, state = periodic_once(dataclasses.replace(SMOKE, uncertainty_filter=1e9))
+    candidates = (
+        SMOKE.source_starts + SMOKE.target_starts + SMOKE.source_starts
+    )  # lengths 1 + relabelled pairs
+    assert int(state.buffer.size) == candidates
+    rows = {k: np.asarray(v[:candidates]) for k, v in state.buffer.data.items()}
+    done = np.asarray(dyn.termination("hopper")(jnp.asarray(rows["next_observations"])))
+    np.testing.assert_array_equal(rows["terminals"].astype(bool), done)
+    # the relabelled source pairs keep the dataset actions
+    source_actions = {tuple(a) for a in np.asarray(DATA["source"].actions).round(5)}
+    relabelled = rows["actions"][SMOKE.source_starts + SMOKE.target_starts :]
+    assert all(tuple(a) in source_actions for a in relabelled.round(5))
+
+
+def test_uncertainty_filter_drops_rows():
+    _, state = periodic_once(dataclasses.replace(SMOKE, uncertainty_filter=-1.0))
+    assert int(state.buffer.size) == 0
+
+
+def test_rollouts_of_longer_horizon_stop_terminated_branches():
+    config = dataclasses.replace(
+        SMOKE, source_rollout_length=3, target_rollout_length=1, uncertainty_filter=1e9
+    )
+    config = dataclasses.replace(config, relabel_source_pairs=False)
+    _, state = periodic_once(config)
+    size = int(state.buffer.size)
+    assert SMOKE.source_starts + SMOKE.target_starts <= size <= 3 * SMOKE.source_starts + SMOKE.target_starts
+
+
+def metrics_of(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_end_to_end_and_resume_with_the_model_buffer(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    train = TrainConfig(steps=300, eval_every=100, eval_episodes=1, final_eval_episodes=2)
+    whole = Run(tmp_path / "whole", "mobody", TASK, SMOKE, train, DATA).run()
+    assert metrics_of(whole.run_dir)[-1]["model_rows"] > 0
+
+    class Interrupt(Exception):
+        pass
+
+    def stop(step, total, evaluation):
+        if step == 200:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        Run(tmp_path / "cut", "mobody", TASK, SMOKE, train, DATA).run(progress=stop)
+    resumed = Run.resume(tmp_path / "cut", DATA).run()
+    assert metrics_of(resumed.run_dir) == metrics_of(whole.run_dir)
+    assert resumed.final_returns == whole.final_returns
+    # the dynamics model was trained once and cached
+    assert list((tmp_path / "store" / "dynamics").glob("*.msgpack"))
