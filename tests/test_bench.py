@@ -29,3 +29,25 @@ def test_bench_cost_reports_memory_and_eval_share(capsys):
 def test_bench_rejects_unknown_algo(capsys):
     assert main(["bench", "speed", "--algo", "sac2"]) == 2
     assert "mobody: error:" in capsys.readouterr().err
+
+
+def test_bench_speed_sac_and_collect(capsys):
+    assert (
+        main(["bench", "speed", "--algo", "sac", "--task", "hopper-gravity-0.5", "--steps", "10", "--json"])
+        == 0
+    )
+    assert json.loads(capsys.readouterr().out.strip())["algo"] == "sac"
+    argv = [
+        "bench",
+        "collect",
+        "--task",
+        "hopper-gravity-0.5",
+        "--transitions",
+        "500",
+        "--num-envs",
+        "2",
+        "--json",
+    ]
+    assert main(argv) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert result["transitions"] == 500 and result["steps_per_sec"] > 0

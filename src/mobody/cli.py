@@ -562,7 +562,7 @@ class BenchSpeed:
     """Time an algorithm's compiled update loop alone on synthetic data of a task's dimensions."""
 
     algo: str | None = None
-    """Algorithm (td3bc, iql, dara, mobody)."""
+    """Algorithm (td3bc, iql, dara, mobody), or sac for the behaviour-policy learner."""
     task: str = "walker2d-friction-0.5"
     """Task whose observation/action dims are used."""
     steps: int = 5_000
@@ -574,19 +574,21 @@ class BenchSpeed:
 
     def run(self) -> int:
         from mobody.algos import ALGORITHMS
-        from mobody.bench.speed import measure
+        from mobody.bench.speed import measure, measure_sac
 
         if self.steps < 1:
             raise MobodyError("--steps must be at least 1")
         if self.all:
-            names = list(ALGORITHMS)
-        elif self.algo in ALGORITHMS:
+            names = [*ALGORITHMS, "sac"]
+        elif self.algo in ALGORITHMS or self.algo == "sac":
             names = [self.algo]
         else:
-            raise MobodyError(
-                f"--algo must be one of {', '.join(ALGORITHMS)} (or use --all), not {self.algo!r}"
-            )
-        results = [measure(name, self.task, self.steps) for name in names]
+            choices = ", ".join([*ALGORITHMS, "sac"])
+            raise MobodyError(f"--algo must be one of {choices} (or use --all), not {self.algo!r}")
+        results = [
+            measure_sac(self.task, self.steps) if name == "sac" else measure(name, self.task, self.steps)
+            for name in names
+        ]
         if self.json:
             for result in results:
                 print(json.dumps(result))
@@ -644,10 +646,40 @@ class BenchCost:
 
 
 @dataclasses.dataclass(frozen=True)
+class BenchCollect:
+    """Env steps/s of dataset collection (vectorised envs, jitted policy)."""
+
+    task: str = "halfcheetah-gravity-0.5"
+    """Task whose source robot collects."""
+    transitions: int = 50_000
+    """Transitions to collect (after a warm-up)."""
+    num_envs: int = 16
+    """Envs stepped in lockstep."""
+    json: bool = False
+    """Print one JSON line."""
+
+    def run(self) -> int:
+        from mobody.bench.speed import measure_collection
+
+        if self.transitions < 1 or self.num_envs < 1:
+            raise MobodyError("--transitions and --num-envs must be at least 1")
+        result = measure_collection(self.task, self.transitions, self.num_envs)
+        if self.json:
+            print(json.dumps(result))
+        else:
+            console.print(
+                f"collection on {result['task']} with {result['num_envs']} envs:"
+                f" {result['steps_per_sec']:.0f} env steps/s ({result['transitions']} transitions)",
+                highlight=False,
+            )
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
 class Bench:
     """Benchmarks."""
 
-    command: Union[_cmd(BenchSpeed, "speed"), _cmd(BenchCost, "cost")]  # noqa: UP007
+    command: Union[_cmd(BenchSpeed, "speed"), _cmd(BenchCost, "cost"), _cmd(BenchCollect, "collect")]  # noqa: UP007
 
     def run(self) -> int:
         return self.command.run()

@@ -126,3 +126,56 @@ def run_cost(
         "eval_share": timings["eval_seconds"] / periodic,
         "max_rss_mb": timings["max_rss_mb"],
     }
+
+
+def measure_sac(task: str, steps: int = 3_000, chunk: int = 1_000) -> dict:
+    """Updates/s of the behaviour-policy SAC (the scanned update chunk of `mobody data make`)."""
+    from mobody.algos import sac
+    from mobody.data.behavior import _update_chunk
+
+    robot = get_task(task).robot_spec
+    agent = sac.SAC(sac.Config(), robot.obs_dim, robot.act_dim)
+    state = agent.init(jax.random.PRNGKey(0))
+    buffers = synthetic_buffers(robot.obs_dim, robot.act_dim)["source"]
+    chunk = min(chunk, steps)
+    run = _update_chunk(agent, 256, chunk)
+    state, _ = run(state, buffers, SOURCE_ROWS, jax.random.PRNGKey(1))
+    jax.block_until_ready(state)
+    chunks = max(1, steps // chunk)
+    start = time.perf_counter()
+    for i in range(chunks):
+        state, _ = run(state, buffers, SOURCE_ROWS, jax.random.PRNGKey(2 + i))
+    jax.block_until_ready(state)
+    seconds = time.perf_counter() - start
+    return {
+        "algo": "sac",
+        "impl": "mobody-jax",
+        "task": get_task(task).name,
+        "obs_dim": robot.obs_dim,
+        "act_dim": robot.act_dim,
+        "batch": 256,
+        "steps": chunks * chunk,
+        "steps_per_sec": chunks * chunk / seconds,
+    }
+
+
+def measure_collection(task: str, transitions: int = 50_000, num_envs: int = 16) -> dict:
+    """Env steps/s of dataset collection with a (random-init) SAC actor on `num_envs` envs."""
+    from mobody.algos import sac
+    from mobody.data.behavior import sampling_policy
+    from mobody.data.collect import collect
+
+    robot = get_task(task).robot_spec
+    agent = sac.SAC(sac.Config(), robot.obs_dim, robot.act_dim)
+    state = agent.init(jax.random.PRNGKey(0))
+    policy = sampling_policy(agent, state.actor_params, jax.random.PRNGKey(1))
+    collect(task, "source", policy, size=min(2_000, transitions), num_envs=num_envs)  # compile, warm up
+    start = time.perf_counter()
+    dataset = collect(task, "source", policy, size=transitions, num_envs=num_envs)
+    seconds = time.perf_counter() - start
+    return {
+        "task": get_task(task).name,
+        "num_envs": num_envs,
+        "transitions": len(dataset),
+        "steps_per_sec": len(dataset) / seconds,
+    }
