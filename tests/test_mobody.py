@@ -113,3 +113,23 @@ def test_end_to_end_and_resume_with_the_model_buffer(tmp_path, monkeypatch):
     assert resumed.final_returns == whole.final_returns
     # the dynamics model was trained once and cached
     assert list((tmp_path / "store" / "dynamics").glob("*.msgpack"))
+
+
+def test_dynamics_cli_train_then_eval(tmp_path, monkeypatch, capsys):
+    from mobody.cli import main
+
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    assert main(["dynamics", "train", "--task", TASK, "--preset", "smoke"]) == 0
+    out = capsys.readouterr().out
+    assert "trained mobody dynamics" in out and "elites" in out
+    assert main(["dynamics", "train", "--task", TASK, "--preset", "smoke"]) == 0
+    assert "loaded mobody dynamics" in capsys.readouterr().out  # cached
+    (model,) = (tmp_path / "store" / "dynamics").glob("*.msgpack")
+    assert main(["dynamics", "eval", str(model), "--task", TASK, "--preset", "smoke", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert result["one_step_mse_holdout"] > 0 and result["rollout_mse"] > 0 and result["rollout_starts"] > 0
+    assert (
+        main(["dynamics", "eval", str(tmp_path / "missing.msgpack"), "--task", TASK, "--preset", "smoke"])
+        == 2
+    )
+    assert "no such dynamics model" in capsys.readouterr().err

@@ -685,6 +685,151 @@ class Bench:
         return self.command.run()
 
 
+def _dynamics_datasets(task: str, preset: str, data: str | None):
+    from mobody.data.make import training_datasets
+
+    return training_datasets(task, "smoke" if preset == "smoke" else "medium", 0, data)
+
+
+def _dynamics_config(variant: str, preset: str):
+    from mobody import dynamics as dyn
+    from mobody.algos import mobody as mobody_algo
+
+    base = mobody_algo.smoke(mobody_algo.Config()).dynamics if preset == "smoke" else dyn.Config()
+    try:
+        return dyn.variant_config(variant, base)
+    except ValueError as error:
+        raise MobodyError(str(error)) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsTrain:
+    """Train (or load from the cache) MOBODY's latent dynamics ensemble for a task."""
+
+    task: str
+    """Task whose source and target datasets train the model."""
+    variant: Literal["mobody", "no_cycle", "target_only", "combined", "pretrain_finetune"] = "mobody"
+    """mobody, no_cycle (A3), target_only (A1), combined or pretrain_finetune (Table 3)."""
+    seed: int = 0
+    """Seed of training (part of the cache key)."""
+    preset: Literal["default", "smoke"] = "default"
+    """default: the authors' model and data; smoke: a tiny model on tiny data (tests)."""
+    data: str | None = None
+    """Dataset pair in the store (default: imported if present, else the preset's)."""
+    retrain: bool = False
+    """Train even if the model is cached."""
+
+    def run(self) -> int:
+        from mobody import dynamics as dyn
+
+        datasets = _dynamics_datasets(self.task, self.preset, self.data)
+        config = _dynamics_config(self.variant, self.preset)
+        source = None if config.train_domains == "target_only" else datasets["source"]
+        path = dyn.cache_path(config, source, datasets["target"], self.seed)
+        cached = path.exists() and not self.retrain
+        with err_console.status(
+            "training the dynamics model" if not cached else "loading the dynamics model"
+        ):
+            _, info = dyn.load_or_train(config, source, datasets["target"], self.seed, retrain=self.retrain)
+        console.print(
+            f"{'loaded' if cached else 'trained'} {self.variant} dynamics for {self.task}: {path}\n"
+            f"  {info.epochs} epochs ({info.stop_reason}), {info.grad_steps} ensemble steps"
+            f" in {info.train_seconds:.0f} s ({info.steps_per_second:.1f} steps/s)\n"
+            f"  elites {list(info.elites)}; best target-holdout MSE"
+            f" {' '.join(f'{m:.4g}' for m in info.best_holdout_mse)}",
+            highlight=False,
+            soft_wrap=True,
+        )
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsEval:
+    """One-step MSE on the held-out target rows and open-loop rollout MSE along target episodes."""
+
+    model: tyro.conf.Positional[str]
+    """A cached model file (`mobody dynamics train` prints it) or a MOBODY run directory."""
+    task: str | None = None
+    """Task of the model (read from the run directory when given one)."""
+    horizon: int = 5
+    """Rollout length for the rollout MSE."""
+    preset: Literal["default", "smoke"] = "default"
+    """Which datasets the model was trained on (default or smoke)."""
+    data: str | None = None
+    """Dataset pair in the store."""
+    seed: int = 0
+    """Seed of the model's sampling noise."""
+    json: bool = False
+    """Print one JSON line."""
+
+    def run(self) -> int:
+        from pathlib import Path
+
+        import jax
+
+        from mobody import dynamics as dyn
+
+        path = Path(self.model)
+        task = self.task
+        if path.is_dir():
+            from mobody.algos import mobody as mobody_algo
+            from mobody.train import from_dict
+
+            saved = json.loads(_read_config(self.model))
+            if saved["algo"] != "mobody":
+                raise MobodyError(f"{self.model}: a {saved['algo']} run has no dynamics model")
+            task = saved["task"]
+            config = from_dict(mobody_algo.Config, saved["algo_config"])
+            datasets = _dynamics_datasets(task, self.preset, self.data)
+            dynamics_config = mobody_algo.dynamics_config(config)
+            source = None if dynamics_config.train_domains == "target_only" else datasets["source"]
+            path = dyn.cache_path(dynamics_config, source, datasets["target"], config.dynamics_seed)
+        if task is None:
+            raise MobodyError("--task is required with a model file")
+        if not path.exists():
+            raise MobodyError(f"{path}: no such dynamics model (train it with `mobody dynamics train`)")
+        if self.horizon < 1:
+            raise MobodyError("--horizon must be at least 1")
+        try:
+            params, info = dyn.load(path)
+        except Exception as error:
+            raise MobodyError(f"{path}: not a dynamics model ({error})") from None
+        target = _dynamics_datasets(task, self.preset, self.data)["target"]
+        dynamics = dyn.make_dynamics(params, info)
+        key = jax.random.PRNGKey(self.seed)
+        holdout = target.select(np.asarray(info.target_holdout, dtype=np.int64))
+        result = {
+            "model": str(path),
+            "task": task,
+            "one_step_mse_holdout": dyn.one_step_mse(dynamics, holdout, key),
+            "rollout_horizon": self.horizon,
+        }
+        rollout = dyn.rollout_mse(dynamics, target, self.horizon, jax.random.fold_in(key, 1))
+        result["rollout_mse"] = float(rollout["mse"])
+        result["rollout_starts"] = int(rollout["num_starts"])
+        if self.json:
+            print(json.dumps(result))
+            return 0
+        console.print(
+            f"{task}: one-step MSE on {len(holdout)} held-out target rows"
+            f" {result['one_step_mse_holdout']:.4g};"
+            f" {self.horizon}-step rollout MSE along target episodes {result['rollout_mse']:.4g}"
+            f" ({result['rollout_starts']} starts)",
+            highlight=False,
+        )
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Dynamics:
+    """MOBODY's dynamics model on its own: train, evaluate."""
+
+    command: Union[_cmd(DynamicsTrain, "train"), _cmd(DynamicsEval, "eval")]  # noqa: UP007
+
+    def run(self) -> int:
+        return self.command.run()
+
+
 @dataclasses.dataclass(frozen=True)
 class Version:
     """Print the versions of mobody and the packages its results depend on."""
@@ -701,6 +846,7 @@ Command = Union[  # noqa: UP007
     _cmd(Envs, "envs"),
     _cmd(Data, "data"),
     _cmd(Train, "train"),
+    _cmd(Dynamics, "dynamics"),
     _cmd(Bench, "bench"),
     _cmd(Version, "version"),
 ]
