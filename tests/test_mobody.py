@@ -133,3 +133,32 @@ def test_dynamics_cli_train_then_eval(tmp_path, monkeypatch, capsys):
         == 2
     )
     assert "no such dynamics model" in capsys.readouterr().err
+
+
+def test_awr_variant_trains_value_and_every_parameter():
+    config = dataclasses.replace(SMOKE, advantage=True, use_rollouts=False, source_batch=8, target_batch=8)
+    state = mobody.init(config, SPEC, jax.random.PRNGKey(0))
+    assert jax.tree.leaves(state.value_params)  # V exists only in the AWR variant
+    batch = {
+        name: {k: v[:8] for k, v in buffers_from(DATA)[buffer].items()}
+        for name, (buffer, _) in mobody.draws(config).items()
+    }
+    new, metrics = jax.jit(lambda s, b, k: mobody.update(config, SPEC, s, b, k))(
+        state, batch, jax.random.PRNGKey(1)
+    )
+    assert np.isfinite(float(metrics["value_loss"])) and float(metrics["value_loss"]) > 0
+    for name in ("actor_params", "critic_params", "value_params"):
+        for old, moved in zip(
+            jax.tree.leaves(getattr(state, name)), jax.tree.leaves(getattr(new, name)), strict=True
+        ):
+            assert not np.allclose(old, moved), name
+    assert not jax.tree.leaves(mobody.init(SMOKE, SPEC, jax.random.PRNGKey(0)).value_params)
+
+
+def test_variant_without_rollouts_runs_end_to_end(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    config = dataclasses.replace(SMOKE, use_rollouts=False, advantage=True)
+    train = TrainConfig(steps=100, eval_every=50, eval_episodes=1, final_eval_episodes=1)
+    result = Run(tmp_path / "b4", "mobody", TASK, config, train, DATA).run()
+    assert np.isfinite(result.final_score)
+    assert not (tmp_path / "store" / "dynamics").exists()  # no model is trained without rollouts

@@ -17,7 +17,8 @@ Follows the authors' code (spec `mobody.md` §6-§8, §10), which produced the p
 
 Defaults follow the README command of the authors (penalty_type dara, beta 5, bc_coef 1,
 rollout lengths 1/1); the code's own default beta is 0.1. Variants: `q_weighted=False` (A4,
-vanilla BC), `use_rollouts=False` (no model data), the dynamics variants of
+vanilla BC), `use_rollouts=False` (no model data), `advantage=True` (IQL-style AWR weights; with
+and without rollouts these are the paper's B-comparisons), the dynamics variants of
 `mobody.dynamics.variant_config` via `dynamics_variant` (A1 target-only, A3 no cycle loss, the
 Table-3 alternatives). Deviations are listed in docs/fidelity.md.
 """
@@ -35,8 +36,9 @@ from mobody import dynamics as dyn
 from mobody import model_buffer
 from mobody.algos import dara
 from mobody.algos.base import Spec, adam_step, concat, soft_update
+from mobody.algos.iql import expectile_loss
 from mobody.envs import get_task
-from mobody.nets import CriticEnsemble, DeterministicActor
+from mobody.nets import MLP, CriticEnsemble, DeterministicActor
 
 NAME = "mobody"
 
@@ -63,6 +65,11 @@ class Config:
     """Temperature of the BC weights exp(T Q / mean|Q|)."""
     bc_max_weight: float = 100.0
     """Clamp of the BC weights."""
+    advantage: bool = False
+    """IQL-style AWR weights exp(T (Q(s, a) - V(s))) with V trained by expectile and a V-based
+    critic target (the authors' --advantage 1; the paper's B-variants)."""
+    expectile: float = 0.7
+    """Expectile of the V loss (advantage only)."""
     source_batch: int = 128
     """Source rows per step."""
     target_batch: int = 128
@@ -107,8 +114,11 @@ class State(flax.struct.PyTreeNode):
     actor_params: dict
     critic_params: dict
     target_critic_params: dict
+    value_params: dict
+    """Empty unless `advantage`."""
     actor_opt: optax.OptState
     critic_opt: optax.OptState
+    value_opt: optax.OptState
     buffer: model_buffer.ModelBuffer
     step: jax.Array
 
@@ -120,6 +130,10 @@ def _nets(config: Config, spec: Spec):
         optax.adam(config.actor_lr),
         optax.adam(config.critic_lr),
     )
+
+
+def _value(config: Config):
+    return MLP(config.hidden_dims, output_dim=1), optax.adam(config.critic_lr)
 
 
 def draws(config: Config) -> dict:
@@ -140,13 +154,17 @@ def init(config: Config, spec: Spec, key: jax.Array) -> State:
     obs, act = jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
     actor_params = actor.init(actor_key, obs)
     critic_params = critic.init(critic_key, obs, act)
+    value, value_tx = _value(config)
+    value_params = value.init(jax.random.fold_in(key, 2), obs) if config.advantage else {}
     capacity = config.model_buffer_size if config.use_rollouts else 1
     return State(
         actor_params=actor_params,
         critic_params=critic_params,
         target_critic_params=critic_params,
+        value_params=value_params,
         actor_opt=actor_tx.init(actor_params),
         critic_opt=critic_tx.init(critic_params),
+        value_opt=value_tx.init(value_params),
         buffer=model_buffer.empty(capacity, spec.obs_dim, spec.act_dim),
         step=jnp.zeros((), jnp.int32),
     )
@@ -271,8 +289,26 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
     else:
         everything = real
 
-    next_actions = actor.apply(state.actor_params, everything["next_observations"])
-    next_q = critic.apply(state.target_critic_params, everything["next_observations"], next_actions).min(0)
+    value, value_tx = _value(config)
+    value_params, value_opt, value_loss = state.value_params, state.value_opt, jnp.zeros(())
+    if config.advantage:
+        # IQL-style: V by expectile regression onto min Qbar(s, a); the critic bootstraps from V(s')
+        data_q = critic.apply(
+            state.target_critic_params, everything["observations"], everything["actions"]
+        ).min(0)
+
+        def value_loss_fn(params):
+            v = value.apply(params, everything["observations"])[..., 0]
+            return expectile_loss(data_q - v, config.expectile)
+
+        value_loss, grads = jax.value_and_grad(value_loss_fn)(state.value_params)
+        value_params, value_opt = adam_step(value_tx, grads, state.value_opt, state.value_params)
+        next_q = value.apply(value_params, everything["next_observations"])[..., 0]
+    else:
+        next_actions = actor.apply(state.actor_params, everything["next_observations"])
+        next_q = critic.apply(state.target_critic_params, everything["next_observations"], next_actions).min(
+            0
+        )
     target_q = everything["rewards"] + config.discount * (1.0 - everything["terminals"]) * next_q
     target_q = jax.lax.stop_gradient(target_q)
 
@@ -285,7 +321,13 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
 
     # BC weights from the updated (frozen) critics on the dataset actions of the real rows
     q_data = critic.apply(critic_params, real["observations"], real["actions"]).min(0)
-    weights = q_weights(config, q_data)
+    if config.advantage:
+        advantage = q_data - value.apply(value_params, real["observations"])[..., 0]
+        weights = jax.lax.stop_gradient(
+            jnp.minimum(jnp.exp(config.bc_temperature * advantage), config.bc_max_weight)
+        )
+    else:
+        weights = q_weights(config, q_data)
     n_real = real["rewards"].shape[0]
 
     def actor_loss_fn(params):
@@ -301,8 +343,10 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
         actor_params=actor_params,
         critic_params=critic_params,
         target_critic_params=soft_update(critic_params, state.target_critic_params, config.tau),
+        value_params=value_params,
         actor_opt=actor_opt,
         critic_opt=critic_opt,
+        value_opt=value_opt,
         step=state.step + 1,
     )
     metrics = {
@@ -311,6 +355,7 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
         "bc_loss": bc_loss,
         "q": q_mean,
         "bc_weight": weights.mean(),
+        "value_loss": value_loss,
         "model_rows": state.buffer.size.astype(jnp.float32),
     }
     return new_state, metrics
