@@ -46,3 +46,18 @@ def adam_step(tx: optax.GradientTransformation, grads, opt_state, params):
 def cosine_adam(lr: float, total_steps: int) -> optax.GradientTransformation:
     """Adam with the learning rate annealed to 0 over the run (PyTorch CosineAnnealingLR)."""
     return optax.adam(optax.cosine_decay_schedule(lr, max(total_steps, 1)))
+
+
+def critic_regression_step(critic, tx, params, opt_state, observations, actions, target_q):
+    """One Adam step of sum_i MSE(Q_i(s, a), y) for a critic ensemble (y already detached).
+
+    Returns (params, opt_state, loss, mean Q): the critic update shared by every algorithm.
+    """
+
+    def loss_fn(p):
+        q = critic.apply(p, observations, actions)
+        return ((q - target_q) ** 2).mean(1).sum(), q.mean()
+
+    (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    params, opt_state = adam_step(tx, grads, opt_state, params)
+    return params, opt_state, loss, q_mean

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody.algos.base import Batch, Spec, adam_step, concat, cosine_adam, soft_update
+from mobody.algos.base import Batch, Spec, adam_step, concat, cosine_adam, critic_regression_step, soft_update
 from mobody.nets import MLP, CriticEnsemble, TanhGaussianActor, tanh_gaussian_log_prob
 
 NAME = "iql"
@@ -127,12 +127,15 @@ def value_step(config: Config, spec: Spec, state: State, batch: Batch) -> tuple[
     next_v = value.apply(value_params, batch["next_observations"])[..., 0]
     q_target = batch["rewards"] + config.discount * (1.0 - batch["terminals"]) * next_v
 
-    def critic_loss_fn(params):
-        q = critic.apply(params, batch["observations"], batch["actions"])
-        return ((q - q_target) ** 2).mean(1).sum(), q.mean()
-
-    (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-    critic_params, critic_opt = adam_step(critic_tx, grads, state.critic_opt, state.critic_params)
+    critic_params, critic_opt, critic_loss, q_mean = critic_regression_step(
+        critic,
+        critic_tx,
+        state.critic_params,
+        state.critic_opt,
+        batch["observations"],
+        batch["actions"],
+        q_target,
+    )
     state = state.replace(
         value_params=value_params,
         value_opt=value_opt,

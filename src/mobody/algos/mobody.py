@@ -35,7 +35,7 @@ import optax
 from mobody import dynamics as dyn
 from mobody import model_buffer
 from mobody.algos import dara
-from mobody.algos.base import Spec, adam_step, concat, soft_update
+from mobody.algos.base import Spec, adam_step, concat, critic_regression_step, soft_update
 from mobody.algos.iql import expectile_loss
 from mobody.envs import get_task
 from mobody.nets import MLP, CriticEnsemble, DeterministicActor
@@ -312,12 +312,15 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
     target_q = everything["rewards"] + config.discount * (1.0 - everything["terminals"]) * next_q
     target_q = jax.lax.stop_gradient(target_q)
 
-    def critic_loss_fn(params):
-        q = critic.apply(params, everything["observations"], everything["actions"])
-        return ((q - target_q) ** 2).mean(1).sum(), q.mean()
-
-    (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-    critic_params, critic_opt = adam_step(critic_tx, grads, state.critic_opt, state.critic_params)
+    critic_params, critic_opt, critic_loss, q_mean = critic_regression_step(
+        critic,
+        critic_tx,
+        state.critic_params,
+        state.critic_opt,
+        everything["observations"],
+        everything["actions"],
+        target_q,
+    )
 
     # BC weights from the updated (frozen) critics on the dataset actions of the real rows
     q_data = critic.apply(critic_params, real["observations"], real["actions"]).min(0)

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mobody.algos.base import critic_regression_step
 from mobody.nets import CriticEnsemble, TanhGaussianActor, sample_tanh_gaussian
 
 
@@ -111,13 +112,10 @@ class SAC:
         target_q = batch["rewards"] + config.discount * not_done * (next_q - alpha * next_log_prob)
         target_q = jax.lax.stop_gradient(target_q)
 
-        def critic_loss_fn(params):
-            q = self.critic.apply(params, batch["observations"], batch["actions"])
-            return ((q - target_q) ** 2).mean(1).sum(), q.mean()
-
-        (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-        updates, critic_opt = self.critic_tx.update(grads, state.critic_opt, state.critic_params)
-        critic_params = optax.apply_updates(state.critic_params, updates)
+        obs, actions = batch["observations"], batch["actions"]
+        critic_params, critic_opt, critic_loss, q_mean = critic_regression_step(
+            self.critic, self.critic_tx, state.critic_params, state.critic_opt, obs, actions, target_q
+        )
 
         # actor: alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi
         def actor_loss_fn(params):

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody.algos.base import Batch, Spec, adam_step, concat, soft_update
+from mobody.algos.base import Batch, Spec, adam_step, concat, critic_regression_step, soft_update
 from mobody.nets import CriticEnsemble, DeterministicActor
 
 NAME = "td3bc"
@@ -117,12 +117,15 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
     batch = concat(batch["source"], batch["target"])
     target_q = jax.lax.stop_gradient(td_target(config, spec, state, batch, key))
 
-    def critic_loss_fn(params):
-        q = critic.apply(params, batch["observations"], batch["actions"])
-        return ((q - target_q) ** 2).mean(1).sum(), q.mean()
-
-    (critic_loss, q_mean), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic_params)
-    critic_params, critic_opt = adam_step(critic_tx, grads, state.critic_opt, state.critic_params)
+    critic_params, critic_opt, critic_loss, q_mean = critic_regression_step(
+        critic,
+        critic_tx,
+        state.critic_params,
+        state.critic_opt,
+        batch["observations"],
+        batch["actions"],
+        target_q,
+    )
 
     def actor_loss_fn(params):
         pi = actor.apply(params, batch["observations"])
