@@ -61,3 +61,15 @@ def critic_regression_step(critic, tx, params, opt_state, observations, actions,
     (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     params, opt_state = adam_step(tx, grads, opt_state, params)
     return params, opt_state, loss, q_mean
+
+
+def real_draws(config) -> dict:
+    """The ODRL batch: `config.source_batch` source rows and `config.target_batch` target rows."""
+    return {"source": ("source", config.source_batch), "target": ("target", config.target_batch)}
+
+
+def init_actor_critic(actor, critic, spec: Spec, key: jax.Array) -> tuple[dict, dict]:
+    """Parameters of an actor (obs -> ...) and a critic ensemble ((obs, act) -> Q)."""
+    actor_key, critic_key = jax.random.split(key)
+    obs, act = jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
+    return actor.init(actor_key, obs), critic.init(critic_key, obs, act)

@@ -24,7 +24,16 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody.algos.base import Batch, Spec, adam_step, concat, cosine_adam, critic_regression_step, soft_update
+from mobody.algos.base import (
+    Batch,
+    Spec,
+    adam_step,
+    concat,
+    cosine_adam,
+    critic_regression_step,
+    real_draws,
+    soft_update,
+)
 from mobody.nets import MLP, CriticEnsemble, TanhGaussianActor, tanh_gaussian_log_prob
 
 NAME = "iql"
@@ -81,7 +90,7 @@ def _nets(config: Config, spec: Spec):
 
 
 def draws(config: Config) -> dict:
-    return {"source": ("source", config.source_batch), "target": ("target", config.target_batch)}
+    return real_draws(config)
 
 
 def init(config: Config, spec: Spec, key: jax.Array) -> State:

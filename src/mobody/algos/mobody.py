@@ -35,7 +35,15 @@ import optax
 from mobody import dynamics as dyn
 from mobody import model_buffer
 from mobody.algos import dara
-from mobody.algos.base import Spec, adam_step, concat, critic_regression_step, soft_update
+from mobody.algos.base import (
+    Spec,
+    adam_step,
+    concat,
+    critic_regression_step,
+    init_actor_critic,
+    real_draws,
+    soft_update,
+)
 from mobody.algos.iql import expectile_loss
 from mobody.envs import get_task
 from mobody.nets import MLP, CriticEnsemble, DeterministicActor
@@ -137,7 +145,7 @@ def _value(config: Config):
 
 
 def draws(config: Config) -> dict:
-    return {"source": ("source", config.source_batch), "target": ("target", config.target_batch)}
+    return real_draws(config)
 
 
 def period(config: Config) -> int | None:
@@ -150,12 +158,11 @@ def step_count(state: State) -> jax.Array:
 
 def init(config: Config, spec: Spec, key: jax.Array) -> State:
     actor, critic, actor_tx, critic_tx = _nets(config, spec)
-    actor_key, critic_key = jax.random.split(key)
-    obs, act = jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
-    actor_params = actor.init(actor_key, obs)
-    critic_params = critic.init(critic_key, obs, act)
+    actor_params, critic_params = init_actor_critic(actor, critic, spec, key)
     value, value_tx = _value(config)
-    value_params = value.init(jax.random.fold_in(key, 2), obs) if config.advantage else {}
+    value_params = (
+        value.init(jax.random.fold_in(key, 2), jnp.zeros((1, spec.obs_dim))) if config.advantage else {}
+    )
     capacity = config.model_buffer_size if config.use_rollouts else 1
     return State(
         actor_params=actor_params,

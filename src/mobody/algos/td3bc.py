@@ -18,7 +18,16 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody.algos.base import Batch, Spec, adam_step, concat, critic_regression_step, soft_update
+from mobody.algos.base import (
+    Batch,
+    Spec,
+    adam_step,
+    concat,
+    critic_regression_step,
+    init_actor_critic,
+    real_draws,
+    soft_update,
+)
 from mobody.nets import CriticEnsemble, DeterministicActor
 
 NAME = "td3bc"
@@ -75,15 +84,12 @@ def _nets(config: Config, spec: Spec):
 
 
 def draws(config: Config) -> dict:
-    return {"source": ("source", config.source_batch), "target": ("target", config.target_batch)}
+    return real_draws(config)
 
 
 def init(config: Config, spec: Spec, key: jax.Array) -> State:
     actor, critic, actor_tx, critic_tx = _nets(config, spec)
-    actor_key, critic_key = jax.random.split(key)
-    obs, act = jnp.zeros((1, spec.obs_dim)), jnp.zeros((1, spec.act_dim))
-    actor_params = actor.init(actor_key, obs)
-    critic_params = critic.init(critic_key, obs, act)
+    actor_params, critic_params = init_actor_critic(actor, critic, spec, key)
     return State(
         actor_params=actor_params,
         target_actor_params=actor_params,
