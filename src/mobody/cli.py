@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
+from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import numpy as np
@@ -675,11 +676,230 @@ class BenchCollect:
         return 0
 
 
+def _grid_options(preset, data_preset, data, steps, eval_every, eval_episodes, final_eval_episodes, settings):
+    from mobody.bench.runner import GridOptions
+
+    counts = {"steps": steps, "eval_every": eval_every, "eval_episodes": eval_episodes}
+    counts["final_eval_episodes"] = final_eval_episodes
+    if any(v is not None and v < 1 for v in counts.values()):
+        raise MobodyError("steps, eval_every and episode counts must be at least 1")
+    return GridOptions(
+        preset=preset,
+        data_preset=data_preset or ("smoke" if preset == "smoke" else "medium"),
+        data=data,
+        settings=tuple(settings),
+        **counts,
+    )
+
+
+def _print_outcomes(outcomes) -> int:
+    table = Table(title="grid")
+    for column in ("cell", "status", "final score", "last 5", "wall"):
+        table.add_column(column)
+    failed = []
+    for outcome in outcomes:
+        record = outcome.record
+        if record is None and outcome.status == "done":
+            table.add_row(outcome.cell.name, "done before", "", "", "")
+            continue
+        if record is None:
+            failed.append(outcome)
+            table.add_row(outcome.cell.name, "[red]failed[/]", "", "", f"{outcome.wall_seconds:.0f} s")
+            continue
+        table.add_row(
+            outcome.cell.name,
+            outcome.status,
+            f"{record['final_score']:.1f}",
+            f"{record['last5_score']:.1f}",
+            f"{outcome.wall_seconds:.0f} s",
+        )
+    console.print(table)
+    for outcome in failed:
+        err_console.print(f"[red]{outcome.cell.name} failed[/]; end of its log:\n{outcome.log_tail}", highlight=False)
+    return 1 if failed else 0
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchRun:
+    """Train a grid of algorithms x tasks x seeds, resumably (finished cells are skipped)."""
+
+    algos: str = "mobody,dara,iql,td3bc"
+    """Algorithms, comma-separated."""
+    tasks: str | None = None
+    """Tasks, comma-separated (and/or --grid)."""
+    grid: Literal["paper-table1", "paper-large-shift", "kinematic-morph"] | None = None
+    """A named task set: paper-table1 (the 32 gravity/friction tasks), paper-large-shift (their
+    levels 0.1 and 5.0), kinematic-morph (the appendix shifts)."""
+    seeds: str = "0,1,2"
+    """Seeds, comma-separated."""
+    out: str = "results"
+    """Results directory (rerun with the same options to resume)."""
+    steps: int | None = None
+    """Gradient steps per cell (default: the preset's; 1M for default)."""
+    eval_every: int | None = None
+    """Evaluate and checkpoint every this many steps (default 5,000)."""
+    eval_episodes: int | None = None
+    """Episodes per evaluation (default 10)."""
+    final_eval_episodes: int | None = None
+    """Episodes of the final evaluation (default 50)."""
+    preset: Literal["default", "smoke"] = "default"
+    """Training preset of every cell (`mobody train --preset`)."""
+    data_preset: Literal["medium", "quick", "smoke"] | None = None
+    """Datasets built for tasks that have none (default: medium; smoke with --preset smoke)."""
+    data: str | None = None
+    """Dataset pair in the store for every task (default: imported if present, else data-preset's)."""
+    settings: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
+    """ALGO.OPTION=VALUE items for that algorithm's cells, e.g. mobody.dynamics.max-epochs=2."""
+    backend: Literal["local", "ray"] = "local"
+    """local: subprocesses on this machine; ray: Ray tasks (pip install 'mobody[ray]')."""
+    workers: int | None = None
+    """Cells at once with the local backend (default: one per two CPU cores)."""
+    address: str | None = None
+    """Ray cluster address (default: start or join a local Ray instance)."""
+    cpus_per_cell: float = 1.0
+    """CPUs each Ray task reserves."""
+    report: bool = True
+    """Write the report (`mobody bench report`) when the grid is done."""
+
+    def run(self) -> int:
+        from mobody.bench.grid import expand, parse_names, parse_seeds, resolve_tasks
+        from mobody.bench.runner import check_settings, run_grid
+
+        if self.workers is not None and self.workers < 1:
+            raise MobodyError("--workers must be at least 1")
+        algos = parse_names(self.algos, "algos")
+        cells = expand(algos, resolve_tasks(self.tasks, self.grid), parse_seeds(self.seeds))
+        check_settings(self.settings, algos)
+        options = _grid_options(
+            self.preset, self.data_preset, self.data, self.steps, self.eval_every,
+            self.eval_episodes, self.final_eval_episodes, self.settings,
+        )  # fmt: skip
+        outcomes = run_grid(
+            self.out, cells, options, self.backend, self.workers, self.address, self.cpus_per_cell, err_console
+        )
+        status = _print_outcomes(outcomes)
+        if self.report and any(o.record is not None or o.status == "done" for o in outcomes):
+            from mobody.bench.report import write_report
+
+            written = write_report(self.out)
+            console.print(f"report: {written['html']} ({written['markdown']})", highlight=False)
+        return status
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchReport:
+    """Tables, figures and aggregate statistics of a results directory, as Markdown and HTML."""
+
+    results: tyro.conf.Positional[str]
+    """Results directory of `mobody bench run`."""
+    out: str | None = None
+    """Where to write the report (default RESULTS/report)."""
+    metric: Literal["final", "last5"] = "final"
+    """final: the final evaluation (50 episodes); last5: the mean of the last 5 evaluations."""
+    reps: int = 2000
+    """Bootstrap resamples of the confidence intervals."""
+
+    def run(self) -> int:
+        from mobody.bench.report import to_markdown, write_report
+
+        if self.reps < 10:
+            raise MobodyError("--reps must be at least 10")
+        written = write_report(self.results, self.out, self.metric, self.reps)
+        console.print(to_markdown(written["table"]), highlight=False, markup=False)
+        console.print(f"report: {written['html']}\nmarkdown: {written['markdown']}", highlight=False)
+        return 0
+
+
+DEMO_TASK = "halfcheetah-gravity-5.0"
+
+
+@dataclasses.dataclass(frozen=True)
+class Demo:
+    """Build quick datasets for one task, train MOBODY and a baseline at a small budget, compare them."""
+
+    task: str = DEMO_TASK
+    """Task (a large gravity shift by default)."""
+    baseline: Literal["td3bc", "iql", "dara"] = "td3bc"
+    """The baseline trained next to MOBODY."""
+    steps: int = 20_000
+    """Gradient steps per algorithm."""
+    out: str = "mobody-demo"
+    """Results directory (rerunning the demo reuses what is finished)."""
+    dynamics_epochs: int = 4
+    """Epochs of MOBODY's dynamics training (a cap; the full method trains to early stopping)."""
+    workers: int | None = None
+    """Cells at once (default: one per two CPU cores)."""
+
+    def run(self) -> int:
+        import time
+
+        from mobody.bench.grid import expand
+        from mobody.bench.report import write_report
+        from mobody.bench.runner import run_grid
+        from mobody.envs import get_task
+
+        if self.steps < 1_000 or self.dynamics_epochs < 1:
+            raise MobodyError("--steps must be at least 1,000 and --dynamics-epochs at least 1")
+        start = time.perf_counter()
+        task = get_task(self.task).name
+        err_console.print(
+            f"mobody demo: {self.baseline} and MOBODY on {task}, {self.steps} steps each, on quick datasets"
+            " (50k source + 5k target transitions, built locally on the first run)",
+            highlight=False,
+        )
+        options = _grid_options(
+            "default", "quick", None, self.steps, max(1_000, self.steps // 4), 5, 10,
+            (f"mobody.dynamics.max-epochs={self.dynamics_epochs}",),
+        )  # fmt: skip
+        outcomes = run_grid(
+            self.out, expand([self.baseline, "mobody"], [task], [0]), options, "local", self.workers,
+            console=err_console,
+        )  # fmt: skip
+        status = _print_outcomes(outcomes)
+        if status:
+            return status
+        written = write_report(self.out, reps=200)
+        console.print(
+            f"\nnormalized target score after {self.steps} steps (10 final episodes; the paper's 1M-step"
+            " numbers for comparison):",
+            highlight=False,
+        )
+        from mobody.bench.report import paper_table
+
+        paper = paper_table()["cells"].get(task, {})
+        table = Table()
+        for column in ("algorithm", "final score", "last evaluations", "paper (1M steps)", "wall"):
+            table.add_column(column)
+        for outcome in outcomes:
+            record = outcome.record or json.loads(
+                (Path(self.out) / "records" / f"{outcome.cell.name}.json").read_text()
+            )
+            reference = paper.get(outcome.cell.algo)
+            table.add_row(
+                outcome.cell.algo,
+                f"{record['final_score']:.1f}",
+                f"{record['last5_score']:.1f}",
+                f"{reference[0]:.1f} ± {reference[1]:.1f}" if reference else "–",
+                f"{record['timings']['cell_wall_seconds']:.0f} s",
+            )
+        console.print(table)
+        console.print(
+            f"report: {written['html']}\ntotal time {time.perf_counter() - start:.0f} s", highlight=False
+        )
+        return 0
+
+
 @dataclasses.dataclass(frozen=True)
 class Bench:
-    """Benchmarks."""
+    """Benchmarks: grids of runs and their report, throughput, cost."""
 
-    command: Union[_cmd(BenchSpeed, "speed"), _cmd(BenchCost, "cost"), _cmd(BenchCollect, "collect")]  # noqa: UP007
+    command: Union[  # noqa: UP007
+        _cmd(BenchRun, "run"),
+        _cmd(BenchReport, "report"),
+        _cmd(BenchSpeed, "speed"),
+        _cmd(BenchCost, "cost"),
+        _cmd(BenchCollect, "collect"),
+    ]
 
     def run(self) -> int:
         return self.command.run()
@@ -718,12 +938,17 @@ class DynamicsTrain:
     """Dataset pair in the store (default: imported if present, else the preset's)."""
     retrain: bool = False
     """Train even if the model is cached."""
+    max_epochs: int | None = None
+    """Cap on epochs per training phase (default: early stopping only, as the authors). Part of
+    the cache key: pass the same value as `--mobody.dynamics.max-epochs` to reuse the model."""
 
     def run(self) -> int:
         from mobody import dynamics as dyn
 
+        if self.max_epochs is not None and self.max_epochs < 1:
+            raise MobodyError("--max-epochs must be at least 1")
         datasets = _dynamics_datasets(self.task, self.preset, self.data)
-        config = _dynamics_config(self.variant, self.preset)
+        config = dataclasses.replace(_dynamics_config(self.variant, self.preset), max_epochs=self.max_epochs)
         source = None if config.train_domains == "target_only" else datasets["source"]
         path = dyn.cache_path(config, source, datasets["target"], self.seed)
         cached = path.exists() and not self.retrain
@@ -848,6 +1073,7 @@ Command = Union[  # noqa: UP007
     _cmd(Train, "train"),
     _cmd(Dynamics, "dynamics"),
     _cmd(Bench, "bench"),
+    _cmd(Demo, "demo"),
     _cmd(Version, "version"),
 ]
 
