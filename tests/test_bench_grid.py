@@ -1,0 +1,193 @@
+"""Benchmark grid runner, report and statistics."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from mobody.bench import stats
+from mobody.bench.grid import GRIDS, Cell, expand, parse_seeds, resolve_tasks
+from mobody.bench.report import collect, paper_table, score_table, to_markdown, write_report
+from mobody.bench.runner import GridOptions, ResultsDir, run_grid
+from mobody.cli import main
+from mobody.errors import MobodyError
+
+TASK = "hopper-gravity-0.5"
+
+
+# statistics against hand-computed values
+
+
+def test_iqm_drops_a_quarter_at_each_end():
+    assert stats.iqm([1, 2, 3, 4, 5, 6, 7, 100]) == pytest.approx((3 + 4 + 5 + 6) / 4)
+    assert stats.iqm([5.0]) == 5.0
+    # n=10: floor(2.5)=2 dropped at each end
+    assert stats.iqm(np.arange(10.0)) == pytest.approx(np.mean(np.arange(2, 8)))
+    assert stats.iqm_over_tasks({"a": [1, 2], "b": [3, 4, 5, 6, 7, 100]}) == pytest.approx(4.5)
+
+
+def test_probability_of_improvement_by_hand():
+    x = {"a": [3.0, 1.0], "b": [2.0]}
+    y = {"a": [2.0, 2.0], "b": [2.0], "c": [9.0]}
+    # task a: pairs (3>2, 3>2, 1<2, 1<2) -> 0.5; task b: tie -> 0.5; task c not shared
+    assert stats.probability_of_improvement(x, y) == pytest.approx(0.5)
+    x = {"a": [3.0, 3.0], "b": [5.0]}
+    assert stats.probability_of_improvement(x, y) == pytest.approx((1.0 + 1.0) / 2)
+    assert stats.probability_of_improvement(y, x) == pytest.approx(0.0)
+
+
+def test_stratified_bootstrap_ci():
+    constant = {"a": np.full(3, 7.0), "b": np.full(4, 2.0)}
+    low, high = stats.stratified_bootstrap_ci(constant, reps=200)
+    assert low == high == pytest.approx(stats.iqm_over_tasks(constant))
+    rng = np.random.default_rng(0)
+    scores = {f"t{i}": rng.normal(i, 1.0, 5) for i in range(6)}
+    low, high = stats.stratified_bootstrap_ci(scores, reps=500)
+    assert low < stats.iqm_over_tasks(scores) < high
+    # resampling stays within each task: a task whose seeds agree never moves
+    mean_ci = stats.stratified_bootstrap_ci(
+        {"a": np.array([1.0, 1.0]), "b": np.array([0.0, 10.0])},
+        statistic=lambda s: float(s["a"].mean()),
+        reps=100,
+    )
+    assert mean_ci == (1.0, 1.0)
+    low, high = stats.probability_of_improvement_ci({"a": [1.0, 2.0]}, {"a": [1.5]}, reps=300)
+    assert 0.0 <= low <= 0.5 <= high <= 1.0
+
+
+# grids
+
+
+def test_named_grids_and_parsing():
+    assert len(GRIDS["paper-table1"]) == 32
+    assert set(GRIDS["paper-table1"]) == set(paper_table()["cells"])
+    assert len(GRIDS["paper-large-shift"]) == 16
+    both = resolve_tasks("hopper-friction-0.1,hopper-morph-foot-hard", "paper-large-shift")
+    assert len(both) == 17 and both[-1] == "hopper-morph-foot-hard"  # a task in both is kept once
+    with pytest.raises(MobodyError, match="twice"):
+        resolve_tasks("hopper-gravity-0.5,hopper-gravity-0.5", None)
+    cells = expand(["td3bc", "mobody"], ["hopper-gravity-0.5"], parse_seeds("0,1"))
+    assert [c.name for c in cells] == [
+        "td3bc-hopper-gravity-0.5-s0",
+        "mobody-hopper-gravity-0.5-s0",
+        "td3bc-hopper-gravity-0.5-s1",
+        "mobody-hopper-gravity-0.5-s1",
+    ]
+    with pytest.raises(MobodyError, match="unknown algorithm"):
+        expand(["cql"], ["hopper-gravity-0.5"], [0])
+    with pytest.raises(MobodyError, match="integers"):
+        parse_seeds("0,x")
+    with pytest.raises(MobodyError, match="unknown grid"):
+        resolve_tasks(None, "paper-table9")
+
+
+def test_paper_table_totals():
+    paper = paper_table()
+    for algo, printed in paper["printed_totals"].items():
+        total = sum(cells[algo][0] for cells in paper["cells"].values())
+        tolerance = 9.1 if algo == "mopo" else 0.02  # the paper's MOPO total is off by 9 (see note)
+        assert total == pytest.approx(printed, abs=tolerance)
+    assert paper["cells"]["hopper-friction-0.1"]["mobody"] == [51.19, 2.56]
+
+
+def test_report_marks_best_and_second_and_totals():
+    def record(algo, task, seed, score):
+        cell = {"algo": algo, "task": task, "seed": seed}
+        return {"cell": cell, "final_score": score, "last5_score": score, "steps": 10, "curve": [[0, 0.0]],
+                "timings": {}}  # fmt: skip
+
+    records = [
+        record("td3bc", "hopper-gravity-0.5", 0, 10.0),
+        record("td3bc", "hopper-gravity-0.5", 1, 20.0),
+        record("iql", "hopper-gravity-0.5", 0, 30.0),
+        record("mobody", "hopper-gravity-0.5", 0, 40.0),
+        record("mobody", "walker2d-gravity-0.1", 0, 5.0),
+    ]
+    table = score_table(collect(records))
+    assert table.header == ["task", "IQL", "TD3-BC", "MOBODY"]
+    # rows in the paper's order (walker2d before hopper)
+    assert [row[0] for row in table.rows] == ["walker2d-gravity-0.1", "hopper-gravity-0.5", "Total"]
+    assert table.marks[1] == ["", "second", "", "best"]
+    assert table.rows[1][2].startswith("15.00 ± 5.00")
+    assert table.rows[-1] == ["Total", "30.00 *", "15.00 *", "45.00"]
+    text = to_markdown(table)
+    assert "**40.00 ± 0.00" in text and "_30.00 ± 0.00" in text
+
+
+# the runner end to end (smoke preset: tiny networks, data and budget)
+
+
+@pytest.fixture()
+def store(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    return tmp_path
+
+
+def test_grid_runs_resumes_and_reports(store):
+    root = store / "results"
+    cells = [Cell("td3bc", TASK, 0), Cell("mobody", TASK, 0)]
+    options = GridOptions(preset="smoke", data_preset="smoke")
+    outcomes = run_grid(root, cells, options, workers=2)
+    assert [o.status for o in outcomes] == ["ran", "ran"], [o.log_tail for o in outcomes]
+    results = ResultsDir(root)
+    first = results.record_path(cells[0]).read_text()
+    uninterrupted = json.loads(results.record_path(cells[1]).read_text())
+    assert uninterrupted["config"]["data"]["source"]["checksum"]
+    assert [p[0] for p in uninterrupted["curve"]] == [0, 100, 200]
+
+    # interrupt the MOBODY cell after its first checkpoint: drop what came after it
+    run_dir = results.run_dir(cells[1])
+    results.record_path(cells[1]).unlink()
+    (run_dir / "result.json").unlink()
+    shutil.rmtree(run_dir / "checkpoints" / "200")
+    metrics = (run_dir / "metrics.jsonl").read_text().splitlines()
+    (run_dir / "metrics.jsonl").write_text("\n".join(metrics[:2]) + "\n")
+
+    outcomes = run_grid(root, cells, options, workers=1)
+    assert [o.status for o in outcomes] == ["done", "resumed"], [o.log_tail for o in outcomes]
+    assert results.record_path(cells[0]).read_text() == first  # the finished cell was not recomputed
+    resumed = json.loads(results.record_path(cells[1]).read_text())
+    assert resumed["final_returns"] == uninterrupted["final_returns"]
+    assert resumed["curve"] == uninterrupted["curve"]
+    log = results.log_path(cells[1]).read_text()
+    assert "--resume" in log
+
+    written = write_report(root, reps=50)
+    markdown = written["markdown"].read_text()
+    assert f"| {TASK} |" in markdown and "| Total |" in markdown
+    assert "TD3-BC" in markdown and "MOBODY" in markdown and "IQM" in markdown
+    assert "P(row > column)" in markdown and "(ours" in markdown
+    page = written["html"].read_text()
+    assert "data:image/png;base64," in page and 'class="best"' in page
+    assert all(p.exists() for p in written["figures"])
+
+    # a rerun with other options is refused rather than mixing results
+    with pytest.raises(MobodyError, match="other options"):
+        run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke", steps=300))
+
+
+def test_bench_run_cli_errors(store, capsys):
+    assert main(["bench", "run", "--algos", "td3bc", "--tasks", "hopper-gravity-9"]) == 2
+    assert main(["bench", "run", "--algos", "cql", "--tasks", TASK]) == 2
+    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "iql.expectile=0.9"]) == 2
+    out = str(store / "r")
+    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--out", out,
+                 "--set", "td3bc.no-such-option=1", "--preset", "smoke"]) == 2  # fmt: skip
+    assert main(["bench", "report", str(store / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("mobody: error:") == 5
+    assert "no-such-option" in err
+
+
+def test_ray_backend(store):
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        outcomes = run_grid(
+            store / "ray", [Cell("td3bc", TASK, 0)], GridOptions(preset="smoke", data_preset="smoke"), "ray"
+        )
+    finally:
+        ray.shutdown()
+    assert outcomes[0].status == "ran"
+    assert ResultsDir(store / "ray").record_path(outcomes[0].cell).exists()
