@@ -51,3 +51,22 @@ def test_bench_speed_sac_and_collect(capsys):
     assert main(argv) == 0
     result = json.loads(capsys.readouterr().out.strip())
     assert result["transitions"] == 500 and result["steps_per_sec"] > 0
+
+
+def test_bench_speed_next_to_a_comparator(tmp_path, capsys):
+    # a stand-in for shared/bench/torch_policy_step.py: checks its arguments, prints one JSON line
+    script = tmp_path / "comparator.py"
+    script.write_text(
+        "import json, sys\n"
+        "algo, obs, act, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])\n"
+        "assert (algo, obs, act) == ('td3bc', 11, 3) and steps >= 200\n"
+        "print(json.dumps({'steps_per_sec': 4.0}))\n"
+    )
+    argv = ["bench", "speed", "--algo", "td3bc", "--task", "hopper-gravity-0.5", "--steps", "20"]
+    assert main(argv + ["--torch-script", str(script), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert result["torch_steps_per_sec"] == 4.0
+    assert result["ratio"] == result["steps_per_sec"] / 4.0
+    script.write_text("raise SystemExit('no torch here')\n")
+    assert main(argv + ["--torch-script", str(script)]) == 2
+    assert "no torch here" in capsys.readouterr().err

@@ -572,10 +572,14 @@ class BenchSpeed:
     """Every algorithm, as a table."""
     json: bool = False
     """Print one JSON line per algorithm."""
+    torch_script: str | None = None
+    """The PyTorch-eager comparator (`shared/bench/torch_policy_step.py`): also time it, same dims."""
+    torch_python: str | None = None
+    """Python interpreter that has torch, for the comparator (default: this one)."""
 
     def run(self) -> int:
         from mobody.algos import ALGORITHMS
-        from mobody.bench.speed import measure, measure_sac
+        from mobody.bench.speed import TORCH_ALGOS, measure, measure_sac, torch_comparator
 
         if self.steps < 1:
             raise MobodyError("--steps must be at least 1")
@@ -586,21 +590,44 @@ class BenchSpeed:
         else:
             choices = ", ".join([*ALGORITHMS, "sac"])
             raise MobodyError(f"--algo must be one of {choices} (or use --all), not {self.algo!r}")
-        results = [
-            measure_sac(self.task, self.steps) if name == "sac" else measure(name, self.task, self.steps)
-            for name in names
-        ]
+        comparator = self.torch_script is not None
+        if comparator and not Path(self.torch_script).is_file():
+            raise MobodyError(f"--torch-script {self.torch_script}: no such file")
+        results = []
+        for name in names:
+            result = (
+                measure_sac(self.task, self.steps) if name == "sac" else measure(name, self.task, self.steps)
+            )
+            if comparator and name in TORCH_ALGOS:
+                try:  # right after ours, on the same (quiet) machine: the ratio is only meaningful so
+                    torch = torch_comparator(
+                        self.torch_script, self.torch_python or sys.executable, name,
+                        result["obs_dim"], result["act_dim"], max(200, self.steps // 5),
+                    )  # fmt: skip
+                except RuntimeError as error:
+                    raise MobodyError(str(error)) from None
+                result["torch_steps_per_sec"] = torch["steps_per_sec"]
+                result["ratio"] = result["steps_per_sec"] / torch["steps_per_sec"]
+            results.append(result)
         if self.json:
             for result in results:
                 print(json.dumps(result))
             return 0
         table = Table(title=f"update throughput on {results[0]['task']} dims ({jax_backend()})")
-        for column in ("algo", "obs/act", "batch", "steps/s"):
+        columns = ["algo", "obs/act", "batch", "steps/s"] + (
+            ["torch eager steps/s", "ratio"] if comparator else []
+        )
+        for column in columns:
             table.add_column(column)
         for r in results:
-            table.add_row(
-                r["algo"], f"{r['obs_dim']}/{r['act_dim']}", str(r["batch"]), f"{r['steps_per_sec']:.0f}"
-            )
+            row = [r["algo"], f"{r['obs_dim']}/{r['act_dim']}", str(r["batch"]), f"{r['steps_per_sec']:.0f}"]
+            if comparator:
+                has = "ratio" in r
+                row += [
+                    f"{r['torch_steps_per_sec']:.0f}" if has else "–",
+                    f"{r['ratio']:.2f}x" if has else "–",
+                ]
+            table.add_row(*row)
         console.print(table)
         return 0
 
@@ -715,7 +742,9 @@ def _print_outcomes(outcomes) -> int:
         )
     console.print(table)
     for outcome in failed:
-        err_console.print(f"[red]{outcome.cell.name} failed[/]; end of its log:\n{outcome.log_tail}", highlight=False)
+        err_console.print(
+            f"[red]{outcome.cell.name} failed[/]; end of its log:\n{outcome.log_tail}", highlight=False
+        )
     return 1 if failed else 0
 
 
@@ -775,7 +804,14 @@ class BenchRun:
             self.eval_episodes, self.final_eval_episodes, self.settings,
         )  # fmt: skip
         outcomes = run_grid(
-            self.out, cells, options, self.backend, self.workers, self.address, self.cpus_per_cell, err_console
+            self.out,
+            cells,
+            options,
+            self.backend,
+            self.workers,
+            self.address,
+            self.cpus_per_cell,
+            err_console,
         )
         status = _print_outcomes(outcomes)
         if self.report and any(o.record is not None or o.status == "done" for o in outcomes):

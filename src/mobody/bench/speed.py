@@ -179,3 +179,20 @@ def measure_collection(task: str, transitions: int = 50_000, num_envs: int = 16)
         "transitions": len(dataset),
         "steps_per_sec": len(dataset) / seconds,
     }
+
+
+TORCH_ALGOS = ("td3bc", "iql", "dara", "mobody")
+"""Algorithms `shared/bench/torch_policy_step.py` implements."""
+
+
+def torch_comparator(script: str, python: str, algo: str, obs_dim: int, act_dim: int, steps: int) -> dict:
+    """steps/s of the PyTorch-eager comparator script for `algo`, run by `python` (which has torch)."""
+    import subprocess
+
+    command = [python, script, algo, str(obs_dim), str(act_dim), str(steps)]
+    done = subprocess.run(command, capture_output=True, text=True, check=False)
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    if done.returncode != 0 or not lines:
+        tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"{' '.join(command)} failed: {tail[0]}")
+    return json.loads(lines[-1])
