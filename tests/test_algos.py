@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, dara, iql, mobody, td3bc
+from mobody.algos import ALGORITHMS, dara, iql, mobody, mopo, td3bc
 from mobody.algos.base import Spec
 
 SPEC = Spec(obs_dim=5, act_dim=2, total_steps=1000)
@@ -24,6 +24,8 @@ SMALL = {
     "mobody": dataclasses.replace(
         mobody.smoke(mobody.Config()), source_batch=8, target_batch=8, model_batch=4
     ),
+    # 8 real + 24 model rows (the model buffer is still empty here: its zero rows carry no gradient)
+    "mopo": dataclasses.replace(mopo.smoke(mopo.Config()), batch_size=32, real_ratio=0.25),
 }
 
 

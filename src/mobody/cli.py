@@ -16,6 +16,7 @@ from rich.table import Table
 from mobody.algos.dara import Config as DARAConfig
 from mobody.algos.iql import Config as IQLConfig
 from mobody.algos.mobody import Config as MOBODYConfig
+from mobody.algos.mopo import Config as MOPOConfig
 from mobody.algos.td3bc import Config as TD3BCConfig
 from mobody.errors import MobodyError
 
@@ -445,7 +446,7 @@ def _train_presets():
 class Train:
     """Train an offline algorithm on a task's source + target data; evaluate in the target domain."""
 
-    algo: Literal["td3bc", "iql", "dara", "mobody"] | None = None
+    algo: Literal["td3bc", "iql", "dara", "mopo", "mobody"] | None = None
     """Algorithm."""
     task: str | None = None
     """Task (see `mobody envs list`)."""
@@ -474,6 +475,7 @@ class Train:
     td3bc: TD3BCConfig = TD3BCConfig()
     iql: IQLConfig = IQLConfig()
     dara: DARAConfig = DARAConfig()
+    mopo: MOPOConfig = MOPOConfig()
     mobody: MOBODYConfig = MOBODYConfig()
 
     def run(self) -> int:

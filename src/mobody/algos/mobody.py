@@ -188,7 +188,9 @@ def prepare(config: Config, datasets: dict) -> None:
     """Train and cache the dynamics model ahead of the run (the benchmark runner does this once per
     task, so the cells that share the model only load it)."""
     if config.use_rollouts:
-        dyn.load_or_train(dynamics_config(config), datasets["source"], datasets["target"], config.dynamics_seed)
+        dyn.load_or_train(
+            dynamics_config(config), datasets["source"], datasets["target"], config.dynamics_seed
+        )
 
 
 def setup(config: Config, spec: Spec, buffers: dict, datasets: dict, key: jax.Array) -> dict:

@@ -2,9 +2,11 @@
 
 Haarnoja et al., "Soft Actor-Critic Algorithms and Applications" (2018). Used online to train
 the behaviour policies that build local datasets (`mobody.data.behavior`) and, later, as the
-policy learner of MOPO. Standard form: twin critics (min for the target), tanh-Gaussian
-actor, temperature alpha tuned to a target entropy of -|A|, Polyak-averaged target critics.
-No deliberate deviations.
+policy learner of MOPO (`mobody.algos.mopo`). Standard form: twin critics (min for the target),
+tanh-Gaussian actor, temperature alpha tuned to a target entropy of -|A|, Polyak-averaged target
+critics. Two switches for OfflineRL-Kit's variant (MOPO): `max_alpha` clamps the temperature the
+losses use (OfflineRL-Kit clamps it to [0, 1]), and `SAC(..., actor_lr=schedule)` anneals the actor
+learning rate. No deliberate deviations.
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ class Config:
     """Entropy target; None means -action_dim."""
     num_critics: int = 2
     """Critics in the ensemble; the target uses their minimum."""
+    max_alpha: float | None = None
+    """Clamp the temperature the losses use to at most this (OfflineRL-Kit: 1); None: no clamp."""
 
 
 class State(flax.struct.PyTreeNode):
@@ -57,11 +61,14 @@ class State(flax.struct.PyTreeNode):
 class SAC:
     """Networks and optimizers (static) for one config and env spec; methods are pure in `State`."""
 
-    def __init__(self, config: Config, obs_dim: int, act_dim: int):
+    def __init__(
+        self, config: Config, obs_dim: int, act_dim: int, actor_lr: float | optax.Schedule | None = None
+    ):
+        """`actor_lr` overrides `config.actor_lr` with a constant or a schedule (of the update count)."""
         self.config, self.obs_dim, self.act_dim = config, obs_dim, act_dim
         self.actor = TanhGaussianActor(config.hidden_dims, act_dim)
         self.critic = CriticEnsemble(config.hidden_dims, config.num_critics)
-        self.actor_tx = optax.adam(config.actor_lr)
+        self.actor_tx = optax.adam(config.actor_lr if actor_lr is None else actor_lr)
         self.critic_tx = optax.adam(config.critic_lr)
         self.alpha_tx = optax.adam(config.alpha_lr)
         self.target_entropy = -float(act_dim) if config.target_entropy is None else config.target_entropy
@@ -83,6 +90,11 @@ class SAC:
             step=jnp.zeros((), jnp.int32),
         )
 
+    def temperature(self, log_alpha: jax.Array) -> jax.Array:
+        """alpha = exp(log_alpha), clamped to `max_alpha` when set (log_alpha itself is not)."""
+        alpha = jnp.exp(log_alpha)
+        return alpha if self.config.max_alpha is None else jnp.minimum(alpha, self.config.max_alpha)
+
     def sample_actions(self, actor_params: dict, observations: jax.Array, key: jax.Array):
         mean, log_std = self.actor.apply(actor_params, observations)
         return sample_tanh_gaussian(mean, log_std, key)
@@ -99,7 +111,7 @@ class SAC:
         actions, rewards, next_observations and terminals (1 = no bootstrap)."""
         config = self.config
         critic_key, actor_key = jax.random.split(key)
-        alpha = jnp.exp(state.log_alpha)
+        alpha = self.temperature(state.log_alpha)
 
         # critics: r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))
         next_actions, next_log_prob = self.sample_actions(

@@ -7,7 +7,8 @@ Typical use:
     next_obs, reward, uncertainty = step(dynamics, obs, act, key)   # jittable
     done = termination(task)(next_obs)
 
-See docs/dynamics.md.
+See docs/dynamics.md. MOPO's Gaussian ensemble is `mobody.dynamics.gaussian` (docs/mopo.md); it
+shares the holdout, bootstrap, early-stopping, snapshot and cache helpers of `training` and `cache`.
 """
 
 from mobody.dynamics.cache import cache_key, cache_path, load, load_or_train, save

@@ -30,6 +30,11 @@ CACHE_FORMAT = 1
 log = logging.getLogger(__name__)
 
 
+def content_key(identity: dict) -> str:
+    """sha256 of a JSON-able description of what determines a model."""
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+
+
 def cache_key(config: Config, source: Dataset | None, target: Dataset, seed: int) -> str:
     """sha256 of the config, the datasets' checksums, the seed and the cache format."""
     identity = {
@@ -39,29 +44,36 @@ def cache_key(config: Config, source: Dataset | None, target: Dataset, seed: int
         "target": target.checksum(),
         "seed": int(seed),
     }
-    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+    return content_key(identity)
 
 
 def cache_path(config: Config, source: Dataset | None, target: Dataset, seed: int) -> Path:
     return data_dir() / "dynamics" / f"{cache_key(config, source, target, seed)}.msgpack"
 
 
-def save(path: str | os.PathLike, params: Params, info: DynamicsInfo) -> None:
-    """Write parameters and info to one msgpack file, atomically."""
-    state = {
-        "format": CACHE_FORMAT,
-        "info": json.dumps(info.to_dict()),
-        "params": jax.tree.map(np.asarray, params),
-    }
+def write_model(path: str | os.PathLike, cache_format: int, info: dict, arrays: dict) -> None:
+    """One msgpack file of a format number, a JSON-able info dict and a pytree of arrays, atomically."""
+    state = {"format": cache_format, "info": json.dumps(info), "params": jax.tree.map(np.asarray, arrays)}
     with atomic_path(path) as tmp:
         tmp.write_bytes(flax.serialization.msgpack_serialize(state))
 
 
-def load(path: str | os.PathLike) -> tuple[Params, DynamicsInfo]:
+def read_model(path: str | os.PathLike, cache_format: int) -> tuple[dict, dict]:
+    """(info dict, arrays) of a `write_model` file; a different format number is refused."""
     state = flax.serialization.msgpack_restore(Path(path).read_bytes())
-    if state.get("format") != CACHE_FORMAT:
-        raise ValueError(f"{path}: dynamics cache format {state.get('format')}, expected {CACHE_FORMAT}")
-    return jax.tree.map(jax.numpy.asarray, state["params"]), DynamicsInfo.from_dict(json.loads(state["info"]))
+    if state.get("format") != cache_format:
+        raise ValueError(f"{path}: dynamics cache format {state.get('format')}, expected {cache_format}")
+    return json.loads(state["info"]), jax.tree.map(jax.numpy.asarray, state["params"])
+
+
+def save(path: str | os.PathLike, params: Params, info: DynamicsInfo) -> None:
+    """Write parameters and info to one msgpack file, atomically."""
+    write_model(path, CACHE_FORMAT, info.to_dict(), params)
+
+
+def load(path: str | os.PathLike) -> tuple[Params, DynamicsInfo]:
+    info, params = read_model(path, CACHE_FORMAT)
+    return params, DynamicsInfo.from_dict(info)
 
 
 def load_or_train(

@@ -250,14 +250,19 @@ def _truncated_normal(
 
 
 def _init(model: LatentModel, key: jax.Array) -> Params:
-    """Stacked parameters drawn on the host (compiling dozens of truncated normals is slow on CPU).
+    return init_member_blocks(model.blocks(), model.config.num_members, key)
 
-    Kernels: N(0, s^2), s = 1 / (2 sqrt(in_dim)), truncated at +-2 (PyTorch `trunc_normal_` with
-    its default absolute bounds, as the authors' EnsembleLinear); biases 0.
+
+def init_member_blocks(blocks: dict[str, tuple[nn.Module, int]], members: int, key: jax.Array) -> Params:
+    """Stacked parameters of `members` copies of each block (name -> (module, input dim)).
+
+    Drawn on the host (compiling dozens of truncated normals is slow on CPU). Kernels: N(0, s^2),
+    s = 1 / (2 sqrt(in_dim)), truncated at +-2 (PyTorch `trunc_normal_` with its default absolute
+    bounds, as the EnsembleLinear of the authors' code and of OfflineRL-Kit); biases 0.
     """
     raw = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
     rng = np.random.default_rng(np.asarray(raw, dtype=np.uint32).ravel().tolist())
-    e = model.config.num_members
+    e = members
 
     def draw(path, leaf):
         if getattr(path[-1], "key", None) == "bias":
@@ -266,7 +271,7 @@ def _init(model: LatentModel, key: jax.Array) -> Params:
         return jnp.asarray(_truncated_normal(rng, (e, *leaf.shape), std, 2.0), leaf.dtype)
 
     params = {}
-    for name, (module, in_dim) in model.blocks().items():
+    for name, (module, in_dim) in blocks.items():
         shapes = jax.eval_shape(module.init, jax.random.PRNGKey(0), jnp.zeros((1, in_dim)))
         params[name] = jax.tree_util.tree_map_with_path(draw, shapes)
     return params

@@ -178,6 +178,19 @@ def num_batches(rows: int, batch_size: int) -> int:
     return math.ceil(rows / batch_size)
 
 
+def batch_indices(order: jax.Array, batch_size: int, passes: int = 1) -> tuple[jax.Array, jax.Array]:
+    """Each member's rows (E, N) cut into batches: indices (S, E, batch) and row mask (S, batch).
+
+    S = passes * ceil(N / batch). The short last batch of a pass is padded (index 0) and masked
+    (0), so masked means over its real rows equal those of a smaller batch.
+    """
+    e, n = order.shape
+    nb = num_batches(n, batch_size)
+    idx = jnp.pad(order, ((0, 0), (0, nb * batch_size - n))).reshape(e, nb, batch_size).transpose(1, 0, 2)
+    mask = (jnp.arange(nb * batch_size) < n).reshape(nb, batch_size).astype(jnp.float32)
+    return jnp.tile(idx, (passes, 1, 1)), jnp.tile(mask, (passes, 1))
+
+
 @functools.partial(jax.jit, static_argnames=("model", "domain", "passes"))
 def train_passes(
     model: LatentModel,
@@ -195,13 +208,9 @@ def train_passes(
     as per-leaf Adam, in a few fused ops instead of several per leaf. Returns the new parameters,
     optimiser state and the per-step metrics averaged.
     """
-    e, n = order.shape
     bs = model.config.batch_size
-    nb = num_batches(n, bs)
-    idx = jnp.pad(order, ((0, 0), (0, nb * bs - n))).reshape(e, nb, bs).transpose(1, 0, 2)
-    mask = (jnp.arange(nb * bs) < n).reshape(nb, bs).astype(jnp.float32)
-    idx, mask = jnp.tile(idx, (passes, 1, 1)), jnp.tile(mask, (passes, 1))
-    keys = jax.random.split(key, nb * passes)
+    idx, mask = batch_indices(order, bs, passes)
+    keys = jax.random.split(key, idx.shape[0])
     tx = optax.adam(model.config.lr)
     names = trained_blocks(model, domain)
     raveled = {name: ravel_pytree(params[name]) for name in names}
@@ -261,8 +270,9 @@ def pass_model(model: LatentModel) -> LatentModel:
     return LatentModel(config, model.obs_dim, model.act_dim)
 
 
-class _Clock:
-    """Counts gradient steps and times the pass calls; calls that compiled are kept apart."""
+class StepClock:
+    """Counts gradient steps and times the compiled calls; a signature's first call (which
+    compiled) is kept out of the rate."""
 
     def __init__(self) -> None:
         self.seen: set = set()
@@ -271,15 +281,12 @@ class _Clock:
         self.timed_steps = 0
         self.timed_seconds = 0.0
 
-    def run(self, model: LatentModel, params, opt_state, block: _Block, key):
-        signature = (block.domain, block.passes, block.order.shape)
+    def time(self, signature: Any, steps: int, call: Callable[[], Any]) -> Any:
+        """Run `call()` (which does `steps` gradient steps), wait for its result, count it."""
         start = time.perf_counter()
-        out = train_passes(
-            pass_model(model), params, opt_state, block.data, block.order, key, block.domain, block.passes
-        )
+        out = call()
         jax.block_until_ready(out)
         seconds = time.perf_counter() - start
-        steps = block.passes * num_batches(block.order.shape[1], model.config.batch_size)
         self.steps += steps
         self.seconds += seconds
         if signature in self.seen:
@@ -293,6 +300,55 @@ class _Clock:
         if self.timed_steps:
             return self.timed_steps / self.timed_seconds
         return self.steps / self.seconds if self.seconds else 0.0
+
+
+class _Clock(StepClock):
+    """The step clock of the latent ensemble's pass calls."""
+
+    def run(self, model: LatentModel, params, opt_state, block: _Block, key):
+        signature = (block.domain, block.passes, block.order.shape)
+        steps = block.passes * num_batches(block.order.shape[1], model.config.batch_size)
+        return self.time(
+            signature,
+            steps,
+            lambda: train_passes(
+                pass_model(model), params, opt_state, block.data, block.order, key, block.domain, block.passes
+            ),
+        )
+
+
+class EarlyStopping:
+    """Per-member best holdout metric with the authors' rule (shared by MOBODY's latent ensemble
+    and MOPO's Gaussian ensemble, whose reference codes use the same one): a member improves when
+    its metric drops by more than `threshold` of its best; stop after `patience` epochs in which
+    no member improved, or at `max_epochs`."""
+
+    def __init__(self, members: int, threshold: float, patience: int, max_epochs: int | None) -> None:
+        self.best = np.full(members, INITIAL_BEST)
+        self.threshold, self.patience, self.max_epochs = threshold, patience, max_epochs
+        self.since_update = 0
+        self.epochs = 0
+
+    def update(self, metric: np.ndarray) -> np.ndarray:
+        """Record one epoch's per-member metric; returns which members improved (to snapshot)."""
+        self.epochs += 1
+        with np.errstate(invalid="ignore"):
+            improved = (self.best - metric) / self.best > self.threshold
+        self.best = np.where(improved, metric, self.best)
+        self.since_update = 0 if improved.any() else self.since_update + 1
+        return improved
+
+    def stop_reason(self) -> str | None:
+        """early_stop, max_epochs, or None to go on."""
+        if self.since_update >= self.patience:
+            return "early_stop"
+        if self.max_epochs is not None and self.epochs >= self.max_epochs:
+            return "max_epochs"
+        return None
+
+    def elites(self, count: int) -> tuple[int, ...]:
+        """The `count` members with the lowest best metric, best first (ties: lower index)."""
+        return tuple(int(i) for i in np.argsort(self.best, kind="stable")[:count])
 
 
 @dataclasses.dataclass
@@ -320,12 +376,13 @@ def _fit(
     """Epochs of `blocks` until early stopping on `val_data`; returns the restored snapshots."""
     config = model.config
     opt_state = init_optimiser(config, params)
-    best = np.full(config.num_members, INITIAL_BEST)
+    stopping = EarlyStopping(
+        config.num_members, config.improvement_threshold, config.max_epochs_since_update, config.max_epochs
+    )
     best_params = params
-    since_update, epoch = 0, 0
     val_history, source_history = [], []
     while True:
-        epoch += 1
+        epoch = stopping.epochs + 1
         metrics: dict[str, Any] = {}
         for i, block in enumerate(blocks):
             key, shuffle_key, train_key = jax.random.split(key, 3)
@@ -338,14 +395,9 @@ def _fit(
                 source_history.append(tuple(map(float, source_mse)))
         val = np.asarray(holdout_mse(pass_model(model), params, val_data, val_domain), dtype=np.float64)
         val_history.append(tuple(map(float, val)))
-        with np.errstate(invalid="ignore"):
-            improved = (best - val) / best > config.improvement_threshold
-        best = np.where(improved, val, best)
+        improved = stopping.update(val)
         if improved.any():
             best_params = take_improved(best_params, params, jnp.asarray(improved))
-            since_update = 0
-        else:
-            since_update += 1
         if progress is not None:
             progress(
                 {
@@ -353,19 +405,16 @@ def _fit(
                     "epoch": epoch,
                     "holdout_mse": val_history[-1],
                     "improved": int(improved.sum()),
-                    "epochs_since_update": since_update,
+                    "epochs_since_update": stopping.since_update,
                     "grad_steps": clock.steps,
                     "steps_per_second": clock.rate,
                     **metrics,
                 }
             )
-        if since_update >= config.max_epochs_since_update:
-            stop_reason = "early_stop"
+        stop_reason = stopping.stop_reason()
+        if stop_reason is not None:
             break
-        if config.max_epochs is not None and epoch >= config.max_epochs:
-            stop_reason = "max_epochs"
-            break
-    return _PhaseResult(best_params, best, epoch, stop_reason, val_history, source_history)
+    return _PhaseResult(best_params, stopping.best, epoch, stop_reason, val_history, source_history)
 
 
 def finetune_start(config: Config, params: Params) -> Params:
@@ -376,7 +425,7 @@ def finetune_start(config: Config, params: Params) -> Params:
     return params
 
 
-def _bootstrap(rng: np.random.Generator, members: int, rows: int) -> jax.Array:
+def bootstrap_indices(rng: np.random.Generator, members: int, rows: int) -> jax.Array:
     """Each member's bootstrap: `rows` indices drawn with replacement (E, rows)."""
     return jnp.asarray(rng.integers(0, rows, size=(members, rows)), dtype=jnp.int32)
 
@@ -428,14 +477,14 @@ def train_dynamics(
     mode = config.train_domains
     if mode == "both":
         blocks = [
-            _Block(src_data, _bootstrap(rng, e, len(src_train)), "source", 1),
-            _Block(trg_data, _bootstrap(rng, e, len(trg_train)), "target", config.target_passes),
+            _Block(src_data, bootstrap_indices(rng, e, len(src_train)), "source", 1),
+            _Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes),
         ]
     elif mode == "target_only":
-        blocks = [_Block(trg_data, _bootstrap(rng, e, len(trg_train)), "target", config.target_passes)]
+        blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
     elif mode == "combined":
         union = {k: jnp.concatenate([src_data[k], trg_data[k]]) for k in DATA_FIELDS}
-        blocks = [_Block(union, _bootstrap(rng, e, len(src_train) + len(trg_train)), "target", 1)]
+        blocks = [_Block(union, bootstrap_indices(rng, e, len(src_train) + len(trg_train)), "target", 1)]
     else:  # pretrain_finetune
         if src_val is None:
             raise ValueError("pretrain_finetune needs a source holdout for its source phase")
@@ -443,7 +492,7 @@ def train_dynamics(
         pre = _fit(
             model,
             params,
-            [_Block(src_data, _bootstrap(rng, e, len(src_train)), "source", 1)],
+            [_Block(src_data, bootstrap_indices(rng, e, len(src_train)), "source", 1)],
             src_val,
             "source",
             None,
@@ -453,7 +502,7 @@ def train_dynamics(
             "pretrain",
         )
         params, pretrain_epochs = finetune_start(config, pre.params), pre.epochs
-        blocks = [_Block(trg_data, _bootstrap(rng, e, len(trg_train)), "target", config.target_passes)]
+        blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
     phase = {"pretrain_finetune": "finetune"}.get(mode, mode)
     result = _fit(model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase)
     elites = tuple(int(i) for i in np.argsort(result.best, kind="stable")[: config.num_elites])
@@ -493,7 +542,7 @@ def measure_steps_per_second(
     }
     params = model.init(jax.random.PRNGKey(seed))
     opt_state = init_optimiser(config, params)
-    order = _bootstrap(rng, config.num_members, rows)
+    order = bootstrap_indices(rng, config.num_members, rows)
     key = jax.random.PRNGKey(seed + 1)
     compiled = train_passes.lower(
         pass_model(model), params, opt_state, data, order, key, "source", 1
