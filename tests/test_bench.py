@@ -70,3 +70,12 @@ def test_bench_speed_next_to_a_comparator(tmp_path, capsys):
     script.write_text("raise SystemExit('no torch here')\n")
     assert main(argv + ["--torch-script", str(script)]) == 2
     assert "no torch here" in capsys.readouterr().err
+
+
+def test_bench_dynamics_json_line(capsys):
+    argv = ["bench", "dynamics", "--model", "gaussian", "--task", "hopper-gravity-0.5", "--steps", "3"]
+    assert main(argv + ["--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert (result["model"], result["obs_dim"], result["act_dim"]) == ("gaussian", 11, 3)
+    assert result["steps_per_sec"] > 0
+    assert main(["bench", "dynamics", "--model", "gaussian", "--torch-script", "x.py"]) == 2

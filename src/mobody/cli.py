@@ -200,10 +200,9 @@ class DataMake:
     """Rebuild even if the datasets or policies are in the store."""
 
     def run(self) -> int:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
         from mobody import envs
         from mobody.data.make import PRESETS, make_datasets
+        from mobody.progress import phase_bars
 
         task = envs.get_task(self.task)
         if self.preset not in PRESETS:
@@ -221,26 +220,7 @@ class DataMake:
         if any(isinstance(v, int) and v < 1 for v in overrides.values()):
             raise MobodyError("sizes and step budgets must be at least 1")
         config = dataclasses.replace(config, warm_start=self.warm_start, **overrides)
-        columns = (
-            TextColumn("{task.description}"),
-            BarColumn(),
-            TextColumn("{task.completed}/{task.total}"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            TextColumn("{task.fields[info]}"),
-        )
-        with Progress(*columns, console=err_console) as progress:
-            bars, last_info = {}, {}
-
-            def reporter(phase, done, total, info=""):
-                if phase not in bars:
-                    bars[phase] = progress.add_task(phase, total=total, info="")
-                progress.update(bars[phase], completed=done, info=info)
-                # without a terminal (a log file) the bar is not drawn: log each new evaluation
-                if not err_console.is_terminal and (info != last_info.get(phase) or done == total):
-                    last_info[phase] = info
-                    err_console.print(f"{phase}: {done}/{total} {info}", highlight=False)
-
+        with phase_bars(err_console) as reporter:
             made = make_datasets(
                 task.name, self.preset, self.seed, config=config, force=self.force, reporter=reporter
             )
@@ -641,6 +621,62 @@ def jax_backend() -> str:
 
 
 @dataclasses.dataclass(frozen=True)
+class BenchDynamics:
+    """Ensemble gradient steps/s of dynamics-model training (MOBODY's latent model or MOPO's Gaussian)."""
+
+    model: Literal["latent", "gaussian"] = "latent"
+    """latent: MOBODY's model (7 members, batch 256 each, all five losses); gaussian: MOPO's."""
+    task: str = "walker2d-friction-0.5"
+    """Task whose observation/action dims are used."""
+    steps: int = 300
+    """Timed gradient steps (one compiled pass, compilation excluded)."""
+    torch_script: str | None = None
+    """The PyTorch-eager comparator (`shared/bench/torch_dynamics_step.py`; latent model only)."""
+    torch_python: str | None = None
+    """Python interpreter that has torch, for the comparator (default: this one)."""
+    json: bool = False
+    """Print one JSON line."""
+
+    def run(self) -> int:
+        import subprocess
+
+        from mobody.envs import get_task
+
+        if self.steps < 1:
+            raise MobodyError("--steps must be at least 1")
+        if self.torch_script is not None and (
+            self.model != "latent" or not Path(self.torch_script).is_file()
+        ):
+            raise MobodyError("--torch-script needs --model latent and an existing file")
+        robot = get_task(self.task).robot_spec
+        if self.model == "latent":
+            from mobody.dynamics import Config
+            from mobody.dynamics.training import measure_steps_per_second
+        else:
+            from mobody.dynamics.gaussian import Config, measure_steps_per_second
+        rate = measure_steps_per_second(Config(), robot.obs_dim, robot.act_dim, self.steps)
+        result = {"model": self.model, "task": get_task(self.task).name, "obs_dim": robot.obs_dim,
+                  "act_dim": robot.act_dim, "steps": self.steps, "steps_per_sec": rate}  # fmt: skip
+        if self.torch_script is not None:
+            command = [self.torch_python or sys.executable, self.torch_script]
+            command += [str(robot.obs_dim), str(robot.act_dim), str(max(20, self.steps // 3))]
+            done = subprocess.run(command, capture_output=True, text=True, check=False)
+            lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+            if done.returncode != 0 or not lines:
+                raise MobodyError(f"{' '.join(command)} failed: {done.stderr.strip()[-300:]}")
+            result["torch_steps_per_sec"] = json.loads(lines[-1])["steps_per_sec"]
+            result["ratio"] = rate / result["torch_steps_per_sec"]
+        if self.json:
+            print(json.dumps(result))
+            return 0
+        text = f"{self.model} dynamics on {result['task']} dims: {rate:.1f} ensemble steps/s"
+        if "ratio" in result:
+            text += f"; torch eager {result['torch_steps_per_sec']:.1f} ({result['ratio']:.2f}x)"
+        console.print(text, highlight=False)
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
 class BenchCost:
     """Peak memory and evaluation share of a default run (1M-row synthetic source data)."""
 
@@ -935,6 +971,7 @@ class Bench:
         _cmd(BenchRun, "run"),
         _cmd(BenchReport, "report"),
         _cmd(BenchSpeed, "speed"),
+        _cmd(BenchDynamics, "dynamics"),
         _cmd(BenchCost, "cost"),
         _cmd(BenchCollect, "collect"),
     ]

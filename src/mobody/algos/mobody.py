@@ -184,13 +184,12 @@ def dynamics_config(config: Config) -> dyn.Config:
     return dyn.variant_config(config.dynamics_variant, config.dynamics)
 
 
-def prepare(config: Config, datasets: dict) -> None:
+def prepare(config: Config, datasets: dict, progress=None) -> None:
     """Train and cache the dynamics model ahead of the run (the benchmark runner does this once per
     task, so the cells that share the model only load it)."""
     if config.use_rollouts:
-        dyn.load_or_train(
-            dynamics_config(config), datasets["source"], datasets["target"], config.dynamics_seed
-        )
+        source, target = datasets["source"], datasets["target"]
+        dyn.load_or_train(dynamics_config(config), source, target, config.dynamics_seed, progress)
 
 
 def setup(config: Config, spec: Spec, buffers: dict, datasets: dict, key: jax.Array) -> dict:

@@ -144,10 +144,11 @@ def real_buffers(config: Config, buffers: dict) -> dict:
     return kept | {"real": pooled}
 
 
-def prepare(config: Config, datasets: dict) -> None:
+def prepare(config: Config, datasets: dict, progress=None) -> None:
     """Train and cache the dynamics model ahead of the run (the benchmark runner does this once per
     task, so the cells that share the model only load it)."""
-    gaussian.load_or_train(config.dynamics, datasets["source"], datasets["target"], config.dynamics_seed)
+    source, target = datasets["source"], datasets["target"]
+    gaussian.load_or_train(config.dynamics, source, target, config.dynamics_seed, progress)
 
 
 def setup(config: Config, spec: Spec, buffers: dict, datasets: dict, key: jax.Array) -> dict:

@@ -30,7 +30,6 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from mobody.bench.grid import Cell
@@ -238,16 +237,22 @@ def cell_progress(log_path: Path) -> tuple[int, int] | None:
     return None
 
 
-def prepare(cells: list[Cell], options: GridOptions, report: Callable[[str], None]) -> dict[str, str]:
+def prepare(cells: list[Cell], options: GridOptions, console=None) -> dict[str, str]:
     """Build (or find) each task's datasets and each cell's models once; the dataset pair names."""
+    import contextlib
+
     from mobody.algos import ALGORITHMS
     from mobody.data.make import training_datasets
+    from mobody.progress import epoch_lines, phase_bars
 
     names = {}
     prepared = set()
     for task in dict.fromkeys(c.task for c in cells):
-        report(f"datasets for {task}")
-        datasets = training_datasets(task, options.data_preset, 0, options.data)
+        if console is not None:
+            console.print(f"datasets for {task}", highlight=False)
+        bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
+        with bars as reporter:
+            datasets = training_datasets(task, options.data_preset, 0, options.data, reporter=reporter)
         names[task] = Path(datasets["target"].metadata["path"]).stem.removeprefix("target-")
         for cell in (c for c in cells if c.task == task):
             module = ALGORITHMS[cell.algo]
@@ -257,8 +262,10 @@ def prepare(cells: list[Cell], options: GridOptions, report: Callable[[str], Non
             config = _resolved_algo_config(train, cell.algo)
             key = (cell.algo, task, repr(config))
             if key not in prepared:
-                report(f"{cell.algo} models for {task}")
-                module.prepare(config, datasets)
+                label = f"{cell.algo} dynamics for {task}"
+                if console is not None:
+                    console.print(f"{label} (trained once, then cached)", highlight=False)
+                module.prepare(config, datasets, epoch_lines(console, label) if console is not None else None)
                 prepared.add(key)
     return names
 
@@ -298,14 +305,7 @@ def run_grid(
     pending = [cell for cell in cells if states[cell] != "done"]
     if not pending:
         return [outcomes[c] for c in cells]
-    status = console.status("preparing") if console is not None else None
-    if status is not None:
-        status.start()
-    try:
-        data_names = prepare(pending, options, lambda text: status.update(text) if status else None)
-    finally:
-        if status is not None:
-            status.stop()
+    data_names = prepare(pending, options, console)
     jobs = {
         cell: (
             train_command(cell, states[cell], options, results.run_dir(cell), data_names[cell.task]),

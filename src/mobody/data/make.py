@@ -73,8 +73,10 @@ PRESETS = {
     "quick": MakeConfig(
         source_size=50_000,
         target_size=5_000,
+        # 40k SAC steps: enough for a non-random behaviour policy on every robot (20k left
+        # HalfCheetah's at a normalized score of 1)
         source_training=BehaviorConfig(
-            max_env_steps=20_000, random_steps=2_000, eval_every=2_000, eval_episodes=3
+            max_env_steps=40_000, random_steps=2_000, eval_every=2_000, eval_episodes=3
         ),
         target_training=BehaviorConfig(
             max_env_steps=4_000, random_steps=0, eval_every=2_000, eval_episodes=3

@@ -1,0 +1,50 @@
+"""Progress display shared by the commands that build data and models (rich bars on a terminal,
+one line per update in a log file)."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator
+
+
+@contextlib.contextmanager
+def phase_bars(console) -> Iterator[Callable[[str, int, int, str], None]]:
+    """A `reporter(phase, done, total, info)` drawing one bar per phase (`mobody.data.make.Reporter`)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
+    )
+    with Progress(*columns, console=console) as progress:
+        bars, last_info = {}, {}
+
+        def reporter(phase: str, done: int, total: int, info: str = "") -> None:
+            if phase not in bars:
+                bars[phase] = progress.add_task(phase, total=total, info="")
+            progress.update(bars[phase], completed=done, info=info)
+            # without a terminal (a log file) the bar is not drawn: log each new evaluation
+            if not console.is_terminal and (info != last_info.get(phase) or done == total):
+                last_info[phase] = info
+                console.print(f"{phase}: {done}/{total} {info}", highlight=False)
+
+        yield reporter
+
+
+def epoch_lines(console, label: str) -> Callable[[dict], None]:
+    """A dynamics-training `progress(info)` callback printing one line per epoch."""
+
+    def progress(info: dict) -> None:
+        mse = info.get("holdout_mse")
+        mse_text = f"holdout MSE {min(mse):.4g}" if isinstance(mse, list | tuple) and mse else ""
+        console.print(
+            f"{label}: {info.get('phase', 'train')} epoch {info.get('epoch')}, {mse_text},"
+            f" {info.get('grad_steps')} steps, {info.get('steps_per_second', 0.0):.1f} steps/s",
+            highlight=False,
+        )
+
+    return progress
