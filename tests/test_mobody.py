@@ -162,3 +162,24 @@ def test_variant_without_rollouts_runs_end_to_end(tmp_path, monkeypatch):
     result = Run(tmp_path / "b4", "mobody", TASK, config, train, DATA).run()
     assert np.isfinite(result.final_score)
     assert not (tmp_path / "store" / "dynamics").exists()  # no model is trained without rollouts
+
+
+def test_scanned_chunk_with_rollouts_equals_step_by_step():
+    """A compiled chunk (rollouts every 2 steps, then updates) equals the same work done eagerly,
+    one periodic refresh and one jitted update at a time, with the same keys."""
+    from mobody.train import make_chunk, make_step
+
+    config = dataclasses.replace(SMOKE, rollout_period=2)
+    buffers = mobody.bench_setup(config, SPEC, buffers_from(DATA), jax.random.PRNGKey(3))
+    state = mobody.init(config, SPEC, jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(5)
+    chunked, _ = make_chunk(mobody, config, SPEC, 4)(state, buffers, key)
+    step = jax.jit(make_step(mobody, config, SPEC))
+    looped = state
+    for i, step_key in enumerate(jax.random.split(key, 4)):
+        if i % 2 == 0:
+            looped = mobody.periodic(config, SPEC, looped, buffers, jax.random.fold_in(step_key, 1))
+        looped, _ = step(looped, buffers, step_key)
+    assert int(chunked.buffer.size) == int(looped.buffer.size) > 0
+    for a, b in zip(jax.tree.leaves(chunked), jax.tree.leaves(looped), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
