@@ -96,54 +96,44 @@ def loss_terms(
     - reward_true: MSE(r(s, a, s'), r); reward = reward_predicted + reward_true (no 1/2 factors).
 
     Every z is its own reparameterised draw (the authors call phi_E six times per batch). phi_E of
-    s and s' is computed once and the draws share it (mu and logvar are deterministic), and the
-    blocks are applied once to the stacked inputs of all terms: the same values and gradients as
-    separate calls, in fewer, larger matmuls.
+    s and of s' is computed once and the draws share it (mu and logvar are deterministic); every
+    other block is called once per term, as the authors do. (Stacking all terms' inputs into one
+    call per block was measured 25-30% slower on CPU: the concatenations and slices cost more in
+    the backward pass than the larger matmuls save.)
     """
     config, mask = model.config, batch.get("mask")
     obs, act, next_obs = batch["observations"], batch["actions"], batch["next_observations"]
-    rows = obs.shape[1]
-    if with_encoder:
-        mu, logvar = model.encode(params, jnp.concatenate([obs, next_obs], axis=1))
-        mu_s, logvar_s, mu_n, logvar_n = mu[:, :rows], logvar[:, :rows], mu[:, rows:], logvar[:, rows:]
-    else:
-        mu_s, logvar_s = model.encode(params, obs)
-    z_s = [
-        reparameterise(mu_s, logvar_s, eps) for eps in (noise.transition, noise.reward_latent, noise.rep_s)
-    ]
-    n_latent = 3 if with_encoder else 2
-    z_next = model.next_latent(
-        params, jnp.concatenate(z_s[:n_latent], axis=1), jnp.tile(act, (1, n_latent, 1)), domain
-    )
-    decoder_in = [z_next[:, : 2 * rows]]
-    if with_encoder:
-        decoder_in += [
-            reparameterise(mu_s, logvar_s, noise.recon_s),
-            reparameterise(mu_n, logvar_n, noise.recon_next),
-        ]
-    decoded = model.decode(params, jnp.concatenate(decoder_in, axis=1))
-    prediction, reward_prediction = decoded[:, :rows], decoded[:, rows : 2 * rows]
+    mu_s, logvar_s = model.encode(params, obs)
+
+    def sample_s(eps):
+        return reparameterise(mu_s, logvar_s, eps)
+
+    prediction = model.decode(params, model.next_latent(params, sample_s(noise.transition), act, domain))
     terms = {"transition": member_mean((prediction - next_obs) ** 2, mask)}
 
+    reward_prediction = model.decode(
+        params, model.next_latent(params, sample_s(noise.reward_latent), act, domain)
+    )
     std = jnp.std(reward_prediction, axis=0, ddof=1, keepdims=True)
     fake_next = reward_prediction + noise.reward_next_obs * std
-    rewards = model.reward(
-        params,
-        jnp.tile(obs, (1, 2, 1)),
-        jnp.tile(act, (1, 2, 1)),
-        jnp.concatenate([fake_next, next_obs], axis=1),
+    terms["reward_predicted"] = member_mean(
+        (model.reward(params, obs, act, fake_next) - batch["rewards"]) ** 2, mask
     )
-    terms["reward_predicted"] = member_mean((rewards[:, :rows] - batch["rewards"]) ** 2, mask)
-    terms["reward_true"] = member_mean((rewards[:, rows:] - batch["rewards"]) ** 2, mask)
+    terms["reward_true"] = member_mean(
+        (model.reward(params, obs, act, next_obs) - batch["rewards"]) ** 2, mask
+    )
     terms["reward"] = terms["reward_predicted"] + terms["reward_true"]
 
     if with_encoder:
-        terms["recon_s"] = member_mean((decoded[:, 2 * rows : 3 * rows] - obs) ** 2, mask)
-        terms["recon_next"] = member_mean((decoded[:, 3 * rows :] - next_obs) ** 2, mask)
+        mu_n, logvar_n = model.encode(params, next_obs)
+        recon_next = model.decode(params, reparameterise(mu_n, logvar_n, noise.recon_next))
+        terms["recon_s"] = member_mean((model.decode(params, sample_s(noise.recon_s)) - obs) ** 2, mask)
+        terms["recon_next"] = member_mean((recon_next - next_obs) ** 2, mask)
         terms["kl_s"] = kl_to_standard_normal(mu_s, logvar_s, mask)
         terms["kl_next"] = kl_to_standard_normal(mu_n, logvar_n, mask)
+        represented = model.next_latent(params, sample_s(noise.rep_s), act, domain)
         target = jax.lax.stop_gradient(reparameterise(mu_n, logvar_n, noise.rep_next))
-        terms["representation"] = member_mean((z_next[:, 2 * rows :] - target) ** 2, mask)
+        terms["representation"] = member_mean((represented - target) ** 2, mask)
         terms["encoder"] = (
             config.reconstruction_weight * (terms["recon_s"] + terms["recon_next"])
             + config.kl_weight * (terms["kl_s"] + terms["kl_next"])
