@@ -597,7 +597,8 @@ def test_cache_round_trip(tmp_path, monkeypatch, trained):
     params, info = load_or_train(config, SOURCE, TARGET, seed=0)
     path = cache.cache_path(config, SOURCE, TARGET, 0)
     assert path.parent == tmp_path / "dynamics" and path.exists()
-    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temporary files left
+    left = [p.name for p in path.parent.iterdir() if p.suffix != ".lock"]  # the lock stays, by design
+    assert left == [path.name]  # no temporary files left
 
     def no_training(*args, **kwargs):
         raise AssertionError("should have loaded the cached model")
@@ -611,3 +612,26 @@ def test_cache_round_trip(tmp_path, monkeypatch, trained):
     assert cache.cache_path(dataclasses.replace(config, kl_weight=0.1), SOURCE, TARGET, 0) != path
     changed = TARGET.select(np.arange(len(TARGET) - 1))
     assert cache.cache_path(config, SOURCE, changed, 0) != path
+
+
+def test_concurrent_users_of_one_model_train_it_once(tmp_path):
+    import concurrent.futures
+    import time
+
+    calls = []
+
+    def train():
+        calls.append(1)
+        time.sleep(0.3)
+        return ("model",)
+
+    def save(path, model):
+        path.write_text(model)
+
+    def load(path):
+        return (path.read_text(),)
+
+    path = tmp_path / "dynamics" / "m.msgpack"
+    with concurrent.futures.ThreadPoolExecutor(4) as pool:  # flock is per open file: threads count
+        results = list(pool.map(lambda _: cache.cached(path, load, train, save), range(4)))
+    assert results == [("model",)] * 4 and len(calls) == 1

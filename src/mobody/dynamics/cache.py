@@ -76,6 +76,27 @@ def load(path: str | os.PathLike) -> tuple[Params, DynamicsInfo]:
     return params, DynamicsInfo.from_dict(info)
 
 
+def cached(path: Path, load, train, save, retrain: bool = False, label: str = "dynamics"):
+    """`load(path)` if the file exists (and not `retrain`), else `train()`, `save(path, *result)`.
+
+    An exclusive lock on `<path>.lock` around the check and the training makes concurrent
+    processes that need the same model (grid cells, Ray workers on a shared store) train it once:
+    the others wait, then load it.
+    """
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists() and not retrain:
+            log.info("%s: loading %s", label, path)
+            return load(path)
+        result = train()
+        save(path, *result)
+        log.info("%s: saved %s", label, path)
+        return result
+
+
 def load_or_train(
     config: Config,
     source: Dataset | None,
@@ -85,11 +106,8 @@ def load_or_train(
     retrain: bool = False,
 ) -> tuple[Params, DynamicsInfo]:
     """The cached model for these inputs, or train it and cache it (`retrain=True` always trains)."""
-    path = cache_path(config, source, target, seed)
-    if path.exists() and not retrain:
-        log.info("dynamics: loading %s", path)
-        return load(path)
-    params, info = train_dynamics(config, source, target, seed, progress)
-    save(path, params, info)
-    log.info("dynamics: saved %s", path)
-    return params, info
+
+    def train():
+        return train_dynamics(config, source, target, seed, progress)
+
+    return cached(cache_path(config, source, target, seed), load, train, save, retrain)

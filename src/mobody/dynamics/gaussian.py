@@ -54,7 +54,7 @@ from jax.flatten_util import ravel_pytree
 
 from mobody.data.dataset import Dataset
 from mobody.data.store import data_dir
-from mobody.dynamics.cache import content_key, read_model, write_model
+from mobody.dynamics.cache import cached, content_key, read_model, write_model
 from mobody.dynamics.latent import MemberMLP, init_member_blocks
 from mobody.dynamics.losses import member_mean
 from mobody.dynamics.training import (
@@ -566,14 +566,11 @@ def load_or_train(
     retrain: bool = False,
 ) -> tuple[GaussianDynamics, GaussianInfo]:
     """The cached model for these inputs, or train it and cache it (`retrain=True` always trains)."""
-    path = cache_path(config, source, target, seed)
-    if path.exists() and not retrain:
-        log.info("gaussian dynamics: loading %s", path)
-        return load(path)
-    dynamics, info = train_gaussian(config, source, target, seed, progress)
-    save(path, dynamics, info)
-    log.info("gaussian dynamics: saved %s", path)
-    return dynamics, info
+
+    def train():
+        return train_gaussian(config, source, target, seed, progress)
+
+    return cached(cache_path(config, source, target, seed), load, train, save, retrain, "gaussian dynamics")
 
 
 def measure_steps_per_second(
