@@ -1166,6 +1166,10 @@ def main(argv: list[str] | None = None) -> int:
     except MobodyError as error:
         err_console.print(f"mobody: error: {error}", highlight=False, soft_wrap=True)
         return 2
+    except KeyboardInterrupt:
+        # runs, grids and dataset builds keep what they finished (checkpoints, records, the store)
+        err_console.print("mobody: interrupted; rerun the same command to resume", highlight=False)
+        return 130
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import concurrent.futures
 import dataclasses
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -37,6 +38,9 @@ from mobody.data.store import atomic_path
 from mobody.errors import MobodyError
 
 GRID_FORMAT = 1
+
+_RUNNING: set[subprocess.Popen] = set()
+"""The cells' `mobody train` processes this process is waiting on (stopped on Ctrl-C)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -208,7 +212,12 @@ def execute(cell: Cell, command: list[str], run_dir: str, log_path: str) -> dict
     with open(log_path, "ab") as log:
         log.write(f"$ {' '.join(command)}\n".encode())
         log.flush()
-        rc = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=False).returncode
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        _RUNNING.add(process)
+        try:
+            rc = process.wait()
+        finally:
+            _RUNNING.discard(process)
     wall = time.perf_counter() - start
     if rc == 0 and (Path(run_dir) / "result.json").exists():
         return {"rc": 0, "record": build_record(cell, Path(run_dir), wall), "wall": wall}
@@ -339,38 +348,50 @@ def _run_local(jobs: dict, workers: int, results: ResultsDir, console) -> dict:
     finished = {}
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
         futures = {pool.submit(execute, cell, *job): cell for cell, job in jobs.items()}
-        if console is None:
-            for future in concurrent.futures.as_completed(futures):
-                finished[futures[future]] = future.result()
-            return finished
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"))
-        with Progress(*columns, TimeElapsedColumn(), console=console) as progress:
-            overall = progress.add_task(f"grid ({len(jobs)} cells)", total=len(jobs), info="")
-            bars: dict[Cell, int] = {}
-            while len(finished) < len(futures):
-                for future, cell in futures.items():
-                    if cell in finished:
-                        continue
-                    if future.done():
-                        finished[cell] = future.result()
-                        if cell in bars:
-                            progress.remove_task(bars.pop(cell))
-                        ok = finished[cell]["record"] is not None
-                        score = f"score {finished[cell]['record']['final_score']:.1f}" if ok else "FAILED"
-                        console.print(f"{cell.name}: {score}", highlight=False)
-                        progress.advance(overall)
-                    elif future.running():
-                        seen = cell_progress(results.log_path(cell))
-                        if cell not in bars:
-                            bars[cell] = progress.add_task(f"  {cell.name}", total=None, info="starting")
-                        if seen is not None:
-                            progress.update(
-                                bars[cell], completed=seen[0], total=seen[1], info=f"{seen[0]}/{seen[1]}"
-                            )
-                time.sleep(0.5)
+        try:
+            if console is None:
+                for future in concurrent.futures.as_completed(futures):
+                    finished[futures[future]] = future.result()
+            else:
+                _watch(futures, finished, results, console)
+        except KeyboardInterrupt:
+            # queued cells never start; running ones stop (their checkpoints stay for a resume)
+            for future in futures:
+                future.cancel()
+            for process in list(_RUNNING):
+                process.send_signal(signal.SIGINT)
+            raise
     return finished
+
+
+def _watch(futures: dict, finished: dict, results: ResultsDir, console) -> None:
+    """Progress bars (the grid, and each running cell from its log) until every cell is done."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"))
+    with Progress(*columns, TimeElapsedColumn(), console=console) as progress:
+        overall = progress.add_task(f"grid ({len(futures)} cells)", total=len(futures), info="")
+        bars: dict[Cell, int] = {}
+        while len(finished) < len(futures):
+            for future, cell in futures.items():
+                if cell in finished:
+                    continue
+                if future.done():
+                    finished[cell] = future.result()
+                    if cell in bars:
+                        progress.remove_task(bars.pop(cell))
+                    record = finished[cell]["record"]
+                    score = f"score {record['final_score']:.1f}" if record is not None else "FAILED"
+                    console.print(f"{cell.name}: {score}", highlight=False)
+                    progress.advance(overall)
+                elif future.running():
+                    seen = cell_progress(results.log_path(cell))
+                    if cell not in bars:
+                        bars[cell] = progress.add_task(f"  {cell.name}", total=None, info="starting")
+                    if seen is not None:
+                        info = f"{seen[0]}/{seen[1]}"
+                        progress.update(bars[cell], completed=seen[0], total=seen[1], info=info)
+            time.sleep(0.5)
 
 
 def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console) -> dict:
