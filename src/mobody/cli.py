@@ -790,8 +790,8 @@ def _print_outcomes(outcomes) -> int:
 class BenchRun:
     """Train a grid of algorithms x tasks x seeds, resumably (finished cells are skipped)."""
 
-    algos: str = "mobody,dara,iql,td3bc"
-    """Algorithms, comma-separated."""
+    algos: str = "mobody,mopo,dara,iql,td3bc"
+    """Algorithms, comma-separated (default: MOBODY and the paper's baselines that mobody has)."""
     tasks: str | None = None
     """Tasks, comma-separated (and/or --grid)."""
     grid: Literal["paper-table1", "paper-large-shift", "kinematic-morph"] | None = None
