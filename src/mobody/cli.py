@@ -582,10 +582,8 @@ class BenchSpeed:
             )
             if comparator and name in TORCH_ALGOS:
                 try:  # right after ours, on the same (quiet) machine: the ratio is only meaningful so
-                    torch = torch_comparator(
-                        self.torch_script, self.torch_python or sys.executable, name,
-                        result["obs_dim"], result["act_dim"], max(200, self.steps // 5),
-                    )  # fmt: skip
+                    args = [name, result["obs_dim"], result["act_dim"], max(200, self.steps // 5)]
+                    torch = torch_comparator(self.torch_script, self.torch_python or sys.executable, args)
                 except RuntimeError as error:
                     raise MobodyError(str(error)) from None
                 result["torch_steps_per_sec"] = torch["steps_per_sec"]
@@ -638,9 +636,7 @@ class BenchDynamics:
     """Print one JSON line."""
 
     def run(self) -> int:
-        import subprocess
-
-        from mobody.envs import get_task
+        from mobody.bench.speed import measure_dynamics, torch_comparator
 
         if self.steps < 1:
             raise MobodyError("--steps must be at least 1")
@@ -648,23 +644,15 @@ class BenchDynamics:
             self.model != "latent" or not Path(self.torch_script).is_file()
         ):
             raise MobodyError("--torch-script needs --model latent and an existing file")
-        robot = get_task(self.task).robot_spec
-        if self.model == "latent":
-            from mobody.dynamics import Config
-            from mobody.dynamics.training import measure_steps_per_second
-        else:
-            from mobody.dynamics.gaussian import Config, measure_steps_per_second
-        rate = measure_steps_per_second(Config(), robot.obs_dim, robot.act_dim, self.steps)
-        result = {"model": self.model, "task": get_task(self.task).name, "obs_dim": robot.obs_dim,
-                  "act_dim": robot.act_dim, "steps": self.steps, "steps_per_sec": rate}  # fmt: skip
+        result = measure_dynamics(self.model, self.task, self.steps)
+        rate = result["steps_per_sec"]
         if self.torch_script is not None:
-            command = [self.torch_python or sys.executable, self.torch_script]
-            command += [str(robot.obs_dim), str(robot.act_dim), str(max(20, self.steps // 3))]
-            done = subprocess.run(command, capture_output=True, text=True, check=False)
-            lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
-            if done.returncode != 0 or not lines:
-                raise MobodyError(f"{' '.join(command)} failed: {done.stderr.strip()[-300:]}")
-            result["torch_steps_per_sec"] = json.loads(lines[-1])["steps_per_sec"]
+            args = [result["obs_dim"], result["act_dim"], max(20, self.steps // 3)]
+            try:
+                torch = torch_comparator(self.torch_script, self.torch_python or sys.executable, args)
+            except RuntimeError as error:
+                raise MobodyError(str(error)) from None
+            result["torch_steps_per_sec"] = torch["steps_per_sec"]
             result["ratio"] = rate / result["torch_steps_per_sec"]
         if self.json:
             print(json.dumps(result))
@@ -909,7 +897,7 @@ class Demo:
 
         from mobody.bench.grid import expand
         from mobody.bench.report import write_report
-        from mobody.bench.runner import run_grid
+        from mobody.bench.runner import ResultsDir, run_grid
         from mobody.envs import get_task
 
         if self.steps < 1_000 or self.dynamics_epochs < 1:
@@ -933,6 +921,7 @@ class Demo:
         if status:
             return status
         written = write_report(self.out, reps=200)
+        results = ResultsDir(self.out)
         console.print(
             f"\nnormalized target score after {self.steps} steps (10 final episodes; the paper's 1M-step"
             " numbers for comparison):",
@@ -945,9 +934,7 @@ class Demo:
         for column in ("algorithm", "final score", "last evaluations", "paper (1M steps)", "wall"):
             table.add_column(column)
         for outcome in outcomes:
-            record = outcome.record or json.loads(
-                (Path(self.out) / "records" / f"{outcome.cell.name}.json").read_text()
-            )
+            record = outcome.record or json.loads(results.record_path(outcome.cell).read_text())
             reference = paper.get(outcome.cell.algo)
             table.add_row(
                 outcome.cell.algo,

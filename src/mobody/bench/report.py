@@ -213,12 +213,19 @@ def level_table(results: Results) -> Table | None:
     )
 
 
-def aggregate_table(results: Results, reps: int = 2000) -> Table:
+def iqm_intervals(results: Results, reps: int = 2000) -> dict[str, tuple[float, float, float]]:
+    """algo -> (IQM, CI low, CI high); computed once for the table and the figure."""
+    return {
+        algo: (stats.iqm_over_tasks(per_task), *stats.stratified_bootstrap_ci(per_task, reps=reps))
+        for algo, per_task in ((a, results.scores[a]) for a in results.algos)
+    }
+
+
+def aggregate_table(results: Results, intervals: dict, reps: int) -> Table:
     rows = []
     for algo in results.algos:
         per_task = results.scores[algo]
-        value = stats.iqm_over_tasks(per_task)
-        low, high = stats.stratified_bootstrap_ci(per_task, reps=reps)
+        value, low, high = intervals[algo]
         mean = float(np.mean(np.concatenate(list(per_task.values()))))
         runs = sum(v.size for v in per_task.values())
         rows.append(
@@ -332,7 +339,7 @@ def plot_curves(results: Results, out: Path) -> list[Path]:
     return _save(fig, out / "curves")
 
 
-def plot_aggregate(results: Results, out: Path, reps: int = 2000) -> list[Path]:
+def plot_aggregate(results: Results, intervals: dict, out: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -341,8 +348,7 @@ def plot_aggregate(results: Results, out: Path, reps: int = 2000) -> list[Path]:
     algos = results.algos
     fig, ax = plt.subplots(figsize=(5, 0.5 * len(algos) + 1))
     for i, algo in enumerate(algos):
-        value = stats.iqm_over_tasks(results.scores[algo])
-        low, high = stats.stratified_bootstrap_ci(results.scores[algo], reps=reps)
+        value, low, high = intervals[algo]
         ax.plot([low, high], [i, i], linewidth=6, alpha=0.5)
         ax.plot([value], [i], "k|", markersize=14)
     ax.set_yticks(range(len(algos)), [display_name(a) for a in algos])
@@ -413,11 +419,12 @@ def write_report(
     out = Path(out) if out is not None else root / "report"
     out.mkdir(parents=True, exist_ok=True)
     tables = [score_table(results), paper_comparison_table(results), level_table(results)]
-    tables += [aggregate_table(results, reps), improvement_table(results, reps)]
+    intervals = iqm_intervals(results, reps)
+    tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
     tables = [t for t in tables if t is not None]
     figures = {
         "Learning curves (target-domain evaluations, mean ± std over seeds)": plot_curves(results, out),
-        "IQM with 95% stratified-bootstrap CIs": plot_aggregate(results, out, reps),
+        "IQM with 95% stratified-bootstrap CIs": plot_aggregate(results, intervals, out),
         "Sum over robots per shift level": plot_levels(results, out),
     }
     figures = {k: v for k, v in figures.items() if v}

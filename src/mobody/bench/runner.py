@@ -380,9 +380,7 @@ def _watch(futures: dict, finished: dict, results: ResultsDir, console) -> None:
                     finished[cell] = future.result()
                     if cell in bars:
                         progress.remove_task(bars.pop(cell))
-                    record = finished[cell]["record"]
-                    score = f"score {record['final_score']:.1f}" if record is not None else "FAILED"
-                    console.print(f"{cell.name}: {score}", highlight=False)
+                    console.print(f"{cell.name}: {_score_text(finished[cell])}", highlight=False)
                     progress.advance(overall)
                 elif future.running():
                     seen = cell_progress(results.log_path(cell))
@@ -392,6 +390,11 @@ def _watch(futures: dict, finished: dict, results: ResultsDir, console) -> None:
                         info = f"{seen[0]}/{seen[1]}"
                         progress.update(bars[cell], completed=seen[0], total=seen[1], info=info)
             time.sleep(0.5)
+
+
+def _score_text(answer: dict) -> str:
+    record = answer["record"]
+    return f"score {record['final_score']:.1f}" if record is not None else "FAILED"
 
 
 def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console) -> dict:
@@ -409,7 +412,6 @@ def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console) -> 
         cell = futures.pop(ready[0])
         finished[cell] = ray.get(ready[0])
         if console is not None:
-            record = finished[cell]["record"]
-            score = f"score {record['final_score']:.1f}" if record is not None else "FAILED"
-            console.print(f"[{len(finished)}/{len(jobs)}] {cell.name}: {score}", highlight=False)
+            text = f"[{len(finished)}/{len(jobs)}] {cell.name}: {_score_text(finished[cell])}"
+            console.print(text, highlight=False)
     return finished

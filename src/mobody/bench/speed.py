@@ -185,14 +185,29 @@ TORCH_ALGOS = ("td3bc", "iql", "dara", "mobody")
 """Algorithms `shared/bench/torch_policy_step.py` implements."""
 
 
-def torch_comparator(script: str, python: str, algo: str, obs_dim: int, act_dim: int, steps: int) -> dict:
-    """steps/s of the PyTorch-eager comparator script for `algo`, run by `python` (which has torch)."""
+def torch_comparator(script: str, python: str, args: list) -> dict:
+    """The JSON result (with `steps_per_sec`) of a PyTorch-eager comparator script run by `python`
+    (an interpreter that has torch): `torch_policy_step.py ALGO OBS ACT STEPS` or
+    `torch_dynamics_step.py OBS ACT STEPS`."""
     import subprocess
 
-    command = [python, script, algo, str(obs_dim), str(act_dim), str(steps)]
+    command = [python, script, *map(str, args)]
     done = subprocess.run(command, capture_output=True, text=True, check=False)
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
     if done.returncode != 0 or not lines:
         tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["no output"]
         raise RuntimeError(f"{' '.join(command)} failed: {tail[0]}")
     return json.loads(lines[-1])
+
+
+def measure_dynamics(model: str, task: str, steps: int = 300) -> dict:
+    """Ensemble gradient steps/s of dynamics training: MOBODY's `latent` model or MOPO's `gaussian`."""
+    robot = get_task(task).robot_spec
+    if model == "latent":
+        from mobody.dynamics import Config
+        from mobody.dynamics.training import measure_steps_per_second
+    else:
+        from mobody.dynamics.gaussian import Config, measure_steps_per_second
+    rate = measure_steps_per_second(Config(), robot.obs_dim, robot.act_dim, steps)
+    return {"model": model, "task": get_task(task).name, "obs_dim": robot.obs_dim,
+            "act_dim": robot.act_dim, "steps": steps, "steps_per_sec": rate}  # fmt: skip
