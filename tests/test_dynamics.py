@@ -41,6 +41,7 @@ from mobody.dynamics.training import (
     init_optimiser,
     pass_model,
     split_holdout,
+    subsample_rows,
     train_passes,
     usable_rows,
 )
@@ -557,6 +558,20 @@ def test_variants_train_one_epoch(name):
         assert len(info.source_holdout) == 120 and len(info.source_val_history) == 1
 
 
+def test_max_source_rows_trains_on_a_subset_and_keeps_the_holdouts():
+    full_config = dataclasses.replace(TINY, max_epochs=1)
+    _, full = train_dynamics(full_config, SOURCE, TARGET, seed=0)
+    _, capped = train_dynamics(dataclasses.replace(full_config, max_source_rows=96), SOURCE, TARGET, seed=0)
+    # ceil(96/32) source steps instead of ceil(480/32), then the same 3 x 5 target steps
+    assert (full.grad_steps, capped.grad_steps) == (15 + 15, 3 + 15)
+    assert capped.source_holdout == full.source_holdout and capped.target_holdout == full.target_holdout
+    rows = subsample_rows(np.arange(100, 600), 96, np.random.default_rng(0))
+    assert len(np.unique(rows)) == 96 and np.all(np.diff(rows) > 0) and rows.min() >= 100
+    np.testing.assert_array_equal(subsample_rows(np.arange(50), 96, np.random.default_rng(0)), np.arange(50))
+    with pytest.raises(ValueError, match="max_source_rows"):
+        Config(max_source_rows=0)
+
+
 def test_a_source_pass_leaves_the_target_encoder_and_its_adam_state_alone(trained):
     """torch's Adam skips parameters whose gradient is None; so does a pass for the other domain."""
     model = pass_model(LatentModel(TINY, OBS, ACT))
@@ -610,6 +625,9 @@ def test_cache_round_trip(tmp_path, monkeypatch, trained):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert cache.cache_path(config, SOURCE, TARGET, 1) != path
     assert cache.cache_path(dataclasses.replace(config, kl_weight=0.1), SOURCE, TARGET, 0) != path
+    assert cache.cache_path(dataclasses.replace(config, max_source_rows=100), SOURCE, TARGET, 0) != path
+    # fields added after cache format 1 stay out of the key while None: old models keep their keys
+    assert "max_source_rows" not in cache.key_config(config)
     changed = TARGET.select(np.arange(len(TARGET) - 1))
     assert cache.cache_path(config, SOURCE, changed, 0) != path
 

@@ -124,6 +124,8 @@ def test_dynamics_cli_train_then_eval(tmp_path, monkeypatch, capsys):
     assert "trained mobody dynamics" in out and "elites" in out
     assert main(["dynamics", "train", "--task", TASK, "--preset", "smoke"]) == 0
     assert "loaded mobody dynamics" in capsys.readouterr().out  # cached
+    assert main(["dynamics", "train", "--task", TASK, "--preset", "smoke", "--max-source-rows", "0"]) == 2
+    assert "--max-source-rows must be at least 1" in capsys.readouterr().err
     (model,) = (tmp_path / "store" / "dynamics").glob("*.msgpack")
     assert main(["dynamics", "eval", str(model), "--task", TASK, "--preset", "smoke", "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip())

@@ -1003,21 +1003,33 @@ class DynamicsTrain:
     max_epochs: int | None = None
     """Cap on epochs per training phase (default: early stopping only, as the authors). Part of
     the cache key: pass the same value as `--mobody.dynamics.max-epochs` to reuse the model."""
+    max_source_rows: int | None = None
+    """Train on a random subset of this many source rows (default: all, as the authors): a CPU
+    budget that still reaches early stopping. Part of the cache key, like `--max-epochs`
+    (`--mobody.dynamics.max-source-rows`)."""
 
     def run(self) -> int:
         from mobody import dynamics as dyn
 
         if self.max_epochs is not None and self.max_epochs < 1:
             raise MobodyError("--max-epochs must be at least 1")
+        if self.max_source_rows is not None and self.max_source_rows < 1:
+            raise MobodyError("--max-source-rows must be at least 1")
         datasets = _dynamics_datasets(self.task, self.preset, self.data)
-        config = dataclasses.replace(_dynamics_config(self.variant, self.preset), max_epochs=self.max_epochs)
+        config = dataclasses.replace(
+            _dynamics_config(self.variant, self.preset),
+            max_epochs=self.max_epochs,
+            max_source_rows=self.max_source_rows,
+        )
         source = None if config.train_domains == "target_only" else datasets["source"]
         path = dyn.cache_path(config, source, datasets["target"], self.seed)
         cached = path.exists() and not self.retrain
-        with err_console.status(
-            "training the dynamics model" if not cached else "loading the dynamics model"
-        ):
-            _, info = dyn.load_or_train(config, source, datasets["target"], self.seed, retrain=self.retrain)
+        from mobody.progress import epoch_lines
+
+        progress = epoch_lines(err_console, f"{self.variant} dynamics")
+        _, info = dyn.load_or_train(
+            config, source, datasets["target"], self.seed, progress=progress, retrain=self.retrain
+        )
         console.print(
             f"{'loaded' if cached else 'trained'} {self.variant} dynamics for {self.task}: {path}\n"
             f"  {info.epochs} epochs ({info.stop_reason}), {info.grad_steps} ensemble steps"

@@ -35,11 +35,22 @@ def content_key(identity: dict) -> str:
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
 
 
+OPTIONAL_FIELDS = ("max_source_rows",)
+"""Config fields added after CACHE_FORMAT 1: left out of the key while None (their old behaviour),
+so models cached before they existed keep their keys."""
+
+
+def key_config(config: Config) -> dict:
+    """The config as it enters a cache key."""
+    values = config.to_dict()
+    return {k: v for k, v in values.items() if not (k in OPTIONAL_FIELDS and v is None)}
+
+
 def cache_key(config: Config, source: Dataset | None, target: Dataset, seed: int) -> str:
     """sha256 of the config, the datasets' checksums, the seed and the cache format."""
     identity = {
         "format": CACHE_FORMAT,
-        "config": config.to_dict(),
+        "config": key_config(config),
         "source": None if source is None or config.train_domains == "target_only" else source.checksum(),
         "target": target.checksum(),
         "seed": int(seed),

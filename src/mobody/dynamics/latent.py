@@ -76,6 +76,10 @@ class Config:
     """Optional cap on epochs per training phase (None: early stopping only, as the authors)."""
     target_passes: int = 3
     """Passes over the target training set per epoch, after the one source pass."""
+    max_source_rows: int | None = None
+    """Optional cap on source training rows: a random subset of this size, drawn once after the
+    holdout split (None: all rows, as the authors). A compute budget, for CPUs on which one epoch
+    over 1M rows takes minutes; the policy phase still uses every source row."""
     reconstruction_weight: float = 100.0
     """Weight of the cycle reconstruction MSE of s and s' inside the encoder loss."""
     kl_weight: float = 0.05
@@ -104,6 +108,8 @@ class Config:
             raise ValueError(f"train_domains must be one of {TRAIN_DOMAINS}, got {self.train_domains!r}")
         if self.batch_size < 1 or self.target_passes < 1:
             raise ValueError("batch_size and target_passes must be >= 1")
+        if self.max_source_rows is not None and self.max_source_rows < 1:
+            raise ValueError(f"max_source_rows must be >= 1 or None, got {self.max_source_rows}")
 
     def encoder_weight(self, domain: str) -> float:
         return self.target_encoder_weight if domain == "target" else self.source_encoder_weight

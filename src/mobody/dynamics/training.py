@@ -258,6 +258,7 @@ _SCHEDULE_FIELDS = (
     "improvement_threshold",
     "max_epochs",
     "target_passes",
+    "max_source_rows",
     "train_domains",
 )
 """Config fields that do not enter a pass; the compiled pass is shared across their values."""
@@ -425,6 +426,13 @@ def finetune_start(config: Config, params: Params) -> Params:
     return params
 
 
+def subsample_rows(rows: np.ndarray, limit: int | None, rng: np.random.Generator) -> np.ndarray:
+    """`rows`, or a random subset of `limit` of them in dataset order (`Config.max_source_rows`)."""
+    if limit is None or len(rows) <= limit:
+        return rows
+    return np.sort(rng.choice(rows, size=limit, replace=False))
+
+
 def bootstrap_indices(rng: np.random.Generator, members: int, rows: int) -> jax.Array:
     """Each member's bootstrap: `rows` indices drawn with replacement (E, rows)."""
     return jnp.asarray(rng.integers(0, rows, size=(members, rows)), dtype=jnp.int32)
@@ -467,6 +475,7 @@ def train_dynamics(
         )
         if len(src_train) == 0:
             raise ValueError(f"source data too small ({len(source)} rows)")
+        src_train = subsample_rows(src_train, config.max_source_rows, rng)
         src_data = device_arrays(source, src_train)
         src_val = device_arrays(source, src_hold) if len(src_hold) else None
 
