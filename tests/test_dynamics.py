@@ -7,6 +7,7 @@ tests share one network config and one pair of datasets so the compiled passes a
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,7 @@ from mobody.dynamics import (
     pairwise_diff_uncertainty,
     rollout_mse,
     step,
+    step_actions,
     step_details,
     termination,
     train_dynamics,
@@ -392,7 +394,7 @@ def test_step_samples_elites_with_ensemble_std_noise():
     np.testing.assert_allclose(np.asarray(d.uncertainty), u, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(d.reward), np.asarray(d.raw_reward) - 0.1 * u, rtol=1e-5, atol=1e-6)
 
-    jit_step = jax.jit(step)
+    jit_step = jax.jit(functools.partial(step, block_rows=rows))  # one block: step_details' draws
     next_obs, reward, uncertainty = jit_step(dynamics, obs, act, key)
     np.testing.assert_allclose(np.asarray(next_obs), np.asarray(d.next_obs), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(reward), np.asarray(d.reward), rtol=1e-5, atol=1e-6)
@@ -400,6 +402,36 @@ def test_step_samples_elites_with_ensemble_std_noise():
     np.testing.assert_allclose(np.asarray(raw), np.asarray(d.raw_reward), rtol=1e-5, atol=1e-6)
     other = jit_step(dynamics, obs, act, jax.random.PRNGKey(13))[0]
     assert not np.allclose(np.asarray(other), np.asarray(next_obs))
+
+
+def test_step_actions_shares_the_encoder_and_blocks_large_batches():
+    """Several action sets from the same states, and rows beyond `block_rows` in padded blocks with
+    their own keys: each block equals `step_details` on that block."""
+    model = LatentModel(TINY, OBS, ACT)
+    dynamics = Dynamics(model.init(jax.random.PRNGKey(10)), jnp.asarray([0, 2], jnp.int32), model)
+    rng = np.random.default_rng(3)
+    rows, block = 10, 4
+    obs = jnp.asarray(rng.normal(size=(rows, OBS)), jnp.float32)
+    acts = tuple(jnp.asarray(rng.uniform(-1, 1, (rows, ACT)), jnp.float32) for _ in range(2))
+    key = jax.random.PRNGKey(4)
+    results = jax.jit(functools.partial(step_actions, block_rows=block, beta=5.0))(dynamics, obs, acts, key)
+    assert len(results) == 2 and all(r[0].shape == (rows, OBS) and r[1].shape == (rows,) for r in results)
+    padded_obs = jnp.pad(obs, ((0, 2), (0, 0)))
+    for b, block_key in enumerate(jax.random.split(key, 3)):
+        for i, act_key in enumerate(jax.random.split(block_key, 2)):
+            cut = slice(b * block, (b + 1) * block)
+            d = step_details(
+                dynamics, padded_obs[cut], jnp.pad(acts[i], ((0, 2), (0, 0)))[cut], act_key, beta=5.0
+            )
+            n = min(block, rows - b * block)
+            for got, want in zip(results[i], (d.next_obs, d.reward, d.uncertainty), strict=True):
+                np.testing.assert_allclose(
+                    np.asarray(got[cut][:n]), np.asarray(want[:n]), rtol=1e-5, atol=1e-6
+                )
+    # a single action set in one block is `step` with the key itself
+    single = step(dynamics, obs, acts[0], key)
+    d = step_details(dynamics, obs, acts[0], key)
+    np.testing.assert_allclose(np.asarray(single[0]), np.asarray(d.next_obs), rtol=1e-6)
 
 
 def test_termination_divergence_guard():

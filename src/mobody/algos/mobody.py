@@ -258,30 +258,46 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, key: jax.A
     target_rows = jax.random.randint(target_key, (config.target_starts,), 0, target["rewards"].shape[0])
     buffer = state.buffer
 
-    def model_step(obs, act, k):
-        next_obs, reward, uncertainty = dyn.step(dynamics, obs, act, k, beta=config.penalty)
-        return next_obs, reward, uncertainty, done_fn(next_obs)
+    def model_steps(obs, actions, k):
+        """[(next_obs, reward, uncertainty, done)] per action set, phi_E(obs) computed once."""
+        results = dyn.step_actions(dynamics, obs, actions, k, beta=config.penalty)
+        return [(next_obs, reward, u, done_fn(next_obs)) for next_obs, reward, u in results]
 
-    def rollout(buffer, obs, length, k):
+    def insert(buffer, obs, act, outcome, keep):
+        next_obs, reward, _, done = outcome
+        rows = {"observations": obs, "actions": act, "rewards": reward, "next_observations": next_obs}
+        return model_buffer.insert(buffer, rows | {"terminals": done.astype(jnp.float32)}, keep)
+
+    def rollout(buffer, obs, length, k, first=None):
+        """`first`: the (actions, outcome) of step 0 when already computed."""
         alive = jnp.ones(obs.shape[0], bool)
         for t in range(length):  # lengths are small static ints (1-3)
-            act = actor.apply(state.actor_params, obs)
-            next_obs, reward, uncertainty, done = model_step(obs, act, jax.random.fold_in(k, t))
-            keep = alive & (uncertainty <= config.uncertainty_filter)
-            rows = {"observations": obs, "actions": act, "rewards": reward, "next_observations": next_obs}
-            buffer = model_buffer.insert(buffer, rows | {"terminals": done.astype(jnp.float32)}, keep)
+            if t == 0 and first is not None:
+                act, outcome = first
+            else:
+                act = actor.apply(state.actor_params, obs)
+                (outcome,) = model_steps(obs, (act,), jax.random.fold_in(k, t))
+            next_obs, _, uncertainty, done = outcome
+            buffer = insert(buffer, obs, act, outcome, alive & (uncertainty <= config.uncertainty_filter))
             alive, obs = alive & ~done, next_obs
         return buffer
 
-    k_source, k_target, k_pairs = jax.random.split(rollout_key, 3)
-    buffer = rollout(buffer, source["observations"][source_rows], config.source_rollout_length, k_source)
+    k_source, k_target, k_first = jax.random.split(rollout_key, 3)
+    # the source rollouts' first step and the relabelled source pairs start from the same states:
+    # one model call for both (their rows still enter the buffer in the authors' order)
+    source_obs = source["observations"][source_rows]
+    first_actions = []
+    if config.source_rollout_length > 0:
+        first_actions.append(actor.apply(state.actor_params, source_obs))
+    if config.relabel_source_pairs:
+        first_actions.append(source["actions"][source_rows])
+    outcomes = model_steps(source_obs, tuple(first_actions), k_first) if first_actions else []
+    first = (first_actions[0], outcomes[0]) if config.source_rollout_length > 0 else None
+    buffer = rollout(buffer, source_obs, config.source_rollout_length, k_source, first)
     buffer = rollout(buffer, target["observations"][target_rows], config.target_rollout_length, k_target)
     if config.relabel_source_pairs:
-        obs, act = source["observations"][source_rows], source["actions"][source_rows]
-        next_obs, reward, uncertainty, done = model_step(obs, act, k_pairs)
-        rows = {"observations": obs, "actions": act, "rewards": reward, "next_observations": next_obs}
-        rows["terminals"] = done.astype(jnp.float32)
-        buffer = model_buffer.insert(buffer, rows, uncertainty < config.uncertainty_filter)
+        pairs = outcomes[-1]
+        buffer = insert(buffer, source_obs, first_actions[-1], pairs, pairs[2] < config.uncertainty_filter)
     return state.replace(buffer=buffer)
 
 

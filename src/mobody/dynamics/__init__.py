@@ -23,6 +23,7 @@ from mobody.dynamics.model import (
     pairwise_diff_uncertainty,
     rollout_mse,
     step,
+    step_actions,
     step_details,
     termination,
 )
@@ -52,6 +53,7 @@ __all__ = [
     "rollout_mse",
     "save",
     "step",
+    "step_actions",
     "step_details",
     "termination",
     "train_dynamics",

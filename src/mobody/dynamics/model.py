@@ -99,9 +99,17 @@ def step_details(
     drop_last_dim: bool = True,
     domain: str = "target",
 ) -> StepDetails:
-    """`step` with its intermediate values."""
+    """`step` with its intermediate values (one block of rows)."""
+    latent, _ = dynamics.model.encode(dynamics.params, obs)
+    return _details_from_latent(dynamics, latent, obs, act, key, beta, drop_last_dim, domain)
+
+
+def _details_from_latent(
+    dynamics: Dynamics, latent, obs, act, key, beta: float, drop_last_dim: bool, domain: str
+) -> StepDetails:
+    """The step after phi_E: `latent` is mu_E(obs), (E, B, d_z)."""
     model, params = dynamics.model, dynamics.params
-    means = model.predict(params, obs, act, domain)
+    means = model.decode(params, model.next_latent(params, latent, act, domain))
     std = jnp.std(means, axis=0, ddof=1)
     member_key, noise_key = jax.random.split(key)
     rows = obs.shape[0]
@@ -114,6 +122,57 @@ def step_details(
     return StepDetails(means, std, member, noise, next_obs, raw_reward, uncertainty, reward)
 
 
+BLOCK_ROWS = 512
+"""Rows per block of a large `step`: the (E, B, 256) activations of a block stay in cache, which
+made a 100k-row step about 20% faster on a 2-core CPU than one call on all rows (blocks of
+512, 1024 and 4096 rows measured; 256 was no faster)."""
+
+StepResult = tuple[jax.Array, jax.Array, jax.Array]
+"""(next_obs (B, obs), penalised reward (B,), uncertainty (B,))."""
+
+
+def step_actions(
+    dynamics: Dynamics,
+    obs: jax.Array,
+    actions: tuple[jax.Array, ...],
+    key: jax.Array,
+    *,
+    beta: float = DEFAULT_BETA,
+    drop_last_dim: bool = True,
+    domain: str = "target",
+    block_rows: int = BLOCK_ROWS,
+) -> tuple[StepResult, ...]:
+    """`step` from the same states with several action sets, phi_E(s) computed once; one result
+    per action set, each with its own key.
+
+    More than `block_rows` rows run as a `lax.map` over blocks (the last one padded), each block
+    with its own key: the same distribution as one call, another random stream.
+    """
+
+    def one_block(obs, actions, key):
+        latent, _ = dynamics.model.encode(dynamics.params, obs)
+        keys = (key,) if len(actions) == 1 else tuple(jax.random.split(key, len(actions)))
+        results = []
+        for act, k in zip(actions, keys, strict=True):
+            d = _details_from_latent(dynamics, latent, obs, act, k, beta, drop_last_dim, domain)
+            results.append((d.next_obs, d.reward, d.uncertainty))
+        return tuple(results)
+
+    rows = obs.shape[0]
+    if rows <= block_rows:
+        return one_block(obs, actions, key)
+    blocks = -(-rows // block_rows)
+
+    def split(x):
+        x = jnp.pad(x, ((0, blocks * block_rows - rows),) + ((0, 0),) * (x.ndim - 1))
+        return x.reshape(blocks, block_rows, *x.shape[1:])
+
+    out = jax.lax.map(
+        lambda xs: one_block(*xs), (split(obs), tuple(map(split, actions)), jax.random.split(key, blocks))
+    )
+    return jax.tree.map(lambda x: x.reshape(blocks * block_rows, *x.shape[2:])[:rows], out)
+
+
 def step(
     dynamics: Dynamics,
     obs: jax.Array,
@@ -123,13 +182,24 @@ def step(
     beta: float = DEFAULT_BETA,
     drop_last_dim: bool = True,
     domain: str = "target",
-) -> tuple[jax.Array, jax.Array, jax.Array]:
+    block_rows: int = BLOCK_ROWS,
+) -> StepResult:
     """One model step for (B, obs) states and (B, act) actions -> (next_obs, penalised reward, u).
 
     Jittable; the reward is r - beta u (beta=0 for the raw reward). `domain="source"` uses psi_src.
+    Up to `block_rows` rows it is `step_details` with the same key (see `step_actions`).
     """
-    details = step_details(dynamics, obs, act, key, beta=beta, drop_last_dim=drop_last_dim, domain=domain)
-    return details.next_obs, details.reward, details.uncertainty
+    (result,) = step_actions(
+        dynamics,
+        obs,
+        (act,),
+        key,
+        beta=beta,
+        drop_last_dim=drop_last_dim,
+        domain=domain,
+        block_rows=block_rows,
+    )
+    return result
 
 
 def termination(
