@@ -397,31 +397,6 @@ class Data:
         return self.command.run()
 
 
-def _train_presets():
-    from mobody.algos import ALGORITHMS
-    from mobody.train import TrainConfig
-
-    def tiny(algo_config):
-        # every hidden_dims field (nested configs too) becomes 32x32; an algorithm may shrink more
-        module = next((m for m in ALGORITHMS.values() if isinstance(algo_config, m.Config)), None)
-        if module is not None and hasattr(module, "smoke"):
-            return module.smoke(algo_config)
-        changes = {}
-        for field in dataclasses.fields(algo_config):
-            value = getattr(algo_config, field.name)
-            if field.name.endswith("hidden_dims"):
-                changes[field.name] = (32, 32)
-            elif dataclasses.is_dataclass(value):
-                changes[field.name] = tiny(value)
-        return dataclasses.replace(algo_config, **changes)
-
-    smoke_train = TrainConfig(steps=200, eval_every=100, eval_episodes=2, final_eval_episodes=2)
-    return {
-        "default": (lambda c: c, TrainConfig(), "medium"),
-        "smoke": (tiny, smoke_train, "smoke"),
-    }, ALGORITHMS
-
-
 @dataclasses.dataclass(frozen=True)
 class Train:
     """Train an offline algorithm on a task's source + target data; evaluate in the target domain."""
@@ -465,10 +440,9 @@ class Train:
 
         from mobody.data.make import training_datasets
         from mobody.envs import get_task
-        from mobody.train import Run, fresh_run_dir
+        from mobody.train import PRESETS, Run, fresh_run_dir
 
-        presets, _ = _train_presets()
-        shrink, train_config, data_preset = presets[self.preset]
+        shrink, train_config, data_preset = PRESETS[self.preset]
         if self.resume is not None:
             saved = json.loads(_read_config(self.resume))
             datasets = training_datasets(saved["task"], data_preset, saved["seed"], self.data)

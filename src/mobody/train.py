@@ -57,6 +57,33 @@ class TrainConfig:
     """Also log metrics to TensorBoard (tensorboardX) or Weights & Biases."""
 
 
+def smoke_config(algo_config):
+    """An algorithm config shrunk for tests: the algorithm's own `smoke` if it has one, else every
+    hidden_dims field (nested configs too) set to 32x32."""
+    module = next((m for m in ALGORITHMS.values() if isinstance(algo_config, m.Config)), None)
+    if module is not None and hasattr(module, "smoke"):
+        return module.smoke(algo_config)
+    changes = {}
+    for field in dataclasses.fields(algo_config):
+        value = getattr(algo_config, field.name)
+        if field.name.endswith("hidden_dims"):
+            changes[field.name] = (32, 32)
+        elif dataclasses.is_dataclass(value):
+            changes[field.name] = smoke_config(value)
+    return dataclasses.replace(algo_config, **changes)
+
+
+PRESETS: dict[str, tuple[Callable, TrainConfig, str]] = {
+    "default": (lambda config: config, TrainConfig(), "medium"),
+    "smoke": (
+        smoke_config,
+        TrainConfig(steps=200, eval_every=100, eval_episodes=2, final_eval_episodes=2),
+        "smoke",
+    ),
+}
+"""`mobody train --preset`: (algorithm-config transform, training settings, dataset preset)."""
+
+
 class TrainingDiverged(MobodyError):
     """A loss or parameter became NaN/inf."""
 

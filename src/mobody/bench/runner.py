@@ -284,10 +284,9 @@ def _fresh_args(cell: Cell, options: GridOptions, data_name: str) -> list[str]:
 
 
 def _resolved_algo_config(train, algo: str):
-    from mobody.cli import _train_presets
+    from mobody.train import PRESETS
 
-    presets, _ = _train_presets()
-    shrink = presets[train.preset][0]
+    shrink = PRESETS[train.preset][0]
     return shrink(getattr(train, algo))
 
 
