@@ -861,8 +861,9 @@ class Demo:
     """Gradient steps per algorithm."""
     out: str = "mobody-demo"
     """Results directory (rerunning the demo reuses what is finished)."""
-    dynamics_epochs: int = 4
-    """Epochs of MOBODY's dynamics training (a cap; the full method trains to early stopping)."""
+    dynamics_epochs: int = 20
+    """Epochs of MOBODY's dynamics training (a cap; the full method trains to early stopping).
+    20 took the target-holdout MSE from 3.2 (4 epochs) to 1.3 on the default task, in 5.6 min."""
     workers: int | None = None
     """Cells at once (default: one per two CPU cores)."""
 
