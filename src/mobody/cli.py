@@ -997,14 +997,18 @@ class DynamicsTrain:
             max_source_rows=self.max_source_rows,
         )
         source = None if config.train_domains == "target_only" else datasets["source"]
-        path = dyn.cache_path(config, source, datasets["target"], self.seed)
-        cached = path.exists() and not self.retrain
+        from mobody.dynamics.cache import cached as cached_model
         from mobody.progress import epoch_lines
 
+        # the key hashes both datasets (1M source rows): computed once, for the message and the cache
+        path = dyn.cache_path(config, source, datasets["target"], self.seed)
+        cached = path.exists() and not self.retrain
         progress = epoch_lines(err_console, f"{self.variant} dynamics")
-        _, info = dyn.load_or_train(
-            config, source, datasets["target"], self.seed, progress=progress, retrain=self.retrain
-        )
+
+        def train():
+            return dyn.train_dynamics(config, source, datasets["target"], self.seed, progress)
+
+        _, info = cached_model(path, dyn.load, train, dyn.save, self.retrain)
         console.print(
             f"{'loaded' if cached else 'trained'} {self.variant} dynamics for {self.task}: {path}\n"
             f"  {info.epochs} epochs ({info.stop_reason}), {info.grad_steps} ensemble steps"
