@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import sac
+from mobody import sac
 from mobody.cli import main
 from mobody.data import load_hdf5, validate
 from mobody.data.behavior import BehaviorConfig, Level, _choose, sampling_policy

@@ -14,12 +14,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mobody.artifacts import cached
 from mobody.data.dataset import Dataset
-from mobody.dynamics import (
+from mobody.dynamics import termination
+from mobody.dynamics.fitting import split_holdout, subsample_rows, usable_rows
+from mobody.dynamics.latent import (
     Config,
-    Dynamics,
+    LatentDynamics,
     LatentModel,
     Noise,
+    artifact,
     batch_loss,
     cache,
     holdout_mse,
@@ -29,23 +33,19 @@ from mobody.dynamics import (
     one_step_mse,
     pairwise_diff_uncertainty,
     rollout_mse,
+    rollout_starts,
     step,
     step_actions,
     step_details,
-    termination,
-    train_dynamics,
+    train_latent,
     variant_config,
 )
-from mobody.dynamics.model import rollout_starts
-from mobody.dynamics.training import (
+from mobody.dynamics.latent.training import (
     device_arrays,
     finetune_start,
     init_optimiser,
     pass_model,
-    split_holdout,
-    subsample_rows,
     train_passes,
-    usable_rows,
 )
 
 OBS, ACT = 3, 2
@@ -93,7 +93,7 @@ FIXTURE = dataclasses.replace(TINY, max_epochs=12)
 
 @pytest.fixture(scope="module")
 def trained():
-    return train_dynamics(FIXTURE, SOURCE, TARGET, seed=0)
+    return train_latent(FIXTURE, SOURCE, TARGET, seed=0)
 
 
 def random_batch(model: LatentModel, rows: int, seed: int) -> dict:
@@ -367,13 +367,13 @@ def test_pairwise_diff_uncertainty_matches_numpy():
 
 def test_step_samples_elites_with_ensemble_std_noise():
     model = LatentModel(TINY, OBS, ACT)
-    dynamics = Dynamics(model.init(jax.random.PRNGKey(10)), jnp.asarray([0, 2], jnp.int32), model)
+    dynamics = LatentDynamics(model.init(jax.random.PRNGKey(10)), jnp.asarray([0, 2], jnp.int32), model)
     rng = np.random.default_rng(11)
     rows = 4000
     obs = jnp.asarray(rng.normal(size=(rows, OBS)), jnp.float32)
     act = jnp.asarray(rng.uniform(-1, 1, (rows, ACT)), jnp.float32)
     key = jax.random.PRNGKey(12)
-    d = jax.jit(step_details)(dynamics, obs, act, key)
+    d = jax.jit(step_details)(dynamics, obs, act, key, penalty=0.1)
 
     means = np_predict(model, dynamics.params, np.asarray(obs), np.asarray(act))
     reward_heads = np_reward(dynamics.params, np.asarray(obs), np.asarray(act), np.asarray(d.next_obs))
@@ -395,12 +395,12 @@ def test_step_samples_elites_with_ensemble_std_noise():
     np.testing.assert_allclose(np.asarray(d.reward), np.asarray(d.raw_reward) - 0.1 * u, rtol=1e-5, atol=1e-6)
 
     jit_step = jax.jit(functools.partial(step, block_rows=rows))  # one block: step_details' draws
-    next_obs, reward, uncertainty = jit_step(dynamics, obs, act, key)
+    next_obs, reward, uncertainty = jit_step(dynamics, obs, act, key, penalty=0.1)
     np.testing.assert_allclose(np.asarray(next_obs), np.asarray(d.next_obs), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(reward), np.asarray(d.reward), rtol=1e-5, atol=1e-6)
-    raw = jit_step(dynamics, obs, act, key, beta=0.0)[1]  # beta = 0: the raw reward
+    raw = jit_step(dynamics, obs, act, key, penalty=0.0)[1]  # penalty = 0: the raw reward
     np.testing.assert_allclose(np.asarray(raw), np.asarray(d.raw_reward), rtol=1e-5, atol=1e-6)
-    other = jit_step(dynamics, obs, act, jax.random.PRNGKey(13))[0]
+    other = jit_step(dynamics, obs, act, jax.random.PRNGKey(13), penalty=0.1)[0]
     assert not np.allclose(np.asarray(other), np.asarray(next_obs))
 
 
@@ -408,20 +408,22 @@ def test_step_actions_shares_the_encoder_and_blocks_large_batches():
     """Several action sets from the same states, and rows beyond `block_rows` in padded blocks with
     their own keys: each block equals `step_details` on that block."""
     model = LatentModel(TINY, OBS, ACT)
-    dynamics = Dynamics(model.init(jax.random.PRNGKey(10)), jnp.asarray([0, 2], jnp.int32), model)
+    dynamics = LatentDynamics(model.init(jax.random.PRNGKey(10)), jnp.asarray([0, 2], jnp.int32), model)
     rng = np.random.default_rng(3)
     rows, block = 10, 4
     obs = jnp.asarray(rng.normal(size=(rows, OBS)), jnp.float32)
     acts = tuple(jnp.asarray(rng.uniform(-1, 1, (rows, ACT)), jnp.float32) for _ in range(2))
     key = jax.random.PRNGKey(4)
-    results = jax.jit(functools.partial(step_actions, block_rows=block, beta=5.0))(dynamics, obs, acts, key)
+    results = jax.jit(functools.partial(step_actions, block_rows=block, penalty=5.0))(
+        dynamics, obs, acts, key
+    )
     assert len(results) == 2 and all(r[0].shape == (rows, OBS) and r[1].shape == (rows,) for r in results)
     padded_obs = jnp.pad(obs, ((0, 2), (0, 0)))
     for b, block_key in enumerate(jax.random.split(key, 3)):
         for i, act_key in enumerate(jax.random.split(block_key, 2)):
             cut = slice(b * block, (b + 1) * block)
             d = step_details(
-                dynamics, padded_obs[cut], jnp.pad(acts[i], ((0, 2), (0, 0)))[cut], act_key, beta=5.0
+                dynamics, padded_obs[cut], jnp.pad(acts[i], ((0, 2), (0, 0)))[cut], act_key, penalty=5.0
             )
             n = min(block, rows - b * block)
             for got, want in zip(results[i], (d.next_obs, d.reward, d.uncertainty), strict=True):
@@ -429,8 +431,8 @@ def test_step_actions_shares_the_encoder_and_blocks_large_batches():
                     np.asarray(got[cut][:n]), np.asarray(want[:n]), rtol=1e-5, atol=1e-6
                 )
     # a single action set in one block is `step` with the key itself
-    single = step(dynamics, obs, acts[0], key)
-    d = step_details(dynamics, obs, acts[0], key)
+    single = step(dynamics, obs, acts[0], key, penalty=0.1)
+    d = step_details(dynamics, obs, acts[0], key, penalty=0.1)
     np.testing.assert_allclose(np.asarray(single[0]), np.asarray(d.next_obs), rtol=1e-6)
 
 
@@ -456,7 +458,7 @@ def test_step_inside_a_scanned_rollout(trained):
         def body(carry, k):
             state, alive = carry
             act = jnp.tanh(state[:, :ACT])  # stand-in policy
-            next_obs, reward, u = step(dynamics, state, act, k, beta=0.1)
+            next_obs, reward, u = step(dynamics, state, act, k, penalty=0.1)
             done = done_fn(next_obs)
             return (next_obs, alive & ~done), (next_obs, reward, u, done)
 
@@ -534,7 +536,7 @@ def test_training_restores_snapshots_and_picks_elites(trained):
 def test_early_stopping_on_a_toy_problem():
     config = dataclasses.replace(TINY, improvement_threshold=0.3, max_epochs_since_update=2, max_epochs=30)
     epochs = []
-    _, info = train_dynamics(config, SOURCE, TARGET, seed=0, progress=lambda m: epochs.append(m["epoch"]))
+    _, info = train_latent(config, SOURCE, TARGET, seed=0, progress=lambda m: epochs.append(m["epoch"]))
     assert info.stop_reason == "early_stop" and info.epochs < 30
     assert epochs == list(range(1, info.epochs + 1))
     best, epoch, reason = replay_early_stopping(info.target_val_history, 0.3, 2, 30)
@@ -545,9 +547,9 @@ def test_early_stopping_on_a_toy_problem():
 
 def test_training_is_deterministic_for_a_seed():
     config = dataclasses.replace(TINY, max_epochs=1)
-    a, info_a = train_dynamics(config, SOURCE, TARGET, seed=3)
-    b, info_b = train_dynamics(config, SOURCE, TARGET, seed=3)
-    c, _ = train_dynamics(config, SOURCE, TARGET, seed=4)
+    a, info_a = train_latent(config, SOURCE, TARGET, seed=3)
+    b, info_b = train_latent(config, SOURCE, TARGET, seed=3)
+    c, _ = train_latent(config, SOURCE, TARGET, seed=4)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert info_a.target_val_history == info_b.target_val_history
@@ -572,9 +574,7 @@ def test_variants_train_one_epoch(name):
     config = VARIANTS[name]
     phases = []
     source = None if config.train_domains == "target_only" else SOURCE
-    params, info = train_dynamics(
-        config, source, TARGET, seed=0, progress=lambda m: phases.append(m["phase"])
-    )
+    params, info = train_latent(config, source, TARGET, seed=0, progress=lambda m: phases.append(m["phase"]))
     assert set(params) == set(LatentModel(config, OBS, ACT).blocks())
     assert np.all(np.isfinite(info.best_holdout_mse)) and len(info.elites) == 2
     # target: 3 passes x 5 batches; source: 15 batches; combined: one pass over 480 + 160 rows
@@ -592,8 +592,8 @@ def test_variants_train_one_epoch(name):
 
 def test_max_source_rows_trains_on_a_subset_and_keeps_the_holdouts():
     full_config = dataclasses.replace(TINY, max_epochs=1)
-    _, full = train_dynamics(full_config, SOURCE, TARGET, seed=0)
-    _, capped = train_dynamics(dataclasses.replace(full_config, max_source_rows=96), SOURCE, TARGET, seed=0)
+    _, full = train_latent(full_config, SOURCE, TARGET, seed=0)
+    _, capped = train_latent(dataclasses.replace(full_config, max_source_rows=96), SOURCE, TARGET, seed=0)
     # ceil(96/32) source steps instead of ceil(480/32), then the same 3 x 5 target steps
     assert (full.grad_steps, capped.grad_steps) == (15 + 15, 3 + 15)
     assert capped.source_holdout == full.source_holdout and capped.target_holdout == full.target_holdout
@@ -650,7 +650,7 @@ def test_cache_round_trip(tmp_path, monkeypatch, trained):
     def no_training(*args, **kwargs):
         raise AssertionError("should have loaded the cached model")
 
-    monkeypatch.setattr(cache, "train_dynamics", no_training)
+    monkeypatch.setattr(artifact, "train_latent", no_training)
     loaded, loaded_info = load_or_train(config, SOURCE, TARGET, seed=0)
     assert loaded_info == info
     for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(loaded), strict=True):
@@ -675,7 +675,8 @@ def test_concurrent_users_of_one_model_train_it_once(tmp_path):
         time.sleep(0.3)
         return ("model",)
 
-    def save(path, model):
+    def save(path, result):  # mobody.artifacts.cached passes the whole result
+        (model,) = result
         path.write_text(model)
 
     def load(path):
@@ -683,5 +684,5 @@ def test_concurrent_users_of_one_model_train_it_once(tmp_path):
 
     path = tmp_path / "dynamics" / "m.msgpack"
     with concurrent.futures.ThreadPoolExecutor(4) as pool:  # flock is per open file: threads count
-        results = list(pool.map(lambda _: cache.cached(path, load, train, save), range(4)))
+        results = list(pool.map(lambda _: cached(path, load, train, save), range(4)))
     assert results == [("model",)] * 4 and len(calls) == 1

@@ -13,6 +13,7 @@ import pytest
 from mobody import dynamics as dyn
 from mobody.algos import mobody
 from mobody.algos.base import Spec
+from mobody.algos.protocol import from_module, untrained_models
 from mobody.data.dataset import Dataset
 from mobody.train import Run, TrainConfig, buffers_from
 
@@ -51,10 +52,11 @@ def test_q_weights_formula_and_clamp():
 
 
 def periodic_once(config):
-    buffers = mobody.bench_setup(config, SPEC, buffers_from(DATA), jax.random.PRNGKey(0))
+    buffers = buffers_from(DATA)
+    models = untrained_models(from_module(mobody), config, SPEC, jax.random.PRNGKey(0))
     state = mobody.init(config, SPEC, jax.random.PRNGKey(1))
-    new = jax.jit(lambda s, b, k: mobody.periodic(config, SPEC, s, b, k))(
-        state, buffers, jax.random.PRNGKey(2)
+    new = jax.jit(lambda s, b, m, k: mobody.periodic(config, SPEC, s, b, m, k))(
+        state, buffers, models, jax.random.PRNGKey(2)
     )
     return buffers, new
 
@@ -172,15 +174,16 @@ def test_scanned_chunk_with_rollouts_equals_step_by_step():
     from mobody.train import make_chunk, make_step
 
     config = dataclasses.replace(SMOKE, rollout_period=2)
-    buffers = mobody.bench_setup(config, SPEC, buffers_from(DATA), jax.random.PRNGKey(3))
+    buffers = buffers_from(DATA)
+    models = untrained_models(from_module(mobody), config, SPEC, jax.random.PRNGKey(3))
     state = mobody.init(config, SPEC, jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(5)
-    chunked, _ = make_chunk(mobody, config, SPEC, 4)(state, buffers, key)
+    chunked, _ = make_chunk(mobody, config, SPEC, 4)(state, buffers, models, key)
     step = jax.jit(make_step(mobody, config, SPEC))
     looped = state
     for i, step_key in enumerate(jax.random.split(key, 4)):
         if i % 2 == 0:
-            looped = mobody.periodic(config, SPEC, looped, buffers, jax.random.fold_in(step_key, 1))
+            looped = mobody.periodic(config, SPEC, looped, buffers, models, jax.random.fold_in(step_key, 1))
         looped, _ = step(looped, buffers, step_key)
     assert int(chunked.buffer.size) == int(looped.buffer.size) > 0
     for a, b in zip(jax.tree.leaves(chunked), jax.tree.leaves(looped), strict=True):

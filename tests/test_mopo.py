@@ -13,11 +13,13 @@ import numpy as np
 import pytest
 
 from mobody import dynamics as dyn
-from mobody.algos import mopo, sac
+from mobody import sac
+from mobody.algos import mopo
 from mobody.algos.base import Spec
+from mobody.algos.protocol import from_module, untrained_models
 from mobody.data.dataset import Dataset
 from mobody.dynamics import gaussian
-from mobody.dynamics.training import EarlyStopping
+from mobody.dynamics.fitting import EarlyStopping
 from mobody.train import Run, TrainConfig, buffers_from
 
 TASK = "hopper-gravity-2.0"
@@ -323,16 +325,14 @@ def test_batch_mixes_real_and_model_rows():
         "source": ("source", 6),
         "target": ("target", 6),
     }
-    buffers = mopo.bench_setup(balanced, SPEC, buffers_from(DATA), jax.random.PRNGKey(0))
-    assert {"source", "target", "real", "dynamics"} <= set(buffers)
+    models = untrained_models(from_module(mopo), balanced, SPEC, jax.random.PRNGKey(0))
+    buffers = mopo.setup(balanced, SPEC, buffers_from(DATA), models, jax.random.PRNGKey(0))
+    assert {"source", "target", "real"} <= set(buffers) and set(models) == {"dynamics"}
     assert buffers["real"]["rewards"].shape[0] == 800  # source rows, then target rows
-    assert set(mopo.bench_setup(SMOKE, SPEC, buffers_from(DATA), jax.random.PRNGKey(0))) == {
-        "real",
-        "dynamics",
-    }
+    assert set(mopo.setup(SMOKE, SPEC, buffers_from(DATA), models, jax.random.PRNGKey(0))) == {"real"}
     state = mopo.init(balanced, SPEC, jax.random.PRNGKey(1))
-    state = jax.jit(lambda s, b, k: mopo.periodic(balanced, SPEC, s, b, k))(
-        state, buffers, jax.random.PRNGKey(2)
+    state = jax.jit(lambda s, b, m, k: mopo.periodic(balanced, SPEC, s, b, m, k))(
+        state, buffers, models, jax.random.PRNGKey(2)
     )
     batch = {name: random_rows(size, i) for i, (name, (_, size)) in enumerate(mopo.draws(balanced).items())}
     new, metrics = jax.jit(lambda s, b, k: mopo.update(balanced, SPEC, s, b, k))(
@@ -349,10 +349,11 @@ def test_batch_mixes_real_and_model_rows():
 
 
 def rollout_once(config):
-    buffers = mopo.bench_setup(config, SPEC, buffers_from(DATA), jax.random.PRNGKey(0))
+    models = untrained_models(from_module(mopo), config, SPEC, jax.random.PRNGKey(0))
+    buffers = mopo.setup(config, SPEC, buffers_from(DATA), models, jax.random.PRNGKey(0))
     state = mopo.init(config, SPEC, jax.random.PRNGKey(1))
-    return jax.jit(lambda s, b, k: mopo.periodic(config, SPEC, s, b, k))(
-        state, buffers, jax.random.PRNGKey(2)
+    return jax.jit(lambda s, b, m, k: mopo.periodic(config, SPEC, s, b, m, k))(
+        state, buffers, models, jax.random.PRNGKey(2)
     )
 
 

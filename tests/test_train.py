@@ -44,7 +44,7 @@ def test_scanned_chunk_equals_step_by_step():
     buffers = buffers_from(DATA)
     state = td3bc.init(TINY, spec, jax.random.PRNGKey(0))
     key = jax.random.PRNGKey(5)
-    chunked, _ = make_chunk(td3bc, TINY, spec, 4)(state, buffers, key)
+    chunked, _ = make_chunk(td3bc, TINY, spec, 4)(state, buffers, {}, key)
     step = jax.jit(make_step(td3bc, TINY, spec))
     looped = state
     for step_key in jax.random.split(key, 4):
@@ -155,7 +155,7 @@ class CountingAlgo:
         return state["step"]
 
     @staticmethod
-    def periodic(config, spec, state, buffers, key):
+    def periodic(config, spec, state, buffers, models, key):
         runs = state["runs"].at[state["n"]].set(state["step"])
         return {"step": state["step"], "runs": runs, "n": state["n"] + 1}
 
@@ -169,7 +169,7 @@ def test_periodic_phase_runs_before_every_period_start(period):
     spec = Spec(11, 3, 100)
     chunk = make_chunk(CountingAlgo, period, spec, 10)
     for start in range(2):
-        state, _ = chunk(state, buffers, jax.random.PRNGKey(start))
+        state, _ = chunk(state, buffers, {}, jax.random.PRNGKey(start))
     expected = list(range(0, 20, period))
     assert np.asarray(state["runs"][: len(expected)]).tolist() == expected
     assert int(state["n"]) == len(expected) and int(state["step"]) == 20

@@ -1,4 +1,5 @@
-"""Networks shared by the algorithms: MLPs, critic ensembles (vmapped), actors."""
+"""Networks shared by the algorithms: MLPs, critic ensembles (vmapped), actors, and the optimiser
+steps every learner uses (Adam step, Polyak update, critic regression)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from collections.abc import Callable, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -99,3 +101,35 @@ def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, actions: jax.Arr
     z = (pre_tanh - mean) * jnp.exp(-log_std)
     gaussian_log_prob = -0.5 * (z**2 + jnp.log(2 * jnp.pi)) - log_std
     return jnp.sum(gaussian_log_prob - jnp.log1p(-(actions**2)), axis=-1)
+
+
+# --- optimiser steps ---
+
+
+def soft_update(params, target_params, tau: float):
+    return optax.incremental_update(params, target_params, tau)
+
+
+def adam_step(tx: optax.GradientTransformation, grads, opt_state, params):
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
+def cosine_adam(lr: float, total_steps: int) -> optax.GradientTransformation:
+    """Adam with the learning rate annealed to 0 over the run (PyTorch CosineAnnealingLR)."""
+    return optax.adam(optax.cosine_decay_schedule(lr, max(total_steps, 1)))
+
+
+def critic_regression_step(critic, tx, params, opt_state, observations, actions, target_q):
+    """One Adam step of sum_i MSE(Q_i(s, a), y) for a critic ensemble (y already detached).
+
+    Returns (params, opt_state, loss, mean Q): the critic update shared by every algorithm.
+    """
+
+    def loss_fn(p):
+        q = critic.apply(p, observations, actions)
+        return ((q - target_q) ** 2).mean(1).sum(), q.mean()
+
+    (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    params, opt_state = adam_step(tx, grads, opt_state, params)
+    return params, opt_state, loss, q_mean

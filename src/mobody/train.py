@@ -30,7 +30,10 @@ import orbax.checkpoint as ocp
 
 from mobody.algos import ALGORITHMS
 from mobody.algos.base import Spec
+from mobody.algos.protocol import from_module
+from mobody.artifacts import Progress, obtain_models
 from mobody.data.dataset import Dataset
+from mobody.data.store import atomic_path
 from mobody.envs import get_task, normalized_score
 from mobody.errors import MobodyError
 from mobody.evaluate import VectorRollout
@@ -57,31 +60,26 @@ class TrainConfig:
     """Also log metrics to TensorBoard (tensorboardX) or Weights & Biases."""
 
 
-def smoke_config(algo_config):
-    """An algorithm config shrunk for tests: the algorithm's own `smoke` if it has one, else every
-    hidden_dims field (nested configs too) set to 32x32."""
-    module = next((m for m in ALGORITHMS.values() if isinstance(algo_config, m.Config)), None)
-    if module is not None and hasattr(module, "smoke"):
-        return module.smoke(algo_config)
-    changes = {}
-    for field in dataclasses.fields(algo_config):
-        value = getattr(algo_config, field.name)
-        if field.name.endswith("hidden_dims"):
-            changes[field.name] = (32, 32)
-        elif dataclasses.is_dataclass(value):
-            changes[field.name] = smoke_config(value)
-    return dataclasses.replace(algo_config, **changes)
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """`mobody train --preset`: how the algorithm config is shrunk, the training settings, the data."""
+
+    smoke: bool
+    """Apply the algorithm's `smoke` hook (tiny networks and phases)."""
+    train: TrainConfig
+    data: str
+    """Dataset preset built when the task has none (`mobody data make --preset`)."""
+
+    def algo_config(self, algo, config):
+        return algo.smoke(config) if self.smoke else config
 
 
-PRESETS: dict[str, tuple[Callable, TrainConfig, str]] = {
-    "default": (lambda config: config, TrainConfig(), "medium"),
-    "smoke": (
-        smoke_config,
-        TrainConfig(steps=200, eval_every=100, eval_episodes=2, final_eval_episodes=2),
-        "smoke",
+PRESETS: dict[str, Preset] = {
+    "default": Preset(False, TrainConfig(), "medium"),
+    "smoke": Preset(
+        True, TrainConfig(steps=200, eval_every=100, eval_episodes=2, final_eval_episodes=2), "smoke"
     ),
 }
-"""`mobody train --preset`: (algorithm-config transform, training settings, dataset preset)."""
 
 
 class TrainingDiverged(MobodyError):
@@ -109,6 +107,7 @@ def buffers_from(datasets: dict[str, Dataset]) -> dict[str, dict[str, jax.Array]
 
 def make_step(algo, config, spec: Spec) -> Callable:
     """(state, buffers, key) -> (state, metrics): sample the algorithm's draws, update once."""
+    algo = from_module(algo, required=("draws", "update"))
     draws = algo.draws(config)
 
     def sample(buffers, key):
@@ -128,16 +127,18 @@ def make_step(algo, config, spec: Spec) -> Callable:
 
 
 def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
-    """jit(state, buffers, key) -> (state, mean metrics): `length` scanned steps, the i-th with
-    key `split(key, length)[i]` (so a chunk equals the same steps done one by one).
+    """jit(state, buffers, models, key) -> (state, mean metrics): `length` scanned steps, the i-th
+    with key `split(key, length)[i]` (so a chunk equals the same steps done one by one).
 
     An algorithm with a periodic phase (`period(config)` steps apart, e.g. MOBODY's model
-    rollouts) gets `periodic(config, spec, state, buffers, key)` before every step whose index
-    is a multiple of the period: structurally (a scan of [periodic; inner scan]) when the period
-    divides the chunk, else by a per-step `lax.cond`. Chunks start at multiples of their length.
+    rollouts) gets `periodic(config, spec, state, buffers, models, key)` before every step whose
+    index is a multiple of the period: structurally (a scan of [periodic; inner scan]) when the
+    period divides the chunk, else by a per-step `lax.cond`. Chunks start at multiples of their
+    length.
     """
+    algo = from_module(algo, required=("draws", "update"))
     step = make_step(algo, config, spec)
-    period = algo.period(config) if hasattr(algo, "period") else None
+    period = algo.period(config)
 
     def plain(state, buffers, keys):
         def body(state, step_key):
@@ -145,7 +146,7 @@ def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
 
         return jax.lax.scan(body, state, keys)
 
-    def chunk(state, buffers, key):
+    def chunk(state, buffers, models, key):
         keys = jax.random.split(key, length)
         if period is None:
             state, metrics = plain(state, buffers, keys)
@@ -153,7 +154,7 @@ def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
 
             def block(state, block_keys):
                 periodic_key = jax.random.fold_in(block_keys[0], 1)
-                state = algo.periodic(config, spec, state, buffers, periodic_key)
+                state = algo.periodic(config, spec, state, buffers, models, periodic_key)
                 return plain(state, buffers, block_keys)
 
             state, metrics = jax.lax.scan(
@@ -166,7 +167,10 @@ def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
                 due = (algo.step_count(state) % period) == 0
                 periodic_key = jax.random.fold_in(step_key, 1)
                 state = jax.lax.cond(
-                    due, lambda s: algo.periodic(config, spec, s, buffers, periodic_key), lambda s: s, state
+                    due,
+                    lambda s: algo.periodic(config, spec, s, buffers, models, periodic_key),
+                    lambda s: s,
+                    state,
                 )
                 return step(state, buffers, step_key)
 
@@ -231,7 +235,10 @@ class Run:
         train_config: TrainConfig,
         datasets: dict[str, Dataset],
         data_info: dict | None = None,
+        artifact_progress: Callable[[str], Progress | None] | None = None,
     ):
+        """`artifact_progress(label)`: the per-epoch progress callback of each pretrained artifact
+        the run trains (none when it is cached)."""
         if algo_name not in ALGORITHMS:
             raise MobodyError(f"unknown algorithm {algo_name!r}; choose from {', '.join(ALGORITHMS)}")
         if train_config.steps < 1 or train_config.eval_every < 1:
@@ -243,6 +250,7 @@ class Run:
         first = next(iter(datasets.values()))
         self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps, self.task)
         self.datasets = datasets
+        self.artifact_progress = artifact_progress
         self.data_info = data_info or {
             name: {"checksum": d.checksum(), "size": len(d), "path": d.metadata.get("path")}
             for name, d in datasets.items()
@@ -268,7 +276,7 @@ class Run:
         }
 
     @classmethod
-    def resume(cls, run_dir: Path, datasets: dict[str, Dataset]) -> Run:
+    def resume(cls, run_dir: Path, datasets: dict[str, Dataset], artifact_progress=None) -> Run:
         config_path = Path(run_dir) / "config.json"
         if not config_path.exists():
             raise MobodyError(f"{run_dir}: not a run directory (no config.json)")
@@ -287,13 +295,19 @@ class Run:
             from_dict(TrainConfig, saved["train"]),
             datasets,
             data_info=saved["data"],
+            artifact_progress=artifact_progress,
         )
 
-    def run(self, progress: Callable[[int, int, dict], None] | None = None) -> RunResult:
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+    def create(self) -> None:
+        """Write the run directory's config.json (atomically) unless it is there: the run is then
+        resumable with `Run.resume` / `mobody train --resume`."""
         config_path = self.run_dir / "config.json"
         if not config_path.exists():
-            config_path.write_text(json.dumps(self.resolved_config(), indent=2))
+            with atomic_path(config_path) as tmp:
+                tmp.write_text(json.dumps(self.resolved_config(), indent=2))
+
+    def run(self, progress: Callable[[int, int, dict], None] | None = None) -> RunResult:
+        self.create()
         train = self.train_config
         key = jax.random.PRNGKey(train.seed)
         init_key, chunk_key = jax.random.split(key)
@@ -305,10 +319,9 @@ class Run:
             step = latest
         evaluations = self._read_metrics(upto=step)
         buffers = buffers_from(self.datasets)
-        if hasattr(self.algo, "setup"):  # e.g. MOBODY: relabel source rewards, attach the dynamics model
-            buffers = self.algo.setup(
-                self.config, self.spec, buffers, self.datasets, jax.random.fold_in(key, 7)
-            )
+        # pretrained artifacts (e.g. MOBODY's dynamics model): loaded from the cache or trained once
+        models = obtain_models(self.algo.artifacts(self.config), self.datasets, self.artifact_progress)
+        buffers = self.algo.setup(self.config, self.spec, buffers, models, jax.random.fold_in(key, 7))
         chunks: dict[int, Callable] = {}
         policy = jax.jit(lambda s, obs: self.algo.act(self.config, self.spec, s, obs))
         evaluator = VectorRollout(self.task, "target", train.eval_episodes)
@@ -324,10 +337,12 @@ class Run:
                 if length not in chunks:
                     chunks[length] = make_chunk(self.algo, self.config, self.spec, length)
                     start = time.perf_counter()
-                    chunks[length] = chunks[length].lower(state, buffers, chunk_key).compile()
+                    chunks[length] = chunks[length].lower(state, buffers, models, chunk_key).compile()
                     timings["compile_seconds"] += time.perf_counter() - start
                 start = time.perf_counter()
-                new_state, metrics = chunks[length](state, buffers, jax.random.fold_in(chunk_key, step))
+                new_state, metrics = chunks[length](
+                    state, buffers, models, jax.random.fold_in(chunk_key, step)
+                )
                 metrics = {k: float(v) for k, v in metrics.items()}
                 timings["train_seconds"] += time.perf_counter() - start
                 if not (all(np.isfinite(list(metrics.values()))) and all_finite(new_state)):
@@ -454,10 +469,28 @@ def _external_logger(kind: str, run_dir: Path, config: dict):
     return None
 
 
+RUN_ENTRIES = frozenset(
+    {"config.json", "metrics.jsonl", "result.json", "checkpoints", "tensorboard", "wandb"}
+)
+"""What a run directory holds: `fresh_run_dir(..., overwrite=True)` removes these and nothing else."""
+
+
 def fresh_run_dir(path: Path, overwrite: bool) -> Path:
+    """`path`, empty or absent, for a new run. With `overwrite`, a previous *run* there is removed;
+    a directory holding anything a run does not write is never touched."""
     path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise MobodyError(f"{path} is a file, not a run directory")
     if path.exists() and any(path.iterdir()):
         if not overwrite:
             raise MobodyError(f"{path} already holds a run; use --resume {path} to continue or --overwrite")
-        shutil.rmtree(path)
+        foreign = sorted(entry.name for entry in path.iterdir() if entry.name not in RUN_ENTRIES)
+        if foreign or not (path / "config.json").exists():
+            shown = ", ".join(foreign[:5]) or "no config.json"
+            raise MobodyError(
+                f"{path} is not a mobody run directory ({shown}); --overwrite only replaces runs:"
+                " choose another --out"
+            )
+        for entry in path.iterdir():
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
     return path

@@ -1,5 +1,16 @@
-"""Offline RL algorithms, one file each (see `mobody.algos.base` for the shared interface)."""
+"""Offline RL algorithms, one file each, all of the shape `mobody.algos.protocol.Algorithm`.
+
+`ALGORITHMS` is the one registry: the CLI's `--algo` choices and per-algorithm options, the grid
+runner and the benchmarks are generated from it. Adding an algorithm is one new file and one
+entry in the tuple below (docs/architecture.md).
+"""
 
 from mobody.algos import dara, iql, mobody, mopo, td3bc
+from mobody.algos.protocol import Algorithm, AlgorithmModule, from_module
 
-ALGORITHMS = {module.NAME: module for module in (td3bc, iql, dara, mopo, mobody)}
+ALGORITHMS: dict[str, AlgorithmModule] = {
+    module.NAME: from_module(module) for module in (td3bc, iql, dara, mopo, mobody)
+}
+"""name -> the algorithm (its module, with the protocol's defaults for the hooks it leaves out)."""
+
+__all__ = ["ALGORITHMS", "Algorithm", "AlgorithmModule", "from_module"]

@@ -27,8 +27,8 @@ import jax.numpy as jnp
 import optax
 
 from mobody.algos import iql
-from mobody.algos.base import Spec, adam_step, concat
-from mobody.nets import MLP
+from mobody.algos.base import Spec, concat
+from mobody.nets import MLP, adam_step
 
 NAME = "dara"
 

@@ -24,17 +24,17 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody.algos.base import (
-    Batch,
-    Spec,
+from mobody.algos.base import Batch, Spec, concat, real_draws
+from mobody.nets import (
+    MLP,
+    CriticEnsemble,
+    TanhGaussianActor,
     adam_step,
-    concat,
     cosine_adam,
     critic_regression_step,
-    real_draws,
     soft_update,
+    tanh_gaussian_log_prob,
 )
-from mobody.nets import MLP, CriticEnsemble, TanhGaussianActor, tanh_gaussian_log_prob
 
 NAME = "iql"
 

@@ -32,21 +32,20 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody import dynamics as dyn
 from mobody import model_buffer
 from mobody.algos import dara
-from mobody.algos.base import (
-    Spec,
+from mobody.algos.base import Spec, concat, init_actor_critic, real_draws
+from mobody.algos.iql import expectile_loss
+from mobody.dynamics import latent, termination
+from mobody.envs import get_task
+from mobody.nets import (
+    MLP,
+    CriticEnsemble,
+    DeterministicActor,
     adam_step,
-    concat,
     critic_regression_step,
-    init_actor_critic,
-    real_draws,
     soft_update,
 )
-from mobody.algos.iql import expectile_loss
-from mobody.envs import get_task
-from mobody.nets import MLP, CriticEnsemble, DeterministicActor
 
 NAME = "mobody"
 
@@ -110,7 +109,7 @@ class Config:
     """Model rows with uncertainty above this are dropped."""
     model_buffer_size: int = 1_000_000
     """Capacity of the FIFO model buffer."""
-    dynamics: dyn.Config = dyn.Config()
+    dynamics: latent.Config = latent.Config()
     """The latent dynamics model (see docs/dynamics.md)."""
     dynamics_variant: str = "mobody"
     """mobody, no_cycle (A3), target_only (A1), combined or pretrain_finetune (Table 3)."""
@@ -180,30 +179,24 @@ def init(config: Config, spec: Spec, key: jax.Array) -> State:
 # --- setup: dynamics model and the static DARA relabelling ---
 
 
-def dynamics_config(config: Config) -> dyn.Config:
-    return dyn.variant_config(config.dynamics_variant, config.dynamics)
+def dynamics_config(config: Config) -> latent.Config:
+    return latent.variant_config(config.dynamics_variant, config.dynamics)
 
 
-def prepare(config: Config, datasets: dict, progress=None) -> None:
-    """Train and cache the dynamics model ahead of the run (the benchmark runner does this once per
-    task, so the cells that share the model only load it)."""
-    if config.use_rollouts:
-        source, target = datasets["source"], datasets["target"]
-        dyn.load_or_train(dynamics_config(config), source, target, config.dynamics_seed, progress)
+def artifacts(config: Config) -> dict:
+    """The latent target-dynamics model (`mobody.dynamics.latent`), when rollouts are on; the
+    engine trains it once per config, data and `dynamics_seed`, and caches it."""
+    if not config.use_rollouts:
+        return {}
+    return {"dynamics": latent.LatentArtifact(dynamics_config(config), config.dynamics_seed)}
 
 
-def setup(config: Config, spec: Spec, buffers: dict, datasets: dict, key: jax.Array) -> dict:
-    buffers = dict(buffers)
-    if config.use_rollouts:
-        params, info = dyn.load_or_train(
-            dynamics_config(config), datasets["source"], datasets["target"], config.dynamics_seed
-        )
-        buffers["dynamics"] = dyn.make_dynamics(params, info)
-    if config.use_dara:
-        buffers["source"] = dict(buffers["source"]) | {
-            "rewards": relabel_source_rewards(config, spec, buffers, key)
-        }
-    return buffers
+def setup(config: Config, spec: Spec, buffers: dict, models: dict, key: jax.Array) -> dict:
+    """The static DARA relabelling of every source reward (penalty_type dara)."""
+    if not config.use_dara:
+        return buffers
+    source = dict(buffers["source"]) | {"rewards": relabel_source_rewards(config, spec, buffers, key)}
+    return dict(buffers) | {"source": source}
 
 
 def relabel_source_rewards(config: Config, spec: Spec, buffers: dict, key: jax.Array) -> jax.Array:
@@ -247,11 +240,11 @@ def relabel_source_rewards(config: Config, spec: Spec, buffers: dict, key: jax.A
 # --- periodic: model rollouts into the FIFO buffer ---
 
 
-def periodic(config: Config, spec: Spec, state: State, buffers: dict, key: jax.Array) -> State:
+def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: dict, key: jax.Array) -> State:
     """Refresh the model data (spec §7) with the current deterministic actor."""
     actor = _nets(config, spec)[0]
-    dynamics = buffers["dynamics"]
-    done_fn = dyn.termination(get_task(spec.task).robot)
+    dynamics = models["dynamics"]
+    done_fn = termination(get_task(spec.task).robot)
     source_key, target_key, rollout_key = jax.random.split(key, 3)
     source, target = buffers["source"], buffers["target"]
     source_rows = jax.random.randint(source_key, (config.source_starts,), 0, source["rewards"].shape[0])
@@ -260,7 +253,7 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, key: jax.A
 
     def model_steps(obs, actions, k):
         """[(next_obs, reward, uncertainty, done)] per action set, phi_E(obs) computed once."""
-        results = dyn.step_actions(dynamics, obs, actions, k, beta=config.penalty)
+        results = latent.step_actions(dynamics, obs, actions, k, penalty=config.penalty)
         return [(next_obs, reward, u, done_fn(next_obs)) for next_obs, reward, u in results]
 
     def insert(buffer, obs, act, outcome, keep):
@@ -388,7 +381,7 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
         "actor_loss": actor_loss,
         "bc_loss": bc_loss,
         "q": q_mean,
-        "bc_weight": weights.mean(),
+        "bc_row_weight": weights.mean(),
         "value_loss": value_loss,
         "model_rows": state.buffer.size.astype(jnp.float32),
     }
@@ -422,12 +415,3 @@ def smoke(config: Config) -> Config:
         model_buffer_size=5_000,
         dynamics=tiny_dynamics,
     )
-
-
-def bench_setup(config: Config, spec: Spec, buffers: dict, key: jax.Array) -> dict:
-    """What `setup` provides, without training anything: an untrained dynamics model (for speed
-    benchmarks, where the cost of a step does not depend on what the model has learned)."""
-    dynamics_cfg = dynamics_config(config)
-    model = dyn.LatentModel(dynamics_cfg, spec.obs_dim, spec.act_dim)
-    elites = jnp.arange(dynamics_cfg.num_elites, dtype=jnp.int32)
-    return dict(buffers) | {"dynamics": dyn.Dynamics(params=model.init(key), elites=elites, model=model)}

@@ -13,7 +13,7 @@ Figure 1: dynamics learned from D_src ∪ D_trg resemble the source).
   is r^ - penalty * max_k ||sigma_k||; terminated branches stop (the task's termination rule of
   `mobody.dynamics.termination`); every transition goes to a FIFO model buffer of
   rollout_starts x rollout_length x model_retain_epochs rows.
-- **every step**: SAC with automatic entropy tuning (`mobody.algos.sac`, OfflineRL-Kit's
+- **every step**: SAC with automatic entropy tuning (`mobody.sac`, OfflineRL-Kit's
   settings: actor lr 1e-4 with a cosine schedule stepped every 1,000 steps, alpha lr 1e-4,
   alpha clamped to <= 1) on 256 rows, `real_ratio` of them real (12) and the rest model rows
   (244). `balanced_real` splits the real part equally between source and target (the ODRL
@@ -34,11 +34,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody import dynamics as dyn
-from mobody import model_buffer
-from mobody.algos import sac
+from mobody import model_buffer, sac
 from mobody.algos.base import Spec, concat
-from mobody.dynamics import gaussian
+from mobody.dynamics import gaussian, termination
 
 NAME = "mopo"
 
@@ -144,35 +142,24 @@ def real_buffers(config: Config, buffers: dict) -> dict:
     return kept | {"real": pooled}
 
 
-def prepare(config: Config, datasets: dict, progress=None) -> None:
-    """Train and cache the dynamics model ahead of the run (the benchmark runner does this once per
-    task, so the cells that share the model only load it)."""
-    source, target = datasets["source"], datasets["target"]
-    gaussian.load_or_train(config.dynamics, source, target, config.dynamics_seed, progress)
+def artifacts(config: Config) -> dict:
+    """The Gaussian ensemble on D_src ∪ D_trg (`mobody.dynamics.gaussian`), trained once per
+    config, data and `dynamics_seed` by the engine, and cached."""
+    return {"dynamics": gaussian.GaussianArtifact(config.dynamics, config.dynamics_seed)}
 
 
-def setup(config: Config, spec: Spec, buffers: dict, datasets: dict, key: jax.Array) -> dict:
-    dynamics, _ = gaussian.load_or_train(
-        config.dynamics, datasets["source"], datasets["target"], config.dynamics_seed
-    )
-    return real_buffers(config, buffers) | {"dynamics": dynamics}
-
-
-def bench_setup(config: Config, spec: Spec, buffers: dict, key: jax.Array) -> dict:
-    """What `setup` provides, without training: an untrained model (for speed benchmarks, where
-    the cost of a step does not depend on what the model has learned)."""
-    dynamics = gaussian.untrained_dynamics(config.dynamics, spec.obs_dim, spec.act_dim, key)
-    return real_buffers(config, buffers) | {"dynamics": dynamics}
+def setup(config: Config, spec: Spec, buffers: dict, models: dict, key: jax.Array) -> dict:
+    return real_buffers(config, buffers)
 
 
 # --- periodic: model rollouts into the FIFO buffer ---
 
 
-def periodic(config: Config, spec: Spec, state: State, buffers: dict, key: jax.Array) -> State:
+def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: dict, key: jax.Array) -> State:
     """Roll the current stochastic policy out in the model from real start states."""
     agent = _agent(config, spec)
-    dynamics = buffers["dynamics"]
-    done_fn = dyn.termination(spec.task)
+    dynamics = models["dynamics"]
+    done_fn = termination(spec.task)
     real = buffers["real"]
     start_key, rollout_key = jax.random.split(key)
     rows = jax.random.randint(start_key, (config.rollout_starts,), 0, real["rewards"].shape[0])

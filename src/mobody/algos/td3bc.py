@@ -18,17 +18,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody.algos.base import (
-    Batch,
-    Spec,
-    adam_step,
-    concat,
-    critic_regression_step,
-    init_actor_critic,
-    real_draws,
-    soft_update,
-)
-from mobody.nets import CriticEnsemble, DeterministicActor
+from mobody.algos.base import Batch, Spec, concat, init_actor_critic, real_draws
+from mobody.nets import CriticEnsemble, DeterministicActor, adam_step, critic_regression_step, soft_update
 
 NAME = "td3bc"
 

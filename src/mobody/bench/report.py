@@ -405,7 +405,7 @@ def write_report(
     results_dir: str | Path, out: str | Path | None = None, metric: str = "final", reps: int = 2000
 ) -> dict:
     """Write the report files; their paths and the main table."""
-    from mobody.bench.runner import ResultsDir
+    from mobody.bench.results import ResultsDir
 
     root = Path(results_dir)
     if not root.is_dir():

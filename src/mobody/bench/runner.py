@@ -1,17 +1,13 @@
 """`mobody bench run`: train every cell of a grid, resumably, locally or on a Ray cluster.
 
-A results directory holds
-
-    grid.json               the options every cell is trained with (checked on a rerun)
-    runs/<cell>/            the cell's run directory (config.json, metrics.jsonl, checkpoints, result.json)
-    logs/<cell>.log         the cell's `mobody train` output
-    records/<cell>.json     one record per finished cell: config, versions, scores, curve, timings
-
-A cell with a record is done and skipped; a cell whose run directory has a config.json was
-interrupted and is resumed from its last checkpoint (`mobody train --resume`, which reproduces
-an uninterrupted run); anything else starts fresh. Datasets, and the dynamics models of
-model-based algorithms, are built once per task by the driver before any cell starts (they
-are cached in the data store, keyed by content), so cells only load them.
+The results directory's layout is `mobody.bench.results`. A cell with a record is done and
+skipped; any other cell runs as `mobody train --resume` of its run directory: the runner
+resolves each algorithm's config once (its `--set` items parsed on the algorithm's own Config,
+then the preset), writes a fresh cell's config.json itself, and an interrupted cell continues
+from its last checkpoint (which reproduces an uninterrupted run). Datasets, and the pretrained
+artifacts the algorithms declare (dynamics models), are built once per task by the driver
+before any cell starts (they are cached in the data store, keyed by content), so cells only
+load them.
 
 Each cell is one `mobody train` subprocess. The local backend runs `workers` of them at once;
 the Ray backend submits each as a task that needs `cpus_per_cell` CPUs, so the same grid
@@ -24,18 +20,18 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from mobody.algos import ALGORITHMS
 from mobody.bench.grid import Cell
-from mobody.data.store import atomic_path
+from mobody.bench.results import ResultsDir, build_record
 from mobody.errors import MobodyError
+from mobody.train import PRESETS, Run, fresh_run_dir
 
 GRID_FORMAT = 1
 
@@ -97,108 +93,55 @@ class Outcome:
     wall_seconds: float = 0.0
 
 
-class ResultsDir:
-    def __init__(self, root: str | os.PathLike):
-        self.root = Path(root)
-
-    def run_dir(self, cell: Cell) -> Path:
-        return self.root / "runs" / cell.name
-
-    def log_path(self, cell: Cell) -> Path:
-        return self.root / "logs" / f"{cell.name}.log"
-
-    def record_path(self, cell: Cell) -> Path:
-        return self.root / "records" / f"{cell.name}.json"
-
-    def records(self) -> list[dict]:
-        directory = self.root / "records"
-        if not directory.is_dir():
-            return []
-        return [json.loads(p.read_text()) for p in sorted(directory.glob("*.json"))]
-
-    def state(self, cell: Cell) -> str:
-        """done, resume or fresh."""
-        if self.record_path(cell).exists():
-            return "done"
-        if (self.run_dir(cell) / "config.json").exists():
-            return "resume"
-        return "fresh"
-
-    def write_record(self, record: dict) -> None:
-        cell = Cell(**record["cell"])
-        with atomic_path(self.record_path(cell)) as tmp:
-            tmp.write_text(json.dumps(record, indent=1))
-
-    def check_options(self, options: GridOptions) -> None:
-        """Write grid.json, or check that a rerun trains with the same options."""
-        path = self.root / "grid.json"
-        wanted = {"format": GRID_FORMAT, "options": dataclasses.asdict(options)}
-        wanted["options"]["settings"] = list(options.settings)
-        if path.exists():
-            saved = json.loads(path.read_text())
-            if saved != wanted:
-                differ = [
-                    k for k in wanted["options"] if saved.get("options", {}).get(k) != wanted["options"][k]
-                ]
-                raise MobodyError(
-                    f"{self.root} holds a grid trained with other options ({', '.join(differ) or 'format'});"
-                    " rerun with the same options, or use another results directory"
-                )
-            return
-        self.root.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            tmp.write_text(json.dumps(wanted, indent=1))
-
-
-def train_command(cell: Cell, state: str, options: GridOptions, run_dir: Path, data_name: str) -> list[str]:
-    common = ["--preset", options.preset, "--data", data_name]
-    if state == "resume":
-        args = ["--resume", str(run_dir), *common]
-    else:
-        identity = ["--algo", cell.algo, "--task", cell.task, "--seed", str(cell.seed), "--out", str(run_dir)]
-        args = [*identity, "--overwrite", *common, *options.overrides(), *options.algo_args(cell.algo)]
-    return [sys.executable, "-m", "mobody.cli", "train", *args]
-
-
-def parse_train(args: list[str]):
-    """The `mobody train` command these arguments make, or a MobodyError naming what is wrong."""
+def parse_settings(algo_name: str, settings: tuple[str, ...]):
+    """The algorithm's default Config with this grid's `ALGO.OPTION=VALUE` items for it applied,
+    parsed once, on the algorithm's own Config (the same option names as `mobody train --ALGO.*`)."""
     import contextlib
     import io
 
     import tyro
 
-    from mobody.cli import Train
-
+    config_class = ALGORITHMS[algo_name].Config
+    args = []
+    for item in settings:
+        key, _, value = item.partition("=")
+        head, _, option = key.partition(".")
+        if head == algo_name:
+            args += [f"--{option}", value] if value != "" else [f"--{option}"]
+    if not args:
+        return config_class()
     stderr = io.StringIO()
     try:
-        with contextlib.redirect_stderr(stderr):
-            return tyro.cli(Train, args=args)
+        with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+            return tyro.cli(config_class, args=args, default=config_class(), prog=f"--set {algo_name}.*")
     except SystemExit:
         lines = [line.strip(" │╭╮╰╯─") for line in stderr.getvalue().splitlines()]
         message = " ".join(line for line in lines if line and "usage" not in line.lower())
-        raise MobodyError(f"bad training options {' '.join(args)}: {message[:400]}") from None
+        shown = " ".join(i for i in settings if i.startswith(f"{algo_name}."))
+        raise MobodyError(f"bad --set for {algo_name} ({shown}): {message[:400]}") from None
+    except ValueError as error:  # a Config's own validation
+        raise MobodyError(f"bad --set for {algo_name}: {error}") from None
 
 
-def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
-    config = json.loads((run_dir / "config.json").read_text())
-    result = json.loads((run_dir / "result.json").read_text())
-    curve = []
-    metrics = run_dir / "metrics.jsonl"
-    if metrics.exists():
-        for line in metrics.read_text().splitlines():
-            entry = json.loads(line)
-            curve.append([entry["step"], entry["eval_score"]])
-    return {
-        "cell": dataclasses.asdict(cell),
-        "final_score": result["final_score"],
-        "last5_score": result["last5_score"],
-        "final_returns": result["final_returns"],
-        "steps": result["steps"],
-        "curve": curve,
-        "timings": result["timings"] | {"cell_wall_seconds": wall_seconds},
-        "host": socket.gethostname(),
-        "config": config,
+def cell_configs(algos: list[str], options: GridOptions) -> dict[str, object]:
+    """Each algorithm's resolved Config for this grid (settings applied, then the preset)."""
+    check_settings(options.settings, algos)
+    preset = PRESETS[options.preset]
+    return {a: preset.algo_config(ALGORITHMS[a], parse_settings(a, options.settings)) for a in algos}
+
+
+def train_config(cell: Cell, options: GridOptions):
+    counts = {
+        name: getattr(options, name)
+        for name in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
+        if getattr(options, name) is not None
     }
+    return dataclasses.replace(PRESETS[options.preset].train, seed=cell.seed, **counts)
+
+
+def train_command(run_dir: Path, data_name: str) -> list[str]:
+    """A cell's process: `mobody train --resume` of the run directory the runner wrote."""
+    return [sys.executable, "-m", "mobody.cli", "train", "--resume", str(run_dir), "--data", data_name]
 
 
 def execute(cell: Cell, command: list[str], run_dir: str, log_path: str) -> dict:
@@ -246,48 +189,39 @@ def cell_progress(log_path: Path) -> tuple[int, int] | None:
     return None
 
 
-def prepare(cells: list[Cell], options: GridOptions, console=None) -> dict[str, str]:
-    """Build (or find) each task's datasets and each cell's models once; the dataset pair names."""
+def prepare(
+    cells: list[Cell], configs: dict, data_preset: str, data: str | None, console=None
+) -> tuple[dict[str, str], dict[str, dict]]:
+    """Build (or find) each task's datasets and every artifact its cells need, once; the dataset
+    pair names and the datasets of each task."""
     import contextlib
 
-    from mobody.algos import ALGORITHMS
+    from mobody.artifacts import obtain
     from mobody.data.make import training_datasets
     from mobody.progress import epoch_lines, phase_bars
 
-    names = {}
-    prepared = set()
+    names, datasets_of = {}, {}
+    done: set[Path] = set()
     for task in dict.fromkeys(c.task for c in cells):
         if console is not None:
             console.print(f"datasets for {task}", highlight=False)
         bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
         with bars as reporter:
-            datasets = training_datasets(task, options.data_preset, 0, options.data, reporter=reporter)
+            datasets = training_datasets(task, data_preset, 0, data, reporter=reporter)
         names[task] = Path(datasets["target"].metadata["path"]).stem.removeprefix("target-")
-        for cell in (c for c in cells if c.task == task):
-            module = ALGORITHMS[cell.algo]
-            if not hasattr(module, "prepare"):
-                continue
-            train = parse_train(_fresh_args(cell, options, names[task]))
-            config = _resolved_algo_config(train, cell.algo)
-            key = (cell.algo, task, repr(config))
-            if key not in prepared:
-                label = f"{cell.algo} dynamics for {task}"
+        datasets_of[task] = datasets
+        for algo in dict.fromkeys(c.algo for c in cells if c.task == task):
+            for artifact in ALGORITHMS[algo].artifacts(configs[algo]).values():
+                path = artifact.cache_path(datasets)
+                if path in done:
+                    continue
+                label = f"{artifact.label} for {task}"
                 if console is not None:
                     console.print(f"{label} (trained once, then cached)", highlight=False)
-                module.prepare(config, datasets, epoch_lines(console, label) if console is not None else None)
-                prepared.add(key)
-    return names
-
-
-def _fresh_args(cell: Cell, options: GridOptions, data_name: str) -> list[str]:
-    return train_command(cell, "fresh", options, Path("unused"), data_name)[4:]
-
-
-def _resolved_algo_config(train, algo: str):
-    from mobody.train import PRESETS
-
-    shrink = PRESETS[train.preset][0]
-    return shrink(getattr(train, algo))
+                progress = epoch_lines(console, label) if console is not None else None
+                obtain(artifact, datasets, progress, path=path)
+                done.add(path)
+    return names, datasets_of
 
 
 def run_grid(
@@ -300,23 +234,32 @@ def run_grid(
     cpus_per_cell: float = 1.0,
     console=None,
 ) -> list[Outcome]:
-    """Train every cell not yet done; the outcome of each cell, in grid order."""
+    """Train every cell not yet done; the outcome of each cell, in grid order.
+
+    Everything is validated (algorithms, settings, backend) before anything is written. A fresh
+    cell's run directory (its config.json) is written here, from the resolved configs, and every
+    cell then runs as `mobody train --resume` of its directory.
+    """
     if not cells:
         raise MobodyError("the grid has no cells")
+    if backend not in ("local", "ray"):
+        raise MobodyError(f"unknown backend {backend!r} (local or ray)")
+    configs = cell_configs(list(dict.fromkeys(c.algo for c in cells)), options)
     results = ResultsDir(root)
     results.check_options(options)
-    for algo in dict.fromkeys(c.algo for c in cells):  # bad options fail here, not in every cell
-        first = next(c for c in cells if c.algo == algo)
-        parse_train(_fresh_args(first, options, "check"))
     states = {cell: results.state(cell) for cell in cells}
     outcomes = {cell: Outcome(cell, "done") for cell, state in states.items() if state == "done"}
     pending = [cell for cell in cells if states[cell] != "done"]
     if not pending:
         return [outcomes[c] for c in cells]
-    data_names = prepare(pending, options, console)
+    data_names, datasets = prepare(pending, configs, options.data_preset, options.data, console)
+    for cell in (c for c in pending if states[c] == "fresh"):
+        run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
+        config = configs[cell.algo]
+        Run(run_dir, cell.algo, cell.task, config, train_config(cell, options), datasets[cell.task]).create()
     jobs = {
         cell: (
-            train_command(cell, states[cell], options, results.run_dir(cell), data_names[cell.task]),
+            train_command(results.run_dir(cell), data_names[cell.task]),
             str(results.run_dir(cell)),
             str(results.log_path(cell)),
         )
@@ -324,10 +267,8 @@ def run_grid(
     }
     if backend == "local":
         finished = _run_local(jobs, workers or default_workers(), results, console)
-    elif backend == "ray":
-        finished = _run_ray(jobs, address, cpus_per_cell, console)
     else:
-        raise MobodyError(f"unknown backend {backend!r} (local or ray)")
+        finished = _run_ray(jobs, address, cpus_per_cell, console)
     for cell, answer in finished.items():
         if answer["record"] is not None:
             results.write_record(answer["record"])

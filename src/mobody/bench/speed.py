@@ -16,6 +16,7 @@ import numpy as np
 
 from mobody.algos import ALGORITHMS
 from mobody.algos.base import Spec
+from mobody.algos.protocol import untrained_models
 from mobody.envs import get_task
 from mobody.train import make_chunk
 
@@ -43,22 +44,24 @@ def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, c
     config = algo.Config() if config is None else config
     robot = get_task(task).robot_spec
     spec = Spec(robot.obs_dim, robot.act_dim, total_steps=1_000_000, task=get_task(task).name)
-    buffers = synthetic_buffers(spec.obs_dim, spec.act_dim)
-    if hasattr(algo, "bench_setup"):  # e.g. MOBODY: an (untrained) dynamics model for its rollouts
-        buffers = algo.bench_setup(config, spec, buffers, jax.random.PRNGKey(3))
+    # e.g. MOBODY: an untrained dynamics model for its rollouts (a step costs the same)
+    models = untrained_models(algo, config, spec, jax.random.PRNGKey(3))
+    buffers = algo.setup(
+        config, spec, synthetic_buffers(spec.obs_dim, spec.act_dim), models, jax.random.PRNGKey(4)
+    )
     state = algo.init(config, spec, jax.random.PRNGKey(0))
     chunk = min(chunk, steps)
-    if hasattr(algo, "period") and algo.period(config):
+    if algo.period(config):
         chunk = algo.period(config)  # a whole period per chunk: the periodic phase is amortised
     run = make_chunk(algo, config, spec, chunk)
     start = time.perf_counter()
-    state, metrics = run(state, buffers, jax.random.PRNGKey(1))
+    state, metrics = run(state, buffers, models, jax.random.PRNGKey(1))
     jax.block_until_ready(state)
     compile_seconds = time.perf_counter() - start
     chunks = max(1, steps // chunk)
     start = time.perf_counter()
     for i in range(chunks):
-        state, metrics = run(state, buffers, jax.random.PRNGKey(2 + i))
+        state, metrics = run(state, buffers, models, jax.random.PRNGKey(2 + i))
     jax.block_until_ready(state)
     seconds = time.perf_counter() - start
     batch = sum(size for _, size in algo.draws(config).values()) + getattr(config, "model_batch", 0)
@@ -130,15 +133,14 @@ def run_cost(
 
 def measure_sac(task: str, steps: int = 3_000, chunk: int = 1_000) -> dict:
     """Updates/s of the behaviour-policy SAC (the scanned update chunk of `mobody data make`)."""
-    from mobody.algos import sac
-    from mobody.data.behavior import _update_chunk
+    from mobody import sac
 
     robot = get_task(task).robot_spec
     agent = sac.SAC(sac.Config(), robot.obs_dim, robot.act_dim)
     state = agent.init(jax.random.PRNGKey(0))
     buffers = synthetic_buffers(robot.obs_dim, robot.act_dim)["source"]
     chunk = min(chunk, steps)
-    run = _update_chunk(agent, 256, chunk)
+    run = sac.replay_update_chunk(agent, 256, chunk)
     state, _ = run(state, buffers, SOURCE_ROWS, jax.random.PRNGKey(1))
     jax.block_until_ready(state)
     chunks = max(1, steps // chunk)
@@ -161,7 +163,7 @@ def measure_sac(task: str, steps: int = 3_000, chunk: int = 1_000) -> dict:
 
 def measure_collection(task: str, transitions: int = 50_000, num_envs: int = 16) -> dict:
     """Env steps/s of dataset collection with a (random-init) SAC actor on `num_envs` envs."""
-    from mobody.algos import sac
+    from mobody import sac
     from mobody.data.behavior import sampling_policy
     from mobody.data.collect import collect
 
@@ -204,8 +206,7 @@ def measure_dynamics(model: str, task: str, steps: int = 300) -> dict:
     """Ensemble gradient steps/s of dynamics training: MOBODY's `latent` model or MOPO's `gaussian`."""
     robot = get_task(task).robot_spec
     if model == "latent":
-        from mobody.dynamics import Config
-        from mobody.dynamics.training import measure_steps_per_second
+        from mobody.dynamics.latent import Config, measure_steps_per_second
     else:
         from mobody.dynamics.gaussian import Config, measure_steps_per_second
     rate = measure_steps_per_second(Config(), robot.obs_dim, robot.act_dim, steps)

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mobody.algos import sac
+from mobody import sac
 from mobody.envs import make
 from mobody.envs.robots import EPISODE_STEPS
 from mobody.evaluate import VectorRollout
@@ -73,22 +73,6 @@ class BehaviorResult:
     seconds: float
 
 
-def _update_chunk(agent: sac.SAC, batch_size: int, steps: int):
-    """K scanned SAC updates, sampling uniformly from buffer rows [0, size)."""
-
-    def run(state, buffer, size, key):
-        def one(state, key):
-            sample_key, update_key = jax.random.split(key)
-            rows = jax.random.randint(sample_key, (batch_size,), 0, size)
-            batch = {k: v[rows] for k, v in buffer.items()}
-            return agent.update(state, batch, update_key)
-
-        state, metrics = jax.lax.scan(one, state, jax.random.split(key, steps))
-        return state, jax.tree.map(jnp.mean, metrics)
-
-    return jax.jit(run)
-
-
 @functools.partial(jax.jit, donate_argnums=0)
 def _insert(buffer: dict, rows: dict, position: jax.Array) -> dict:
     return {k: jax.lax.dynamic_update_slice_in_dim(buffer[k], rows[k], position, axis=0) for k in buffer}
@@ -124,7 +108,7 @@ def train_behavior(
         "next_observations": jnp.zeros((capacity, obs_dim), jnp.float32),
         "terminals": jnp.zeros((capacity,), jnp.float32),
     }
-    update_chunk = _update_chunk(agent, config.batch_size, config.chunk)
+    update_chunk = sac.replay_update_chunk(agent, config.batch_size, config.chunk)
 
     def evaluate(step: int) -> Evaluation:
         nonlocal key

@@ -25,7 +25,7 @@ from pathlib import Path
 import flax.serialization
 import jax
 
-from mobody.algos import sac
+from mobody import sac
 from mobody.data import store
 from mobody.data.behavior import BehaviorConfig, BehaviorResult, Level, sampling_policy, train_behavior
 from mobody.data.collect import collect
@@ -360,7 +360,23 @@ def training_datasets(
             f"no dataset pair named {name!r} for {spec.name} in the store"
             " (`mobody data list` shows what is there)"
         )
-    made = make_datasets(spec.name, data_preset, seed, reporter=reporter)
+    return _build(spec.name, data_preset, seed, reporter)
+
+
+def datasets_named(task: str, name: str, reporter: Reporter | None = None) -> dict[str, Dataset]:
+    """The dataset pair `name` of `task` (what a run recorded): from the store, or, for a local
+    build's name (`<preset>-s<seed>`) missing here (a fresh Ray worker), built again: the build
+    is deterministic, so the checksums a resumed run checks still match."""
+    preset, _, seed = name.rpartition("-s")
+    if preset in PRESETS and seed.isdigit():
+        spec = get_task(task)
+        if not store.dataset_path(spec.name, spec.robot, "target", name).exists():
+            return _build(task, preset, int(seed), reporter)
+    return training_datasets(task, name=name, reporter=reporter)
+
+
+def _build(task: str, preset: str, seed: int, reporter: Reporter | None) -> dict[str, Dataset]:
+    made = make_datasets(get_task(task).name, preset, seed, reporter=reporter)
     return _with_paths(made.source, made.source_path, made.target, made.target_path)
 
 

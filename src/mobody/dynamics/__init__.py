@@ -1,62 +1,26 @@
-"""MOBODY's latent ensemble dynamics model: architecture, losses, training, inference, cache.
+"""Learned dynamics models for model-based rollouts: MOBODY's latent ensemble and MOPO's Gaussian one.
 
-Typical use:
+Layout:
 
-    params, info = load_or_train(Config(), source, target, seed)
-    dynamics = make_dynamics(params, info)
-    next_obs, reward, uncertainty = step(dynamics, obs, act, key)   # jittable
+- `latent/`: MOBODY's latent ensemble (config, model, losses, training, inference, cache,
+  artifact); docs/dynamics.md.
+- `gaussian/`: MOPO's Gaussian ensemble, in the same modules; docs/mopo.md.
+- shared by both: `ensemble` (per-member Swish MLPs, their initialisation, member means),
+  `fitting` (holdout split, bootstraps, batches, snapshots, early stopping, step clock),
+  `cache` (content keys, model files under `data_dir()/dynamics/`), `termination` (the env rule
+  with the divergence guard, for rollouts of either model).
+
+Each wing's `LatentArtifact` / `GaussianArtifact` is a `mobody.artifacts.Artifact`: trained once
+per config, data and seed, and cached (`mobody.artifacts.obtain`). Typical use:
+
+    from mobody.dynamics import latent, termination
+    params, info = latent.load_or_train(latent.Config(), source, target, seed)
+    dynamics = latent.make_dynamics(params, info)
+    next_obs, reward, uncertainty = latent.step(dynamics, obs, act, key, penalty=5.0)   # jittable
     done = termination(task)(next_obs)
-
-See docs/dynamics.md. MOPO's Gaussian ensemble is `mobody.dynamics.gaussian` (docs/mopo.md); it
-shares the holdout, bootstrap, early-stopping, snapshot and cache helpers of `training` and `cache`.
 """
 
-from mobody.dynamics.cache import cache_key, cache_path, load, load_or_train, save
-from mobody.dynamics.latent import Config, LatentModel, Params, variant_config
-from mobody.dynamics.losses import Noise, batch_loss, draw_noise, loss_terms, zero_noise
-from mobody.dynamics.model import (
-    DEFAULT_BETA,
-    Dynamics,
-    StepDetails,
-    make_dynamics,
-    one_step_mse,
-    pairwise_diff_uncertainty,
-    rollout_mse,
-    step,
-    step_actions,
-    step_details,
-    termination,
-)
-from mobody.dynamics.training import DynamicsInfo, holdout_mse, measure_steps_per_second, train_dynamics
+from mobody.dynamics import gaussian, latent
+from mobody.dynamics.termination import termination
 
-__all__ = [
-    "DEFAULT_BETA",
-    "Config",
-    "Dynamics",
-    "DynamicsInfo",
-    "LatentModel",
-    "Noise",
-    "Params",
-    "StepDetails",
-    "batch_loss",
-    "cache_key",
-    "cache_path",
-    "draw_noise",
-    "holdout_mse",
-    "load",
-    "load_or_train",
-    "loss_terms",
-    "make_dynamics",
-    "measure_steps_per_second",
-    "one_step_mse",
-    "pairwise_diff_uncertainty",
-    "rollout_mse",
-    "save",
-    "step",
-    "step_actions",
-    "step_details",
-    "termination",
-    "train_dynamics",
-    "variant_config",
-    "zero_noise",
-]
+__all__ = ["gaussian", "latent", "termination"]

@@ -22,7 +22,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mobody.dynamics.latent import LatentModel, Params
+from mobody.dynamics.ensemble import member_mean
+from mobody.dynamics.latent.model import LatentModel, Params
 
 Batch = dict[str, jax.Array]
 
@@ -60,16 +61,6 @@ def zero_noise(model: LatentModel, batch_size: int) -> Noise:
     e, dz = model.config.num_members, model.config.latent_dim
     z = jnp.zeros((e, batch_size, dz))
     return Noise(z, z, z, z, z, z, jnp.zeros((e, batch_size, model.obs_dim)))
-
-
-def member_mean(x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-    """Mean over every axis but the first (members), counting only rows (axis 1) with mask = 1."""
-    axes = tuple(range(1, x.ndim))
-    if mask is None:
-        return jnp.mean(x, axis=axes)
-    weights = jnp.reshape(mask, (1, -1) + (1,) * (x.ndim - 2)).astype(x.dtype)
-    per_row = x[0, 0].size if x.ndim > 2 else 1
-    return jnp.sum(x * weights, axis=axes) / (jnp.sum(mask) * per_row)
 
 
 def reparameterise(mu: jax.Array, logvar: jax.Array, eps: jax.Array) -> jax.Array:

@@ -1,6 +1,6 @@
 """Training the latent ensemble on source and target data, early-stopped on the target holdout (spec §4).
 
-`train_dynamics(config, source, target, seed)`:
+`train_latent(config, source, target, seed)`:
 
 1. rows whose next observation is missing are left out; each domain is split into training rows
    and a holdout of min(ratio N, cap) rows (caps 1000 source, 500 target);
@@ -39,9 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -51,75 +49,24 @@ import optax
 from jax.flatten_util import ravel_pytree
 
 from mobody.data.dataset import Dataset
-from mobody.dynamics.latent import DOMAINS, Config, LatentModel, Params
-from mobody.dynamics.losses import batch_loss, draw_noise
+from mobody.dynamics.fitting import (
+    EarlyStopping,
+    Progress,
+    StepClock,
+    batch_indices,
+    bootstrap_indices,
+    num_batches,
+    shuffle_rows,
+    split_holdout,
+    subsample_rows,
+    take_improved,
+    usable_rows,
+)
+from mobody.dynamics.latent.config import DOMAINS, Config, LatentInfo
+from mobody.dynamics.latent.losses import batch_loss, draw_noise
+from mobody.dynamics.latent.model import LatentModel, Params
 
-Progress = Callable[[dict[str, Any]], None]
-INITIAL_BEST = 1e10
-"""The authors' initial 'best' holdout loss: the first finite epoch always improves."""
 DATA_FIELDS = ("observations", "actions", "next_observations", "rewards")
-
-
-@dataclasses.dataclass(frozen=True)
-class DynamicsInfo:
-    """What training produced besides the parameters: elites, validation history, speed."""
-
-    config: Config
-    obs_dim: int
-    act_dim: int
-    seed: int
-    elites: tuple[int, ...]
-    """Members `step` samples from, best first."""
-    best_holdout_mse: tuple[float, ...]
-    """Per member: best target-holdout next-state MSE (that of the restored snapshot)."""
-    epochs: int
-    """Epochs of the final phase (the only phase unless pretrain_finetune)."""
-    stop_reason: str
-    """early_stop or max_epochs."""
-    grad_steps: int
-    """Ensemble gradient steps in all (each updates every member)."""
-    train_seconds: float
-    steps_per_second: float
-    """Ensemble gradient steps per second, over the pass calls that did not compile."""
-    target_val_history: tuple[tuple[float, ...], ...]
-    """Per epoch, per member target-holdout MSE (final phase)."""
-    source_val_history: tuple[tuple[float, ...], ...]
-    """Per epoch, per member source-holdout MSE (logged only; empty without source data)."""
-    source_holdout: tuple[int, ...]
-    """Dataset rows of the source holdout."""
-    target_holdout: tuple[int, ...]
-    """Dataset rows of the target holdout."""
-    pretrain_epochs: int = 0
-    """Epochs of the source phase of pretrain_finetune."""
-
-    def to_dict(self) -> dict[str, Any]:
-        values = dataclasses.asdict(self)
-        values["config"] = self.config.to_dict()
-        return values
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> DynamicsInfo:
-        values = dict(values)
-        values["config"] = Config.from_dict(values["config"])
-        for name in ("elites", "best_holdout_mse", "source_holdout", "target_holdout"):
-            values[name] = tuple(values[name])
-        for name in ("target_val_history", "source_val_history"):
-            values[name] = tuple(tuple(row) for row in values[name])
-        return cls(**values)
-
-
-def split_holdout(
-    rows: np.ndarray, ratio: float, cap: int, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray]:
-    """(training rows, holdout rows): a random holdout of min(int(ratio N), cap) rows."""
-    size = min(int(len(rows) * ratio), cap)
-    perm = rng.permutation(len(rows))
-    return rows[perm[size:]], rows[perm[:size]]
-
-
-def usable_rows(dataset: Dataset) -> np.ndarray:
-    """Rows with a real next observation (the others cannot teach a transition)."""
-    return np.flatnonzero(~dataset.next_observation_missing)
 
 
 def device_arrays(dataset: Dataset, rows: np.ndarray) -> dict[str, jax.Array]:
@@ -131,27 +78,6 @@ def holdout_mse(model: LatentModel, params: Params, data: dict[str, jax.Array], 
     """Per-member next-state MSE in inference mode (z = mu), (E,): the early-stopping metric."""
     prediction = model.predict(params, data["observations"], data["actions"], domain)
     return jnp.mean((prediction - data["next_observations"]) ** 2, axis=(1, 2))
-
-
-@jax.jit
-def shuffle_rows(key: jax.Array, order: jax.Array) -> jax.Array:
-    """An independent permutation of each member's row order (E, N), by sorting random keys.
-
-    The authors' `shuffle_rows` (argsort of uniforms); one sort compiles much faster than
-    `jax.random.permutation`.
-    """
-    keys = jax.random.bits(key, order.shape, jnp.uint32)
-    return jnp.take_along_axis(order, jnp.argsort(keys, axis=1), axis=1)
-
-
-@jax.jit
-def take_improved(best: Params, params: Params, improved: jax.Array) -> Params:
-    """Snapshot: members with improved=True take their current parameters, the others keep best."""
-
-    def pick(b, p):
-        return jnp.where(improved.reshape((-1,) + (1,) * (p.ndim - 1)), p, b)
-
-    return jax.tree.map(pick, best, params)
 
 
 OptState = dict[str, optax.OptState]
@@ -172,23 +98,6 @@ def trained_blocks(model: LatentModel, domain: str) -> tuple[str, ...]:
     """
     unused = set() if model.config.single_action_encoder else {f"action_{d}" for d in DOMAINS if d != domain}
     return tuple(name for name in model.blocks() if name not in unused)
-
-
-def num_batches(rows: int, batch_size: int) -> int:
-    return math.ceil(rows / batch_size)
-
-
-def batch_indices(order: jax.Array, batch_size: int, passes: int = 1) -> tuple[jax.Array, jax.Array]:
-    """Each member's rows (E, N) cut into batches: indices (S, E, batch) and row mask (S, batch).
-
-    S = passes * ceil(N / batch). The short last batch of a pass is padded (index 0) and masked
-    (0), so masked means over its real rows equal those of a smaller batch.
-    """
-    e, n = order.shape
-    nb = num_batches(n, batch_size)
-    idx = jnp.pad(order, ((0, 0), (0, nb * batch_size - n))).reshape(e, nb, batch_size).transpose(1, 0, 2)
-    mask = (jnp.arange(nb * batch_size) < n).reshape(nb, batch_size).astype(jnp.float32)
-    return jnp.tile(idx, (passes, 1, 1)), jnp.tile(mask, (passes, 1))
 
 
 @functools.partial(jax.jit, static_argnames=("model", "domain", "passes"))
@@ -271,38 +180,6 @@ def pass_model(model: LatentModel) -> LatentModel:
     return LatentModel(config, model.obs_dim, model.act_dim)
 
 
-class StepClock:
-    """Counts gradient steps and times the compiled calls; a signature's first call (which
-    compiled) is kept out of the rate."""
-
-    def __init__(self) -> None:
-        self.seen: set = set()
-        self.steps = 0
-        self.seconds = 0.0
-        self.timed_steps = 0
-        self.timed_seconds = 0.0
-
-    def time(self, signature: Any, steps: int, call: Callable[[], Any]) -> Any:
-        """Run `call()` (which does `steps` gradient steps), wait for its result, count it."""
-        start = time.perf_counter()
-        out = call()
-        jax.block_until_ready(out)
-        seconds = time.perf_counter() - start
-        self.steps += steps
-        self.seconds += seconds
-        if signature in self.seen:
-            self.timed_steps += steps
-            self.timed_seconds += seconds
-        self.seen.add(signature)
-        return out
-
-    @property
-    def rate(self) -> float:
-        if self.timed_steps:
-            return self.timed_steps / self.timed_seconds
-        return self.steps / self.seconds if self.seconds else 0.0
-
-
 class _Clock(StepClock):
     """The step clock of the latent ensemble's pass calls."""
 
@@ -316,40 +193,6 @@ class _Clock(StepClock):
                 pass_model(model), params, opt_state, block.data, block.order, key, block.domain, block.passes
             ),
         )
-
-
-class EarlyStopping:
-    """Per-member best holdout metric with the authors' rule (shared by MOBODY's latent ensemble
-    and MOPO's Gaussian ensemble, whose reference codes use the same one): a member improves when
-    its metric drops by more than `threshold` of its best; stop after `patience` epochs in which
-    no member improved, or at `max_epochs`."""
-
-    def __init__(self, members: int, threshold: float, patience: int, max_epochs: int | None) -> None:
-        self.best = np.full(members, INITIAL_BEST)
-        self.threshold, self.patience, self.max_epochs = threshold, patience, max_epochs
-        self.since_update = 0
-        self.epochs = 0
-
-    def update(self, metric: np.ndarray) -> np.ndarray:
-        """Record one epoch's per-member metric; returns which members improved (to snapshot)."""
-        self.epochs += 1
-        with np.errstate(invalid="ignore"):
-            improved = (self.best - metric) / self.best > self.threshold
-        self.best = np.where(improved, metric, self.best)
-        self.since_update = 0 if improved.any() else self.since_update + 1
-        return improved
-
-    def stop_reason(self) -> str | None:
-        """early_stop, max_epochs, or None to go on."""
-        if self.since_update >= self.patience:
-            return "early_stop"
-        if self.max_epochs is not None and self.epochs >= self.max_epochs:
-            return "max_epochs"
-        return None
-
-    def elites(self, count: int) -> tuple[int, ...]:
-        """The `count` members with the lowest best metric, best first (ties: lower index)."""
-        return tuple(int(i) for i in np.argsort(self.best, kind="stable")[:count])
 
 
 @dataclasses.dataclass
@@ -426,26 +269,14 @@ def finetune_start(config: Config, params: Params) -> Params:
     return params
 
 
-def subsample_rows(rows: np.ndarray, limit: int | None, rng: np.random.Generator) -> np.ndarray:
-    """`rows`, or a random subset of `limit` of them in dataset order (`Config.max_source_rows`)."""
-    if limit is None or len(rows) <= limit:
-        return rows
-    return np.sort(rng.choice(rows, size=limit, replace=False))
-
-
-def bootstrap_indices(rng: np.random.Generator, members: int, rows: int) -> jax.Array:
-    """Each member's bootstrap: `rows` indices drawn with replacement (E, rows)."""
-    return jnp.asarray(rng.integers(0, rows, size=(members, rows)), dtype=jnp.int32)
-
-
-def train_dynamics(
+def train_latent(
     config: Config,
     source: Dataset | None,
     target: Dataset,
     seed: int,
     progress: Progress | None = None,
-) -> tuple[Params, DynamicsInfo]:
-    """Train the ensemble; returns the restored snapshot parameters and a `DynamicsInfo`.
+) -> tuple[Params, LatentInfo]:
+    """Train the ensemble; returns the restored snapshot parameters and a `LatentInfo`.
 
     `source` may be None only for `train_domains="target_only"`. `progress`, if given, is called
     after every epoch with a dict of that epoch's numbers.
@@ -515,7 +346,7 @@ def train_dynamics(
     phase = {"pretrain_finetune": "finetune"}.get(mode, mode)
     result = _fit(model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase)
     elites = tuple(int(i) for i in np.argsort(result.best, kind="stable")[: config.num_elites])
-    info = DynamicsInfo(
+    info = LatentInfo(
         config=config,
         obs_dim=target.obs_dim,
         act_dim=target.act_dim,

@@ -1,4 +1,4 @@
-"""Using a trained model (spec §5): the jittable `step`, termination with the divergence guard, model MSEs.
+"""Using a trained model (spec §5): the jittable `step` and model MSEs (termination is a shared module).
 
 `step(dynamics, obs, act, key)` for B rows, inference mode (z = mu), the target model by default:
 
@@ -7,7 +7,8 @@
 3. each row takes one elite uniformly at random and that elite's noisy sample mean_k + std * eps;
 4. reward = the mean of all E members' reward heads at (s, a, s'_sample);
 5. uncertainty u = max_k || mean_k[:-1] - mean_j(mean_j[:-1]) ||_2 ("pairwise-diff", all members);
-6. returned reward r~ = r - beta u (beta 0.1 as the authors' default; 0 gives the raw reward).
+6. returned reward r~ = r - penalty u (`penalty` is required: MOBODY passes its `Config.penalty`,
+   the authors' `--env_penalty_coef`; 0 gives the raw reward).
 
 Deliberate deviations from the authors' code (DYN:193-265):
 
@@ -15,15 +16,13 @@ Deliberate deviations from the authors' code (DYN:193-265):
   same distribution);
 - `drop_last_dim=True` keeps the authors' `[..., :-1]` slice in the uncertainty (bug B3: a
   leftover reward column), `False` uses the whole state;
-- the divergence guard of the authors' halfcheetah and walker2d termination functions (|s'| >= 100
-  in any dim ends the episode) is an option of `termination`; on by default for those robots.
-  The guard treats NaN as diverged (the authors' halfcheetah rule would not end on NaN).
+- the divergence guard of the authors' halfcheetah and walker2d termination functions is in
+  `mobody.dynamics.termination`, shared with MOPO's rollouts.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 from typing import NamedTuple
 
 import flax.struct
@@ -32,17 +31,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from mobody.data.dataset import Dataset
-from mobody.dynamics.latent import LatentModel, Params
-from mobody.dynamics.training import DynamicsInfo
-
-DEFAULT_BETA = 0.1
-"""The authors' `--env_penalty_coef` default (their README example uses 5)."""
-DIVERGENCE_BOUND = 100.0
-GUARDED_ROBOTS = frozenset({"halfcheetah", "walker2d"})
-"""Robots whose authors' termination function ends the episode when any |s'_i| >= 100."""
+from mobody.dynamics.latent.config import LatentInfo
+from mobody.dynamics.latent.model import LatentModel, Params
 
 
-class Dynamics(flax.struct.PyTreeNode):
+class LatentDynamics(flax.struct.PyTreeNode):
     """A trained model for `step`: parameters and elites (pytree leaves) plus the static blocks."""
 
     params: Params
@@ -51,10 +44,10 @@ class Dynamics(flax.struct.PyTreeNode):
     model: LatentModel = flax.struct.field(pytree_node=False)
 
 
-def make_dynamics(params: Params, info: DynamicsInfo) -> Dynamics:
+def make_dynamics(params: Params, info: LatentInfo) -> LatentDynamics:
     model = LatentModel(info.config, info.obs_dim, info.act_dim)
     params = jax.tree.map(jnp.asarray, params)
-    return Dynamics(params=params, elites=jnp.asarray(info.elites, dtype=jnp.int32), model=model)
+    return LatentDynamics(params=params, elites=jnp.asarray(info.elites, dtype=jnp.int32), model=model)
 
 
 class StepDetails(NamedTuple):
@@ -75,7 +68,7 @@ class StepDetails(NamedTuple):
     uncertainty: jax.Array
     """(B,) pairwise-diff uncertainty."""
     reward: jax.Array
-    """(B,) raw_reward - beta * uncertainty."""
+    """(B,) raw_reward - penalty * uncertainty."""
 
 
 def pairwise_diff_uncertainty(means: jax.Array, drop_last_dim: bool = True) -> jax.Array:
@@ -90,22 +83,22 @@ def pairwise_diff_uncertainty(means: jax.Array, drop_last_dim: bool = True) -> j
 
 
 def step_details(
-    dynamics: Dynamics,
+    dynamics: LatentDynamics,
     obs: jax.Array,
     act: jax.Array,
     key: jax.Array,
     *,
-    beta: float = DEFAULT_BETA,
+    penalty: float,
     drop_last_dim: bool = True,
     domain: str = "target",
 ) -> StepDetails:
     """`step` with its intermediate values (one block of rows)."""
     latent, _ = dynamics.model.encode(dynamics.params, obs)
-    return _details_from_latent(dynamics, latent, obs, act, key, beta, drop_last_dim, domain)
+    return _details_from_latent(dynamics, latent, obs, act, key, penalty, drop_last_dim, domain)
 
 
 def _details_from_latent(
-    dynamics: Dynamics, latent, obs, act, key, beta: float, drop_last_dim: bool, domain: str
+    dynamics: LatentDynamics, latent, obs, act, key, penalty: float, drop_last_dim: bool, domain: str
 ) -> StepDetails:
     """The step after phi_E: `latent` is mu_E(obs), (E, B, d_z)."""
     model, params = dynamics.model, dynamics.params
@@ -118,7 +111,7 @@ def _details_from_latent(
     next_obs = means[member, jnp.arange(rows)] + std * noise
     raw_reward = jnp.mean(model.reward(params, obs, act, next_obs), axis=0)
     uncertainty = pairwise_diff_uncertainty(means, drop_last_dim)
-    reward = raw_reward - beta * uncertainty
+    reward = raw_reward - penalty * uncertainty
     return StepDetails(means, std, member, noise, next_obs, raw_reward, uncertainty, reward)
 
 
@@ -132,12 +125,12 @@ StepResult = tuple[jax.Array, jax.Array, jax.Array]
 
 
 def step_actions(
-    dynamics: Dynamics,
+    dynamics: LatentDynamics,
     obs: jax.Array,
     actions: tuple[jax.Array, ...],
     key: jax.Array,
     *,
-    beta: float = DEFAULT_BETA,
+    penalty: float,
     drop_last_dim: bool = True,
     domain: str = "target",
     block_rows: int = BLOCK_ROWS,
@@ -154,7 +147,7 @@ def step_actions(
         keys = (key,) if len(actions) == 1 else tuple(jax.random.split(key, len(actions)))
         results = []
         for act, k in zip(actions, keys, strict=True):
-            d = _details_from_latent(dynamics, latent, obs, act, k, beta, drop_last_dim, domain)
+            d = _details_from_latent(dynamics, latent, obs, act, k, penalty, drop_last_dim, domain)
             results.append((d.next_obs, d.reward, d.uncertainty))
         return tuple(results)
 
@@ -174,19 +167,19 @@ def step_actions(
 
 
 def step(
-    dynamics: Dynamics,
+    dynamics: LatentDynamics,
     obs: jax.Array,
     act: jax.Array,
     key: jax.Array,
     *,
-    beta: float = DEFAULT_BETA,
+    penalty: float,
     drop_last_dim: bool = True,
     domain: str = "target",
     block_rows: int = BLOCK_ROWS,
 ) -> StepResult:
     """One model step for (B, obs) states and (B, act) actions -> (next_obs, penalised reward, u).
 
-    Jittable; the reward is r - beta u (beta=0 for the raw reward). `domain="source"` uses psi_src.
+    Jittable; the reward is r - penalty u (penalty=0 for the raw reward). `domain="source"` uses psi_src.
     Up to `block_rows` rows it is `step_details` with the same key (see `step_actions`).
     """
     (result,) = step_actions(
@@ -194,7 +187,7 @@ def step(
         obs,
         (act,),
         key,
-        beta=beta,
+        penalty=penalty,
         drop_last_dim=drop_last_dim,
         domain=domain,
         block_rows=block_rows,
@@ -202,33 +195,9 @@ def step(
     return result
 
 
-def termination(
-    robot_or_task: str, divergence_guard: bool | None = None, bound: float = DIVERGENCE_BOUND
-) -> Callable[[jax.Array], jax.Array]:
-    """Jittable `done(next_obs) -> bool` for model rollouts: the env rule, optionally with |s'| >= bound.
-
-    `divergence_guard=None` follows the authors' termination functions: on for halfcheetah and
-    walker2d, off for hopper (its rule already bounds obs[1:]) and ant.
-    """
-    from mobody.envs.registry import get_task, robot_names
-    from mobody.envs.termination import termination_fn
-
-    robot = robot_or_task if robot_or_task in robot_names() else get_task(robot_or_task).robot
-    rule = termination_fn(robot, "jax")
-    guard = robot in GUARDED_ROBOTS if divergence_guard is None else divergence_guard
-    if not guard:
-        return rule
-
-    def done(next_obs: jax.Array) -> jax.Array:
-        inside = jnp.all(jnp.abs(next_obs) < bound, axis=-1)
-        return jnp.logical_or(rule(next_obs), jnp.logical_not(inside))
-
-    return done
-
-
-def _predict(dynamics: Dynamics, obs, act, key, mode: str) -> jax.Array:
+def _predict(dynamics: LatentDynamics, obs, act, key, mode: str) -> jax.Array:
     if mode == "sample":
-        return step(dynamics, obs, act, key, beta=0.0)[0]
+        return step(dynamics, obs, act, key, penalty=0.0)[0]
     if mode == "elite_mean":
         means = dynamics.model.predict(dynamics.params, obs, act)
         return jnp.mean(means[dynamics.elites], axis=0)
@@ -236,12 +205,12 @@ def _predict(dynamics: Dynamics, obs, act, key, mode: str) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames="mode")
-def _one_step_chunk(dynamics: Dynamics, obs, act, next_obs, key, mode: str):
+def _one_step_chunk(dynamics: LatentDynamics, obs, act, next_obs, key, mode: str):
     return jnp.sum((_predict(dynamics, obs, act, key, mode) - next_obs) ** 2)
 
 
 def one_step_mse(
-    dynamics: Dynamics,
+    dynamics: LatentDynamics,
     dataset: Dataset,
     key: jax.Array,
     mode: str = "sample",
@@ -286,7 +255,7 @@ def rollout_starts(dataset: Dataset, horizon: int) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames="mode")
-def _rollout_chunk(dynamics: Dynamics, obs0, actions, true_next, key, mode: str):
+def _rollout_chunk(dynamics: LatentDynamics, obs0, actions, true_next, key, mode: str):
     """Open-loop rollout of the dataset's actions; squared error summed over (rows, dims) per step."""
 
     def body(state, xs):
@@ -300,7 +269,7 @@ def _rollout_chunk(dynamics: Dynamics, obs0, actions, true_next, key, mode: str)
 
 
 def rollout_mse(
-    dynamics: Dynamics,
+    dynamics: LatentDynamics,
     dataset: Dataset,
     horizon: int,
     key: jax.Array,

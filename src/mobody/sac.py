@@ -19,8 +19,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mobody.algos.base import critic_regression_step
-from mobody.nets import CriticEnsemble, TanhGaussianActor, sample_tanh_gaussian
+from mobody.nets import CriticEnsemble, TanhGaussianActor, critic_regression_step, sample_tanh_gaussian
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,3 +170,20 @@ class SAC:
             "entropy": -log_prob_mean,
         }
         return new_state, metrics
+
+
+def replay_update_chunk(agent: SAC, batch_size: int, steps: int):
+    """jit(state, buffer, size, key): `steps` scanned SAC updates, each on `batch_size` rows drawn
+    uniformly from buffer rows [0, size) (online training from a growing replay buffer)."""
+
+    def run(state, buffer, size, key):
+        def one(state, key):
+            sample_key, update_key = jax.random.split(key)
+            rows = jax.random.randint(sample_key, (batch_size,), 0, size)
+            batch = {k: v[rows] for k, v in buffer.items()}
+            return agent.update(state, batch, update_key)
+
+        state, metrics = jax.lax.scan(one, state, jax.random.split(key, steps))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    return jax.jit(run)

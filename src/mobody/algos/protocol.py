@@ -1,0 +1,183 @@
+"""The shape of every algorithm: the hooks an algorithm module defines, stated once.
+
+An algorithm is one module of `mobody.algos` (td3bc.py is the model to copy) registered in
+`mobody.algos.ALGORITHMS`. The engine (`mobody.train`) owns sampling, scanning, evaluation,
+logging, checkpoints and pretrained artifacts; the module owns the objective, as pure functions
+of its frozen `Config`, the run's `Spec` and its `State` (a pytree of arrays).
+
+Seven hooks are required (`NAME`, `Config`, `State`, `draws`, `init`, `update`, `act`); the
+others are optional, and `from_module` fills in the defaults below for the ones a module leaves
+out, so the engine, the CLI, the grid runner and the benchmarks call every hook the same way.
+`tests/test_protocol.py` holds every registered module to this protocol.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from collections.abc import Mapping
+from types import ModuleType
+from typing import Any, Protocol, runtime_checkable
+
+import jax
+
+from mobody.algos.base import Batch, Spec
+from mobody.artifacts import Artifact
+
+Draws = dict[str, tuple[str, int]]
+"""batch name -> (buffer name, rows): `{"source": ("source", 128)}` puts 128 rows of the source
+buffer in `batch["source"]` at every step."""
+
+
+@runtime_checkable
+class Algorithm(Protocol):
+    """Every hook of an algorithm module (written as methods; a module defines them as functions)."""
+
+    NAME: str
+    """The registry name: `mobody train --algo NAME`, the CLI's `--NAME.*` options, grid cells."""
+
+    Config: type
+    """A frozen dataclass of the algorithm's settings; each field has a one-line docstring (it
+    becomes `--help`), and `__post_init__` refuses bad values with a message."""
+
+    State: type
+    """A `flax.struct.PyTreeNode` of arrays only (params, optimiser states, step, owned buffers),
+    so a checkpoint restores it as is."""
+
+    # --- required ---
+
+    def draws(self, config) -> Draws:
+        """What the engine samples for each step, from the buffers `setup` returns."""
+        ...
+
+    def init(self, config, spec: Spec, key: jax.Array):
+        """The initial `State`."""
+        ...
+
+    def update(self, config, spec: Spec, state, batch: dict[str, Batch], key: jax.Array) -> tuple[Any, dict]:
+        """One gradient step: (new state, scalar metrics). Pure and jittable; the engine scans it."""
+        ...
+
+    def act(self, config, spec: Spec, state, observations: jax.Array) -> jax.Array:
+        """Deterministic actions for evaluation in the target domain (jitted by the engine)."""
+        ...
+
+    # --- optional: from_module supplies the defaults below ---
+
+    def artifacts(self, config) -> dict[str, Artifact]:
+        """Pretrained models the algorithm needs, by name (default: none). The engine loads or
+        trains and caches each once (`mobody.artifacts.obtain`) and hands `artifact.model(...)`
+        to `setup` and `periodic` as `models[name]`."""
+        ...
+
+    def setup(self, config, spec: Spec, buffers: dict, models: dict, key: jax.Array) -> dict:
+        """Once before training: the device buffers the run samples (default: unchanged), e.g.
+        source rewards relabelled, or a pooled buffer. Deterministic in `key`."""
+        ...
+
+    def period(self, config) -> int | None:
+        """Steps between calls of `periodic` (default None: never)."""
+        ...
+
+    def periodic(self, config, spec: Spec, state, buffers: dict, models: dict, key: jax.Array):
+        """Inside the compiled chunk, before every step whose index is a multiple of `period`:
+        the new state (e.g. model rollouts into the state's model buffer)."""
+        ...
+
+    def step_count(self, state) -> jax.Array:
+        """Updates done so far, as an int array (default `state.step`); schedules `periodic` when
+        the period does not divide the chunk."""
+        ...
+
+    def smoke(self, config):
+        """A tiny config of the same algorithm for tests and smoke runs (default: every
+        `*hidden_dims` field, nested configs included, set to 32 x 32)."""
+        ...
+
+
+REQUIRED = ("NAME", "Config", "State", "draws", "init", "update", "act")
+OPTIONAL = ("artifacts", "setup", "period", "periodic", "step_count", "smoke")
+
+
+def shrink_hidden_dims(config):
+    """Every field ending in `hidden_dims` set to (32, 32), nested configs included."""
+    changes = {}
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        if field.name.endswith("hidden_dims"):
+            changes[field.name] = (32, 32)
+        elif dataclasses.is_dataclass(value):
+            changes[field.name] = shrink_hidden_dims(value)
+    return dataclasses.replace(config, **changes)
+
+
+def _no_artifacts(config) -> dict:
+    return {}
+
+
+def _unchanged_buffers(config, spec, buffers, models, key):
+    return buffers
+
+
+def _no_period(config):
+    return None
+
+
+def _unchanged_state(config, spec, state, buffers, models, key):
+    return state
+
+
+def _state_step(state):
+    return state.step
+
+
+DEFAULTS = {
+    "artifacts": _no_artifacts,
+    "setup": _unchanged_buffers,
+    "period": _no_period,
+    "periodic": _unchanged_state,
+    "step_count": _state_step,
+    "smoke": shrink_hidden_dims,
+}
+
+
+def hook_parameters(function) -> list[str]:
+    """Parameter names of a hook (without `self` for the protocol's methods)."""
+    return [name for name in inspect.signature(function).parameters if name != "self"]
+
+
+class AlgorithmModule:
+    """An algorithm module with every hook of `Algorithm`: its own, or the default."""
+
+    def __init__(self, module: ModuleType | type, required: tuple[str, ...] = REQUIRED):
+        missing = [hook for hook in required if not hasattr(module, hook)]
+        if missing:
+            raise TypeError(f"{getattr(module, '__name__', module)} lacks the required hooks {missing}")
+        self.module = module
+        for hook in REQUIRED + OPTIONAL:
+            if hasattr(module, hook) or hook in DEFAULTS:
+                setattr(self, hook, getattr(module, hook, DEFAULTS.get(hook)))
+
+    def __repr__(self) -> str:
+        return (
+            f"<algorithm {getattr(self, 'NAME', '?')} from {getattr(self.module, '__name__', self.module)}>"
+        )
+
+
+def from_module(
+    module: ModuleType | type | AlgorithmModule, required: tuple[str, ...] = REQUIRED
+) -> AlgorithmModule:
+    """The algorithm a module defines (an `AlgorithmModule` is returned as is). `required`: the
+    hooks the caller needs (the compiled step needs only `draws` and `update`)."""
+    return module if isinstance(module, AlgorithmModule) else AlgorithmModule(module, required)
+
+
+def untrained_models(algo: AlgorithmModule, config, spec: Spec, key: jax.Array) -> dict:
+    """{name: model} with untrained parameters for every declared artifact (speed benchmarks and
+    tests: a step costs the same whatever the model has learned)."""
+    declared: Mapping[str, Artifact] = algo.artifacts(config)
+    keys = [key] if len(declared) == 1 else list(jax.random.split(key, max(len(declared), 1)))
+    return {
+        name: artifact.untrained(spec.obs_dim, spec.act_dim, k)
+        for (name, artifact), k in zip(declared.items(), keys, strict=False)
+    }

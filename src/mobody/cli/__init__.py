@@ -1,0 +1,63 @@
+"""The `mobody` command: one module per command group, each thin (parses, calls the library).
+
+Nothing outside this package imports it. Per-algorithm options and every list of algorithm
+names are generated from `mobody.algos.ALGORITHMS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Union
+
+import tyro
+
+from mobody.cli.bench import Bench
+from mobody.cli.common import console, err_console, subcommand
+from mobody.cli.data import Data
+from mobody.cli.demo import Demo
+from mobody.cli.dynamics import Dynamics
+from mobody.cli.envs import Envs
+from mobody.cli.train import Train
+from mobody.errors import MobodyError
+
+
+@dataclasses.dataclass(frozen=True)
+class Version:
+    """Print the versions of mobody and the packages its results depend on."""
+
+    def run(self) -> int:
+        from mobody.versions import package_versions
+
+        for name, version in package_versions().items():
+            console.print(f"{name} {version}", highlight=False)
+        return 0
+
+
+Command = Union[  # noqa: UP007
+    subcommand(Envs, "envs"),
+    subcommand(Data, "data"),
+    subcommand(Train, "train"),
+    subcommand(Dynamics, "dynamics"),
+    subcommand(Bench, "bench"),
+    subcommand(Demo, "demo"),
+    subcommand(Version, "version"),
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(
+        Command,
+        args=argv,
+        prog="mobody",
+        description="mobody: off-dynamics offline RL (MOBODY and baselines) on ODRL tasks.",
+        config=(tyro.conf.OmitSubcommandPrefixes,),
+    )
+    try:
+        return args.run()
+    except MobodyError as error:
+        err_console.print(f"mobody: error: {error}", highlight=False, soft_wrap=True)
+        return 2
+    except KeyboardInterrupt:
+        # runs, grids and dataset builds keep what they finished (checkpoints, records, the store)
+        err_console.print("mobody: interrupted; rerun the same command to resume", highlight=False)
+        return 130

@@ -1,0 +1,175 @@
+"""`mobody bench run / report`: grids of runs and their report."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Annotated, Literal, Union
+
+import tyro
+from rich.table import Table
+
+from mobody.bench.grid import GRIDS
+from mobody.cli.common import console, err_console, subcommand
+from mobody.cli.measure import BenchCollect, BenchCost, BenchDynamics, BenchSpeed
+from mobody.data.make import PRESETS as DATA_PRESETS
+from mobody.errors import MobodyError
+from mobody.train import PRESETS
+
+
+def grid_options(preset, data_preset, data, steps, eval_every, eval_episodes, final_eval_episodes, settings):
+    from mobody.bench.runner import GridOptions
+
+    counts = {"steps": steps, "eval_every": eval_every, "eval_episodes": eval_episodes}
+    counts["final_eval_episodes"] = final_eval_episodes
+    if any(v is not None and v < 1 for v in counts.values()):
+        raise MobodyError("steps, eval_every and episode counts must be at least 1")
+    return GridOptions(
+        preset=preset,
+        data_preset=data_preset or ("smoke" if preset == "smoke" else "medium"),
+        data=data,
+        settings=tuple(settings),
+        **counts,
+    )
+
+
+def print_outcomes(outcomes) -> int:
+    table = Table(title="grid")
+    for column in ("cell", "status", "final score", "last 5", "wall"):
+        table.add_column(column)
+    failed = []
+    for outcome in outcomes:
+        record = outcome.record
+        if record is None and outcome.status == "done":
+            table.add_row(outcome.cell.name, "done before", "", "", "")
+            continue
+        if record is None:
+            failed.append(outcome)
+            table.add_row(outcome.cell.name, "[red]failed[/]", "", "", f"{outcome.wall_seconds:.0f} s")
+            continue
+        table.add_row(
+            outcome.cell.name,
+            outcome.status,
+            f"{record['final_score']:.1f}",
+            f"{record['last5_score']:.1f}",
+            f"{outcome.wall_seconds:.0f} s",
+        )
+    console.print(table)
+    for outcome in failed:
+        err_console.print(
+            f"[red]{outcome.cell.name} failed[/]; end of its log:\n{outcome.log_tail}", highlight=False
+        )
+    return 1 if failed else 0
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchRun:
+    """Train a grid of algorithms x tasks x seeds, resumably (finished cells are skipped)."""
+
+    algos: str = "mobody,mopo,dara,iql,td3bc"
+    """Algorithms, comma-separated (default: MOBODY and the paper's baselines that mobody has)."""
+    tasks: str | None = None
+    """Tasks, comma-separated (and/or --grid)."""
+    grid: Literal[tuple(GRIDS)] | None = None
+    """A named task set: paper-table1 (the 32 gravity/friction tasks), paper-large-shift (their
+    levels 0.1 and 5.0), kinematic-morph (the appendix shifts)."""
+    seeds: str = "0,1,2"
+    """Seeds, comma-separated."""
+    out: str = "results"
+    """Results directory (rerun with the same options to resume)."""
+    steps: int | None = None
+    """Gradient steps per cell (default: the preset's; 1M for default)."""
+    eval_every: int | None = None
+    """Evaluate and checkpoint every this many steps (default 5,000)."""
+    eval_episodes: int | None = None
+    """Episodes per evaluation (default 10)."""
+    final_eval_episodes: int | None = None
+    """Episodes of the final evaluation (default 50)."""
+    preset: Literal[tuple(PRESETS)] = "default"
+    """Training preset of every cell (`mobody train --preset`)."""
+    data_preset: Literal[tuple(DATA_PRESETS)] | None = None
+    """Datasets built for tasks that have none (default: medium; smoke with --preset smoke)."""
+    data: str | None = None
+    """Dataset pair in the store for every task (default: imported if present, else data-preset's)."""
+    settings: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
+    """ALGO.OPTION=VALUE items for that algorithm's cells, e.g. mobody.dynamics.max-epochs=2."""
+    backend: Literal["local", "ray"] = "local"
+    """local: subprocesses on this machine; ray: Ray tasks (pip install 'mobody[ray]')."""
+    workers: int | None = None
+    """Cells at once with the local backend (default: one per two CPU cores)."""
+    address: str | None = None
+    """Ray cluster address (default: start or join a local Ray instance)."""
+    cpus_per_cell: float = 1.0
+    """CPUs each Ray task reserves."""
+    report: bool = True
+    """Write the report (`mobody bench report`) when the grid is done."""
+
+    def run(self) -> int:
+        from mobody.bench.grid import expand, parse_names, parse_seeds, resolve_tasks
+        from mobody.bench.runner import run_grid
+
+        if self.workers is not None and self.workers < 1:
+            raise MobodyError("--workers must be at least 1")
+        algos = parse_names(self.algos, "algos")
+        cells = expand(algos, resolve_tasks(self.tasks, self.grid), parse_seeds(self.seeds))
+        options = grid_options(
+            self.preset, self.data_preset, self.data, self.steps, self.eval_every,
+            self.eval_episodes, self.final_eval_episodes, self.settings,
+        )  # fmt: skip
+        outcomes = run_grid(
+            self.out,
+            cells,
+            options,
+            self.backend,
+            self.workers,
+            self.address,
+            self.cpus_per_cell,
+            err_console,
+        )
+        status = print_outcomes(outcomes)
+        if self.report and any(o.record is not None or o.status == "done" for o in outcomes):
+            from mobody.bench.report import write_report
+
+            written = write_report(self.out)
+            console.print(f"report: {written['html']} ({written['markdown']})", highlight=False)
+        return status
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchReport:
+    """Tables, figures and aggregate statistics of a results directory, as Markdown and HTML."""
+
+    results: tyro.conf.Positional[str]
+    """Results directory of `mobody bench run`."""
+    out: str | None = None
+    """Where to write the report (default RESULTS/report)."""
+    metric: Literal["final", "last5"] = "final"
+    """final: the final evaluation (50 episodes); last5: the mean of the last 5 evaluations."""
+    reps: int = 2000
+    """Bootstrap resamples of the confidence intervals."""
+
+    def run(self) -> int:
+        from mobody.bench.report import to_markdown, write_report
+
+        if self.reps < 10:
+            raise MobodyError("--reps must be at least 10")
+        written = write_report(self.results, self.out, self.metric, self.reps)
+        console.print(to_markdown(written["table"]), highlight=False, markup=False)
+        console.print(f"report: {written['html']}\nmarkdown: {written['markdown']}", highlight=False)
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Bench:
+    """Benchmarks: grids of runs and their report, throughput, cost."""
+
+    command: Union[  # noqa: UP007
+        subcommand(BenchRun, "run"),
+        subcommand(BenchReport, "report"),
+        subcommand(BenchSpeed, "speed"),
+        subcommand(BenchDynamics, "dynamics"),
+        subcommand(BenchCost, "cost"),
+        subcommand(BenchCollect, "collect"),
+    ]
+
+    def run(self) -> int:
+        return self.command.run()

@@ -1,0 +1,235 @@
+"""`mobody data`: build, import, list, inspect and validate datasets."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Union
+
+import numpy as np
+import tyro
+from rich.console import Console
+from rich.table import Table
+
+from mobody.cli.common import console, err_console, fmt, subcommand
+from mobody.errors import MobodyError
+
+
+@dataclasses.dataclass(frozen=True)
+class DataMake:
+    """Build a task's source and target datasets locally: train SAC behaviour policies, collect."""
+
+    task: tyro.conf.Positional[str]
+    preset: str = "medium"
+    """medium (1M source / 5k target, policies at D4RL/ODRL medium level) or quick (small, minutes)."""
+    seed: int = 0
+    """Seed of training and collection: same seed, same dataset."""
+    source_size: int | None = None
+    """Source transitions (default: the preset's)."""
+    target_size: int | None = None
+    """Target transitions (default: the preset's)."""
+    source_steps: int | None = None
+    """Step budget of the source behaviour policy's training (default: the preset's)."""
+    target_steps: int | None = None
+    """Step budget of the target behaviour policy's training (default: the preset's)."""
+    warm_start: bool = True
+    """Start the target behaviour policy from the source one."""
+    force: bool = False
+    """Rebuild even if the datasets or policies are in the store."""
+
+    def run(self) -> int:
+        from mobody import envs
+        from mobody.data.make import PRESETS, make_datasets
+        from mobody.progress import phase_bars
+
+        task = envs.get_task(self.task)
+        if self.preset not in PRESETS:
+            raise MobodyError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}")
+        config = PRESETS[self.preset]
+        overrides = {}
+        for name in ("source_size", "target_size"):
+            if getattr(self, name) is not None:
+                overrides[name] = getattr(self, name)
+        for name, field in (("source_steps", "source_training"), ("target_steps", "target_training")):
+            if getattr(self, name) is not None:
+                overrides[field] = dataclasses.replace(
+                    getattr(config, field), max_env_steps=getattr(self, name)
+                )
+        if any(isinstance(v, int) and v < 1 for v in overrides.values()):
+            raise MobodyError("sizes and step budgets must be at least 1")
+        config = dataclasses.replace(config, warm_start=self.warm_start, **overrides)
+        with phase_bars(err_console) as reporter:
+            made = make_datasets(
+                task.name, self.preset, self.seed, config=config, force=self.force, reporter=reporter
+            )
+        for domain, path, dataset in (
+            ("source", made.source_path, made.source),
+            ("target", made.target_path, made.target),
+        ):
+            behavior = dataset.metadata.get("behavior", {})
+            console.print(
+                f"{domain}: {len(dataset)} transitions -> {path}\n"
+                f"  behaviour policy return {behavior.get('return', float('nan')):.1f}"
+                f" (normalized {behavior.get('normalized_score', float('nan')):.1f},"
+                f" {'in' if behavior.get('in_band') else 'outside'} the medium band),"
+                f" trained {behavior.get('trained_env_steps', 0)} env steps"
+                f" in {behavior.get('training_seconds', 0):.0f} s",
+                highlight=False,
+            )
+        console.print(f"built: {', '.join(made.built) or 'nothing (all in the store; --force rebuilds)'}")
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class DataImport:
+    """Import a D4RL or ODRL HDF5 file into the store (validated, boundaries repaired, report shown)."""
+
+    file: tyro.conf.Positional[str]
+    task: str
+    """Task the data is for (checks dims; names the store entry)."""
+    domain: str
+    """source or target."""
+    layout: str = "auto"
+    """auto, d4rl (has next_observations), odrl (no next_observations) or mobody."""
+    name: str = "imported"
+    """Name of the store entry."""
+    max_episode_steps: int = 1000
+    """Episode length used to infer time limits when the file has no timeouts."""
+
+    def run(self) -> int:
+        import json
+
+        from mobody import envs
+        from mobody.data import load_hdf5, save_hdf5, store
+
+        task = envs.get_task(self.task)
+        if self.domain not in envs.DOMAINS:
+            raise MobodyError(f"--domain must be source or target, not {self.domain!r}")
+        dataset = load_hdf5(
+            self.file,
+            self.layout,
+            task=task.name,
+            domain=self.domain,
+            max_episode_steps=self.max_episode_steps,
+        )
+        dataset.metadata["dataset_name"] = self.name
+        path = store.dataset_path(task.name, task.robot, self.domain, self.name)
+        save_hdf5(dataset, path)
+        console.print(f"imported {len(dataset)} transitions -> {path}", highlight=False)
+        console.print(json.dumps(dataset.metadata.get("import", {}), indent=2))
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class DataList:
+    """List the datasets in the store ($MOBODY_DATA, default ~/.cache/mobody)."""
+
+    def run(self) -> int:
+        import h5py
+
+        from mobody.data import store
+
+        root = store.data_dir() / "datasets"
+        files = sorted(root.glob("*/*.hdf5")) if root.exists() else []
+        if not files:
+            console.print(f"no datasets in {root}; build some with `mobody data make TASK --preset quick`")
+            return 0
+        table = Table(title=f"datasets in {root}")
+        for column in ("owner", "file", "size", "origin", "behaviour return", "normalized"):
+            table.add_column(column, no_wrap=True)
+        for path in files:
+            try:
+                with h5py.File(path, "r") as f:
+                    meta = json.loads(f.attrs.get("mobody_metadata", "{}"))
+            except OSError:
+                meta = {"origin": "unreadable"}
+            behavior = meta.get("behavior", {})
+            table.add_row(
+                path.parent.name,
+                path.name,
+                str(meta.get("size", "?")),
+                meta.get("origin", "?"),
+                f"{behavior['return']:.1f}" if "return" in behavior else "-",
+                f"{behavior['normalized_score']:.1f}" if "normalized_score" in behavior else "-",
+            )
+        Console(width=max(console.width, 130)).print(table)
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class DataInspect:
+    """Sizes, episode returns, observation/action ranges and boundary counts of a dataset file."""
+
+    file: tyro.conf.Positional[str]
+    layout: str = "auto"
+    """auto, d4rl, odrl or mobody."""
+    json: bool = False
+    """Print the summary as JSON."""
+
+    def run(self) -> int:
+        from mobody.data import load_hdf5, summarize
+
+        dataset = load_hdf5(self.file, self.layout)
+        summary = summarize(dataset)
+        if self.json:
+            print(json.dumps({"summary": summary, "metadata": dataset.metadata}, default=str))
+            return 0
+        r, n = summary["episode_return"], summary["episode_length"]
+        console.print(f"[bold]{self.file}[/]", highlight=False)
+        console.print(
+            f"{summary['size']} transitions, obs {summary['obs_dim']}, act {summary['act_dim']};"
+            f" {summary['episodes']} episodes (length mean {n['mean']:.0f}, min {n['min']}, max {n['max']})\n"
+            f"episode return mean {r['mean']:.1f} +- {r['std']:.1f}"
+            f" (min {r['min']:.1f}, max {r['max']:.1f})\n"
+            f"boundaries: {summary['terminals']} terminals, {summary['timeouts']} timeouts,"
+            f" {summary['next_observation_missing']} terminal rows without next observation",
+            highlight=False,
+        )
+        table = Table(title="ranges")
+        for column in ("array", "min", "max"):
+            table.add_column(column)
+        table.add_row("observations", fmt(np.array(summary["obs_min"])), fmt(np.array(summary["obs_max"])))
+        table.add_row("actions", fmt(np.array(summary["action_min"])), fmt(np.array(summary["action_max"])))
+        table.add_row("rewards", f"{summary['reward']['min']:.4g}", f"{summary['reward']['max']:.4g}")
+        console.print(table)
+        for key in ("task", "domain", "origin", "checksum"):
+            if key in dataset.metadata:
+                console.print(f"{key}: {dataset.metadata[key]}", highlight=False)
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class DataValidate:
+    """Check a dataset file against a task: keys, shapes, dims, finiteness, bounds, boundaries."""
+
+    file: tyro.conf.Positional[str]
+    task: str
+    """Task whose dims and bounds the data must match."""
+    layout: str = "auto"
+    """auto, d4rl, odrl or mobody."""
+
+    def run(self) -> int:
+        from mobody import envs
+        from mobody.data import load_hdf5, validate
+
+        task = envs.get_task(self.task)
+        dataset = load_hdf5(self.file, self.layout, task=task.name)
+        validate(dataset, task.name, source=self.file)
+        console.print(f"{self.file}: valid for {task.name} ({len(dataset)} transitions)", highlight=False)
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Data:
+    """Offline datasets: build locally, import D4RL/ODRL files, inspect, validate."""
+
+    command: Union[  # noqa: UP007
+        subcommand(DataMake, "make"),
+        subcommand(DataImport, "import"),
+        subcommand(DataList, "list"),
+        subcommand(DataInspect, "inspect"),
+        subcommand(DataValidate, "validate"),
+    ]
+
+    def run(self) -> int:
+        return self.command.run()

@@ -1,0 +1,174 @@
+"""`mobody dynamics`: MOBODY's dynamics model on its own (train, evaluate)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Literal, Union
+
+import numpy as np
+import tyro
+
+from mobody.cli.common import console, err_console, read_config, subcommand
+from mobody.errors import MobodyError
+
+
+def _dynamics_datasets(task: str, preset: str, data: str | None):
+    from mobody.data.make import training_datasets
+
+    return training_datasets(task, "smoke" if preset == "smoke" else "medium", 0, data)
+
+
+def _dynamics_config(variant: str, preset: str):
+    from mobody.algos import mobody as mobody_algo
+    from mobody.dynamics import latent
+
+    base = mobody_algo.smoke(mobody_algo.Config()).dynamics if preset == "smoke" else latent.Config()
+    try:
+        return latent.variant_config(variant, base)
+    except ValueError as error:
+        raise MobodyError(str(error)) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsTrain:
+    """Train (or load from the cache) MOBODY's latent dynamics ensemble for a task."""
+
+    task: str
+    """Task whose source and target datasets train the model."""
+    variant: Literal["mobody", "no_cycle", "target_only", "combined", "pretrain_finetune"] = "mobody"
+    """mobody, no_cycle (A3), target_only (A1), combined or pretrain_finetune (Table 3)."""
+    seed: int = 0
+    """Seed of training (part of the cache key)."""
+    preset: Literal["default", "smoke"] = "default"
+    """default: the authors' model and data; smoke: a tiny model on tiny data (tests)."""
+    data: str | None = None
+    """Dataset pair in the store (default: imported if present, else the preset's)."""
+    retrain: bool = False
+    """Train even if the model is cached."""
+    max_epochs: int | None = None
+    """Cap on epochs per training phase (default: early stopping only, as the authors). Part of
+    the cache key: pass the same value as `--mobody.dynamics.max-epochs` to reuse the model."""
+    max_source_rows: int | None = None
+    """Train on a random subset of this many source rows (default: all, as the authors): a CPU
+    budget that still reaches early stopping. Part of the cache key, like `--max-epochs`
+    (`--mobody.dynamics.max-source-rows`)."""
+
+    def run(self) -> int:
+        from mobody.artifacts import obtain
+        from mobody.dynamics import latent
+        from mobody.progress import epoch_lines
+
+        if self.max_epochs is not None and self.max_epochs < 1:
+            raise MobodyError("--max-epochs must be at least 1")
+        if self.max_source_rows is not None and self.max_source_rows < 1:
+            raise MobodyError("--max-source-rows must be at least 1")
+        datasets = _dynamics_datasets(self.task, self.preset, self.data)
+        config = dataclasses.replace(
+            _dynamics_config(self.variant, self.preset),
+            max_epochs=self.max_epochs,
+            max_source_rows=self.max_source_rows,
+        )
+        artifact = latent.LatentArtifact(config, self.seed, label=f"{self.variant} dynamics")
+        # the key hashes both datasets (1M source rows): computed once, for the message and the cache
+        path = artifact.cache_path(datasets)
+        cached = path.exists() and not self.retrain
+        progress = epoch_lines(err_console, artifact.label)
+        _, info = obtain(artifact, datasets, progress, self.retrain, path)
+        console.print(
+            f"{'loaded' if cached else 'trained'} {self.variant} dynamics for {self.task}: {path}\n"
+            f"  {info.epochs} epochs ({info.stop_reason}), {info.grad_steps} ensemble steps"
+            f" in {info.train_seconds:.0f} s ({info.steps_per_second:.1f} steps/s)\n"
+            f"  elites {list(info.elites)}; best target-holdout MSE"
+            f" {' '.join(f'{m:.4g}' for m in info.best_holdout_mse)}",
+            highlight=False,
+            soft_wrap=True,
+        )
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsEval:
+    """One-step MSE on the held-out target rows and open-loop rollout MSE along target episodes."""
+
+    model: tyro.conf.Positional[str]
+    """A cached model file (`mobody dynamics train` prints it) or a MOBODY run directory."""
+    task: str | None = None
+    """Task of the model (read from the run directory when given one)."""
+    horizon: int = 5
+    """Rollout length for the rollout MSE."""
+    preset: Literal["default", "smoke"] = "default"
+    """Which datasets the model was trained on (default or smoke)."""
+    data: str | None = None
+    """Dataset pair in the store."""
+    seed: int = 0
+    """Seed of the model's sampling noise."""
+    json: bool = False
+    """Print one JSON line."""
+
+    def run(self) -> int:
+
+        import jax
+
+        from mobody.dynamics import latent
+
+        path = Path(self.model)
+        task = self.task
+        if path.is_dir():
+            from mobody.algos import mobody as mobody_algo
+            from mobody.train import from_dict
+
+            saved = json.loads(read_config(self.model))
+            if saved["algo"] != "mobody":
+                raise MobodyError(f"{self.model}: a {saved['algo']} run has no dynamics model")
+            task = saved["task"]
+            config = from_dict(mobody_algo.Config, saved["algo_config"])
+            datasets = _dynamics_datasets(task, self.preset, self.data)
+            path = latent.LatentArtifact(
+                mobody_algo.dynamics_config(config), config.dynamics_seed
+            ).cache_path(datasets)
+        if task is None:
+            raise MobodyError("--task is required with a model file")
+        if not path.exists():
+            raise MobodyError(f"{path}: no such dynamics model (train it with `mobody dynamics train`)")
+        if self.horizon < 1:
+            raise MobodyError("--horizon must be at least 1")
+        try:
+            params, info = latent.load(path)
+        except Exception as error:
+            raise MobodyError(f"{path}: not a dynamics model ({error})") from None
+        target = _dynamics_datasets(task, self.preset, self.data)["target"]
+        dynamics = latent.make_dynamics(params, info)
+        key = jax.random.PRNGKey(self.seed)
+        holdout = target.select(np.asarray(info.target_holdout, dtype=np.int64))
+        result = {
+            "model": str(path),
+            "task": task,
+            "one_step_mse_holdout": latent.one_step_mse(dynamics, holdout, key),
+            "rollout_horizon": self.horizon,
+        }
+        rollout = latent.rollout_mse(dynamics, target, self.horizon, jax.random.fold_in(key, 1))
+        result["rollout_mse"] = float(rollout["mse"])
+        result["rollout_starts"] = int(rollout["num_starts"])
+        if self.json:
+            print(json.dumps(result))
+            return 0
+        console.print(
+            f"{task}: one-step MSE on {len(holdout)} held-out target rows"
+            f" {result['one_step_mse_holdout']:.4g};"
+            f" {self.horizon}-step rollout MSE along target episodes {result['rollout_mse']:.4g}"
+            f" ({result['rollout_starts']} starts)",
+            highlight=False,
+        )
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Dynamics:
+    """MOBODY's dynamics model on its own: train, evaluate."""
+
+    command: Union[subcommand(DynamicsTrain, "train"), subcommand(DynamicsEval, "eval")]  # noqa: UP007
+
+    def run(self) -> int:
+        return self.command.run()

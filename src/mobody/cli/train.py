@@ -1,0 +1,162 @@
+"""`mobody train`: one run of one algorithm on one task."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from mobody.algos import ALGORITHMS
+from mobody.cli.common import console, err_console, read_config
+from mobody.errors import MobodyError
+from mobody.train import PRESETS
+
+AlgoName = Literal[tuple(ALGORITHMS)]
+"""The registered algorithms (`mobody.algos.ALGORITHMS`)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainOptions:
+    """Train an offline algorithm on a task's source + target data; evaluate in the target domain."""
+
+    algo: AlgoName | None = None
+    """Algorithm."""
+    task: str | None = None
+    """Task (see `mobody envs list`)."""
+    steps: int | None = None
+    """Gradient steps (default: the preset's; 1M for default)."""
+    seed: int = 0
+    """Seed of initialisation, sampling and evaluation."""
+    out: str | None = None
+    """Run directory (default runs/<algo>-<task>-s<seed>)."""
+    preset: Literal[tuple(PRESETS)] = "default"
+    """default: the paper's configuration; smoke: tiny networks, data and budget (tests)."""
+    eval_every: int | None = None
+    """Evaluate and checkpoint every this many steps (default 5,000)."""
+    eval_episodes: int | None = None
+    """Episodes per evaluation (default 10)."""
+    final_eval_episodes: int | None = None
+    """Episodes of the final evaluation (default 50)."""
+    data: str | None = None
+    """Dataset pair in the store (default: imported if present, else the preset's, built if missing)."""
+    resume: str | None = None
+    """Continue the interrupted run in this directory (its config.json gives the algorithm, task, options
+    and datasets; `--data` may name another copy of the same data)."""
+    overwrite: bool = False
+    """Replace an existing run directory."""
+    logger: Literal["none", "tensorboard", "wandb"] = "none"
+    """Also log to TensorBoard or W&B."""
+
+    def run(self) -> int:
+        run = self.resumed_run() if self.resume is not None else self.fresh_run()
+        columns = (
+            TextColumn(f"{run.algo_name} {run.task}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} steps"),
+            TextColumn("{task.fields[speed]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            TextColumn("{task.fields[score]}"),
+        )
+        with Progress(*columns, console=err_console) as progress:
+            bar = progress.add_task("train", total=run.train_config.steps, speed="", score="")
+            started = {"time": None, "step": None}
+
+            def on_chunk(step, total, evaluation):
+                import time
+
+                now = time.perf_counter()
+                if started["time"] is None:
+                    started["time"], started["step"] = now, step
+                    speed = ""
+                else:
+                    speed = f"{(step - started['step']) / max(now - started['time'], 1e-9):.0f} steps/s"
+                score = f"score {evaluation['eval_score']:.1f}"
+                progress.update(bar, completed=step, speed=speed, score=score)
+                if not err_console.is_terminal:
+                    err_console.print(f"step {step}/{total} {speed} {score}", highlight=False)
+
+            result = run.run(progress=on_chunk)
+        console.print(
+            f"{run.algo_name} on {run.task}: final normalized score {result.final_score:.1f}"
+            f" ({len(result.final_returns)} episodes),"
+            f" mean of the last 5 evaluations {result.last5_score:.1f}\n"
+            f"run directory: {result.run_dir}",
+            highlight=False,
+        )
+        return 0
+
+    def resumed_run(self):
+        from mobody.data.make import datasets_named
+        from mobody.train import Run
+
+        saved = json.loads(read_config(self.resume))
+        name = self.data or data_pair_name(saved, self.resume)
+        datasets = datasets_named(saved["task"], name)
+        return Run.resume(Path(self.resume), datasets, artifact_progress=self.artifact_progress)
+
+    def fresh_run(self):
+        from mobody.data.make import training_datasets
+        from mobody.envs import get_task
+        from mobody.train import PRESETS, Run, fresh_run_dir
+
+        if self.algo is None or self.task is None:
+            raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
+        preset = PRESETS[self.preset]
+        task = get_task(self.task)
+        overrides = {
+            k: getattr(self, k)
+            for k in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
+            if getattr(self, k) is not None
+        }
+        if any(v < 1 for v in overrides.values()):
+            raise MobodyError("steps, eval_every and episode counts must be at least 1")
+        train_config = dataclasses.replace(preset.train, seed=self.seed, logger=self.logger, **overrides)
+        algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
+        out = Path(self.out or f"runs/{self.algo}-{task.name}-s{self.seed}")
+        fresh_run_dir(out, self.overwrite)  # refused before any dataset is built
+        data_seed = self.seed if self.preset == "smoke" else 0
+        datasets = training_datasets(task.name, preset.data, data_seed, self.data)
+        return Run(
+            out, self.algo, task.name, algo_config, train_config, datasets, None, self.artifact_progress
+        )
+
+    @staticmethod
+    def artifact_progress(label: str):
+        from mobody.progress import epoch_lines
+
+        return epoch_lines(err_console, label)
+
+
+def data_pair_name(saved: dict, run_dir: str) -> str:
+    """The store name of the dataset pair a run was trained on (from its config.json)."""
+    path = saved.get("data", {}).get("target", {}).get("path")
+    if not path:
+        raise MobodyError(f"{run_dir}: config.json does not say which datasets it used; pass --data NAME")
+    return Path(path).stem.removeprefix("target-")
+
+
+def _algorithm_options() -> list[tuple]:
+    """One `--<name>.*` option group per registered algorithm, from its Config."""
+    return [
+        (
+            name,
+            Annotated[algo.Config, tyro.conf.arg(help=f"{name}: {_summary(algo)}")],
+            dataclasses.field(default=algo.Config()),
+        )
+        for name, algo in ALGORITHMS.items()
+    ]
+
+
+def _summary(algo) -> str:
+    doc = (algo.module.__doc__ or "").strip().splitlines()
+    return doc[0] if doc else "options"
+
+
+Train = dataclasses.make_dataclass("Train", _algorithm_options(), bases=(TrainOptions,), frozen=True)
+Train.__doc__ = TrainOptions.__doc__
+Train.__module__ = __name__

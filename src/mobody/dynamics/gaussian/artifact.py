@@ -1,0 +1,63 @@
+"""The Gaussian model as a `mobody.artifacts.Artifact`: cache path, training, (de)serialisation, model.
+
+Used as:
+
+    dynamics, info = load_or_train(Config(), source, target, seed)   # or obtain(GaussianArtifact(...), ...)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+
+import jax
+
+from mobody.artifacts import Progress, obtain
+from mobody.data.dataset import Dataset
+from mobody.dynamics.gaussian.cache import cache_path, load, save
+from mobody.dynamics.gaussian.config import Config, GaussianInfo
+from mobody.dynamics.gaussian.inference import GaussianDynamics, untrained_dynamics
+from mobody.dynamics.gaussian.training import train_gaussian
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussianArtifact:
+    """MOPO's Gaussian ensemble trained on the run's `source` and `target` datasets, pooled
+    (no `source`, or None: the target alone)."""
+
+    config: Config
+    seed: int = 0
+    label: str = "gaussian dynamics"
+
+    def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
+        return cache_path(self.config, datasets.get("source"), datasets["target"], self.seed)
+
+    def train(
+        self, datasets: Mapping[str, Dataset], progress: Progress | None = None
+    ) -> tuple[GaussianDynamics, GaussianInfo]:
+        return train_gaussian(self.config, datasets.get("source"), datasets["target"], self.seed, progress)
+
+    def save(self, path: Path, trained: tuple[GaussianDynamics, GaussianInfo]) -> None:
+        save(path, *trained)
+
+    def load(self, path: Path) -> tuple[GaussianDynamics, GaussianInfo]:
+        return load(path)
+
+    def model(self, trained: tuple[GaussianDynamics, GaussianInfo]) -> GaussianDynamics:
+        return trained[0]
+
+    def untrained(self, obs_dim: int, act_dim: int, key: jax.Array) -> GaussianDynamics:
+        return untrained_dynamics(self.config, obs_dim, act_dim, key)
+
+
+def load_or_train(
+    config: Config,
+    source: Dataset | None,
+    target: Dataset,
+    seed: int,
+    progress: Progress | None = None,
+    retrain: bool = False,
+) -> tuple[GaussianDynamics, GaussianInfo]:
+    """The cached model for these inputs, or train it and cache it (`retrain=True` always trains)."""
+    return obtain(GaussianArtifact(config, seed), {"source": source, "target": target}, progress, retrain)

@@ -1,0 +1,55 @@
+"""The latent model on disk: `data_dir()/dynamics/<sha256>.msgpack`, keyed by what determines it.
+
+The key hashes the model config, both datasets' checksums (`Dataset.checksum()`, arrays only) and
+the seed, plus a format number bumped when training code changes results (see
+`mobody.dynamics.cache`). The source is left out of the key for `train_domains="target_only"`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from mobody.data.dataset import Dataset
+from mobody.dynamics.cache import content_key, model_path, read_model, write_model
+from mobody.dynamics.latent.config import Config, LatentInfo
+from mobody.dynamics.latent.model import Params
+
+CACHE_FORMAT = 1
+"""Part of the key: bump when a code change alters what training produces."""
+
+OPTIONAL_FIELDS = ("max_source_rows",)
+"""Config fields added after CACHE_FORMAT 1: left out of the key while None (their old behaviour),
+so models cached before they existed keep their keys."""
+
+
+def key_config(config: Config) -> dict:
+    """The config as it enters a cache key."""
+    values = config.to_dict()
+    return {k: v for k, v in values.items() if not (k in OPTIONAL_FIELDS and v is None)}
+
+
+def cache_key(config: Config, source: Dataset | None, target: Dataset, seed: int) -> str:
+    """sha256 of the config, the datasets' checksums, the seed and the cache format."""
+    identity = {
+        "format": CACHE_FORMAT,
+        "config": key_config(config),
+        "source": None if source is None or config.train_domains == "target_only" else source.checksum(),
+        "target": target.checksum(),
+        "seed": int(seed),
+    }
+    return content_key(identity)
+
+
+def cache_path(config: Config, source: Dataset | None, target: Dataset, seed: int) -> Path:
+    return model_path(f"{cache_key(config, source, target, seed)}.msgpack")
+
+
+def save(path: str | os.PathLike, params: Params, info: LatentInfo) -> None:
+    """Write parameters and info to one msgpack file, atomically."""
+    write_model(path, CACHE_FORMAT, info.to_dict(), params)
+
+
+def load(path: str | os.PathLike) -> tuple[Params, LatentInfo]:
+    info, params = read_model(path, CACHE_FORMAT)
+    return params, LatentInfo.from_dict(info)
