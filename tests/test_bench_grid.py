@@ -191,3 +191,28 @@ def test_ray_backend(store):
         ray.shutdown()
     assert outcomes[0].status == "ran"
     assert ResultsDir(store / "ray").record_path(outcomes[0].cell).exists()
+
+
+def test_refused_grid_writes_nothing(store):
+    root = store / "refused"
+    cells = [Cell("td3bc", TASK, 0)]
+    with pytest.raises(MobodyError, match="no-such-option"):
+        run_grid(
+            root,
+            cells,
+            GridOptions(preset="smoke", data_preset="smoke", settings=("td3bc.no-such-option=1",)),
+        )
+    with pytest.raises(MobodyError, match="backend"):
+        run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke"), backend="slurm")
+    assert not root.exists()
+
+
+def test_settings_are_parsed_once_on_the_algorithms_own_config():
+    from mobody.bench.runner import cell_configs
+
+    options = GridOptions(settings=("mobody.dynamics.max-epochs=3", "mobody.penalty=1", "iql.expectile=0.9"))
+    configs = cell_configs(["mobody", "iql"], options)
+    assert configs["mobody"].dynamics.max_epochs == 3 and configs["mobody"].penalty == 1.0
+    assert configs["iql"].expectile == 0.9
+    with pytest.raises(MobodyError, match="ALGO.OPTION"):
+        cell_configs(["td3bc"], options)  # items for algorithms outside the grid are refused

@@ -13,6 +13,7 @@ from mobody.algos import ALGORITHMS, iql, td3bc
 from mobody.algos.base import Spec
 from mobody.cli import main
 from mobody.data.dataset import Dataset
+from mobody.errors import MobodyError
 from mobody.train import Run, TrainConfig, TrainingDiverged, buffers_from, make_chunk, make_step
 
 TASK = "hopper-gravity-2.0"  # obs 11, act 3
@@ -173,3 +174,28 @@ def test_periodic_phase_runs_before_every_period_start(period):
     expected = list(range(0, 20, period))
     assert np.asarray(state["runs"][: len(expected)]).tolist() == expected
     assert int(state["n"]) == len(expected) and int(state["step"]) == 20
+
+
+def test_overwrite_replaces_a_run_but_never_a_foreign_directory(tmp_path):
+    from mobody.train import fresh_run_dir
+
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "thesis.txt").write_text("mine")
+    with pytest.raises(MobodyError, match="not a mobody run directory"):
+        fresh_run_dir(notes, overwrite=True)
+    assert (notes / "thesis.txt").read_text() == "mine"
+    mixed = tmp_path / "mixed"
+    (mixed / "checkpoints").mkdir(parents=True)
+    (mixed / "config.json").write_text("{}")
+    (mixed / "plot.png").write_text("mine")
+    with pytest.raises(MobodyError, match="plot.png"):
+        fresh_run_dir(mixed, overwrite=True)
+    assert (mixed / "plot.png").exists() and (mixed / "config.json").exists()
+    run = tmp_path / "run"
+    (run / "checkpoints" / "100").mkdir(parents=True)
+    for name in ("config.json", "metrics.jsonl", "result.json"):
+        (run / name).write_text("{}")
+    with pytest.raises(MobodyError, match="--resume"):
+        fresh_run_dir(run, overwrite=False)
+    assert fresh_run_dir(run, overwrite=True) == run and run.is_dir() and not any(run.iterdir())
