@@ -11,6 +11,7 @@ import numpy as np
 import tyro
 
 from mobody.cli.common import console, err_console, read_config, subcommand
+from mobody.dynamics.latent import VARIANTS
 from mobody.errors import MobodyError
 
 
@@ -37,7 +38,7 @@ class DynamicsTrain:
 
     task: str
     """Task whose source and target datasets train the model."""
-    variant: Literal["mobody", "no_cycle", "target_only", "combined", "pretrain_finetune"] = "mobody"
+    variant: Literal[VARIANTS] = "mobody"
     """mobody, no_cycle (A3), target_only (A1), combined or pretrain_finetune (Table 3)."""
     seed: int = 0
     """Seed of training (part of the cache key)."""

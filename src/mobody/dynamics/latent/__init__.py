@@ -22,7 +22,7 @@ from mobody.dynamics.latent.cache import (
     load,
     save,
 )
-from mobody.dynamics.latent.config import DOMAINS, TRAIN_DOMAINS, Config, LatentInfo, variant_config
+from mobody.dynamics.latent.config import DOMAINS, TRAIN_DOMAINS, VARIANTS, Config, LatentInfo, variant_config
 from mobody.dynamics.latent.inference import (
     LatentDynamics,
     StepDetails,
@@ -72,6 +72,7 @@ __all__ = [
     "step_actions",
     "step_details",
     "train_latent",
+    "VARIANTS",
     "variant_config",
     "zero_noise",
 ]

@@ -96,6 +96,10 @@ class Config:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in fields})
 
 
+VARIANTS = ("mobody", "no_cycle", "target_only", "combined", "pretrain_finetune")
+"""The names `variant_config` knows."""
+
+
 def variant_config(name: str, base: Config | None = None) -> Config:
     """The paper's dynamics variants as configs.
 
@@ -110,7 +114,7 @@ def variant_config(name: str, base: Config | None = None) -> Config:
         return dataclasses.replace(base, cycle_loss=False)
     if name in ("target_only", "combined", "pretrain_finetune"):
         return dataclasses.replace(base, train_domains=name, single_action_encoder=True, cycle_loss=False)
-    raise ValueError(f"unknown variant {name!r}")
+    raise ValueError(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
 
 
 @dataclasses.dataclass(frozen=True)
