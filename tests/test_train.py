@@ -194,8 +194,13 @@ def test_overwrite_replaces_a_run_but_never_a_foreign_directory(tmp_path):
     assert (mixed / "plot.png").exists() and (mixed / "config.json").exists()
     run = tmp_path / "run"
     (run / "checkpoints" / "100").mkdir(parents=True)
-    for name in ("config.json", "metrics.jsonl", "result.json"):
+    for name in ("metrics.jsonl", "result.json"):
         (run / name).write_text("{}")
+    (run / "config.json").write_text("{}")  # a config.json mobody did not write
+    with pytest.raises(MobodyError, match="not a mobody run directory"):
+        fresh_run_dir(run, overwrite=True)
+    saved = {"algo": "td3bc", "task": TASK, "algo_config": {}, "train": {}}
+    (run / "config.json").write_text(json.dumps(saved))
     with pytest.raises(MobodyError, match="--resume"):
         fresh_run_dir(run, overwrite=False)
     assert fresh_run_dir(run, overwrite=True) == run and run.is_dir() and not any(run.iterdir())

@@ -180,6 +180,14 @@ def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
     return jax.jit(chunk)
 
 
+def describe_datasets(datasets: dict[str, Dataset]) -> dict:
+    """What config.json records of each dataset: checksum (hashes every array), size, store path."""
+    return {
+        name: {"checksum": d.checksum(), "size": len(d), "path": d.metadata.get("path")}
+        for name, d in datasets.items()
+    }
+
+
 def all_finite(tree) -> bool:
     leaves = [
         jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
@@ -251,10 +259,7 @@ class Run:
         self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps, self.task)
         self.datasets = datasets
         self.artifact_progress = artifact_progress
-        self.data_info = data_info or {
-            name: {"checksum": d.checksum(), "size": len(d), "path": d.metadata.get("path")}
-            for name, d in datasets.items()
-        }
+        self.data_info = data_info or describe_datasets(datasets)
         self.checkpoints = ocp.CheckpointManager(
             (self.run_dir / "checkpoints").absolute(),
             options=ocp.CheckpointManagerOptions(
@@ -475,6 +480,15 @@ RUN_ENTRIES = frozenset(
 """What a run directory holds: `fresh_run_dir(..., overwrite=True)` removes these and nothing else."""
 
 
+def _is_run_config(path: Path) -> bool:
+    """A config.json that mobody wrote (`Run.resolved_config`), not any file of that name."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(saved, dict) and {"algo", "task", "algo_config", "train"} <= set(saved)
+
+
 def fresh_run_dir(path: Path, overwrite: bool) -> Path:
     """`path`, empty or absent, for a new run. With `overwrite`, a previous *run* there is removed;
     a directory holding anything a run does not write is never touched."""
@@ -485,8 +499,8 @@ def fresh_run_dir(path: Path, overwrite: bool) -> Path:
         if not overwrite:
             raise MobodyError(f"{path} already holds a run; use --resume {path} to continue or --overwrite")
         foreign = sorted(entry.name for entry in path.iterdir() if entry.name not in RUN_ENTRIES)
-        if foreign or not (path / "config.json").exists():
-            shown = ", ".join(foreign[:5]) or "no config.json"
+        if foreign or not _is_run_config(path / "config.json"):
+            shown = ", ".join(foreign[:5]) or "no mobody config.json"
             raise MobodyError(
                 f"{path} is not a mobody run directory ({shown}); --overwrite only replaces runs:"
                 " choose another --out"

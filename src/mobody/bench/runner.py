@@ -31,7 +31,7 @@ from mobody.algos import ALGORITHMS
 from mobody.bench.grid import Cell
 from mobody.bench.results import ResultsDir, build_record
 from mobody.errors import MobodyError
-from mobody.train import PRESETS, Run, fresh_run_dir
+from mobody.train import PRESETS, Run, describe_datasets, fresh_run_dir
 
 GRID_FORMAT = 1
 
@@ -253,10 +253,13 @@ def run_grid(
     if not pending:
         return [outcomes[c] for c in cells]
     data_names, datasets = prepare(pending, configs, options.data_preset, options.data, console)
+    data_info = {}  # checksums hash every row: once per task, not once per cell
     for cell in (c for c in pending if states[c] == "fresh"):
+        if cell.task not in data_info:
+            data_info[cell.task] = describe_datasets(datasets[cell.task])
         run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
-        config = configs[cell.algo]
-        Run(run_dir, cell.algo, cell.task, config, train_config(cell, options), datasets[cell.task]).create()
+        config, train = configs[cell.algo], train_config(cell, options)
+        Run(run_dir, cell.algo, cell.task, config, train, datasets[cell.task], data_info[cell.task]).create()
     jobs = {
         cell: (
             train_command(results.run_dir(cell), data_names[cell.task]),
