@@ -60,6 +60,10 @@ class TrainConfig:
     """Also log metrics to TensorBoard (tensorboardX) or Weights & Biases."""
 
 
+COUNT_OPTIONS = ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
+"""The TrainConfig counts `mobody train` and `mobody bench run` take as options."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Preset:
     """`mobody train --preset`: how the algorithm config is shrunk, the training settings, the data."""
@@ -72,6 +76,14 @@ class Preset:
 
     def algo_config(self, algo, config):
         return algo.smoke(config) if self.smoke else config
+
+    def train_config(self, seed: int, **counts: int | None) -> TrainConfig:
+        """The preset's training settings with this seed and the counts that are given (steps,
+        eval_every, eval_episodes, final_eval_episodes; None keeps the preset's)."""
+        given = {name: value for name, value in counts.items() if value is not None}
+        if any(value < 1 for value in given.values()):
+            raise MobodyError("steps, eval_every and episode counts must be at least 1")
+        return dataclasses.replace(self.train, seed=seed, **given)
 
 
 PRESETS: dict[str, Preset] = {

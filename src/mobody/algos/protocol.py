@@ -172,10 +172,10 @@ def from_module(
     return module if isinstance(module, AlgorithmModule) else AlgorithmModule(module, required)
 
 
-def untrained_models(algo: AlgorithmModule, config, spec: Spec, key: jax.Array) -> dict:
+def untrained_models(algo: ModuleType | AlgorithmModule, config, spec: Spec, key: jax.Array) -> dict:
     """{name: model} with untrained parameters for every declared artifact (speed benchmarks and
     tests: a step costs the same whatever the model has learned)."""
-    declared: Mapping[str, Artifact] = algo.artifacts(config)
+    declared: Mapping[str, Artifact] = from_module(algo).artifacts(config)
     keys = [key] if len(declared) == 1 else list(jax.random.split(key, max(len(declared), 1)))
     return {
         name: artifact.untrained(spec.obs_dim, spec.act_dim, k)

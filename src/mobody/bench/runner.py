@@ -33,8 +33,6 @@ from mobody.bench.results import ResultsDir, build_record
 from mobody.errors import MobodyError
 from mobody.train import PRESETS, Run, describe_datasets, fresh_run_dir
 
-GRID_FORMAT = 1
-
 _RUNNING: set[subprocess.Popen] = set()
 """The cells' `mobody train` processes this process is waiting on (stopped on Ctrl-C)."""
 
@@ -54,23 +52,7 @@ class GridOptions:
     eval_episodes: int | None = None
     final_eval_episodes: int | None = None
     settings: tuple[str, ...] = ()
-    """`algo.option=value` items, passed as `--algo.option value` to that algorithm's cells."""
-
-    def overrides(self) -> list[str]:
-        args = []
-        for name in ("steps", "eval_every", "eval_episodes", "final_eval_episodes"):
-            value = getattr(self, name)
-            if value is not None:
-                args += [f"--{name.replace('_', '-')}", str(value)]
-        return args
-
-    def algo_args(self, algo: str) -> list[str]:
-        args = []
-        for item in self.settings:
-            key, _, value = item.partition("=")
-            if key.split(".", 1)[0] == algo:
-                args += [f"--{key}", value] if value != "" else [f"--{key}"]
-        return args
+    """`algo.option=value` items for that algorithm's cells (`parse_settings`)."""
 
 
 def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
@@ -131,12 +113,10 @@ def cell_configs(algos: list[str], options: GridOptions) -> dict[str, object]:
 
 
 def train_config(cell: Cell, options: GridOptions):
-    counts = {
-        name: getattr(options, name)
-        for name in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
-        if getattr(options, name) is not None
-    }
-    return dataclasses.replace(PRESETS[options.preset].train, seed=cell.seed, **counts)
+    counts = {name: getattr(options, name) for name in ("steps", "eval_every", "eval_episodes")}
+    return PRESETS[options.preset].train_config(
+        cell.seed, final_eval_episodes=options.final_eval_episodes, **counts
+    )
 
 
 def train_command(run_dir: Path, data_name: str) -> list[str]:
@@ -198,6 +178,7 @@ def prepare(
 
     from mobody.artifacts import obtain
     from mobody.data.make import training_datasets
+    from mobody.data.store import pair_name
     from mobody.progress import epoch_lines, phase_bars
 
     names, datasets_of = {}, {}
@@ -208,7 +189,7 @@ def prepare(
         bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
         with bars as reporter:
             datasets = training_datasets(task, data_preset, 0, data, reporter=reporter)
-        names[task] = Path(datasets["target"].metadata["path"]).stem.removeprefix("target-")
+        names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
         for algo in dict.fromkeys(c.algo for c in cells if c.task == task):
             for artifact in ALGORITHMS[algo].artifacts(configs[algo]).values():

@@ -108,14 +108,10 @@ class TrainOptions:
             raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
         preset = PRESETS[self.preset]
         task = get_task(self.task)
-        overrides = {
-            k: getattr(self, k)
-            for k in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
-            if getattr(self, k) is not None
+        counts = {
+            k: getattr(self, k) for k in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
         }
-        if any(v < 1 for v in overrides.values()):
-            raise MobodyError("steps, eval_every and episode counts must be at least 1")
-        train_config = dataclasses.replace(preset.train, seed=self.seed, logger=self.logger, **overrides)
+        train_config = dataclasses.replace(preset.train_config(self.seed, **counts), logger=self.logger)
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
         out = Path(self.out or f"runs/{self.algo}-{task.name}-s{self.seed}")
         fresh_run_dir(out, self.overwrite)  # refused before any dataset is built
@@ -134,10 +130,12 @@ class TrainOptions:
 
 def data_pair_name(saved: dict, run_dir: str) -> str:
     """The store name of the dataset pair a run was trained on (from its config.json)."""
+    from mobody.data.store import pair_name
+
     path = saved.get("data", {}).get("target", {}).get("path")
     if not path:
         raise MobodyError(f"{run_dir}: config.json does not say which datasets it used; pass --data NAME")
-    return Path(path).stem.removeprefix("target-")
+    return pair_name(path)
 
 
 def _algorithm_options() -> list[tuple]:

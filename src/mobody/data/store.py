@@ -27,6 +27,11 @@ def dataset_path(task: str, robot: str, domain: str, name: str) -> Path:
     return data_dir() / "datasets" / owner / f"{domain}-{name}.hdf5"
 
 
+def pair_name(target_path: str | os.PathLike) -> str:
+    """The name of a dataset pair from its target file's path (the inverse of `dataset_path`)."""
+    return Path(target_path).stem.removeprefix("target-")
+
+
 def policy_path(task: str, robot: str, domain: str, name: str) -> Path:
     owner = robot if domain == "source" else task
     return data_dir() / "policies" / f"{owner}-{domain}-{name}.msgpack"
