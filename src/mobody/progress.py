@@ -36,11 +36,12 @@ def phase_bars(console) -> Iterator[Callable[[str, int, int, str], None]]:
 
 
 def epoch_lines(console, label: str) -> Callable[[dict], None]:
-    """A dynamics-training `progress(info)` callback printing one line per epoch."""
+    """An artifact-training `progress(info)` callback printing one line per epoch (or chunk)."""
 
     def progress(info: dict) -> None:
         mse = info.get("holdout_mse")
         mse_text = f"holdout MSE {min(mse):.4g}" if isinstance(mse, list | tuple) and mse else ""
+        mse_text = info.get("summary", mse_text)  # a pretraining phase reports its own losses
         console.print(
             f"{label}: {info.get('phase', 'train')} epoch {info.get('epoch')}, {mse_text},"
             f" {info.get('grad_steps')} steps, {info.get('steps_per_second', 0.0):.1f} steps/s",

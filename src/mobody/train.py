@@ -339,6 +339,7 @@ class Run:
         # pretrained artifacts (e.g. MOBODY's dynamics model): loaded from the cache or trained once
         models = obtain_models(self.algo.artifacts(self.config), self.datasets, self.artifact_progress)
         buffers = self.algo.setup(self.config, self.spec, buffers, models, jax.random.fold_in(key, 7))
+        state = self.algo.attach(self.config, self.spec, state, models)
         chunks: dict[int, Callable] = {}
         policy = jax.jit(lambda s, obs: self.algo.act(self.config, self.spec, s, obs))
         evaluator = VectorRollout(self.task, "target", train.eval_episodes)

@@ -75,6 +75,11 @@ class Algorithm(Protocol):
         source rewards relabelled, or a pooled buffer. Deterministic in `key`."""
         ...
 
+    def attach(self, config, spec: Spec, state, models: dict):
+        """Once after `init` or a checkpoint restore: the state holding the pretrained models its
+        `update` reads at every step (default: unchanged), e.g. BOSA's frozen CVAEs."""
+        ...
+
     def period(self, config) -> int | None:
         """Steps between calls of `periodic` (default None: never)."""
         ...
@@ -96,7 +101,7 @@ class Algorithm(Protocol):
 
 
 REQUIRED = ("NAME", "Config", "State", "draws", "init", "update", "act")
-OPTIONAL = ("artifacts", "setup", "period", "periodic", "step_count", "smoke")
+OPTIONAL = ("artifacts", "setup", "attach", "period", "periodic", "step_count", "smoke")
 
 
 def shrink_hidden_dims(config):
@@ -119,6 +124,10 @@ def _unchanged_buffers(config, spec, buffers, models, key):
     return buffers
 
 
+def _unchanged_attach(config, spec, state, models):
+    return state
+
+
 def _no_period(config):
     return None
 
@@ -134,6 +143,7 @@ def _state_step(state):
 DEFAULTS = {
     "artifacts": _no_artifacts,
     "setup": _unchanged_buffers,
+    "attach": _unchanged_attach,
     "period": _no_period,
     "periodic": _unchanged_state,
     "step_count": _state_step,

@@ -49,7 +49,7 @@ def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, c
     buffers = algo.setup(
         config, spec, synthetic_buffers(spec.obs_dim, spec.act_dim), models, jax.random.PRNGKey(4)
     )
-    state = algo.init(config, spec, jax.random.PRNGKey(0))
+    state = algo.attach(config, spec, algo.init(config, spec, jax.random.PRNGKey(0)), models)
     chunk = min(chunk, steps)
     if algo.period(config):
         chunk = algo.period(config)  # a whole period per chunk: the periodic phase is amortised
