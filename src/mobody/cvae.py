@@ -25,6 +25,7 @@ dynamics model, keyed by its config, the datasets' checksums and the seed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Mapping
@@ -287,6 +288,13 @@ def pretrain_step(config: CVAEConfig, data: dict, state: PretrainState, key: jax
     }
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _pretrain_chunk(config: CVAEConfig, state: PretrainState, data: dict, keys: jax.Array):
+    """`len(keys)` scanned pretraining steps (compiled once per config and data shapes)."""
+    state, metrics = jax.lax.scan(lambda s, k: pretrain_step(config, data, s, k), state, keys)
+    return state, jax.tree.map(jnp.mean, metrics)
+
+
 def pretrain_data(config: CVAEConfig, source: Dataset, target: Dataset) -> dict:
     """Device arrays the pretraining samples from (dynamics rows: real next observations only)."""
     if source.obs_dim != target.obs_dim or source.act_dim != target.act_dim:
@@ -318,17 +326,12 @@ def pretrain(
     tx = optax.adam(config.lr)
     state = PretrainState(models, tx.init(models.policy), tx.init(models.dynamics))
 
-    @jax.jit
-    def chunk(state, data, keys):
-        state, metrics = jax.lax.scan(lambda s, k: pretrain_step(config, data, s, k), state, keys)
-        return state, jax.tree.map(jnp.mean, metrics)
-
     done, summary = 0, {}
     start = time.perf_counter()
     while done < config.steps:
         length = min(PROGRESS_EVERY, config.steps - done)
         keys = jax.random.split(jax.random.fold_in(train_key, done), length)
-        state, metrics = chunk(state, data, keys)
+        state, metrics = _pretrain_chunk(config, state, data, keys)
         done += length
         summary = {k: float(v) for k, v in metrics.items()}
         if not all(np.isfinite(list(summary.values()))):

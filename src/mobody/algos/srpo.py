@@ -136,7 +136,10 @@ def discriminator_loss(config: Config, params, observations, labels) -> jax.Arra
 
 def bonus(config: Config, params, observations: jax.Array) -> jax.Array:
     """lambda log(zeta(s) / d_pi(s)) estimated from the discriminator's logit."""
-    logit = logits(config, params, observations)
+    return bonus_from_logits(config, logits(config, params, observations))
+
+
+def bonus_from_logits(config: Config, logit: jax.Array) -> jax.Array:
     if config.bonus_form == "srpo_code":
         return config.bonus_weight * jnp.log(jnp.clip(logit, 0.1, 10.0))
     return config.bonus_weight * jnp.clip(logit, -config.logit_clip, config.logit_clip)
