@@ -50,7 +50,9 @@ def dataset(n: int, seed: int, shift: float = 0.0) -> Dataset:
     obs = rng.normal(size=(n, SPEC.obs_dim)).astype(np.float32)
     act = rng.uniform(-1, 1, (n, SPEC.act_dim)).astype(np.float32)
     next_obs = (obs + 0.1 * act.sum(-1, keepdims=True) + shift).astype(np.float32)
-    return Dataset(obs, act, rng.normal(size=n).astype(np.float32), next_obs, np.zeros(n, bool), np.zeros(n, bool))
+    return Dataset(
+        obs, act, rng.normal(size=n).astype(np.float32), next_obs, np.zeros(n, bool), np.zeros(n, bool)
+    )
 
 
 def normal_log_prob(x, mean, std):
@@ -79,7 +81,9 @@ def test_importance_log_likelihood_matches_numpy(samples):
     mean, std = np.asarray(mean), np.exp(np.asarray(log_std))
     noise = np.asarray(jax.random.normal(key, (samples, *mean.shape)))
     z = mean + std * noise
-    decoded = np.stack([np.asarray(module.apply(models.policy, obs, zl, method=cvae.CVAE.decode)) for zl in z])
+    decoded = np.stack(
+        [np.asarray(module.apply(models.policy, obs, zl, method=cvae.CVAE.decode)) for zl in z]
+    )
     w = (
         normal_log_prob(np.asarray(act), decoded, math.sqrt(TINY_CVAE.kl_weight / 4)).sum(-1)
         + normal_log_prob(z, 0.0, 1.0).sum(-1)
@@ -125,9 +129,13 @@ def test_target_only_dynamics_cvae_ignores_the_source_and_mixed_uses_it():
     target = dataset(60, 0)
     source_a, source_b = dataset(200, 1), dataset(200, 2, shift=3.0)
     target_only = [cvae.pretrain(TINY_CVAE, s, target, seed=0)[0] for s in (source_a, source_b)]
-    for a, b in zip(jax.tree.leaves(target_only[0].dynamics), jax.tree.leaves(target_only[1].dynamics)):
+    for a, b in zip(
+        jax.tree.leaves(target_only[0].dynamics), jax.tree.leaves(target_only[1].dynamics), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
-    assert not np.allclose(jax.tree.leaves(target_only[0].policy)[0], jax.tree.leaves(target_only[1].policy)[0])
+    assert not np.allclose(
+        jax.tree.leaves(target_only[0].policy)[0], jax.tree.leaves(target_only[1].policy)[0]
+    )
     mixed_config = dataclasses.replace(TINY_CVAE, dynamics_data="mixed")
     mixed = [cvae.pretrain(mixed_config, s, target, seed=0)[0] for s in (source_a, source_b)]
     assert not np.allclose(jax.tree.leaves(mixed[0].dynamics)[0], jax.tree.leaves(mixed[1].dynamics)[0])
@@ -221,13 +229,17 @@ def test_bosa_bootstrap_and_the_odrl_inverted_done(bug):
     next_q = np.asarray(critic.apply(state.target_critic_params, batch["next_observations"], next_a).min(0))
     terminals = np.asarray(batch["terminals"])
     bootstrap = terminals if bug else 1 - terminals
-    np.testing.assert_allclose(y, np.asarray(batch["rewards"]) + 0.99 * bootstrap * next_q, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        y, np.asarray(batch["rewards"]) + 0.99 * bootstrap * next_q, rtol=1e-5, atol=1e-6
+    )
 
 
 def test_bosa_actor_loss_matches_numpy():
     state = bosa_state()
     obs, key = rows(8, 4)["observations"], jax.random.PRNGKey(3)
-    loss, neg_log = bosa.actor_loss(BOSA, SPEC, state.actor_params, state.critic_params, state.cvaes, obs, key)
+    loss, neg_log = bosa.actor_loss(
+        BOSA, SPEC, state.actor_params, state.critic_params, state.cvaes, obs, key
+    )
     actor, critic = DeterministicActor(BOSA.hidden_dims, SPEC.act_dim), CriticEnsemble(BOSA.hidden_dims, 2)
     pi = actor.apply(state.actor_params, obs)
     q1 = np.asarray(critic.apply(state.critic_params, obs, pi)[0])
@@ -244,14 +256,19 @@ def test_bosa_actor_and_targets_move_only_on_actor_steps():
     second, _ = step(first, batch_for(bosa, BOSA, 5), jax.random.PRNGKey(2))
 
     def moved(a, b, field):
-        return not all(np.allclose(x, y) for x, y in zip(jax.tree.leaves(getattr(a, field)), jax.tree.leaves(getattr(b, field))))
+        return not all(
+            np.allclose(x, y)
+            for x, y in zip(
+                jax.tree.leaves(getattr(a, field)), jax.tree.leaves(getattr(b, field)), strict=True
+            )
+        )
 
     for field in ("actor_params", "target_actor_params", "target_critic_params", "critic_params"):
         assert moved(state, first, field), field  # step 0 is an actor step
     assert moved(first, second, "critic_params")
     for field in ("actor_params", "target_actor_params", "target_critic_params"):
         assert not moved(first, second, field), field  # step 1 is not
-    for a, b in zip(jax.tree.leaves(state.cvaes), jax.tree.leaves(second.cvaes)):
+    for a, b in zip(jax.tree.leaves(state.cvaes), jax.tree.leaves(second.cvaes), strict=True):
         np.testing.assert_array_equal(a, b)  # the pretrained CVAEs are frozen
 
 
@@ -313,7 +330,10 @@ def test_srpo_adds_the_bonus_to_every_reward_then_updates_the_backbone(backbone)
         name: batch[name]
         | {
             "rewards": batch[name]["rewards"]
-            + 0.1 * jnp.clip(srpo.logits(config, after_d.discriminator_params, batch[name]["observations"]), -2.3, 2.3)
+            + 0.1
+            * jnp.clip(
+                srpo.logits(config, after_d.discriminator_params, batch[name]["observations"]), -2.3, 2.3
+            )
         }
         for name in ("source", "target")
     }

@@ -199,9 +199,7 @@ class BosaModels(flax.struct.PyTreeNode):
 def init_models(config: CVAEConfig, obs_dim: int, act_dim: int, key: jax.Array) -> BosaModels:
     policy_key, dynamics_key = jax.random.split(key)
     obs, act = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
-    policy = policy_cvae(config, obs_dim, act_dim).init(
-        policy_key, obs, act, jnp.zeros((1, 2 * act_dim))
-    )
+    policy = policy_cvae(config, obs_dim, act_dim).init(policy_key, obs, act, jnp.zeros((1, 2 * act_dim)))
     module = dynamics_cvae(config, obs_dim, act_dim)
     dynamics = jax.vmap(
         lambda k: module.init(k, jnp.concatenate([obs, act], -1), obs, jnp.zeros((1, 2 * obs_dim)))
@@ -273,7 +271,12 @@ def pretrain_step(config: CVAEConfig, data: dict, state: PretrainState, key: jax
     dynamics_noise = jax.random.normal(keys[5], (config.ensemble, len(condition), 2 * obs_dim))
     (dynamics_loss, dynamics_parts), grads = jax.value_and_grad(
         lambda p: ensemble_elbo_loss(
-            dynamics_module, p, condition, dynamics_batch["next_observations"], dynamics_noise, config.kl_weight
+            dynamics_module,
+            p,
+            condition,
+            dynamics_batch["next_observations"],
+            dynamics_noise,
+            config.kl_weight,
         ),
         has_aux=True,
     )(models.dynamics)

@@ -81,7 +81,7 @@ class Config:
     """Target rows per RL step."""
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.dynamics_threshold:
+        if self.dynamics_threshold <= 0.0:
             raise MobodyError("bosa.dynamics_threshold must be positive (it is compared as a log)")
         if self.policy_delay < 1 or self.likelihood_samples < 1:
             raise MobodyError("bosa.policy_delay and bosa.likelihood_samples must be at least 1")
@@ -160,7 +160,9 @@ def td_target(config: Config, spec: Spec, state: State, batch: dict, key: jax.Ar
     actor, critic, _, _ = _nets(config, spec)
     next_actions = actor.apply(state.target_actor_params, batch["next_observations"])
     noise = jnp.clip(
-        config.policy_noise * jax.random.normal(key, next_actions.shape), -config.noise_clip, config.noise_clip
+        config.policy_noise * jax.random.normal(key, next_actions.shape),
+        -config.noise_clip,
+        config.noise_clip,
     )
     next_actions = jnp.clip(next_actions + noise, -1.0, 1.0)
     next_q = critic.apply(state.target_critic_params, batch["next_observations"], next_actions).min(0)
@@ -203,7 +205,9 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
 
     def actor_step(state: State) -> State:
         (loss, neg_log_behaviour), grads = jax.value_and_grad(
-            lambda p: actor_loss(config, spec, p, state.critic_params, state.cvaes, mixed["observations"], actor_key),
+            lambda p: actor_loss(
+                config, spec, p, state.critic_params, state.cvaes, mixed["observations"], actor_key
+            ),
             has_aux=True,
         )(state.actor_params)
         actor_params, actor_opt = adam_step(actor_tx, grads, state.actor_opt, state.actor_params)

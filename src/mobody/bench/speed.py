@@ -18,7 +18,7 @@ from mobody.algos import ALGORITHMS
 from mobody.algos.base import Spec
 from mobody.algos.protocol import untrained_models
 from mobody.envs import get_task
-from mobody.train import make_chunk
+from mobody.train import make_chunk, make_step
 
 SOURCE_ROWS, TARGET_ROWS = 200_000, 5_000
 
@@ -53,6 +53,7 @@ def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, c
     chunk = min(chunk, steps)
     if algo.period(config):
         chunk = algo.period(config)  # a whole period per chunk: the periodic phase is amortised
+    flops = step_flops(algo, config, spec, state, buffers)
     run = make_chunk(algo, config, spec, chunk)
     start = time.perf_counter()
     state, metrics = run(state, buffers, models, jax.random.PRNGKey(1))
@@ -75,8 +76,46 @@ def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, c
         "steps": chunks * chunk,
         "steps_per_sec": chunks * chunk / seconds,
         "compile_and_first_chunk_seconds": compile_seconds,
+        "flops_per_step": flops,
+        "gflops_per_sec": None if flops is None else flops * chunks * chunk / seconds / 1e9,
         "backend": jax.default_backend(),
     }
+
+
+def step_flops(algo, config, spec: Spec, state, buffers) -> float | None:
+    """FLOPs of one compiled update step as XLA counts them (None where the backend does not say).
+
+    XLA counts both branches of a `lax.cond` (BOSA's delayed actor step), so for an algorithm
+    with one the count is an upper bound of the average step.
+    """
+    step = jax.jit(make_step(algo, config, spec))
+    try:
+        analysis = step.lower(state, buffers, jax.random.PRNGKey(0)).compile().cost_analysis()
+    except Exception:  # noqa: BLE001 - an optional figure; some backends do not implement it
+        return None
+    if isinstance(analysis, list | tuple):
+        analysis = analysis[0] if analysis else {}
+    flops = (analysis or {}).get("flops")
+    return float(flops) if flops and flops > 0 else None
+
+
+def matmul_rate(rows: int = 256, width: int = 750, repeats: int = 200) -> float:
+    """GFLOP/s of this machine's fp32 matmul at BOSA's CVAE shape ((rows, width) x (width, width)),
+    a chain of `repeats` products in one compiled call: the reference for `gflops_per_sec`."""
+    x = jax.numpy.ones((rows, width), jax.numpy.float32) / width
+    w = jax.numpy.eye(width, dtype=jax.numpy.float32)
+
+    @jax.jit
+    def chain(x, w):
+        return jax.lax.fori_loop(0, repeats, lambda _, h: h @ w, x)
+
+    jax.block_until_ready(chain(x, w))
+    best = 0.0
+    for _ in range(3):
+        start = time.perf_counter()
+        jax.block_until_ready(chain(x, w))
+        best = max(best, 2.0 * rows * width * width * repeats / (time.perf_counter() - start) / 1e9)
+    return best
 
 
 def run_cost(

@@ -20,7 +20,8 @@ class BenchSpeed:
     """Time an algorithm's compiled update loop alone on synthetic data of a task's dimensions."""
 
     algo: str | None = None
-    """Algorithm (td3bc, iql, dara, mobody), or sac for the behaviour-policy learner."""
+    """Algorithm name(s), comma-separated (any registered algorithm, or sac for the
+    behaviour-policy learner)."""
     task: str = "walker2d-friction-0.5"
     """Task whose observation/action dims are used."""
     steps: int = 5_000
@@ -36,17 +37,21 @@ class BenchSpeed:
 
     def run(self) -> int:
         from mobody.algos import ALGORITHMS
-        from mobody.bench.speed import TORCH_ALGOS, measure, measure_sac, torch_comparator
+        from mobody.bench.speed import TORCH_ALGOS, matmul_rate, measure, measure_sac, torch_comparator
 
         if self.steps < 1:
             raise MobodyError("--steps must be at least 1")
+        choices = [*ALGORITHMS, "sac"]
         if self.all:
-            names = [*ALGORITHMS, "sac"]
-        elif self.algo in ALGORITHMS or self.algo == "sac":
-            names = [self.algo]
+            names = choices
         else:
-            choices = ", ".join([*ALGORITHMS, "sac"])
-            raise MobodyError(f"--algo must be one of {choices} (or use --all), not {self.algo!r}")
+            names = [name.strip() for name in (self.algo or "").split(",") if name.strip()]
+            unknown = [name for name in names if name not in choices]
+            if not names or unknown:
+                raise MobodyError(
+                    f"--algo must be one or more of {', '.join(choices)}, comma-separated (or use --all),"
+                    f" not {self.algo!r}"
+                )
         comparator = self.torch_script is not None
         if comparator and not Path(self.torch_script).is_file():
             raise MobodyError(f"--torch-script {self.torch_script}: no such file")
@@ -68,14 +73,21 @@ class BenchSpeed:
             for result in results:
                 print(json.dumps(result))
             return 0
+        peak = matmul_rate()
         table = Table(title=f"update throughput on {results[0]['task']} dims ({jax_backend()})")
-        columns = ["algo", "obs/act", "batch", "steps/s"] + (
+        columns = ["algo", "obs/act", "batch", "steps/s", "GFLOP/step", "GFLOP/s", "of matmul peak"] + (
             ["torch eager steps/s", "ratio"] if comparator else []
         )
         for column in columns:
             table.add_column(column)
         for r in results:
             row = [r["algo"], f"{r['obs_dim']}/{r['act_dim']}", str(r["batch"]), f"{r['steps_per_sec']:.0f}"]
+            rate = r.get("gflops_per_sec")
+            row += [
+                f"{r['flops_per_step'] / 1e9:.3f}" if rate else "–",
+                f"{rate:.1f}" if rate else "–",
+                f"{100 * rate / peak:.0f}%" if rate else "–",
+            ]
             if comparator:
                 has = "ratio" in r
                 row += [
@@ -84,6 +96,11 @@ class BenchSpeed:
                 ]
             table.add_row(*row)
         console.print(table)
+        console.print(
+            f"matmul peak: {peak:.1f} GFLOP/s (fp32, 256x750 @ 750x750, this machine, now); FLOPs as"
+            " XLA counts one step (both branches of a conditional actor step)",
+            highlight=False,
+        )
         return 0
 
 
