@@ -1,4 +1,4 @@
-"""TD3-BC, IQL, DARA: losses against NumPy references, gradients reach every parameter."""
+"""Every registered algorithm: losses against NumPy references, gradients reach every parameter."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, dara, iql, mobody, mopo, td3bc
+from mobody.algos import ALGORITHMS, bosa, dara, iql, mobody, mopo, srpo, td3bc
 from mobody.algos.base import Spec
 
 SPEC = Spec(obs_dim=5, act_dim=2, total_steps=1000)
@@ -26,6 +26,12 @@ SMALL = {
     ),
     # 8 real + 24 model rows (the model buffer is still empty here: its zero rows carry no gradient)
     "mopo": dataclasses.replace(mopo.smoke(mopo.Config()), batch_size=32, real_ratio=0.25),
+    "bosa": dataclasses.replace(bosa.smoke(bosa.Config()), source_batch=8, target_batch=8),
+    "srpo": dataclasses.replace(
+        ALGORITHMS["srpo"].smoke(srpo.Config()),
+        iql=iql.Config(hidden_dims=(16, 16), source_batch=8, target_batch=8),
+        discriminator_batch=8,
+    ),
 }
 
 

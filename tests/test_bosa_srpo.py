@@ -348,28 +348,6 @@ def test_srpo_adds_the_bonus_to_every_reward_then_updates_the_backbone(backbone)
 
 
 @pytest.mark.parametrize("name", ["bosa", "srpo"])
-def test_every_trained_parameter_receives_a_gradient(name):
-    algo, config = {"bosa": (bosa, BOSA), "srpo": (srpo, SRPO)}[name]
-    state = algo.init(config, SPEC, jax.random.PRNGKey(0))
-    if name == "bosa":
-        state = bosa_state()
-    new_state, metrics = jax.jit(lambda s, b, k: algo.update(config, SPEC, s, b, k))(
-        state, batch_for(algo, config), jax.random.PRNGKey(1)
-    )
-    assert all(np.isfinite(float(v)) for v in metrics.values())
-    new_leaves = dict(jax.tree_util.tree_leaves_with_path(new_state))
-    params = [
-        (jax.tree_util.keystr(p), leaf, new_leaves[p])
-        for p, leaf in jax.tree_util.tree_leaves_with_path(state)
-        if "_params" in jax.tree_util.keystr(p)
-    ]
-    assert params
-    log_std_head = "actor_params['params']['Dense_1']"  # IQL's MSE actor never trains it (ODRL form)
-    unchanged = [p for p, old, new in params if np.allclose(old, new) and log_std_head not in p]
-    assert not unchanged, unchanged
-
-
-@pytest.mark.parametrize("name", ["bosa", "srpo"])
 def test_scanned_chunk_equals_step_by_step(name):
     algo, config = {"bosa": (bosa, BOSA), "srpo": (srpo, SRPO)}[name]
     datasets = {"source": dataset(300, 1), "target": dataset(60, 0)}
