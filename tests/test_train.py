@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, iql, td3bc
+from mobody.algos import ALGORITHMS, bosa, iql, td3bc
 from mobody.algos.base import Spec
 from mobody.cli import main
 from mobody.data.dataset import Dataset
@@ -67,8 +67,20 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     assert metrics_of(c.run_dir) != metrics_of(a.run_dir)
 
 
-def test_resume_matches_an_uninterrupted_run(tmp_path):
-    whole = Run(tmp_path / "whole", "iql", TASK, iql.Config(hidden_dims=(16, 16)), FAST, DATA).run()
+RESUMED = {
+    "iql": iql.Config(hidden_dims=(16, 16)),
+    # a pretrained artifact attached to the state (restored from the checkpoint, then re-attached)
+    "bosa": dataclasses.replace(
+        bosa.smoke(bosa.Config()), cvae=dataclasses.replace(bosa.smoke(bosa.Config()).cvae, steps=20)
+    ),
+}
+
+
+@pytest.mark.parametrize("algo", list(RESUMED))
+def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    config = RESUMED[algo]
+    whole = Run(tmp_path / "whole", algo, TASK, config, FAST, DATA).run()
 
     class Interrupt(Exception):
         pass
@@ -77,7 +89,7 @@ def test_resume_matches_an_uninterrupted_run(tmp_path):
         if step == 20:
             raise Interrupt
 
-    interrupted = Run(tmp_path / "cut", "iql", TASK, iql.Config(hidden_dims=(16, 16)), FAST, DATA)
+    interrupted = Run(tmp_path / "cut", algo, TASK, config, FAST, DATA)
     with pytest.raises(Interrupt):
         interrupted.run(progress=stop_after_20)
     assert not (tmp_path / "cut" / "result.json").exists()
