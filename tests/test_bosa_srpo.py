@@ -13,13 +13,13 @@ import pytest
 
 from mobody import cvae
 from mobody.algos import bosa, iql, srpo, td3bc
-from mobody.algos.base import Spec
 from mobody.algos.protocol import untrained_models
 from mobody.data.dataset import Dataset
 from mobody.nets import CriticEnsemble, DeterministicActor
 from mobody.train import buffers_from, make_chunk, make_step
+from test_algos import SPEC, batch_for
+from test_algos import random_rows as rows
 
-SPEC = Spec(obs_dim=5, act_dim=2, total_steps=1000)
 TINY_CVAE = cvae.CVAEConfig(hidden_dim=16, ensemble=3, steps=30, source_batch=8, target_batch=8)
 BOSA = bosa.Config(hidden_dims=(16, 16), cvae=TINY_CVAE, source_batch=8, target_batch=8)
 SRPO = srpo.Config(
@@ -28,21 +28,6 @@ SRPO = srpo.Config(
     discriminator_hidden_dims=(16, 16),
     discriminator_batch=8,
 )
-
-
-def rows(n: int, seed: int) -> dict:
-    rng = np.random.default_rng(seed)
-    return {
-        "observations": jnp.asarray(rng.normal(size=(n, SPEC.obs_dim)), jnp.float32),
-        "actions": jnp.asarray(rng.uniform(-0.9, 0.9, (n, SPEC.act_dim)), jnp.float32),
-        "rewards": jnp.asarray(rng.normal(size=n), jnp.float32),
-        "next_observations": jnp.asarray(rng.normal(size=(n, SPEC.obs_dim)), jnp.float32),
-        "terminals": jnp.asarray(rng.random(n) < 0.3, jnp.float32),
-    }
-
-
-def batch_for(algo, config, seed=0) -> dict:
-    return {name: rows(size, seed + i) for i, (name, (_, size)) in enumerate(algo.draws(config).items())}
 
 
 def dataset(n: int, seed: int, shift: float = 0.0) -> Dataset:
