@@ -216,3 +216,15 @@ def test_settings_are_parsed_once_on_the_algorithms_own_config():
     assert configs["iql"].expectile == 0.9
     with pytest.raises(MobodyError, match="ALGO.OPTION"):
         cell_configs(["td3bc"], options)  # items for algorithms outside the grid are refused
+
+
+def test_boolean_settings_take_a_value_or_none():
+    from mobody.bench.runner import parse_settings
+
+    assert parse_settings("bosa", ("bosa.odrl-done-bug=True",)).odrl_done_bug is True
+    assert parse_settings("bosa", ("bosa.odrl-done-bug",)).odrl_done_bug is True
+    assert parse_settings("mobody", ("mobody.use_dara=false",)).use_dara is False
+    nested = parse_settings("srpo", ("srpo.td3bc.canonical-td3=yes", "srpo.backbone=td3bc"))
+    assert nested.td3bc.canonical_td3 is True and nested.backbone == "td3bc"
+    with pytest.raises(MobodyError, match="bad --set"):
+        parse_settings("bosa", ("bosa.odrl-done-bug=maybe",))

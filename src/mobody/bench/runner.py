@@ -75,6 +75,26 @@ class Outcome:
     wall_seconds: float = 0.0
 
 
+BOOL_WORDS = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
+
+
+def _is_bool_option(config_class, option: str) -> bool:
+    """Whether `option` (e.g. `cvae.steps`, dashes or underscores) names a bool field of the Config."""
+    import typing
+
+    cls = config_class
+    parts = option.replace("-", "_").split(".")
+    for i, part in enumerate(parts):
+        fields = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
+        if part not in fields:
+            return False
+        kind = typing.get_type_hints(cls).get(part)
+        if i == len(parts) - 1:
+            return kind is bool
+        cls = kind
+    return False
+
+
 def parse_settings(algo_name: str, settings: tuple[str, ...]):
     """The algorithm's default Config with this grid's `ALGO.OPTION=VALUE` items for it applied,
     parsed once, on the algorithm's own Config (the same option names as `mobody train --ALGO.*`)."""
@@ -89,7 +109,13 @@ def parse_settings(algo_name: str, settings: tuple[str, ...]):
         key, _, value = item.partition("=")
         head, _, option = key.partition(".")
         if head == algo_name:
-            args += [f"--{option}", value] if value != "" else [f"--{option}"]
+            if _is_bool_option(config_class, option) and value.lower() in BOOL_WORDS:
+                # a flag: tyro spells it --option / --no-option (the last dotted part negated)
+                prefix, _, name = option.rpartition(".")
+                negated = f"{prefix}.no-{name}" if prefix else f"no-{name}"
+                args += [f"--{option}" if BOOL_WORDS[value.lower()] else f"--{negated}"]
+            else:
+                args += [f"--{option}", value] if value != "" else [f"--{option}"]
     if not args:
         return config_class()
     stderr = io.StringIO()
