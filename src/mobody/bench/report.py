@@ -138,7 +138,7 @@ def paper_comparison_table(results: Results) -> Table | None:
     if not tasks:
         return None
     columns = [a for a in results.algos if a in paper["algorithms"]]
-    columns += [a for a in ALGO_ORDER if a not in columns and a != "mobody"]
+    columns += [a for a in ALGO_ORDER if a not in columns]  # the paper's every column, MOBODY too
     columns = sorted(columns, key=ALGO_ORDER.index)
     rows, marks = [], []
     for task in tasks:
