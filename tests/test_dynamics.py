@@ -47,6 +47,7 @@ from mobody.dynamics.latent.training import (
     pass_model,
     train_passes,
 )
+from mobody.errors import MobodyError
 
 OBS, ACT = 3, 2
 TINY = Config(
@@ -245,7 +246,7 @@ def test_variant_configs():
     for name in ("target_only", "combined", "pretrain_finetune"):
         config = variant_config(name)
         assert (config.train_domains, config.single_action_encoder, config.cycle_loss) == (name, True, False)
-    with pytest.raises(ValueError):
+    with pytest.raises(MobodyError):
         Config(train_domains="mixed")
     assert Config.from_dict(Config().to_dict()) == Config()
 
@@ -600,7 +601,7 @@ def test_max_source_rows_trains_on_a_subset_and_keeps_the_holdouts():
     rows = subsample_rows(np.arange(100, 600), 96, np.random.default_rng(0))
     assert len(np.unique(rows)) == 96 and np.all(np.diff(rows) > 0) and rows.min() >= 100
     np.testing.assert_array_equal(subsample_rows(np.arange(50), 96, np.random.default_rng(0)), np.arange(50))
-    with pytest.raises(ValueError, match="max_source_rows"):
+    with pytest.raises(MobodyError, match="max-source-rows"):
         Config(max_source_rows=0)
 
 

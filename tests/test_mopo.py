@@ -20,6 +20,7 @@ from mobody.algos.protocol import from_module, untrained_models
 from mobody.data.dataset import Dataset
 from mobody.dynamics import gaussian
 from mobody.dynamics.fitting import EarlyStopping
+from mobody.errors import MobodyError
 from mobody.train import Run, TrainConfig, buffers_from
 
 TASK = "hopper-gravity-2.0"
@@ -149,7 +150,7 @@ def test_every_parameter_gets_a_gradient_and_masking_equals_a_smaller_batch():
 
 
 def test_weight_decays_must_match_the_layers():
-    with pytest.raises(ValueError, match="weight_decays"):
+    with pytest.raises(MobodyError, match="weight_decays"):
         gaussian.Config(hidden_dims=(256, 256, 256), weight_decays=(2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4))
     assert len(gaussian.Config().weight_decays) == len(gaussian.Config().hidden_dims) + 1
 

@@ -40,6 +40,7 @@ import numpy as np
 import optax
 
 from mobody.artifacts import Progress
+from mobody.checks import Checked
 from mobody.data.dataset import Dataset
 from mobody.dynamics.cache import content_key, model_path, read_model, write_model
 from mobody.errors import MobodyError
@@ -53,7 +54,7 @@ PROGRESS_EVERY = 1_000
 
 
 @dataclasses.dataclass(frozen=True)
-class CVAEConfig:
+class CVAEConfig(Checked):
     hidden_dim: int = 750
     """Width of both hidden layers of every encoder and decoder."""
     ensemble: int = 5
@@ -72,6 +73,7 @@ class CVAEConfig:
     """target: the dynamics CVAE is p_trg fitted on target data (paper); mixed: ODRL's mixed batch."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.hidden_dim < 1 or self.ensemble < 1 or self.steps < 0:
             raise MobodyError("CVAE hidden_dim and ensemble must be >= 1, steps >= 0")
         if self.kl_weight <= 0 or self.lr <= 0:

@@ -19,11 +19,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mobody.checks import Checked
 from mobody.nets import CriticEnsemble, TanhGaussianActor, critic_regression_step, sample_tanh_gaussian
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     hidden_dims: tuple[int, ...] = (256, 256)
     """Hidden layer widths of actor and critics."""
     actor_lr: float = 3e-4

@@ -32,6 +32,7 @@ from mobody.algos import ALGORITHMS
 from mobody.algos.base import Spec
 from mobody.algos.protocol import from_module
 from mobody.artifacts import Progress, obtain_models
+from mobody.checks import Checked
 from mobody.data.dataset import Dataset
 from mobody.data.store import atomic_path
 from mobody.envs import get_task, normalized_score
@@ -43,7 +44,7 @@ BUFFER_FIELDS = ("observations", "actions", "rewards", "next_observations", "ter
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Checked):
     steps: int = 1_000_000
     """Gradient steps."""
     eval_every: int = 5_000

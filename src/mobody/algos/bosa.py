@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import optax
 
 from mobody.algos.base import Spec, concat, init_actor_critic, real_draws
+from mobody.checks import Checked
 from mobody.cvae import BosaModels, CVAEArtifact, CVAEConfig, init_models
 from mobody.errors import MobodyError
 from mobody.nets import CriticEnsemble, DeterministicActor, adam_step, soft_update
@@ -42,7 +43,7 @@ NAME = "bosa"
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     hidden_dims: tuple[int, ...] = (256, 256)
     """Hidden layer widths of the TD3 actor and critics."""
     actor_lr: float = 3e-4
@@ -81,6 +82,7 @@ class Config:
     """Target rows per RL step."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.dynamics_threshold <= 0.0:
             raise MobodyError("bosa.dynamics_threshold must be positive (it is compared as a log)")
         if self.policy_delay < 1 or self.likelihood_samples < 1:

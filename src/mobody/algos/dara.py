@@ -28,13 +28,14 @@ import optax
 
 from mobody.algos import iql
 from mobody.algos.base import Spec, concat
+from mobody.checks import Checked
 from mobody.nets import MLP, adam_step
 
 NAME = "dara"
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     iql: iql.Config = iql.Config()
     """The IQL learner."""
     eta: float = 0.1

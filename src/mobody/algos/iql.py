@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import optax
 
 from mobody.algos.base import Batch, Spec, concat, real_draws
+from mobody.checks import Checked
 from mobody.nets import (
     MLP,
     CriticEnsemble,
@@ -40,7 +41,7 @@ NAME = "iql"
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     hidden_dims: tuple[int, ...] = (256, 256)
     """Hidden layer widths of actor, critics and value."""
     actor_lr: float = 3e-4

@@ -36,6 +36,7 @@ from mobody import model_buffer
 from mobody.algos import dara
 from mobody.algos.base import Spec, concat, init_actor_critic, real_draws
 from mobody.algos.iql import expectile_loss
+from mobody.checks import Checked
 from mobody.dynamics import latent, termination
 from mobody.envs import get_task
 from mobody.nets import (
@@ -51,7 +52,7 @@ NAME = "mobody"
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     hidden_dims: tuple[int, ...] = (256, 256)
     """Hidden widths of actor and critics."""
     actor_lr: float = 3e-4

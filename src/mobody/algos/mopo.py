@@ -36,13 +36,14 @@ import optax
 
 from mobody import model_buffer, sac
 from mobody.algos.base import Spec, concat
+from mobody.checks import Checked, ConfigError
 from mobody.dynamics import gaussian, termination
 
 NAME = "mopo"
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     penalty: float = 5.0
     """Reward penalty coefficient in r~ = r^ - penalty * u (paper grid 1, 5, 10)."""
     rollout_length: int = 1
@@ -71,10 +72,11 @@ class Config:
     """Seed of dynamics training (the model is cached per config, data and seed)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.rollout_length < 1 or self.rollout_period < 1 or self.rollout_starts < 1:
-            raise ValueError("rollout_length, rollout_period and rollout_starts must be >= 1")
+            raise ConfigError("rollout_length, rollout_period and rollout_starts must be >= 1")
         if not 0.0 <= self.real_ratio < 1.0:
-            raise ValueError(f"real_ratio must be in [0, 1), got {self.real_ratio}")
+            raise ConfigError(f"real_ratio must be in [0, 1), got {self.real_ratio}")
 
     @property
     def real_batch(self) -> int:

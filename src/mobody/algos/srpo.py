@@ -31,6 +31,7 @@ import optax
 
 from mobody.algos import iql, td3bc
 from mobody.algos.base import Spec, concat
+from mobody.checks import Checked
 from mobody.errors import MobodyError
 from mobody.nets import MLP, CriticEnsemble, adam_step
 
@@ -40,7 +41,7 @@ BACKBONES = {"iql": iql, "td3bc": td3bc}
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     backbone: Literal["iql", "td3bc"] = "iql"
     """The offline learner trained on the augmented rewards."""
     iql: iql.Config = iql.Config()
@@ -63,6 +64,7 @@ class Config:
     """Rows per domain in the discriminator's draw of real states."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if not 0.0 < self.low_value_fraction < 1.0:
             raise MobodyError("srpo.low_value_fraction must be in (0, 1)")
         if self.logit_clip <= 0.0:

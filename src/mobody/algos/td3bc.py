@@ -19,13 +19,14 @@ import jax.numpy as jnp
 import optax
 
 from mobody.algos.base import Batch, Spec, concat, init_actor_critic, real_draws
+from mobody.checks import Checked
 from mobody.nets import CriticEnsemble, DeterministicActor, adam_step, critic_regression_step, soft_update
 
 NAME = "td3bc"
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     hidden_dims: tuple[int, ...] = (256, 256)
     """Hidden layer widths of actor and critics."""
     actor_lr: float = 3e-4

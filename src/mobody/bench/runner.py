@@ -127,7 +127,7 @@ def parse_settings(algo_name: str, settings: tuple[str, ...]):
         message = " ".join(line for line in lines if line and "usage" not in line.lower())
         shown = " ".join(i for i in settings if i.startswith(f"{algo_name}."))
         raise MobodyError(f"bad --set for {algo_name} ({shown}): {message[:400]}") from None
-    except ValueError as error:  # a Config's own validation
+    except (ValueError, MobodyError) as error:  # a Config's own validation
         raise MobodyError(f"bad --set for {algo_name}: {error}") from None
 
 

@@ -45,19 +45,26 @@ Command = Union[  # noqa: UP007
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(
-        Command,
-        args=argv,
-        prog="mobody",
-        description="mobody: off-dynamics offline RL (MOBODY and baselines) on ODRL tasks.",
-        config=(tyro.conf.OmitSubcommandPrefixes,),
-    )
     try:
+        args = tyro.cli(
+            Command,
+            args=argv,
+            prog="mobody",
+            description="mobody: off-dynamics offline RL (MOBODY and baselines) on ODRL tasks.",
+            config=(tyro.conf.OmitSubcommandPrefixes,),
+        )
         return args.run()
-    except MobodyError as error:
-        err_console.print(f"mobody: error: {error}", highlight=False, soft_wrap=True)
-        return 2
+    except MobodyError as error:  # includes a config value refused while tyro builds the options
+        return _fail(str(error))
+    except OSError as error:  # a path the user gave that cannot be read or written
+        where = f"{error.filename}: " if error.filename else ""
+        return _fail(f"{where}{error.strerror or error}")
     except KeyboardInterrupt:
         # runs, grids and dataset builds keep what they finished (checkpoints, records, the store)
-        err_console.print("mobody: interrupted; rerun the same command to resume", highlight=False)
+        err_console.print("mobody: interrupted; what finished is kept", highlight=False)
         return 130
+
+
+def _fail(message: str) -> int:
+    err_console.print(f"mobody: error: {' '.join(message.split())}", highlight=False, soft_wrap=True)
+    return 2

@@ -21,13 +21,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from mobody import sac
+from mobody.checks import Checked
 from mobody.envs import make
 from mobody.envs.robots import EPISODE_STEPS
 from mobody.evaluate import VectorRollout
 
 
 @dataclasses.dataclass(frozen=True)
-class BehaviorConfig:
+class BehaviorConfig(Checked):
     max_env_steps: int = 300_000
     """Step budget of online training."""
     random_steps: int = 5_000

@@ -26,6 +26,7 @@ import flax.serialization
 import jax
 
 from mobody import sac
+from mobody.checks import Checked
 from mobody.data import store
 from mobody.data.behavior import BehaviorConfig, BehaviorResult, Level, sampling_policy, train_behavior
 from mobody.data.collect import collect
@@ -38,7 +39,7 @@ from mobody.versions import package_versions
 
 
 @dataclasses.dataclass(frozen=True)
-class MakeConfig:
+class MakeConfig(Checked):
     source_size: int = 1_000_000
     """Transitions in the source dataset."""
     target_size: int = 5_000

@@ -5,9 +5,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from mobody.checks import Checked, ConfigError
+
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     """Gaussian-ensemble settings: OfflineRL-Kit's, with the MOBODY paper's 3 x 256 network."""
 
     num_members: int = 7
@@ -40,17 +42,18 @@ class Config:
     """Initial value of the learnable lower log-variance bound."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.num_members < 1 or not 1 <= self.num_elites <= self.num_members:
-            raise ValueError(
+            raise ConfigError(
                 f"need 1 <= num_elites <= num_members, got {self.num_elites}, {self.num_members}"
             )
         if len(self.weight_decays) != len(self.hidden_dims) + 1:
-            raise ValueError(
+            raise ConfigError(
                 f"weight_decays needs one value per hidden layer plus the output layer"
                 f" ({len(self.hidden_dims) + 1}), got {len(self.weight_decays)}"
             )
         if self.batch_size < 1:
-            raise ValueError("batch_size must be >= 1")
+            raise ConfigError("batch_size must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

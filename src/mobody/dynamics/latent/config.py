@@ -5,12 +5,14 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from mobody.checks import Checked, ConfigError
+
 DOMAINS = ("source", "target")
 TRAIN_DOMAINS = ("both", "target_only", "combined", "pretrain_finetune")
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
+class Config(Checked):
     """Dynamics-model settings. The defaults are the authors' code (spec §2-§4, §10.1)."""
 
     num_members: int = 7
@@ -69,16 +71,17 @@ class Config:
     """both (MOBODY), target_only (A1), combined (union of both) or pretrain_finetune (Table 3)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.num_members < 2:
-            raise ValueError("num_members must be >= 2 (the ensemble std needs two members)")
+            raise ConfigError("num_members must be >= 2 (the ensemble std needs two members)")
         if not 1 <= self.num_elites <= self.num_members:
-            raise ValueError(f"num_elites must be in [1, {self.num_members}], got {self.num_elites}")
+            raise ConfigError(f"num_elites must be in [1, {self.num_members}], got {self.num_elites}")
         if self.train_domains not in TRAIN_DOMAINS:
-            raise ValueError(f"train_domains must be one of {TRAIN_DOMAINS}, got {self.train_domains!r}")
+            raise ConfigError(f"train_domains must be one of {TRAIN_DOMAINS}, got {self.train_domains!r}")
         if self.batch_size < 1 or self.target_passes < 1:
-            raise ValueError("batch_size and target_passes must be >= 1")
+            raise ConfigError("batch_size and target_passes must be >= 1")
         if self.max_source_rows is not None and self.max_source_rows < 1:
-            raise ValueError(f"max_source_rows must be >= 1 or None, got {self.max_source_rows}")
+            raise ConfigError(f"max_source_rows must be >= 1 or None, got {self.max_source_rows}")
 
     def encoder_weight(self, domain: str) -> float:
         return self.target_encoder_weight if domain == "target" else self.source_encoder_weight

@@ -1,0 +1,105 @@
+"""Value checks every config runs on construction: one rule per kind of field, by type and name.
+
+Each frozen config dataclass (an algorithm's `Config`, the dynamics and CVAE configs, SAC's,
+`TrainConfig`, the data-making configs) inherits `Checked`, so a nonsense value (a discount above
+1, a batch of -5, `hidden-dims 0`) is refused with one line the moment the config is made: from
+the command line, a grid's `--set`, or a saved config.json, and before any directory is written.
+Rules a config needs beyond these live in its own `__post_init__` (calling `super()` first).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import types
+import typing
+
+from mobody.errors import MobodyError
+
+
+class ConfigError(MobodyError):
+    """A config value out of its range (one line, names the option)."""
+
+
+ZERO_ALLOWED_INTS = ("seed", "starts", "random_steps", "dara_steps")
+"""Integer fields (by name ending) that may be 0; every other integer must be at least 1."""
+
+NON_NEGATIVE_FLOATS = ("weight", "coef", "penalty", "clip", "noise", "std", "band", "filter", "eta", "alpha")
+"""Float fields (by name ending) that may be 0 but not negative (loss weights, noise, clips)."""
+
+
+def _float_problem(name: str, value: float) -> str | None:
+    if not math.isfinite(value):
+        return "must be a finite number"
+    if name in ("discount", "tau") and not 0.0 < value <= 1.0:
+        return "must be in (0, 1]"
+    if name == "expectile" and not 0.0 < value < 1.0:
+        return "must be in (0, 1)"
+    if (name == "lr" or name.endswith("_lr") or name.endswith("temperature")) and value <= 0.0:
+        return "must be positive"
+    if name.endswith(("ratio", "fraction")) and not 0.0 <= value <= 1.0:
+        return "must be in [0, 1]"
+    if name.endswith(NON_NEGATIVE_FLOATS) and value < 0.0:
+        return "must not be negative"
+    return None
+
+
+def _int_problem(name: str, value: int) -> str | None:
+    if name.endswith(ZERO_ALLOWED_INTS):
+        return "must not be negative" if value < 0 else None
+    return "must be at least 1" if value < 1 else None
+
+
+def value_problem(name: str, value, kind: type | None = None) -> str | None:
+    """Why `value` is not acceptable for a config field called `name` (declared as `kind`, e.g.
+    float for a `float | None` field; default: the value's own type), or None."""
+    if value is None or isinstance(value, bool | str) or dataclasses.is_dataclass(value):
+        return None  # None means "off/default"; bools and literals are typed; nested configs check themselves
+    kind = kind or type(value)
+    if isinstance(value, int | float) and kind is float:
+        return _float_problem(name, float(value))
+    if isinstance(value, int):
+        return _int_problem(name, value)
+    if isinstance(value, float):
+        return _float_problem(name, value)
+    if isinstance(value, tuple):
+        if not value:
+            return "needs at least one value"
+        for item in value:
+            if isinstance(item, int) and not isinstance(item, bool) and item < 1:
+                return f"has {item}: every size must be at least 1"
+            if isinstance(item, float) and (not math.isfinite(item) or item < 0.0):
+                return f"has {item}: every value must be finite and not negative"
+    return None
+
+
+@functools.cache
+def _numeric_kinds(cls: type) -> dict[str, type]:
+    """{field: int or float} for the fields of `cls` declared as a number (or an optional one)."""
+    kinds = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        options = (
+            typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+        )
+        numbers = [option for option in options if option in (int, float)]
+        if numbers:
+            kinds[name] = float if float in numbers else int
+    return kinds
+
+
+def check_fields(config) -> None:
+    """Raise `ConfigError` for the first field of `config` whose value breaks its rule."""
+    kinds = _numeric_kinds(type(config))
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        problem = value_problem(field.name, value, kinds.get(field.name))
+        if problem is not None:
+            raise ConfigError(f"{field.name.replace('_', '-')} {problem}, not {value!r}")
+
+
+class Checked:
+    """Base of a frozen config dataclass: its fields are checked on construction (`check_fields`)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
