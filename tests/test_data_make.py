@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import h5py
 import jax
@@ -152,10 +153,13 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "source: 500 transitions" in out and "target: 200 transitions" in out
-    target = data_dir / "datasets" / TASK / "target-quick-s0-n200.hdf5"
-    assert target.exists()
+    # not the quick preset's own sizes and budgets: a name of its own, printed for --data
+    name = re.search(r"dataset pair (quick-s0-[0-9a-f]{8})", out).group(1)
+    assert f"--data {name}" in out
+    target = data_dir / "datasets" / TASK / f"target-{name}.hdf5"
+    assert target.exists() and (data_dir / "datasets" / "hopper" / f"source-{name}.hdf5").exists()
     assert main(["data", "list"]) == 0
-    assert "target-quick-s0-n200.hdf5" in capsys.readouterr().out
+    assert f"target-{name}.hdf5" in capsys.readouterr().out
     assert main(["data", "inspect", str(target)]) == 0
     out = capsys.readouterr().out
     assert "200 transitions, obs 11, act 3" in out and "terminals" in out

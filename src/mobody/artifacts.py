@@ -14,7 +14,6 @@ the model the algorithm uses. Its `train` is pure computation; all file I/O is `
 
 from __future__ import annotations
 
-import fcntl
 import logging
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 import jax
 
 from mobody.data.dataset import Dataset
+from mobody.locks import waiting_lock
 
 log = logging.getLogger(__name__)
 
@@ -72,9 +72,7 @@ def cached(
     processes that need the same result (grid cells, Ray workers on a shared store) train it
     once: the others wait, then load it.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with waiting_lock(path.with_suffix(".lock"), label or str(path)):
         if path.exists() and not retrain:
             log.info("%s: loading %s", label, path)
             return load(path)

@@ -32,20 +32,24 @@ class DataMake:
     """Step budget of the source behaviour policy's training (default: the preset's)."""
     target_steps: int | None = None
     """Step budget of the target behaviour policy's training (default: the preset's)."""
-    warm_start: bool = True
-    """Start the target behaviour policy from the source one."""
+    warm_start: bool | None = None
+    """Start the target behaviour policy from the source one (default: the preset's; medium and
+    quick do, smoke does not)."""
     force: bool = False
     """Rebuild even if the datasets or policies are in the store."""
 
-    def run(self) -> int:
-        from mobody import envs
-        from mobody.data.make import PRESETS, make_datasets
-        from mobody.progress import phase_bars
+    def make_config(self):
+        """The preset's MakeConfig with the options given here (validated before anything runs)."""
+        from mobody.data.make import PRESETS
 
-        task = envs.get_task(self.task)
         if self.preset not in PRESETS:
             raise MobodyError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}")
         config = PRESETS[self.preset]
+        counts = ("source_size", "target_size", "source_steps", "target_steps")
+        given = {name: getattr(self, name) for name in counts if getattr(self, name) is not None}
+        bad = [f"--{name.replace('_', '-')} {value}" for name, value in given.items() if value < 1]
+        if bad:
+            raise MobodyError(f"sizes and step budgets must be at least 1 ({', '.join(bad)})")
         overrides = {}
         for name in ("source_size", "target_size"):
             if getattr(self, name) is not None:
@@ -55,9 +59,18 @@ class DataMake:
                 overrides[field] = dataclasses.replace(
                     getattr(config, field), max_env_steps=getattr(self, name)
                 )
-        if any(isinstance(v, int) and v < 1 for v in overrides.values()):
-            raise MobodyError("sizes and step budgets must be at least 1")
-        config = dataclasses.replace(config, warm_start=self.warm_start, **overrides)
+        if self.warm_start is not None:
+            overrides["warm_start"] = self.warm_start
+        return dataclasses.replace(config, **overrides)
+
+    def run(self) -> int:
+        from mobody import envs
+        from mobody.data.make import make_datasets
+        from mobody.data.store import pair_name
+        from mobody.progress import phase_bars
+
+        task = envs.get_task(self.task)
+        config = self.make_config()
         with phase_bars(err_console) as reporter:
             made = make_datasets(
                 task.name, self.preset, self.seed, config=config, force=self.force, reporter=reporter
@@ -77,6 +90,12 @@ class DataMake:
                 highlight=False,
             )
         console.print(f"built: {', '.join(made.built) or 'nothing (all in the store; --force rebuilds)'}")
+        name = pair_name(made.target_path)
+        if name != f"{self.preset}-s{self.seed}":
+            console.print(
+                f"dataset pair {name} (not the preset's own settings): train on it with --data {name}",
+                highlight=False,
+            )
         return 0
 
 
@@ -95,6 +114,8 @@ class DataImport:
     """Name of the store entry."""
     max_episode_steps: int = 1000
     """Episode length used to infer time limits when the file has no timeouts."""
+    force: bool = False
+    """Replace a store entry of this name that an earlier import wrote."""
 
     def run(self) -> int:
         import json
@@ -105,6 +126,14 @@ class DataImport:
         task = envs.get_task(self.task)
         if self.domain not in envs.DOMAINS:
             raise MobodyError(f"--domain must be source or target, not {self.domain!r}")
+        store.check_name(self.name)
+        if store.MADE_NAME_PATTERN.fullmatch(self.name):
+            raise MobodyError(
+                f"--name {self.name}: names of the form PRESET-sSEED are those `mobody data make` gives;"
+                " choose another name"
+            )
+        path = store.dataset_path(task.name, task.robot, self.domain, self.name)
+        self._check_replaceable(path)  # before the (long) load: a refused import reads nothing
         dataset = load_hdf5(
             self.file,
             self.layout,
@@ -113,11 +142,33 @@ class DataImport:
             max_episode_steps=self.max_episode_steps,
         )
         dataset.metadata["dataset_name"] = self.name
-        path = store.dataset_path(task.name, task.robot, self.domain, self.name)
-        save_hdf5(dataset, path)
+        with store.entry_lock(path):
+            self._check_replaceable(path)
+            save_hdf5(dataset, path)
         console.print(f"imported {len(dataset)} transitions -> {path}", highlight=False)
         console.print(json.dumps(dataset.metadata.get("import", {}), indent=2))
         return 0
+
+    def _check_replaceable(self, path) -> None:
+        if not path.exists():
+            return
+        if not self.force:
+            raise MobodyError(f"{path} exists; pass --force to replace it, or choose another --name")
+        if _origin(path) != "imported":
+            raise MobodyError(
+                f"{path} was not written by `mobody data import`; --force only replaces imports"
+            )
+
+
+def _origin(path) -> str | None:
+    """The `origin` a store file's metadata records (made, imported), or None if unreadable."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            return json.loads(f.attrs.get("mobody_metadata", "{}")).get("origin")
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,7 +255,10 @@ class DataValidate:
 
     file: tyro.conf.Positional[str]
     task: str
-    """Task whose dims and bounds the data must match."""
+    """Task whose dims and bounds the data must match (and, in a mobody file, its robot)."""
+    domain: str | None = None
+    """source or target: also check that a mobody file's metadata says this domain (and, for
+    target data, this task)."""
     layout: str = "auto"
     """auto, d4rl, odrl or mobody."""
 
@@ -213,8 +267,8 @@ class DataValidate:
         from mobody.data import load_hdf5, validate
 
         task = envs.get_task(self.task)
-        dataset = load_hdf5(self.file, self.layout, task=task.name)
-        validate(dataset, task.name, source=self.file)
+        dataset = load_hdf5(self.file, self.layout, task=task.name, domain=self.domain)
+        validate(dataset, task.name, source=self.file, domain=self.domain)
         console.print(f"{self.file}: valid for {task.name} ({len(dataset)} transitions)", highlight=False)
         return 0
 

@@ -102,7 +102,7 @@ def load_hdf5(
             layout = _pick_layout(f, layout, source)
             if layout == "mobody":
                 dataset = _load_mobody(f, source)
-                validate(dataset, spec, source)
+                validate(dataset, spec, source, domain)
                 return dataset
             optional = ("timeouts", "next_observation_missing") if layout == "d4rl" else ("timeouts",)
             required = REQUIRED_KEYS + (("next_observations",) if layout == "d4rl" else ())
@@ -132,7 +132,7 @@ def load_hdf5(
         dataset.metadata["task"] = spec.name
     if domain is not None:
         dataset.metadata["domain"] = domain
-    validate(dataset, spec, source)
+    validate(dataset, spec, source, domain)
     return dataset
 
 
@@ -197,6 +197,8 @@ def _read_arrays(
         array = np.asarray(f[name][()])
         if array.dtype.kind not in "biuf":
             raise DatasetError(f"{name!r} has dtype {array.dtype}, expected numbers", source)
+        if name in FLOAT_FIELDS and array.dtype.kind == "b":
+            raise DatasetError(f"{name!r} has dtype bool, expected real numbers", source)
         if name == "rewards" and array.ndim == 2 and array.shape[1] == 1:
             array = array[:, 0]
         ndim = 2 if name in TWO_D_FIELDS else 1

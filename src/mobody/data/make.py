@@ -18,6 +18,8 @@ same machine -> the same dataset (checksum).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -130,16 +132,35 @@ Reporter = Callable[[str, int, int, str], None]
 """reporter(phase, done, total, info): progress of one phase."""
 
 
-def dataset_name(preset: str, seed: int, config: MakeConfig) -> tuple[str, str]:
-    """(source name, target name) in the store; sizes that differ from the preset are spelled out."""
-    base = PRESETS.get(preset, MakeConfig())
-    source = f"{preset}-s{seed}" + (
-        "" if config.source_size == base.source_size else f"-n{config.source_size}"
-    )
-    target = f"{preset}-s{seed}" + (
-        "" if config.target_size == base.target_size else f"-n{config.target_size}"
-    )
-    return source, target
+def _short_hash(value) -> str:
+    text = json.dumps(dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:8]
+
+
+def dataset_name(preset: str, seed: int, config: MakeConfig) -> str:
+    """The store name of the dataset pair `config` makes: `<preset>-s<seed>` for the preset's own
+    config, else `<preset>-s<seed>-<hash of the config>` (a size, budget, band or warm start that
+    differs from the preset's names different data; metadata `make_config` spells it out)."""
+    base = PRESETS.get(preset)
+    return f"{preset}-s{seed}" if config == base else f"{preset}-s{seed}-{_short_hash(config)}"
+
+
+def policy_name(preset: str, seed: int, config: MakeConfig, domain: str) -> str:
+    """The store name of a behaviour policy: what determines it (its training, its selection band,
+    and for a warm-started target policy the source policy's) is hashed in when it differs from the
+    preset's, so a policy trained on another budget is never reused by mistake."""
+
+    def identity(c: MakeConfig) -> dict:
+        source = {"training": dataclasses.asdict(c.source_training), "band": c.source_band}
+        if domain == "source":
+            return source
+        target = {"training": dataclasses.asdict(c.target_training), "score": c.target_score}
+        target |= {"band": c.target_band, "warm_start": c.warm_start}
+        return target | ({"source": source} if c.warm_start else {})
+
+    base = PRESETS.get(preset)
+    same = base is not None and identity(config) == identity(base)
+    return f"{preset}-s{seed}" if same else f"{preset}-s{seed}-{_short_hash(identity(config))}"
 
 
 def make_datasets(
@@ -159,25 +180,28 @@ def make_datasets(
     if config.source_size < 1 or config.target_size < 1:
         raise MobodyError("dataset sizes must be at least 1")
     build = _Build(spec.name, preset, seed, config, force, reporter)
-    source_name, target_name = dataset_name(preset, seed, config)
+    name = dataset_name(preset, seed, config)
 
-    source_path = store.dataset_path(spec.name, spec.robot, "source", source_name)
+    # each entry is made under its lock: a second `make` of the same data waits, then loads it
+    source_path = store.dataset_path(spec.name, spec.robot, "source", name)
     source_state = None
-    if source_path.exists() and not force:
-        source = load_hdf5(source_path, task=spec.name)
-    else:
-        source_state, behavior = build.policy("source")
-        source = build.collect("source", source_state, behavior, source_name, source_path)
+    with store.entry_lock(source_path):
+        if source_path.exists() and not force:
+            source = load_hdf5(source_path, task=spec.name, domain="source")
+        else:
+            source_state, behavior = build.policy("source")
+            source = build.collect("source", source_state, behavior, name, source_path)
 
-    target_path = store.dataset_path(spec.name, spec.robot, "target", target_name)
-    if target_path.exists() and not force:
-        target = load_hdf5(target_path, task=spec.name)
-    else:
-        warm = None
-        if config.warm_start and not build.has_policy("target"):
-            warm = source_state if source_state is not None else build.policy("source")[0]
-        target_state, behavior = build.policy("target", warm_start=warm)
-        target = build.collect("target", target_state, behavior, target_name, target_path)
+    target_path = store.dataset_path(spec.name, spec.robot, "target", name)
+    with store.entry_lock(target_path):
+        if target_path.exists() and not force:
+            target = load_hdf5(target_path, task=spec.name, domain="target")
+        else:
+            warm = None
+            if config.warm_start and not build.has_policy("target"):
+                warm = source_state if source_state is not None else build.policy("source")[0]
+            target_state, behavior = build.policy("target", warm_start=warm)
+            target = build.collect("target", target_state, behavior, name, target_path)
     return MadeDatasets(source_path, target_path, source, target, build.built)
 
 
@@ -206,13 +230,19 @@ class _Build:
 
     def _policy_path(self, domain: str) -> Path:
         spec = get_task(self.task)
-        return store.policy_path(spec.name, spec.robot, domain, f"{self.preset}-s{self.seed}")
+        name = policy_name(self.preset, self.seed, self.config, domain)
+        return store.policy_path(spec.name, spec.robot, domain, name)
 
     def has_policy(self, domain: str) -> bool:
         return self._policy_path(domain).exists() and not self.force
 
     def policy(self, domain: str, warm_start: sac.State | None = None) -> tuple[sac.State, dict]:
-        """The behaviour policy of one domain: loaded from the store, or trained and saved."""
+        """The behaviour policy of one domain: loaded from the store, or trained and saved (under
+        the policy file's lock, so two builds train it once)."""
+        with store.entry_lock(self._policy_path(domain)):
+            return self._policy(domain, warm_start)
+
+    def _policy(self, domain: str, warm_start: sac.State | None) -> tuple[sac.State, dict]:
         spec = get_task(self.task)
         training = self._training(domain)
         agent = sac.SAC(training.sac, spec.robot_spec.obs_dim, spec.robot_spec.act_dim)
@@ -253,6 +283,7 @@ class _Build:
             self._report(f"{domain} data"),
         )
         dataset.metadata["dataset_name"] = name
+        dataset.metadata["make"] = {"preset": self.preset, "config": dataclasses.asdict(self.config)}
         save_hdf5(dataset, path)
         self.built.append(f"{domain} data")
         return dataset
@@ -354,8 +385,9 @@ def training_datasets(
         source_path = store.dataset_path(spec.name, spec.robot, "source", candidate)
         target_path = store.dataset_path(spec.name, spec.robot, "target", candidate)
         if source_path.exists() and target_path.exists():
-            return _with_paths(load_hdf5(source_path, task=spec.name), source_path, load_hdf5(
-                target_path, task=spec.name), target_path)  # fmt: skip
+            source = load_hdf5(source_path, task=spec.name, domain="source")
+            target = load_hdf5(target_path, task=spec.name, domain="target")
+            return _with_paths(source, source_path, target, target_path)
     if name is not None:
         raise MobodyError(
             f"no dataset pair named {name!r} for {spec.name} in the store"

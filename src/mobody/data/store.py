@@ -12,17 +12,37 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from mobody.errors import MobodyError
+
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
+"""A store entry's name: letters, digits, '.', '_', '-' (no separator, no '..'), 100 at most."""
+
+MADE_NAME_PATTERN = re.compile(r"(medium|quick|smoke)-s\d+(-[0-9a-f]{8})?")
+"""Names `mobody data make` gives (`make.dataset_name`): reserved for it."""
 
 
 def data_dir() -> Path:
     return Path(os.environ.get("MOBODY_DATA", "~/.cache/mobody")).expanduser()
 
 
+def check_name(name: str) -> str:
+    """`name` if it is a valid store entry name (`NAME_PATTERN`), else a MobodyError."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name) or ".." in name:
+        raise MobodyError(
+            f"bad dataset name {name!r}: use letters, digits, '.', '_' and '-' (no '/' or '..'),"
+            " at most 100 characters"
+        )
+    return name
+
+
 def dataset_path(task: str, robot: str, domain: str, name: str) -> Path:
     """Store path of a dataset: source data belongs to the robot, target data to the task."""
+    check_name(name)
     owner = robot if domain == "source" else task
     return data_dir() / "datasets" / owner / f"{domain}-{name}.hdf5"
 
@@ -33,6 +53,7 @@ def pair_name(target_path: str | os.PathLike) -> str:
 
 
 def policy_path(task: str, robot: str, domain: str, name: str) -> Path:
+    check_name(name)
     owner = robot if domain == "source" else task
     return data_dir() / "policies" / f"{owner}-{domain}-{name}.msgpack"
 
@@ -41,7 +62,9 @@ def policy_path(task: str, robot: str, domain: str, name: str) -> Path:
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside `path`; move it into place only if the block succeeds.
 
-    An interrupted write leaves no file at `path` (only a `.tmp` file that nothing reads).
+    An interrupted write leaves no file at `path` (only a `.tmp` file that nothing reads). The
+    file gets the mode a plain `open` would give (0666 less the umask), not mkstemp's 0600, so a
+    shared store stays readable by its group.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -49,7 +72,23 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def entry_lock(path: str | os.PathLike):
+    """The lock of a store entry (`<dir>/.<file name>.lock`): makers of the same entry wait for
+    each other, so it is made once (`mobody.locks.waiting_lock`)."""
+    from mobody.locks import waiting_lock
+
+    path = Path(path)
+    return waiting_lock(path.parent / f".{path.name}.lock", str(path))

@@ -63,12 +63,19 @@ def check_flag_values(name: str, values: np.ndarray, source: str | os.PathLike |
 
 
 def validate(
-    dataset: Dataset, task: str | Task | None = None, source: str | os.PathLike | None = None
+    dataset: Dataset,
+    task: str | Task | None = None,
+    source: str | os.PathLike | None = None,
+    domain: str | None = None,
 ) -> None:
-    """Raise `DatasetError` naming the first broken invariant; `source` names the file in messages."""
+    """Raise `DatasetError` naming the first broken invariant; `source` names the file in messages.
+
+    With `task` (and `domain`), the data must also be for that task's robot (dims, and the robot,
+    task and domain its metadata records, when it records them; see `check_identity`)."""
     _check_structure(dataset, source)
     if task is not None:
         _check_task_dims(dataset, resolve_task(task), source)
+        check_identity(dataset, resolve_task(task), domain, source)
     for name in FLOAT_FIELDS:
         _check_finite(name, getattr(dataset, name), source)
     _check_action_bounds(dataset.actions, source)
@@ -118,6 +125,31 @@ def _check_task_dims(dataset: Dataset, task: Task, source: str | os.PathLike | N
         raise DatasetError(
             f"'actions' has {dataset.act_dim} columns, task {task.name} expects {spec.act_dim}", source
         )
+
+
+def check_identity(
+    dataset: Dataset, task: Task, domain: str | None, source: str | os.PathLike | None = None
+) -> None:
+    """What the metadata says the data is must fit `task` (and `domain`): the same robot; for
+    target data, the same task (another task's target data has other dynamics). Two robots can
+    share dims (HalfCheetah and Walker2d: 17 / 6), so dims alone cannot tell them apart."""
+    meta = dataset.metadata or {}
+    recorded_task = meta.get("task")
+    robot = meta.get("robot")
+    if robot is None and isinstance(recorded_task, str):
+        try:
+            robot = resolve_task(recorded_task).robot
+        except MobodyError:  # a task this version does not know: nothing to compare
+            robot = None
+    if robot is not None and robot != task.robot:
+        raise DatasetError(
+            f"the file's metadata says it is {robot} data, not {task.robot} ({task.name})", source
+        )
+    recorded_domain = meta.get("domain")
+    if domain is not None and recorded_domain is not None and recorded_domain != domain:
+        raise DatasetError(f"the file's metadata says it is {recorded_domain} data, not {domain}", source)
+    if (domain or recorded_domain) == "target" and recorded_task not in (None, task.name):
+        raise DatasetError(f"the file holds target data of {recorded_task}, not of {task.name}", source)
 
 
 def _check_finite(name: str, array: np.ndarray, source: str | os.PathLike | None) -> None:

@@ -1,0 +1,68 @@
+"""Advisory file locks (`flock`) on what two mobody processes can share.
+
+- `waiting_lock`: a store entry (a dataset, a behaviour policy, a cached model): a second process
+  waits, says that it waits, then finds the entry made and loads it instead of making it again.
+- `exclusive_lock`: a run directory or a grid's results directory: a second process is refused at
+  once with a one-line error (training the same run twice would make both wrong).
+
+A lock file holds the pid of its holder (for the messages). Locks die with their process, so a
+killed process never leaves a stale lock behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+from mobody.errors import MobodyError
+
+
+def _holder(handle) -> str:
+    handle.seek(0)
+    pid = handle.read().strip()
+    return f" (pid {pid})" if pid.isdigit() else ""
+
+
+def _claim(handle) -> None:
+    handle.seek(0)
+    handle.truncate()
+    handle.write(str(os.getpid()))
+    handle.flush()
+
+
+def _open(lock_path: Path):
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    return open(lock_path, "a+")
+
+
+@contextlib.contextmanager
+def waiting_lock(lock_path: str | os.PathLike, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on `lock_path`, waiting for another holder (and saying so on stderr)."""
+    with _open(Path(lock_path)) as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(
+                f"mobody: waiting for another mobody process{_holder(handle)} making {what}", file=sys.stderr
+            )
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        _claim(handle)
+        yield
+
+
+@contextlib.contextmanager
+def exclusive_lock(lock_path: str | os.PathLike, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on `lock_path`, or raise MobodyError at once if another process has it."""
+    with _open(Path(lock_path)) as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise MobodyError(
+                f"{what} is in use by another mobody process{_holder(handle)}; wait for it to end"
+            ) from None
+        _claim(handle)
+        yield

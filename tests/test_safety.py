@@ -1,0 +1,256 @@
+"""Nothing a user owns is lost: store names and replacement, data identity, locks, file modes,
+config validation, run directories, checkpoints and grids read defensively (issue 19)."""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import stat
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from mobody.cli import main
+from mobody.cli.data import DataMake
+from mobody.data import Dataset, load_hdf5, save_hdf5, store
+from mobody.data.make import PRESETS, dataset_name, policy_name
+from mobody.errors import MobodyError
+from mobody.locks import exclusive_lock, waiting_lock
+
+HOPPER = "hopper-gravity-0.5"  # obs 11, act 3
+CHEETAH = "halfcheetah-gravity-0.5"  # obs 17, act 6
+WALKER = "walker2d-gravity-0.5"  # obs 17, act 6: the same dims as HalfCheetah
+
+
+@pytest.fixture()
+def data_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    return tmp_path / "store"
+
+
+def episode_dataset(obs_dim: int, act_dim: int, n: int = 20, **metadata) -> Dataset:
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(n + 1, obs_dim)).astype(np.float32)
+    timeouts = np.zeros(n, bool)
+    timeouts[-1] = True
+    return Dataset(
+        observations=obs[:-1],
+        actions=rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+        rewards=np.ones(n, np.float32),
+        next_observations=obs[1:],
+        terminals=np.zeros(n, bool),
+        timeouts=timeouts,
+        metadata=dict(metadata),
+    )
+
+
+def odrl_file(path, obs_dim: int = 11, act_dim: int = 3, n: int = 30, obs_dtype=np.float32) -> str:
+    rng = np.random.default_rng(1)
+    timeouts = np.zeros(n, bool)
+    timeouts[-1] = True
+    with h5py.File(path, "w") as f:
+        f["observations"] = rng.normal(size=(n, obs_dim)).astype(obs_dtype)
+        f["actions"] = rng.uniform(-1, 1, (n, act_dim)).astype(np.float32)
+        f["rewards"], f["terminals"], f["timeouts"] = np.ones(n, np.float32), np.zeros(n, bool), timeouts
+    return str(path)
+
+
+def one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mobody: error:") and "\n" not in err and "Traceback" not in err, err
+    return err
+
+
+# --- the dataset store ---
+
+
+@pytest.mark.parametrize("name", ["x/../../../../elsewhere", "../up", "a/b", "..", ".hidden", "", "a" * 101])
+def test_import_refuses_names_that_are_not_plain_entry_names(name, data_dir, tmp_path, capsys):
+    path = odrl_file(tmp_path / "in.hdf5")
+    assert main(["data", "import", path, "--task", HOPPER, "--domain", "target", "--name", name]) == 2
+    assert "bad dataset name" in one_line_error(capsys)
+    assert not (tmp_path / "elsewhere").exists()
+    assert not data_dir.exists() or not any(data_dir.rglob("*.hdf5"))
+
+
+def test_import_never_takes_a_made_name_and_never_replaces_without_force(data_dir, tmp_path, capsys):
+    path = odrl_file(tmp_path / "in.hdf5")
+    argv = ["data", "import", path, "--task", HOPPER, "--domain", "target"]
+    assert main([*argv, "--name", "smoke-s0"]) == 2
+    assert "mobody data make" in one_line_error(capsys)
+    assert main([*argv, "--name", "mine"]) == 0
+    stored = store.dataset_path(HOPPER, "hopper", "target", "mine")
+    first = stored.read_bytes()
+    assert main([*argv, "--name", "mine"]) == 2
+    assert "--force" in one_line_error(capsys)
+    assert stored.read_bytes() == first
+    assert main([*argv, "--name", "mine", "--force"]) == 0  # an import may replace an import
+    capsys.readouterr()
+    # a store entry that no import wrote is never replaced, even with --force
+    made = episode_dataset(11, 3, origin="made", task=HOPPER, domain="target")
+    save_hdf5(made, store.dataset_path(HOPPER, "hopper", "target", "built-by-hand"))
+    before = store.dataset_path(HOPPER, "hopper", "target", "built-by-hand").read_bytes()
+    assert main([*argv, "--name", "built-by-hand", "--force"]) == 2
+    assert "only replaces imports" in one_line_error(capsys)
+    assert store.dataset_path(HOPPER, "hopper", "target", "built-by-hand").read_bytes() == before
+
+
+def test_data_for_another_robot_or_domain_is_refused(data_dir, tmp_path, capsys):
+    cheetah = tmp_path / "cheetah.hdf5"
+    save_hdf5(
+        episode_dataset(17, 6, origin="made", task=CHEETAH, domain="source", robot="halfcheetah"), cheetah
+    )
+    assert main(["data", "import", str(cheetah), "--task", WALKER, "--domain", "source"]) == 2
+    assert "halfcheetah data, not walker2d" in one_line_error(capsys)
+    assert main(["data", "validate", str(cheetah), "--task", WALKER]) == 2
+    assert "halfcheetah data" in one_line_error(capsys)
+    assert main(["data", "import", str(cheetah), "--task", CHEETAH, "--domain", "target"]) == 2
+    assert "source data, not target" in one_line_error(capsys)
+    assert main(["data", "validate", str(cheetah), "--task", CHEETAH, "--domain", "target"]) == 2
+    one_line_error(capsys)
+    # target data of one task is not target data of another task of the same robot
+    target = tmp_path / "target.hdf5"
+    save_hdf5(episode_dataset(17, 6, origin="made", task=CHEETAH, domain="target"), target)
+    assert (
+        main(["data", "import", str(target), "--task", "halfcheetah-friction-0.5", "--domain", "target"]) == 2
+    )
+    assert f"target data of {CHEETAH}" in one_line_error(capsys)
+    assert main(["data", "validate", str(target), "--task", CHEETAH, "--domain", "target"]) == 0
+    assert not (data_dir / "datasets").exists() or not any((data_dir / "datasets").rglob("*.hdf5"))
+
+
+def test_boolean_observations_are_not_data(tmp_path, capsys):
+    path = odrl_file(tmp_path / "bools.hdf5", obs_dtype=bool)
+    assert main(["data", "validate", path, "--task", HOPPER]) == 2
+    assert "dtype bool" in one_line_error(capsys)
+
+
+def test_store_files_get_the_umask_mode_not_0600(data_dir):
+    old = os.umask(0o022)
+    try:
+        path = save_hdf5(episode_dataset(11, 3), data_dir / "datasets" / HOPPER / "target-x.hdf5")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+def test_make_names_say_what_made_the_data():
+    smoke = DataMake(HOPPER, preset="smoke").make_config()
+    # the build `train --preset smoke` triggers and `data make --preset smoke` are one dataset
+    assert smoke == PRESETS["smoke"] and dataset_name("smoke", 0, smoke) == "smoke-s0"
+    budget = DataMake(HOPPER, preset="medium", source_steps=250_000).make_config()
+    name = dataset_name("medium", 0, budget)
+    assert name.startswith("medium-s0-") and name != dataset_name("medium", 0, PRESETS["medium"])
+    assert store.MADE_NAME_PATTERN.fullmatch(name)
+    # a policy trained on another budget never passes for the preset's
+    assert policy_name("medium", 0, budget, "source") != "medium-s0"
+    assert policy_name("medium", 0, budget, "target") != "medium-s0"  # warm-started from that source
+    bigger = DataMake(HOPPER, preset="medium", source_size=2_000_000).make_config()
+    assert policy_name("medium", 0, bigger, "source") == "medium-s0"  # sizes change data, not policies
+    warm = DataMake(HOPPER, preset="smoke", warm_start=True).make_config()
+    assert dataset_name("smoke", 0, warm) != "smoke-s0"
+
+
+@pytest.mark.parametrize("option", ["--target-steps", "--source-steps", "--source-size", "--target-size"])
+@pytest.mark.parametrize("value", ["-1", "0"])
+def test_make_refuses_non_positive_counts(option, value, data_dir, capsys):
+    assert main(["data", "make", HOPPER, "--preset", "smoke", option, value]) == 2
+    assert option in one_line_error(capsys)
+    assert not data_dir.exists()
+
+
+# --- locks ---
+
+
+def _hold(lock_path: str, ready, seconds: float) -> None:
+    with waiting_lock(lock_path, "a test entry"):
+        ready.set()
+        time.sleep(seconds)
+
+
+def test_a_second_maker_waits_and_says_so(tmp_path, capfd):
+    lock_path = str(tmp_path / ".entry.lock")
+    context = multiprocessing.get_context("spawn")
+    ready = context.Event()
+    holder = context.Process(target=_hold, args=(lock_path, ready, 1.5))
+    holder.start()
+    assert ready.wait(60)
+    start = time.perf_counter()
+    with waiting_lock(lock_path, "a test entry"):
+        waited = time.perf_counter() - start
+    holder.join()
+    assert waited > 0.5
+    assert (
+        f"waiting for another mobody process (pid {holder.pid}) making a test entry" in capfd.readouterr().err
+    )
+
+
+def test_an_exclusive_lock_refuses_a_second_holder(tmp_path):
+    lock_path = tmp_path / ".lock"
+    context = multiprocessing.get_context("spawn")
+    ready = context.Event()
+    holder = context.Process(target=_hold, args=(str(lock_path), ready, 1.0))
+    holder.start()
+    assert ready.wait(60)
+    refused = pytest.raises(MobodyError, match=f"in use by another mobody process \\(pid {holder.pid}\\)")
+    with refused, exclusive_lock(lock_path, "the thing"):
+        pass
+    holder.join()
+    with exclusive_lock(lock_path, "the thing"):  # free again once the holder is gone
+        pass
+
+
+def _import_into_store(store_dir: str, source: str, name: str, queue) -> None:
+    os.environ["MOBODY_DATA"] = store_dir
+    queue.put(main(["data", "import", source, "--task", HOPPER, "--domain", "target", "--name", name]))
+
+
+def test_two_imports_of_one_name_write_it_once(data_dir, tmp_path):
+    path = odrl_file(tmp_path / "in.hdf5")
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    workers = [
+        context.Process(target=_import_into_store, args=(str(data_dir), path, "same", queue))
+        for _ in range(2)
+    ]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    assert sorted(queue.get() for _ in workers) == [0, 2]  # one wrote it, the other was refused
+    assert len(load_hdf5(store.dataset_path(HOPPER, "hopper", "target", "same"))) > 0
+
+
+# --- configs ---
+
+
+@pytest.mark.parametrize(
+    "option",
+    [
+        ["--td3bc.discount", "1.5"],
+        ["--td3bc.source-batch", "-5"],
+        ["--td3bc.target-batch", "0"],
+        ["--td3bc.actor-lr", "0"],
+        ["--td3bc.tau", "nan"],
+    ],
+)
+def test_nonsense_config_values_are_refused_before_anything_is_written(option, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--algo", "td3bc", "--task", HOPPER, "--out", str(out), *option]) == 2
+    assert option[0].removeprefix("--td3bc.") in one_line_error(capsys)
+    assert not out.exists()
+
+
+def test_nested_config_values_are_checked():
+    from mobody.algos import ALGORITHMS
+    from mobody.dynamics import gaussian
+
+    with pytest.raises(MobodyError, match="hidden-dims"):
+        gaussian.Config(hidden_dims=(0,), weight_decays=(0.0, 0.0))
+    with pytest.raises(MobodyError, match="expectile"):
+        ALGORITHMS["iql"].Config(expectile=1.0)
+    assert (
+        ALGORITHMS["mobody"].Config(source_starts=0).source_starts == 0
+    )  # zero allowed where it means "now"
