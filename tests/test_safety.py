@@ -3,6 +3,7 @@ config validation, run directories, checkpoints and grids read defensively (issu
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 import stat
@@ -254,3 +255,240 @@ def test_nested_config_values_are_checked():
     assert (
         ALGORITHMS["mobody"].Config(source_starts=0).source_starts == 0
     )  # zero allowed where it means "now"
+
+
+# --- runs ---
+
+RUN_TASK = "hopper-gravity-2.0"
+
+
+def run_inputs():
+    from mobody.algos import td3bc
+    from mobody.train import TrainConfig
+
+    sys_path_tests()
+    from test_train import DATA
+
+    config = td3bc.Config(hidden_dims=(16, 16), source_batch=16, target_batch=16)
+    return config, TrainConfig(steps=30, eval_every=10, eval_episodes=1, final_eval_episodes=2), DATA
+
+
+def sys_path_tests() -> None:
+    import sys
+
+    here = os.path.dirname(__file__)
+    if here not in sys.path:
+        sys.path.insert(0, here)
+
+
+def metrics_lines(run_dir) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_a_corrupt_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, capfd):
+    from mobody.train import Run
+
+    config, train, data = run_inputs()
+    whole = Run(tmp_path / "whole", "td3bc", RUN_TASK, config, train, data).run()
+    damaged = Run(tmp_path / "damaged", "td3bc", RUN_TASK, config, train, data).run()
+    (damaged.run_dir / "result.json").unlink()
+    newest = damaged.run_dir / "checkpoints" / "30"
+    for path in newest.rglob("*"):
+        if path.is_file():
+            path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 2])  # truncated
+    resumed = Run.resume(damaged.run_dir, data).run()
+    assert f"checkpoint {newest} does not restore" in capfd.readouterr().err
+    assert metrics_lines(resumed.run_dir) == metrics_lines(whole.run_dir)
+    assert resumed.final_returns == whole.final_returns
+    assert any((damaged.run_dir / "corrupt-checkpoints").iterdir())  # kept aside, not deleted
+
+
+def test_a_torn_last_metrics_line_is_dropped_a_damaged_middle_one_named(tmp_path):
+    from mobody.train import read_metrics
+
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"step": 0, "eval_score": 1.0}\n{"step": 10, "eval_sc')
+    assert read_metrics(path) == [{"step": 0, "eval_score": 1.0}]
+    path.write_text('{"step": 0}\ngarbage\n{"step": 10}\n')
+    with pytest.raises(MobodyError, match="metrics.jsonl: line 2 is damaged"):
+        read_metrics(path)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "",
+        "{not json",
+        '{"algo": "td3bc"}',
+        "[1, 2]",
+        '{"algo": "zzz", "task": 1, "algo_config": {}, "train": {}, "data": {}}',
+        '{"algo": "td3bc", "task": "hopper-gravity-2.0", "algo_config": {"tau": 7}, "train": {}, "data": {}}',
+    ],
+)
+def test_a_damaged_config_json_is_one_line_naming_it(text, tmp_path, capsys, data_dir):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(text)
+    assert main(["train", "--resume", str(run)]) == 2
+    assert "config.json" in one_line_error(capsys)
+
+
+def test_a_second_process_on_a_run_directory_is_refused(tmp_path):
+    from mobody.train import RUN_LOCK, Run
+
+    config, train, data = run_inputs()
+    run = Run(tmp_path / "run", "td3bc", RUN_TASK, config, train, data)
+    context = multiprocessing.get_context("spawn")
+    ready = context.Event()
+    (tmp_path / "run").mkdir(exist_ok=True)
+    holder = context.Process(target=_hold, args=(str(tmp_path / "run" / RUN_LOCK), ready, 2.0))
+    holder.start()
+    assert ready.wait(60)
+    with pytest.raises(MobodyError, match="in use by another mobody process"):
+        run.run()
+    holder.join()
+    assert not (tmp_path / "run" / "metrics.jsonl").exists()
+
+
+def test_ctrl_c_names_the_resume_command(tmp_path, monkeypatch, capsys, data_dir):
+    from mobody.train import Run
+
+    def interrupted(self, progress=None):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Run, "run", interrupted)
+    out = tmp_path / "run"
+    assert (
+        main(["train", "--algo", "td3bc", "--task", RUN_TASK, "--preset", "smoke", "--out", str(out)]) == 130
+    )
+    assert f"mobody train --resume {out}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("where", ["file", "proc"])
+def test_an_out_that_cannot_be_a_directory_is_one_line(where, tmp_path, capsys, data_dir):
+    out = tmp_path / "a-file" if where == "file" else "/proc/mobody-cannot-be-here"
+    if where == "file":
+        out.write_text("mine")
+    assert main(["train", "--algo", "td3bc", "--task", RUN_TASK, "--preset", "smoke", "--out", str(out)]) == 2
+    one_line_error(capsys)
+    assert not data_dir.exists()  # refused before any dataset was built
+    if where == "file":
+        assert out.read_text() == "mine"
+
+
+# --- grids ---
+
+
+def smoke_grid(root, cells=None):
+    from mobody.bench.grid import Cell
+    from mobody.bench.runner import GridOptions
+
+    cells = cells or [Cell("td3bc", RUN_TASK, 0)]
+    options = GridOptions(preset="smoke", data_preset="smoke", steps=20, eval_every=10, final_eval_episodes=1)
+    return root, cells, options
+
+
+def test_a_grid_never_overwrites_a_foreign_directory_at_a_cell(tmp_path, data_dir):
+    from mobody.bench.results import ResultsDir
+    from mobody.bench.runner import run_grid
+
+    root, cells, options = smoke_grid(tmp_path / "results")
+    foreign = ResultsDir(root).run_dir(cells[0])
+    foreign.mkdir(parents=True)
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(MobodyError, match="not a mobody run directory"):
+        run_grid(root, cells, options)
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_a_finished_cell_is_recorded_before_the_grid_ends(tmp_path, data_dir, monkeypatch):
+    from mobody.bench import runner
+    from mobody.bench.grid import Cell
+    from mobody.bench.results import ResultsDir
+
+    root, cells, options = smoke_grid(
+        tmp_path / "results", [Cell("td3bc", RUN_TASK, 0), Cell("iql", RUN_TASK, 0)]
+    )
+    real = runner.execute
+
+    def dies_on_the_second(cell, *args):
+        if cell.algo == "iql":  # dies once the first cell has ended
+            first = ResultsDir(root).run_dir(cells[0]) / "result.json"
+            deadline = time.time() + 300
+            while not first.exists() and time.time() < deadline:
+                time.sleep(0.2)
+            time.sleep(3.0)
+            raise RuntimeError("the driver was killed")
+        return real(cell, *args)
+
+    monkeypatch.setattr(runner, "execute", dies_on_the_second)
+    with pytest.raises(RuntimeError):
+        runner.run_grid(root, cells, options, workers=2)
+    assert ResultsDir(root).record_path(cells[0]).exists()
+    assert not ResultsDir(root).record_path(cells[1]).exists()
+
+
+def test_a_second_driver_on_one_results_directory_is_refused(tmp_path, data_dir):
+    from mobody.bench.runner import run_grid
+
+    root, cells, options = smoke_grid(tmp_path / "results")
+    root.mkdir()
+    context = multiprocessing.get_context("spawn")
+    ready = context.Event()
+    holder = context.Process(target=_hold, args=(str(root / ".lock"), ready, 2.0))
+    holder.start()
+    assert ready.wait(60)
+    with pytest.raises(MobodyError, match="in use by another mobody process"):
+        run_grid(root, cells, options)
+    holder.join()
+    assert not (root / "grid.json").exists() and not (root / "runs").exists()
+
+
+def test_damaged_grid_files_are_one_line_errors(tmp_path, data_dir, capsys):
+    root = tmp_path / "results"
+    root.mkdir()
+    (root / "grid.json").write_text("{torn")
+    argv = ["bench", "run", "--algos", "td3bc", "--tasks", RUN_TASK, "--seeds", "0", "--preset", "smoke"]
+    assert main([*argv, "--out", str(root)]) == 2
+    assert "grid.json" in one_line_error(capsys)
+    (root / "records").mkdir()
+    (root / "records" / "td3bc-x-s0.json").write_text('{"cell": {"algo": "td3bc"}}')
+    assert main(["bench", "report", str(root)]) == 2
+    assert "td3bc-x-s0.json: damaged record" in one_line_error(capsys)
+
+
+def _child_of_a_driver(queue) -> None:
+    import subprocess
+    import sys
+
+    code = "import time; from mobody.cli import follow_parent; follow_parent(); time.sleep(120)"
+    env = dict(os.environ, MOBODY_PARENT_PID=str(os.getpid()))
+    child = subprocess.Popen([sys.executable, "-c", code], env=env)
+    queue.put(child.pid)
+    time.sleep(120)
+
+
+def test_a_cell_process_dies_with_its_killed_driver():
+    import signal
+
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    driver = context.Process(target=_child_of_a_driver, args=(queue,))
+    driver.start()
+    child = queue.get(timeout=60)
+    time.sleep(8)  # the child has imported mobody.cli and armed its death signal
+    os.kill(driver.pid, signal.SIGKILL)
+    driver.join()
+    deadline = time.time() + 20
+    while alive(child) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not alive(child)
+
+
+def alive(pid: int) -> bool:
+    """Whether `pid` runs (a zombie waiting for init to reap it does not)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

@@ -108,7 +108,7 @@ def test_resume_refuses_changed_data(tmp_path):
 
 
 def test_nan_guard_names_the_last_good_checkpoint(tmp_path):
-    broken = dataclasses.replace(TINY, critic_lr=float("nan"))
+    broken = dataclasses.replace(TINY, critic_lr=1e38)  # Adam steps of 1e38 overflow float32
     with pytest.raises(TrainingDiverged, match="last good checkpoint: none") as info:
         Run(tmp_path / "nan", "td3bc", TASK, broken, FAST, DATA).run()
     assert "steps 1-10" in str(info.value)
@@ -215,4 +215,5 @@ def test_overwrite_replaces_a_run_but_never_a_foreign_directory(tmp_path):
     (run / "config.json").write_text(json.dumps(saved))
     with pytest.raises(MobodyError, match="--resume"):
         fresh_run_dir(run, overwrite=False)
-    assert fresh_run_dir(run, overwrite=True) == run and run.is_dir() and not any(run.iterdir())
+    assert fresh_run_dir(run, overwrite=True) == run and run.is_dir()
+    assert [entry.name for entry in run.iterdir()] == [".lock"]  # only the (free) lock file stays

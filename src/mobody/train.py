@@ -13,11 +13,17 @@ git revision), `metrics.jsonl`, `checkpoints/` and, at the end, `result.json`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import logging
+import os
 import resource
 import shutil
+import signal
 import subprocess
+import sys
+import threading
 import time
 import typing
 from collections.abc import Callable
@@ -38,7 +44,10 @@ from mobody.data.store import atomic_path
 from mobody.envs import get_task, normalized_score
 from mobody.errors import MobodyError
 from mobody.evaluate import VectorRollout
+from mobody.locks import exclusive_lock
 from mobody.versions import package_versions
+
+log = logging.getLogger(__name__)
 
 BUFFER_FIELDS = ("observations", "actions", "rewards", "next_observations", "terminals")
 
@@ -241,6 +250,72 @@ def git_revision() -> str:
         return "unknown"
 
 
+def read_run_config(run_dir: str | os.PathLike) -> dict:
+    """A run directory's config.json, checked: one-line MobodyErrors name the file when it is
+    missing, not JSON (a partial write, an editor), or lacks what a run records."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise MobodyError(f"{run_dir}: not a run directory (no config.json)")
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise MobodyError(f"{path}: unreadable or not JSON ({error})") from None
+    missing = (
+        [k for k in ("algo", "task", "algo_config", "train", "data") if k not in saved]
+        if isinstance(saved, dict)
+        else ["everything"]
+    )
+    if missing:
+        raise MobodyError(f"{path}: not a mobody run config (missing {', '.join(missing)})")
+    if saved["algo"] not in ALGORITHMS:
+        raise MobodyError(f"{path}: unknown algorithm {saved['algo']!r}")
+    if not isinstance(saved["data"], dict):
+        raise MobodyError(f"{path}: damaged 'data' entry")
+    return saved
+
+
+def read_metrics(path: str | os.PathLike) -> list[dict]:
+    """The lines of a metrics.jsonl. A torn last line (the process died while writing it) is
+    dropped; a damaged line anywhere else is a MobodyError naming the file and line."""
+    lines = Path(path).read_text(errors="replace").splitlines()
+    entries = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            entry = json.loads(line)
+            if not isinstance(entry, dict) or not isinstance(entry.get("step"), int):
+                raise ValueError("no integer 'step'")
+        except ValueError as error:
+            if number == len(lines):
+                log.warning("%s: dropped a torn last line", path)
+                break
+            raise MobodyError(f"{path}: line {number} is damaged ({error})") from None
+        entries.append(entry)
+    return entries
+
+
+@contextlib.contextmanager
+def deferred_interrupt():
+    """Hold back SIGINT (Ctrl-C) while a file is written, then raise it: the write is never torn
+    and orbax never sees the interrupt in its threads. Outside the main thread it does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda number, frame: caught.append(number))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
+def _warn(message: str) -> None:
+    print(f"mobody: warning: {message}", file=sys.stderr)
+
+
 # --- the run ---
 
 
@@ -295,22 +370,23 @@ class Run:
 
     @classmethod
     def resume(cls, run_dir: Path, datasets: dict[str, Dataset], artifact_progress=None) -> Run:
+        saved = read_run_config(run_dir)
         config_path = Path(run_dir) / "config.json"
-        if not config_path.exists():
-            raise MobodyError(f"{run_dir}: not a run directory (no config.json)")
-        saved = json.loads(config_path.read_text())
-        algo = ALGORITHMS.get(saved["algo"])
-        if algo is None:
-            raise MobodyError(f"{config_path}: unknown algorithm {saved['algo']!r}")
         for name, dataset in datasets.items():
-            if dataset.checksum() != saved["data"][name]["checksum"]:
+            if dataset.checksum() != saved["data"].get(name, {}).get("checksum"):
                 raise MobodyError(f"{run_dir}: the {name} dataset changed since the run started (checksum)")
+        algo = ALGORITHMS[saved["algo"]]
+        try:
+            algo_config = from_dict(algo.Config, saved["algo_config"])
+            train_config = from_dict(TrainConfig, saved["train"])
+        except (TypeError, ValueError, AttributeError, MobodyError) as error:
+            raise MobodyError(f"{config_path}: damaged configs ({error})") from None
         return cls(
             run_dir,
             saved["algo"],
             saved["task"],
-            from_dict(algo.Config, saved["algo_config"]),
-            from_dict(TrainConfig, saved["train"]),
+            algo_config,
+            train_config,
             datasets,
             data_info=saved["data"],
             artifact_progress=artifact_progress,
@@ -325,16 +401,17 @@ class Run:
                 tmp.write_text(json.dumps(self.resolved_config(), indent=2))
 
     def run(self, progress: Callable[[int, int, dict], None] | None = None) -> RunResult:
+        """Train to the end (from the last checkpoint that restores); one process per run directory."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        with exclusive_lock(self.run_dir / RUN_LOCK, f"run directory {self.run_dir}"):
+            return self._run(progress)
+
+    def _run(self, progress: Callable[[int, int, dict], None] | None) -> RunResult:
         self.create()
         train = self.train_config
         key = jax.random.PRNGKey(train.seed)
         init_key, chunk_key = jax.random.split(key)
-        state = self.algo.init(self.config, self.spec, init_key)
-        step = 0
-        latest = self.checkpoints.latest_step()
-        if latest is not None:
-            state = self.checkpoints.restore(latest, args=ocp.args.StandardRestore(state))
-            step = latest
+        state, step = self._restore(self.algo.init(self.config, self.spec, init_key))
         evaluations = self._read_metrics(upto=step)
         buffers = buffers_from(self.datasets)
         # pretrained artifacts (e.g. MOBODY's dynamics model): loaded from the cache or trained once
@@ -375,7 +452,8 @@ class Run:
                 state, step = new_state, step + length
                 evaluation = self._evaluate(policy, state, evaluator, step, timings)
                 evaluations.append(self._log(step, metrics, evaluation, logger))
-                self.checkpoints.save(step, args=ocp.args.StandardSave(state))
+                with deferred_interrupt():  # a Ctrl-C waits for the checkpoint to be whole
+                    self.checkpoints.save(step, args=ocp.args.StandardSave(state))
                 if progress is not None:
                     progress(step, train.steps, evaluations[-1])
             result = self._finish(policy, state, evaluations, timings)
@@ -385,6 +463,27 @@ class Run:
             if logger is not None:
                 logger.close()
         return result
+
+    def _restore(self, state):
+        """(state, step) of the newest checkpoint that restores; one that does not (truncated,
+        edited) is moved to `corrupt-checkpoints/` with a warning and the one before is used."""
+        steps = sorted(self.checkpoints.all_steps(), reverse=True)
+        for step in steps:
+            try:
+                return self.checkpoints.restore(step, args=ocp.args.StandardRestore(state)), step
+            except Exception as error:  # noqa: BLE001 - orbax raises many kinds for a damaged file
+                bad = self.run_dir / "checkpoints" / str(step)
+                aside = self.run_dir / "corrupt-checkpoints" / f"{step}-{int(time.time())}"
+                aside.parent.mkdir(exist_ok=True)
+                if bad.exists():
+                    bad.rename(aside)
+                self.checkpoints.reload()
+                reason = " ".join(str(error).split())[:200]
+                log.warning("%s does not restore (%s); moved to %s", bad, reason, aside)
+                _warn(f"checkpoint {bad} does not restore ({type(error).__name__}); moved to {aside}")
+        if steps:
+            _warn(f"no checkpoint of {self.run_dir} restores; training from step 0")
+        return state, 0
 
     def _evaluate(self, policy, state, evaluator: VectorRollout, step: int, timings: dict) -> dict:
         start = time.perf_counter()
@@ -401,7 +500,7 @@ class Run:
 
     def _log(self, step: int, metrics: dict, evaluation: dict, logger) -> dict:
         line = {"step": step, **evaluation, **metrics}
-        with open(self.run_dir / "metrics.jsonl", "a") as f:
+        with deferred_interrupt(), open(self.run_dir / "metrics.jsonl", "a") as f:
             f.write(json.dumps(line) + "\n")
         if logger is not None:
             logger.log(step, line)
@@ -412,9 +511,9 @@ class Run:
         path = self.run_dir / "metrics.jsonl"
         if not path.exists():
             return []
-        lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-        kept = [line for line in lines if line["step"] <= upto] if upto > 0 else []
-        path.write_text("".join(json.dumps(line) + "\n" for line in kept))
+        kept = [line for line in read_metrics(path) if line["step"] <= upto] if upto > 0 else []
+        with atomic_path(path) as tmp:
+            tmp.write_text("".join(json.dumps(line) + "\n" for line in kept))
         return kept
 
     def _finish(self, policy, state, evaluations: list[dict], timings: dict) -> RunResult:
@@ -442,7 +541,8 @@ class Run:
             "final_returns": [float(r) for r in returns],
             "timings": timings,
         }
-        (self.run_dir / "result.json").write_text(json.dumps(result, indent=2))
+        with deferred_interrupt(), atomic_path(self.run_dir / "result.json") as tmp:
+            tmp.write_text(json.dumps(result, indent=2))
         return RunResult(
             self.run_dir, result["final_score"], result["last5_score"], result["final_returns"], evaluations
         )
@@ -488,8 +588,20 @@ def _external_logger(kind: str, run_dir: Path, config: dict):
     return None
 
 
+RUN_LOCK = ".lock"
+"""A run directory's lock file: one process trains in a run directory at a time."""
+
 RUN_ENTRIES = frozenset(
-    {"config.json", "metrics.jsonl", "result.json", "checkpoints", "tensorboard", "wandb"}
+    {
+        "config.json",
+        "metrics.jsonl",
+        "result.json",
+        "checkpoints",
+        "corrupt-checkpoints",
+        "tensorboard",
+        "wandb",
+        RUN_LOCK,
+    }
 )
 """What a run directory holds: `fresh_run_dir(..., overwrite=True)` removes these and nothing else."""
 
@@ -509,7 +621,7 @@ def fresh_run_dir(path: Path, overwrite: bool) -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise MobodyError(f"{path} is a file, not a run directory")
-    if path.exists() and any(path.iterdir()):
+    if path.exists() and any(entry.name != RUN_LOCK for entry in path.iterdir()):
         if not overwrite:
             raise MobodyError(f"{path} already holds a run; use --resume {path} to continue or --overwrite")
         foreign = sorted(entry.name for entry in path.iterdir() if entry.name not in RUN_ENTRIES)
@@ -519,6 +631,9 @@ def fresh_run_dir(path: Path, overwrite: bool) -> Path:
                 f"{path} is not a mobody run directory ({shown}); --overwrite only replaces runs:"
                 " choose another --out"
             )
-        for entry in path.iterdir():
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        with exclusive_lock(path / RUN_LOCK, f"run directory {path}"):  # never under a live run
+            for entry in path.iterdir():
+                if entry.name != RUN_LOCK:
+                    shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    path.mkdir(parents=True, exist_ok=True)  # an --out that cannot be made fails here, before any data
     return path

@@ -4,6 +4,10 @@ grid.json               the options every cell is trained with (checked on a rer
 runs/<cell>/            the cell's run directory (config.json, metrics.jsonl, checkpoints, result.json)
 logs/<cell>.log         the cell's `mobody train` output
 records/<cell>.json     one record per finished cell: config, versions, scores, curve, timings
+.lock                   held by the `mobody bench run` driving the grid (one driver at a time)
+
+Everything mobody reads here is read defensively: a damaged grid.json or record is a one-line
+error naming the file.
 """
 
 from __future__ import annotations
@@ -38,7 +42,14 @@ class ResultsDir:
         directory = self.root / "records"
         if not directory.is_dir():
             return []
-        return [json.loads(p.read_text()) for p in sorted(directory.glob("*.json"))]
+        return [read_record(p) for p in sorted(directory.glob("*.json"))]
+
+    def lock(self):
+        """The grid's exclusive lock: a second driver on this directory is refused at once."""
+        from mobody.locks import exclusive_lock
+
+        self.root.mkdir(parents=True, exist_ok=True)
+        return exclusive_lock(self.root / ".lock", f"results directory {self.root}")
 
     def state(self, cell: Cell) -> str:
         """done, resume or fresh."""
@@ -53,13 +64,18 @@ class ResultsDir:
         with atomic_path(self.record_path(cell)) as tmp:
             tmp.write_text(json.dumps(record, indent=1))
 
-    def check_options(self, options) -> None:
-        """Write grid.json, or check that a rerun trains with the same options."""
-        path = self.root / "grid.json"
+    @staticmethod
+    def _options_entry(options) -> dict:
         wanted = {"format": GRID_FORMAT, "options": dataclasses.asdict(options)}
         wanted["options"]["settings"] = list(options.settings)
+        return wanted
+
+    def check_options(self, options) -> None:
+        """Check that a rerun trains with the options grid.json records (reads only)."""
+        path = self.root / "grid.json"
+        wanted = self._options_entry(options)
         if path.exists():
-            saved = json.loads(path.read_text())
+            saved = _read_json(path, "grid.json")
             if saved != wanted:
                 differ = [
                     k for k in wanted["options"] if saved.get("options", {}).get(k) != wanted["options"][k]
@@ -68,20 +84,46 @@ class ResultsDir:
                     f"{self.root} holds a grid trained with other options ({', '.join(differ) or 'format'});"
                     " rerun with the same options, or use another results directory"
                 )
-            return
-        self.root.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp:
-            tmp.write_text(json.dumps(wanted, indent=1))
+
+    def write_options(self, options) -> None:
+        """Write grid.json (once everything is validated; `check_options` first)."""
+        path = self.root / "grid.json"
+        if not path.exists():
+            with atomic_path(path) as tmp:
+                tmp.write_text(json.dumps(self._options_entry(options), indent=1))
+
+
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise MobodyError(f"{path}: damaged {what} ({' '.join(str(error).split())[:120]})") from None
+    if not isinstance(value, dict):
+        raise MobodyError(f"{path}: damaged {what} (not a JSON object)")
+    return value
+
+
+RECORD_KEYS = ("cell", "final_score", "last5_score", "final_returns", "steps", "curve", "config")
+
+
+def read_record(path: Path) -> dict:
+    """One record, checked for what the report uses (a MobodyError naming the file if damaged)."""
+    record = _read_json(path, "record")
+    missing = [key for key in RECORD_KEYS if key not in record]
+    if missing or not isinstance(record.get("cell"), dict) or set(record["cell"]) != {"algo", "task", "seed"}:
+        raise MobodyError(f"{path}: damaged record (missing {', '.join(missing) or 'cell fields'})")
+    return record
 
 
 def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
-    config = json.loads((run_dir / "config.json").read_text())
-    result = json.loads((run_dir / "result.json").read_text())
+    from mobody.train import read_metrics, read_run_config
+
+    config = read_run_config(run_dir)
+    result = _read_json(run_dir / "result.json", "result.json")
     curve = []
     metrics = run_dir / "metrics.jsonl"
     if metrics.exists():
-        for line in metrics.read_text().splitlines():
-            entry = json.loads(line)
+        for entry in read_metrics(metrics):
             curve.append([entry["step"], entry["eval_score"]])
     return {
         "cell": dataclasses.asdict(cell),

@@ -33,6 +33,9 @@ from mobody.bench.results import ResultsDir, build_record
 from mobody.errors import MobodyError
 from mobody.train import PRESETS, Run, describe_datasets, fresh_run_dir
 
+PARENT_ENV = "MOBODY_PARENT_PID"
+"""Set for a cell's process: the pid of the process it must not outlive."""
+
 _RUNNING: set[subprocess.Popen] = set()
 """The cells' `mobody train` processes this process is waiting on (stopped on Ctrl-C)."""
 
@@ -161,6 +164,9 @@ def execute(cell: Cell, command: list[str], run_dir: str, log_path: str) -> dict
     with open(log_path, "ab") as log:
         log.write(f"$ {' '.join(command)}\n".encode())
         log.flush()
+        # the cell dies with this process (`mobody.cli.follow_parent`): a driver killed with -9
+        # leaves no cell training unsupervised; the cell resumes on the next `bench run`
+        env[PARENT_ENV] = str(os.getpid())
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
         _RUNNING.add(process)
         try:
@@ -254,38 +260,49 @@ def run_grid(
     configs = cell_configs(list(dict.fromkeys(c.algo for c in cells)), options)
     results = ResultsDir(root)
     results.check_options(options)
+    if results.root.exists():
+        with results.lock():  # another driver on this directory: refused before any work
+            pass
     states = {cell: results.state(cell) for cell in cells}
     outcomes = {cell: Outcome(cell, "done") for cell, state in states.items() if state == "done"}
     pending = [cell for cell in cells if states[cell] != "done"]
     if not pending:
         return [outcomes[c] for c in cells]
     data_names, datasets = prepare(pending, configs, options.data_preset, options.data, console)
-    data_info = {}  # checksums hash every row: once per task, not once per cell
-    for cell in (c for c in pending if states[c] == "fresh"):
-        if cell.task not in data_info:
-            data_info[cell.task] = describe_datasets(datasets[cell.task])
-        run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
-        config, train = configs[cell.algo], train_config(cell, options)
-        Run(run_dir, cell.algo, cell.task, config, train, datasets[cell.task], data_info[cell.task]).create()
-    jobs = {
-        cell: (
-            train_command(results.run_dir(cell), data_names[cell.task]),
-            str(results.run_dir(cell)),
-            str(results.log_path(cell)),
-        )
-        for cell in pending
-    }
-    if backend == "local":
-        finished = _run_local(jobs, workers or default_workers(), results, console)
-    else:
-        finished = _run_ray(jobs, address, cpus_per_cell, console)
-    for cell, answer in finished.items():
-        if answer["record"] is not None:
-            results.write_record(answer["record"])
-            status_word = "resumed" if states[cell] == "resume" else "ran"
-            outcomes[cell] = Outcome(cell, status_word, answer["record"], wall_seconds=answer["wall"])
+    with results.lock():
+        results.check_options(options)  # again, now that no other driver can write it
+        results.write_options(options)
+        data_info = {}  # checksums hash every row: once per task, not once per cell
+        for cell in (c for c in pending if results.state(c) == "fresh"):
+            if cell.task not in data_info:
+                data_info[cell.task] = describe_datasets(datasets[cell.task])
+            run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
+            config, train = configs[cell.algo], train_config(cell, options)
+            Run(
+                run_dir, cell.algo, cell.task, config, train, datasets[cell.task], data_info[cell.task]
+            ).create()
+        jobs = {
+            cell: (
+                train_command(results.run_dir(cell), data_names[cell.task]),
+                str(results.run_dir(cell)),
+                str(results.log_path(cell)),
+            )
+            for cell in pending
+        }
+
+        def finished(cell: Cell, answer: dict) -> None:
+            """Record a cell the moment it ends (a killed driver keeps every finished cell)."""
+            if answer["record"] is not None:
+                results.write_record(answer["record"])
+                status_word = "resumed" if states[cell] == "resume" else "ran"
+                outcomes[cell] = Outcome(cell, status_word, answer["record"], wall_seconds=answer["wall"])
+            else:
+                outcomes[cell] = Outcome(cell, "failed", None, answer.get("log_tail", ""), answer["wall"])
+
+        if backend == "local":
+            _run_local(jobs, workers or default_workers(), results, console, finished)
         else:
-            outcomes[cell] = Outcome(cell, "failed", None, answer.get("log_tail", ""), answer["wall"])
+            _run_ray(jobs, address, cpus_per_cell, console, finished)
     return [outcomes[c] for c in cells]
 
 
@@ -294,7 +311,7 @@ def default_workers() -> int:
     return max(1, (os.cpu_count() or 1) // 2)
 
 
-def _run_local(jobs: dict, workers: int, results: ResultsDir, console) -> dict:
+def _run_local(jobs: dict, workers: int, results: ResultsDir, console, on_finish) -> None:
     finished = {}
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
         futures = {pool.submit(execute, cell, *job): cell for cell, job in jobs.items()}
@@ -302,8 +319,9 @@ def _run_local(jobs: dict, workers: int, results: ResultsDir, console) -> dict:
             if console is None:
                 for future in concurrent.futures.as_completed(futures):
                     finished[futures[future]] = future.result()
+                    on_finish(futures[future], finished[futures[future]])
             else:
-                _watch(futures, finished, results, console)
+                _watch(futures, finished, results, console, on_finish)
         except KeyboardInterrupt:
             # queued cells never start; running ones stop (their checkpoints stay for a resume)
             for future in futures:
@@ -311,10 +329,9 @@ def _run_local(jobs: dict, workers: int, results: ResultsDir, console) -> dict:
             for process in list(_RUNNING):
                 process.send_signal(signal.SIGINT)
             raise
-    return finished
 
 
-def _watch(futures: dict, finished: dict, results: ResultsDir, console) -> None:
+def _watch(futures: dict, finished: dict, results: ResultsDir, console, on_finish) -> None:
     """Progress bars (the grid, and each running cell from its log) until every cell is done."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -328,6 +345,7 @@ def _watch(futures: dict, finished: dict, results: ResultsDir, console) -> None:
                     continue
                 if future.done():
                     finished[cell] = future.result()
+                    on_finish(cell, finished[cell])
                     if cell in bars:
                         progress.remove_task(bars.pop(cell))
                     console.print(f"{cell.name}: {_score_text(finished[cell])}", highlight=False)
@@ -347,7 +365,7 @@ def _score_text(answer: dict) -> str:
     return f"score {record['final_score']:.1f}" if record is not None else "FAILED"
 
 
-def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console) -> dict:
+def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console, on_finish) -> None:
     try:
         import ray
     except ImportError:
@@ -361,7 +379,7 @@ def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console) -> 
         ready, _ = ray.wait(list(futures), num_returns=1)
         cell = futures.pop(ready[0])
         finished[cell] = ray.get(ready[0])
+        on_finish(cell, finished[cell])
         if console is not None:
             text = f"[{len(finished)}/{len(jobs)}] {cell.name}: {_score_text(finished[cell])}"
             console.print(text, highlight=False)
-    return finished

@@ -7,6 +7,9 @@ names are generated from `mobody.algos.ALGORITHMS`.
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import sys
 from typing import Union
 
 import tyro
@@ -44,7 +47,22 @@ Command = Union[  # noqa: UP007
 ]
 
 
+def follow_parent() -> None:
+    """In a grid cell's process (`$MOBODY_PARENT_PID` set by the runner): get SIGTERM when the
+    driver dies (Linux PR_SET_PDEATHSIG), and stop at once if it is already gone."""
+    parent = os.environ.pop("MOBODY_PARENT_PID", None)
+    if parent is None or not parent.isdigit():
+        return
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != int(parent):
+        raise SystemExit(1)
+
+
 def main(argv: list[str] | None = None) -> int:
+    follow_parent()
     try:
         args = tyro.cli(
             Command,

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import numpy as np
 import tyro
 from rich.console import Console
-
-from mobody.errors import MobodyError
 
 console = Console()
 err_console = Console(stderr=True)
@@ -23,11 +20,3 @@ def fmt(values: np.ndarray) -> str:
 def subcommand(cls, name: str):
     """`cls` as the subcommand `name` of a command group."""
     return Annotated[cls, tyro.conf.subcommand(name)]
-
-
-def read_config(run_dir: str) -> str:
-    """The text of a run directory's config.json, or a MobodyError saying it is not a run."""
-    path = Path(run_dir) / "config.json"
-    if not path.exists():
-        raise MobodyError(f"{run_dir}: not a run directory (no config.json)")
-    return path.read_text()

@@ -10,7 +10,7 @@ from typing import Literal, Union
 import numpy as np
 import tyro
 
-from mobody.cli.common import console, err_console, read_config, subcommand
+from mobody.cli.common import console, err_console, subcommand
 from mobody.dynamics.latent import VARIANTS
 from mobody.errors import MobodyError
 
@@ -118,9 +118,9 @@ class DynamicsEval:
         task = self.task
         if path.is_dir():
             from mobody.algos import mobody as mobody_algo
-            from mobody.train import from_dict
+            from mobody.train import from_dict, read_run_config
 
-            saved = json.loads(read_config(self.model))
+            saved = read_run_config(self.model)
             if saved["algo"] != "mobody":
                 raise MobodyError(f"{self.model}: a {saved['algo']} run has no dynamics model")
             task = saved["task"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -11,7 +10,7 @@ import tyro
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from mobody.algos import ALGORITHMS
-from mobody.cli.common import console, err_console, read_config
+from mobody.cli.common import console, err_console
 from mobody.errors import MobodyError
 from mobody.train import PRESETS
 
@@ -80,7 +79,16 @@ class TrainOptions:
                 if not err_console.is_terminal:
                     err_console.print(f"step {step}/{total} {speed} {score}", highlight=False)
 
-            result = run.run(progress=on_chunk)
+            try:
+                result = run.run(progress=on_chunk)
+            except KeyboardInterrupt:
+                progress.stop()
+                err_console.print(
+                    f"mobody: interrupted; continue with: mobody train --resume {run.run_dir}",
+                    highlight=False,
+                    soft_wrap=True,
+                )
+                return 130
         console.print(
             f"{run.algo_name} on {run.task}: final normalized score {result.final_score:.1f}"
             f" ({len(result.final_returns)} episodes),"
@@ -92,9 +100,9 @@ class TrainOptions:
 
     def resumed_run(self):
         from mobody.data.make import datasets_named
-        from mobody.train import Run
+        from mobody.train import Run, read_run_config
 
-        saved = json.loads(read_config(self.resume))
+        saved = read_run_config(self.resume)
         name = self.data or data_pair_name(saved, self.resume)
         datasets = datasets_named(saved["task"], name)
         return Run.resume(Path(self.resume), datasets, artifact_progress=self.artifact_progress)
