@@ -492,3 +492,55 @@ def alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_ctrl_c_waits_for_the_write_in_progress():
+    import signal
+
+    from mobody.train import deferred_interrupt
+
+    written = []
+    with pytest.raises(KeyboardInterrupt), deferred_interrupt():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.1)
+        written.append("the whole file")  # still runs: the interrupt waits for the block
+    assert written == ["the whole file"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["data", "make", HOPPER, "--preset", "smoke"],
+        ["data", "import", "IN", "--task", HOPPER, "--domain", "target", "--name", "x"],
+    ],
+)
+def test_an_unwritable_store_is_one_line(argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MOBODY_DATA", "/proc/mobody-store")
+    argv = [str(odrl_file(tmp_path / "in.hdf5")) if a == "IN" else a for a in argv]
+    assert main(argv) == 2
+    assert "/proc/mobody-store" in one_line_error(capsys)
+
+
+def test_unwritable_grid_and_report_outputs_are_one_line(tmp_path, data_dir, capsys):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("mine")
+    argv = ["bench", "run", "--algos", "td3bc", "--tasks", RUN_TASK, "--seeds", "0", "--preset", "smoke"]
+    assert main([*argv, "--out", str(a_file)]) == 2
+    one_line_error(capsys)
+    assert a_file.read_text() == "mine"
+    results = tmp_path / "results"
+    (results / "records").mkdir(parents=True)
+    record = {"cell": {"algo": "td3bc", "task": RUN_TASK, "seed": 0}, "final_score": 1.0, "last5_score": 1.0}
+    record |= {
+        "final_returns": [1.0],
+        "steps": 10,
+        "curve": [[0, 1.0], [10, 1.0]],
+        "timings": {},
+        "config": {},
+    }
+    (results / "records" / f"td3bc-{RUN_TASK}-s0.json").write_text(json.dumps(record))
+    assert main(["bench", "report", str(results), "--out", str(tmp_path / "report")]) == 0  # a valid record
+    capsys.readouterr()
+    assert main(["bench", "report", str(results), "--out", "/proc/mobody-report"]) == 2
+    assert "/proc/mobody-report" in one_line_error(capsys)

@@ -348,12 +348,8 @@ class Run:
         self.datasets = datasets
         self.artifact_progress = artifact_progress
         self.data_info = data_info or describe_datasets(datasets)
-        self.checkpoints = ocp.CheckpointManager(
-            (self.run_dir / "checkpoints").absolute(),
-            options=ocp.CheckpointManagerOptions(
-                max_to_keep=train_config.keep_checkpoints, enable_async_checkpointing=False, create=True
-            ),
-        )
+        self.checkpoints: ocp.CheckpointManager | None = None
+        """Opened by `run`, after config.json: a directory without one holds nothing else of ours."""
 
     # config.json
     def resolved_config(self) -> dict:
@@ -408,6 +404,12 @@ class Run:
 
     def _run(self, progress: Callable[[int, int, dict], None] | None) -> RunResult:
         self.create()
+        self.checkpoints = ocp.CheckpointManager(
+            (self.run_dir / "checkpoints").absolute(),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=self.train_config.keep_checkpoints, enable_async_checkpointing=False, create=True
+            ),
+        )
         train = self.train_config
         key = jax.random.PRNGKey(train.seed)
         init_key, chunk_key = jax.random.split(key)

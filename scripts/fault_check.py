@@ -1,0 +1,233 @@
+"""Kill mobody at random points and check that nothing is lost: every interrupted run resumes to
+results identical to an uninterrupted one.
+
+    python scripts/fault_check.py --kills 20 --work /tmp/faults
+
+Scenarios (all on smoke data in a private store under --work, so a user's store is untouched):
+
+- run:        `mobody train` killed with SIGKILL at a random moment (up to twice), then continued
+              (`--resume` once config.json exists, else the same command again) until it ends.
+- truncate:   as `run`, and the newest checkpoint is then cut to half its size before resuming.
+- grid:       a 2-cell `mobody bench run` driver killed with SIGKILL at a random moment; its cells
+              must die with it (no orphan `mobody train`), then the same command is rerun.
+- two-drivers: two `bench run` on one results directory at once: one refused, one finishes.
+
+"Identical" means the whole metrics.jsonl (every loss and evaluation) and the final evaluation's
+returns equal the uninterrupted reference's. Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+TASK = "hopper-gravity-2.0"
+TRAIN = ["--task", TASK, "--preset", "smoke", "--steps", "300", "--eval-every", "50"]
+GRID = ["--algos", "td3bc,iql", "--tasks", TASK, "--seeds", "0", "--preset", "smoke"]
+GRID += ["--steps", "300", "--eval-every", "50"]
+
+
+def mobody(*args: str) -> list[str]:
+    return [sys.executable, "-m", "mobody.cli", *args]
+
+
+def run(command: list[str], env: dict, log: Path) -> int:
+    with open(log, "ab") as out:
+        return subprocess.run(command, env=env, stdout=out, stderr=subprocess.STDOUT).returncode
+
+
+def start(command: list[str], env: dict, log: Path) -> subprocess.Popen:
+    out = open(log, "ab")  # noqa: SIM115 - closed with the process
+    return subprocess.Popen(command, env=env, stdout=out, stderr=subprocess.STDOUT)
+
+
+def outcome(run_dir: Path) -> tuple | None:
+    """(metrics lines, final returns) of a finished run, or None."""
+    result = run_dir / "result.json"
+    if not result.exists():
+        return None
+    metrics = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
+    return metrics, json.loads(result.read_text())["final_returns"]
+
+
+def truncate_newest_checkpoint(run_dir: Path) -> bool:
+    steps = sorted(
+        (p for p in (run_dir / "checkpoints").glob("*") if p.name.isdigit()), key=lambda p: int(p.name)
+    )
+    if not steps:
+        return False
+    for path in steps[-1].rglob("*"):
+        if path.is_file() and path.stat().st_size > 1:
+            path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return True
+
+
+def train_processes(marker: str) -> list[int]:
+    """Pids of live `mobody train` processes whose command line mentions `marker`."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if "mobody.cli train" in cmdline and marker in cmdline and state != "Z":
+            found.append(int(proc.name))
+    return found
+
+
+def killed_run(index: int, work: Path, env: dict, rng: random.Random, reference_wall: float, damage: bool):
+    run_dir = work / "runs" / f"{'truncate' if damage else 'run'}-{index}"
+    log = work / "logs" / f"{run_dir.name}.log"
+    fresh = mobody("train", "--algo", "td3bc", *TRAIN, "--out", str(run_dir))
+    kills = 0
+    for attempt in range(2 + rng.randint(0, 1)):
+        command = mobody("train", "--resume", str(run_dir)) if (run_dir / "config.json").exists() else fresh
+        process = start(command, env, log)
+        if attempt < 2:  # the last attempt runs to the end
+            time.sleep(rng.uniform(0.5, reference_wall))
+            if process.poll() is None:
+                process.send_signal(signal.SIGKILL)
+                kills += 1
+            process.wait()
+            if damage and kills:
+                truncate_newest_checkpoint(run_dir)
+        else:
+            process.wait()
+        if outcome(run_dir) is not None:
+            break
+    if outcome(run_dir) is None:  # finish whatever is left
+        command = mobody("train", "--resume", str(run_dir)) if (run_dir / "config.json").exists() else fresh
+        run(command, env, log)
+    return kills, outcome(run_dir)
+
+
+def killed_grid(index: int, work: Path, env: dict, rng: random.Random, reference_wall: float):
+    root = work / "grids" / f"grid-{index}"
+    log = work / "logs" / f"grid-{index}.log"
+    command = mobody("bench", "run", *GRID, "--out", str(root), "--workers", "2")
+    driver = start(command, env, log)
+    time.sleep(rng.uniform(1.0, reference_wall))
+    killed = driver.poll() is None
+    if killed:
+        driver.send_signal(signal.SIGKILL)
+    driver.wait()
+    deadline = time.time() + 15
+    while train_processes(str(root)) and time.time() < deadline:
+        time.sleep(0.2)
+    orphans = len(train_processes(str(root)))
+    for pid in train_processes(str(root)):  # do not let an orphan spoil later scenarios
+        os.kill(pid, signal.SIGKILL)
+    code = run(command, env, log)
+    return killed, orphans, code, grid_outcome(root)
+
+
+def grid_outcome(root: Path) -> dict | None:
+    records = sorted((root / "records").glob("*.json")) if (root / "records").exists() else []
+    if len(records) != 2:
+        return None
+    return {p.name: outcome(root / "runs" / p.stem) for p in records}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--kills",
+        type=int,
+        default=20,
+        help="killed runs (plus a quarter as many each of truncated runs and killed grids)",
+    )
+    parser.add_argument("--work", default="/tmp/mobody-faults", help="scratch directory (made fresh)")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    work = Path(args.work)
+    if work.exists() and any(work.iterdir()):
+        sys.exit(f"{work} is not empty; choose another --work")
+    (work / "logs").mkdir(parents=True)
+    env = dict(os.environ, MOBODY_DATA=str(work / "store"), PYTHONUNBUFFERED="1")
+    rng = random.Random(args.seed)
+    rows = []
+
+    start_time = time.perf_counter()
+    reference_dir = work / "runs" / "reference"
+    run(
+        mobody("train", "--algo", "td3bc", *TRAIN, "--out", str(reference_dir)),
+        env,
+        work / "logs" / "ref.log",
+    )
+    start_time = time.perf_counter()  # the first call also built the smoke data: time a plain run
+    run(
+        mobody("train", "--algo", "td3bc", *TRAIN, "--out", str(work / "runs" / "timed")),
+        env,
+        work / "logs" / "ref.log",
+    )
+    run_wall = time.perf_counter() - start_time
+    reference = outcome(reference_dir)
+    assert reference is not None, "the reference run failed; see logs/ref.log"
+    print(f"reference run: {run_wall:.1f} s", flush=True)
+
+    for name, count, damage in (("run", args.kills, False), ("truncate", max(1, args.kills // 4), True)):
+        same = kills = 0
+        for i in range(count):
+            k, result = killed_run(i, work, env, rng, run_wall, damage)
+            kills += k
+            same += result == reference
+            print(f"{name} {i}: {k} kills, {'identical' if result == reference else 'DIFFERENT'}", flush=True)
+        rows.append((name, count, kills, same, "-"))
+
+    grid_reference_root = work / "grids" / "reference"
+    start_time = time.perf_counter()
+    run(
+        mobody("bench", "run", *GRID, "--out", str(grid_reference_root), "--workers", "2"),
+        env,
+        work / "logs" / "grid-ref.log",
+    )
+    grid_wall = time.perf_counter() - start_time
+    grid_reference = grid_outcome(grid_reference_root)
+    assert grid_reference is not None, "the reference grid failed; see logs/grid-ref.log"
+    same = kills = orphans = 0
+    grids = max(1, args.kills // 4)
+    for i in range(grids):
+        killed, orphan_count, code, result = killed_grid(i, work, env, rng, grid_wall)
+        kills += killed
+        orphans += orphan_count
+        same += code == 0 and result == grid_reference
+        print(
+            f"grid {i}: killed {killed}, orphans {orphan_count}, rerun rc {code},"
+            f" {'identical' if result == grid_reference else 'DIFFERENT'}",
+            flush=True,
+        )
+    rows.append(("grid (2 cells)", grids, kills, same, str(orphans)))
+
+    root = work / "grids" / "two-drivers"
+    command = mobody("bench", "run", *GRID, "--out", str(root), "--workers", "2")
+    first = start(command, env, work / "logs" / "two-1.log")
+    time.sleep(3.0)
+    second = run(command, env, work / "logs" / "two-2.log")
+    first.wait()
+    refused = second == 2 and "in use by another mobody process" in (work / "logs" / "two-2.log").read_text()
+    identical = first.returncode == 0 and grid_outcome(root) == grid_reference
+    rows.append(("two drivers, one directory", 1, 0, int(identical), f"second refused: {refused}"))
+
+    print("\n| scenario | runs | SIGKILLs | ended identical to the reference | notes (orphan cells) |")
+    print("|---|---|---|---|---|")
+    for name, count, kills, same, notes in rows:
+        print(f"| {name} | {count} | {kills} | {same}/{count} | {notes} |")
+    total_kills = sum(row[2] for row in rows)
+    print(f"\n{total_kills} kills in all; reference run {run_wall:.1f} s, reference grid {grid_wall:.1f} s")
+    return 0 if all(row[3] == row[1] for row in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
