@@ -13,6 +13,7 @@ import pytest
 from mobody.algos import ALGORITHMS, Algorithm, from_module
 from mobody.algos.protocol import DEFAULTS, OPTIONAL, REQUIRED, hook_parameters
 from mobody.artifacts import Artifact
+from mobody.checks import Checked
 from mobody.cli import main
 
 HOOKS = [hook for hook in REQUIRED + OPTIONAL if callable(getattr(Algorithm, hook, None))]
@@ -27,6 +28,7 @@ def test_registered_module_follows_the_protocol(name):
     for hook in REQUIRED:
         assert hasattr(module, hook), f"{name} lacks {hook}"
     assert dataclasses.is_dataclass(module.Config) and module.Config.__dataclass_params__.frozen
+    assert issubclass(module.Config, Checked), f"{name}.Config does not range-check its values"
     assert issubclass(module.State, flax.struct.PyTreeNode)
     for hook in HOOKS:
         if hasattr(module, hook):  # the module's own hook has the protocol's parameters, in order

@@ -544,3 +544,40 @@ def test_unwritable_grid_and_report_outputs_are_one_line(tmp_path, data_dir, cap
     capsys.readouterr()
     assert main(["bench", "report", str(results), "--out", "/proc/mobody-report"]) == 2
     assert "/proc/mobody-report" in one_line_error(capsys)
+
+
+def test_resume_takes_preset_and_data_from_the_run_itself(tmp_path, data_dir, capsys):
+    out = tmp_path / "run"
+    fresh = ["train", "--algo", "td3bc", "--task", RUN_TASK, "--preset", "smoke", "--steps", "20"]
+    assert main([*fresh, "--eval-every", "10", "--out", str(out)]) == 0
+    (out / "result.json").unlink()
+    made = sorted(p.name for p in data_dir.rglob("*.hdf5"))
+    assert main(["train", "--resume", str(out)]) == 0  # no --preset, no --data: the run's own
+    assert (out / "result.json").exists()
+    assert sorted(p.name for p in data_dir.rglob("*.hdf5")) == made  # nothing else was built
+    assert all("smoke-s0" in name for name in made)
+
+
+def _make_into_store(store_dir: str, queue) -> None:
+    os.environ["MOBODY_DATA"] = store_dir
+    sys_path_tests()
+    from mobody.data.make import make_datasets
+    from test_data_make import TASK, TINY
+
+    made = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    queue.put((made.built, made.source.checksum(), made.target.checksum()))
+
+
+def test_two_makes_into_one_store_build_once(data_dir):
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    workers = [context.Process(target=_make_into_store, args=(str(data_dir), queue)) for _ in range(2)]
+    for worker in workers:
+        worker.start()
+    answers = [queue.get(timeout=600) for _ in workers]
+    for worker in workers:
+        worker.join()
+    built = sorted(answer[0] for answer in answers)
+    # one process trained and collected everything; the other waited and loaded it
+    assert built == [[], ["source policy", "source data", "target policy", "target data"]]
+    assert answers[0][1:] == answers[1][1:]

@@ -37,8 +37,9 @@ class Algorithm(Protocol):
     """The registry name: `mobody train --algo NAME`, the CLI's `--NAME.*` options, grid cells."""
 
     Config: type
-    """A frozen dataclass of the algorithm's settings; each field has a one-line docstring (it
-    becomes `--help`), and `__post_init__` refuses bad values with a message."""
+    """A frozen dataclass of the algorithm's settings inheriting `mobody.checks.Checked` (every
+    value range-checked on construction); each field has a one-line docstring (it becomes
+    `--help`); its own `__post_init__` (calling `super()` first) refuses what the rules cannot."""
 
     State: type
     """A `flax.struct.PyTreeNode` of arrays only (params, optimiser states, step, owned buffers),
