@@ -184,7 +184,13 @@ def main() -> int:
             kills += k
             same += result == reference
             print(f"{name} {i}: {k} kills, {'identical' if result == reference else 'DIFFERENT'}", flush=True)
-        rows.append((name, count, kills, same, "-"))
+        fallbacks = sum(
+            log.read_text(errors="replace").count("does not restore")
+            for log in (work / "logs").glob(f"{name}-*.log")
+        )
+        rows.append(
+            (name, count, kills, same, f"fell back past a damaged checkpoint {fallbacks}x" if damage else "-")
+        )
 
     grid_reference_root = work / "grids" / "reference"
     start_time = time.perf_counter()
@@ -208,7 +214,7 @@ def main() -> int:
             f" {'identical' if result == grid_reference else 'DIFFERENT'}",
             flush=True,
         )
-    rows.append(("grid (2 cells)", grids, kills, same, str(orphans)))
+    rows.append(("grid (2 cells)", grids, kills, same, f"orphan cells after the kill: {orphans}"))
 
     root = work / "grids" / "two-drivers"
     command = mobody("bench", "run", *GRID, "--out", str(root), "--workers", "2")
@@ -220,7 +226,7 @@ def main() -> int:
     identical = first.returncode == 0 and grid_outcome(root) == grid_reference
     rows.append(("two drivers, one directory", 1, 0, int(identical), f"second refused: {refused}"))
 
-    print("\n| scenario | runs | SIGKILLs | ended identical to the reference | notes (orphan cells) |")
+    print("\n| scenario | runs | SIGKILLs | ended identical to the reference | notes |")
     print("|---|---|---|---|---|")
     for name, count, kills, same, notes in rows:
         print(f"| {name} | {count} | {kills} | {same}/{count} | {notes} |")

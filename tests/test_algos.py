@@ -11,6 +11,7 @@ import pytest
 
 from mobody.algos import ALGORITHMS, bosa, dara, iql, mobody, mopo, srpo, td3bc
 from mobody.algos.base import Spec
+from mobody.train import buffers_from
 
 SPEC = Spec(obs_dim=5, act_dim=2, total_steps=1000)
 SMALL = {
@@ -116,6 +117,49 @@ def test_dara_delta_r_sign_and_value():
     assert abs(float(dara.delta_from_logits(mobody_form, sa_logits, sas_logits)[0])) < abs(delta)
 
 
+def test_dara_classifiers_never_learn_from_placeholder_next_observations():
+    """Terminal target rows whose next observation is a placeholder (ODRL files) do not count."""
+    config = SMALL["dara"]
+    state = dara.init(config, SPEC, jax.random.PRNGKey(0))
+    source, target = random_rows(8, 1), random_rows(8, 2)
+    source["next_observation_missing"] = jnp.zeros(8)
+    target["next_observation_missing"] = jnp.zeros(8).at[jnp.array([2, 5])].set(1.0)
+    key = jax.random.PRNGKey(3)
+
+    def after(target_rows):
+        new, metrics = dara.classifier_step(config, state, source, target_rows, key)
+        return float(metrics["classifier_loss"]), jax.tree.leaves((new.sa_params, new.sas_params))
+
+    loss, params = after(target)
+    placeholders = target | {"next_observations": target["next_observations"].at[2].set(1e3).at[5].set(-7.0)}
+    other_loss, other_params = after(placeholders)
+    assert other_loss == loss
+    for a, b in zip(params, other_params, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a row that does count changes the step
+    real = target | {"next_observations": target["next_observations"].at[3].set(1e3)}
+    assert after(real)[0] != loss
+    # buffers carry the dataset's flag
+    buffers = buffers_from({"target": dataset_with_missing_next_observation()})
+    np.testing.assert_array_equal(np.asarray(buffers["target"]["next_observation_missing"]), [0, 0, 1, 0, 0])
+
+
+def dataset_with_missing_next_observation():
+    from mobody.data.dataset import Dataset
+
+    obs = np.arange(5 * SPEC.obs_dim, dtype=np.float32).reshape(5, SPEC.obs_dim)
+    terminals = np.array([False, False, True, False, True])  # episodes: rows 0-2 and 3-4
+    return Dataset(
+        observations=obs[:5],
+        actions=np.zeros((5, SPEC.act_dim), np.float32),
+        rewards=np.zeros(5, np.float32),
+        next_observations=obs[[1, 2, 2, 4, 4]],  # row 2's is the placeholder (its own observation)
+        terminals=terminals,
+        timeouts=np.zeros(5, bool),
+        next_observation_missing=np.array([False, False, True, False, False]),
+    )
+
+
 @pytest.mark.parametrize("form", ["logits", "odrl_2025"])
 def test_dara_classifier_cross_entropy(form):
     config = dataclasses.replace(SMALL["dara"], classifier=form)
@@ -156,10 +200,21 @@ def test_iql_actor_weights_are_clipped_exponential_advantages():
     assert float(metrics["weight"]) == pytest.approx(expected, rel=1e-5)
 
 
+def with_model_rows(state, rows: int = 16):
+    """A model-based state whose model buffer holds some rows (as after the first refresh: an
+    empty buffer has nothing to sample)."""
+    if not hasattr(state, "buffer"):
+        return state
+    from mobody import model_buffer
+
+    filled = random_rows(rows, 99)
+    return state.replace(buffer=model_buffer.insert(state.buffer, filled, jnp.ones(rows, bool)))
+
+
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_every_parameter_receives_a_gradient(name):
     algo, config = ALGORITHMS[name], SMALL[name]
-    state = algo.init(config, SPEC, jax.random.PRNGKey(0))
+    state = with_model_rows(algo.init(config, SPEC, jax.random.PRNGKey(0)))
     new_state, metrics = jax.jit(lambda s, b, k: algo.update(config, SPEC, s, b, k))(
         state, batch_for(algo, config), jax.random.PRNGKey(1)
     )

@@ -8,7 +8,16 @@ import pytest
 
 from mobody.bench import stats
 from mobody.bench.grid import GRIDS, Cell, expand, parse_seeds, resolve_tasks
-from mobody.bench.report import collect, paper_table, score_table, to_markdown, write_report
+from mobody.bench.report import (
+    aggregate_table,
+    collect,
+    improvement_table,
+    iqm_intervals,
+    paper_table,
+    score_table,
+    to_markdown,
+    write_report,
+)
 from mobody.bench.runner import GridOptions, ResultsDir, run_grid
 from mobody.cli import main
 from mobody.errors import MobodyError
@@ -112,7 +121,13 @@ def test_report_marks_best_and_second_and_totals():
     assert table.rows[1][2].startswith("15.00 ± 5.00")
     assert table.rows[-1] == ["Total", "30.00 *", "15.00 *", "45.00"]
     text = to_markdown(table)
-    assert "**40.00 ± 0.00" in text and "_30.00 ± 0.00" in text
+    # a cell of one seed has no spread: it says so instead of "± 0.00"
+    assert "**40.00 (1 seed)" in text and "_30.00 (1 seed)" in text and "± 0.00" not in text
+    results = collect(records)
+    rows = {row[0]: row for row in aggregate_table(results, iqm_intervals(results, reps=20), 20).rows}
+    assert rows["IQL"][2] == "– (1 seed per task)" and rows["TD3-BC"][2].startswith("[")
+    improvement = {row[0]: row for row in improvement_table(results, reps=20).rows}
+    assert improvement["IQL"][3].endswith("(1 seed)")  # IQL vs MOBODY: one seed each
 
 
 # the runner end to end (smoke preset: tiny networks, data and budget)

@@ -151,7 +151,12 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     argv = ["data", "make", TASK, "--preset", "quick", "--source-size", "500", "--target-size", "200"]
     argv += ["--source-steps", "300", "--target-steps", "100"]
     assert main(argv) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
+    # 300 SAC steps cannot reach the medium band: said loudly, with the band and the budget
+    err = " ".join(captured.err.split())
+    assert "warning: the source data's behaviour policy at normalized" in err and "MISSED its band" in err
+    assert "--source-steps budget" in err
     assert "source: 500 transitions" in out and "target: 200 transitions" in out
     # not the quick preset's own sizes and budgets: a name of its own, printed for --data
     name = re.search(r"dataset pair (quick-s0-[0-9a-f]{8})", out).group(1)
@@ -159,10 +164,12 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     target = data_dir / "datasets" / TASK / f"target-{name}.hdf5"
     assert target.exists() and (data_dir / "datasets" / "hopper" / f"source-{name}.hdf5").exists()
     assert main(["data", "list"]) == 0
-    assert f"target-{name}.hdf5" in capsys.readouterr().out
+    listed = capsys.readouterr().out
+    assert f"target-{name}.hdf5" in listed and "MISSED" in listed
     assert main(["data", "inspect", str(target)]) == 0
     out = capsys.readouterr().out
     assert "200 transitions, obs 11, act 3" in out and "terminals" in out
+    assert "MISSED its band [40.0, 60.0]" in " ".join(out.split())
     assert main(["data", "validate", str(target), "--task", TASK]) == 0
     assert main(["data", "validate", str(target), "--task", "ant-gravity-0.5"]) == 2
     assert "expects" in capsys.readouterr().err

@@ -77,7 +77,7 @@ def test_rollouts_fill_the_buffer_with_terminals_from_the_termination_rule():
 
 
 def test_uncertainty_filter_drops_rows():
-    _, state = periodic_once(dataclasses.replace(SMOKE, uncertainty_filter=-1.0))
+    _, state = periodic_once(dataclasses.replace(SMOKE, uncertainty_filter=0.0))  # u <= 0: none
     assert int(state.buffer.size) == 0
 
 
@@ -188,3 +188,15 @@ def test_scanned_chunk_with_rollouts_equals_step_by_step():
     assert int(chunked.buffer.size) == int(looped.buffer.size) > 0
     for a, b in zip(jax.tree.leaves(chunked), jax.tree.leaves(looped), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def test_ant_uncertainty_uses_every_real_observation_dim():
+    """The authors' `[..., :-1]` slice dropped a zero contact column of their 111-dim Ant; on our
+    27-dim Ant it would drop a real joint velocity, so Ant keeps every dim (other robots the slice)."""
+    from mobody.algos.mobody import uncertainty_drops_last_dim
+    from mobody.dynamics.latent.inference import pairwise_diff_uncertainty
+
+    means = jnp.zeros((3, 1, 27)).at[0, 0, -1].set(1.0)  # members disagree on the last dim only
+    assert float(pairwise_diff_uncertainty(means, uncertainty_drops_last_dim("ant"))[0]) > 0.5
+    assert float(pairwise_diff_uncertainty(means, uncertainty_drops_last_dim("hopper"))[0]) == 0.0
+    assert [uncertainty_drops_last_dim(r) for r in ("halfcheetah", "hopper", "walker2d")] == [True] * 3

@@ -340,6 +340,11 @@ def test_batch_mixes_real_and_model_rows():
         state, batch, jax.random.PRNGKey(3)
     )
     assert float(metrics["model_rows"]) == SMOKE.rollout_starts
+    # each refresh's mean uncertainty and penalty over the kept rows are logged
+    assert float(metrics["rollout_uncertainty"]) > 0
+    assert float(metrics["rollout_penalty"]) == pytest.approx(
+        balanced.penalty * float(metrics["rollout_uncertainty"])
+    )
     for name in ("actor_params", "critic_params", "target_critic_params"):
         before, after = jax.tree.leaves(getattr(state.agent, name)), jax.tree.leaves(getattr(new.agent, name))
         assert all(not np.allclose(a, b) for a, b in zip(before, after, strict=True)), name

@@ -581,3 +581,21 @@ def test_two_makes_into_one_store_build_once(data_dir):
     # one process trained and collected everything; the other waited and loaded it
     assert built == [[], ["source policy", "source data", "target policy", "target data"]]
     assert answers[0][1:] == answers[1][1:]
+
+
+def test_when_no_checkpoint_restores_nothing_is_moved(tmp_path):
+    import dataclasses
+
+    from mobody.train import Run
+
+    config, train, data = run_inputs()
+    train = dataclasses.replace(train, steps=10, keep_checkpoints=1)
+    finished = Run(tmp_path / "run", "td3bc", RUN_TASK, config, train, data).run()
+    (finished.run_dir / "result.json").unlink()
+    only = finished.run_dir / "checkpoints" / "10"
+    for path in only.rglob("*"):
+        if path.is_file():
+            path.write_bytes(b"")
+    with pytest.raises(MobodyError, match="no checkpoint restores"):
+        Run.resume(finished.run_dir, data).run()
+    assert only.exists() and not (finished.run_dir / "corrupt-checkpoints").exists()

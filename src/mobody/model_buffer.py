@@ -61,6 +61,13 @@ def insert(buffer: ModelBuffer, rows: dict, keep: jax.Array) -> ModelBuffer:
 
 
 def sample(buffer: ModelBuffer, key: jax.Array, batch: int) -> dict:
-    """Uniform rows of the filled part (row 0 repeated while the buffer is empty)."""
+    """Uniform rows of the filled part. An empty buffer has no rows to give: its sample is NaN
+    (never rows of zeros a learner would silently train on), and `is_empty` says why; the
+    engine stops such a run with that reason (the `empty_model_buffer` metric)."""
     rows = jax.random.randint(key, (batch,), 0, jnp.maximum(buffer.size, 1))
-    return {name: buffer.data[name][rows] for name in FIELDS}
+    empty = is_empty(buffer)
+    return {name: jnp.where(empty, jnp.nan, buffer.data[name][rows]) for name in FIELDS}
+
+
+def is_empty(buffer: ModelBuffer) -> jax.Array:
+    return buffer.size == 0

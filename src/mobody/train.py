@@ -118,11 +118,17 @@ class RunResult:
 
 
 def buffers_from(datasets: dict[str, Dataset]) -> dict[str, dict[str, jax.Array]]:
-    """Device arrays of each named dataset (terminals as float 0/1)."""
+    """Device arrays of each named dataset (terminals as float 0/1), with
+    `next_observation_missing` (float 0/1; 1 where a terminal row's next observation is a
+    placeholder) for the learners that must not read those rows' next observations."""
     buffers = {}
     for name, dataset in datasets.items():
         arrays = {field: getattr(dataset, field) for field in BUFFER_FIELDS}
         arrays["terminals"] = arrays["terminals"].astype(np.float32)
+        missing = dataset.next_observation_missing
+        arrays["next_observation_missing"] = (
+            np.zeros(len(dataset), np.float32) if missing is None else missing.astype(np.float32)
+        )
         buffers[name] = {k: jnp.asarray(v) for k, v in arrays.items()}
     return buffers
 
@@ -443,6 +449,12 @@ class Run:
                 )
                 metrics = {k: float(v) for k, v in metrics.items()}
                 timings["train_seconds"] += time.perf_counter() - start
+                if metrics.get("empty_model_buffer", 0.0) > 0:
+                    raise TrainingDiverged(
+                        f"steps {step + 1}-{step + length} sampled an empty model buffer: the last model"
+                        " refresh kept no rollout row (all filtered as too uncertain, or terminated);"
+                        " loosen the uncertainty filter or check the dynamics model"
+                    )
                 if not (all(np.isfinite(list(metrics.values()))) and all_finite(new_state)):
                     good = self.checkpoints.latest_step()
                     where = f"{self.run_dir / 'checkpoints' / str(good)}" if good is not None else "none"
@@ -467,25 +479,38 @@ class Run:
         return result
 
     def _restore(self, state):
-        """(state, step) of the newest checkpoint that restores; one that does not (truncated,
-        edited) is moved to `corrupt-checkpoints/` with a warning and the one before is used."""
+        """(state, step) of the newest checkpoint that restores. Newer ones that do not (truncated,
+        edited) are moved to `corrupt-checkpoints/`, with a warning. When none restores, nothing
+        is moved: that is more likely a checkpoint of another mobody version than damage."""
         steps = sorted(self.checkpoints.all_steps(), reverse=True)
+        failed = []
         for step in steps:
             try:
-                return self.checkpoints.restore(step, args=ocp.args.StandardRestore(state)), step
+                restored = self.checkpoints.restore(step, args=ocp.args.StandardRestore(state))
             except Exception as error:  # noqa: BLE001 - orbax raises many kinds for a damaged file
-                bad = self.run_dir / "checkpoints" / str(step)
-                aside = self.run_dir / "corrupt-checkpoints" / f"{step}-{int(time.time())}"
-                aside.parent.mkdir(exist_ok=True)
-                if bad.exists():
-                    bad.rename(aside)
+                failed.append((step, error))
+                continue
+            for bad_step, error in failed:
+                self._set_aside(bad_step, error)
+            if failed:
                 self.checkpoints.reload()
-                reason = " ".join(str(error).split())[:200]
-                log.warning("%s does not restore (%s); moved to %s", bad, reason, aside)
-                _warn(f"checkpoint {bad} does not restore ({type(error).__name__}); moved to {aside}")
-        if steps:
-            _warn(f"no checkpoint of {self.run_dir} restores; training from step 0")
+            return restored, step
+        if failed:
+            step, error = failed[0]
+            raise MobodyError(
+                f"{self.run_dir}: no checkpoint restores (step {step}: {type(error).__name__}); a run"
+                " started by another mobody version resumes with that version (config.json records it)"
+            )
         return state, 0
+
+    def _set_aside(self, step: int, error: Exception) -> None:
+        bad = self.run_dir / "checkpoints" / str(step)
+        aside = self.run_dir / "corrupt-checkpoints" / f"{step}-{int(time.time())}"
+        aside.parent.mkdir(exist_ok=True)
+        if bad.exists():
+            bad.rename(aside)
+        log.warning("%s does not restore (%s); moved to %s", bad, " ".join(str(error).split())[:200], aside)
+        _warn(f"checkpoint {bad} does not restore ({type(error).__name__}); moved to {aside}")
 
     def _evaluate(self, policy, state, evaluator: VectorRollout, step: int, timings: dict) -> dict:
         start = time.perf_counter()

@@ -27,7 +27,9 @@ class Spec:
 
 
 def concat(*batches: Batch) -> Batch:
-    return {k: jnp.concatenate([b[k] for b in batches]) for k in batches[0]}
+    """The rows of every batch, field by field; a field only some batches have (real rows'
+    `next_observation_missing`, which model rows lack) is left out."""
+    return {k: jnp.concatenate([b[k] for b in batches]) for k in batches[0] if all(k in b for b in batches)}
 
 
 def real_draws(config) -> dict:

@@ -105,13 +105,18 @@ def _reward_log_probs(config: Config, logits: jax.Array) -> jax.Array:
     return jnp.log(probs + 1e-10)
 
 
-def classifier_loss(config: Config, sa_params, sas_params, sa_in, sas_in, labels) -> jax.Array:
-    """Cross-entropy of both classifiers on (noisy) inputs: CE_SAS + CE_SA."""
+def classifier_loss(
+    config: Config, sa_params, sas_params, sa_in, sas_in, labels, weights: jax.Array | None = None
+) -> jax.Array:
+    """Cross-entropy of both classifiers on (noisy) inputs: CE_SAS + CE_SA, each the mean over
+    the rows of nonzero `weight` (default: every row)."""
     sa, sas, _ = _classifiers(config)
     onehot = jax.nn.one_hot(labels, 2)
-    ce_sa = -(onehot * _training_log_probs(config, sa.apply(sa_params, sa_in))).sum(-1).mean()
-    ce_sas = -(onehot * _training_log_probs(config, sas.apply(sas_params, sas_in))).sum(-1).mean()
-    return ce_sa + ce_sas
+    weights = jnp.ones(labels.shape, jnp.float32) if weights is None else weights
+    total = jnp.maximum(weights.sum(), 1.0)
+    ce_sa = -(onehot * _training_log_probs(config, sa.apply(sa_params, sa_in))).sum(-1)
+    ce_sas = -(onehot * _training_log_probs(config, sas.apply(sas_params, sas_in))).sum(-1)
+    return (weights * ce_sa).sum() / total + (weights * ce_sas).sum() / total
 
 
 def delta_reward(config: Config, state: State, observations, actions, next_observations) -> jax.Array:
@@ -139,9 +144,14 @@ def classifier_step(config: Config, state: State, source, target, key: jax.Array
     labels = jnp.concatenate(
         [jnp.zeros(len(source["rewards"]), jnp.int32), jnp.ones(len(target["rewards"]), jnp.int32)]
     )
+    # a terminal row whose next observation is a placeholder (= obs) would teach the classifiers
+    # a transition that never happened: such rows do not count (both classifiers, so they see
+    # the same (s, a) rows)
+    missing = both.get("next_observation_missing")
+    weights = None if missing is None else 1.0 - missing
 
     def loss_fn(params):
-        return classifier_loss(config, params[0], params[1], sa_in, sas_in, labels)
+        return classifier_loss(config, params[0], params[1], sa_in, sas_in, labels, weights)
 
     params = (state.sa_params, state.sas_params)
     loss, grads = jax.value_and_grad(loss_fn)(params)

@@ -241,11 +241,21 @@ def relabel_source_rewards(config: Config, spec: Spec, buffers: dict, key: jax.A
 # --- periodic: model rollouts into the FIFO buffer ---
 
 
+def uncertainty_drops_last_dim(robot: str) -> bool:
+    """Whether the uncertainty keeps the authors' `[..., :-1]` slice (bug B3). Their Ant has 111
+    observation dims whose last 84 are zero contact forces, so the slice dropped a zero column and
+    their uncertainty used all 27 real dims; ours has those 27 only, where the slice would drop a
+    real joint velocity: for Ant the uncertainty uses every dim (what theirs effectively did)."""
+    return robot != "ant"
+
+
 def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: dict, key: jax.Array) -> State:
     """Refresh the model data (spec §7) with the current deterministic actor."""
     actor = _nets(config, spec)[0]
     dynamics = models["dynamics"]
-    done_fn = termination(get_task(spec.task).robot)
+    robot = get_task(spec.task).robot
+    done_fn = termination(robot)
+    drop_last_dim = uncertainty_drops_last_dim(robot)
     source_key, target_key, rollout_key = jax.random.split(key, 3)
     source, target = buffers["source"], buffers["target"]
     source_rows = jax.random.randint(source_key, (config.source_starts,), 0, source["rewards"].shape[0])
@@ -254,7 +264,9 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
 
     def model_steps(obs, actions, k):
         """[(next_obs, reward, uncertainty, done)] per action set, phi_E(obs) computed once."""
-        results = latent.step_actions(dynamics, obs, actions, k, penalty=config.penalty)
+        results = latent.step_actions(
+            dynamics, obs, actions, k, penalty=config.penalty, drop_last_dim=drop_last_dim
+        )
         return [(next_obs, reward, u, done_fn(next_obs)) for next_obs, reward, u in results]
 
     def insert(buffer, obs, act, outcome, keep):
@@ -385,6 +397,8 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
         "bc_row_weight": weights.mean(),
         "value_loss": value_loss,
         "model_rows": state.buffer.size.astype(jnp.float32),
+        "empty_model_buffer": float(config.use_rollouts and config.model_batch > 0)
+        * model_buffer.is_empty(state.buffer).astype(jnp.float32),
     }
     return new_state, metrics
 

@@ -19,9 +19,13 @@ Figure 1: dynamics learned from D_src ∪ D_trg resemble the source).
   (244). `balanced_real` splits the real part equally between source and target (the ODRL
   128/128 convention scaled down) instead of sampling the pooled data.
 
-Defaults: penalty 5 and rollout length 1, inside the paper's grid (penalty 1, 5 or 10; rollout
-length 1, 2 or 3; the paper's rule of thumb for the MOPO penalty is 5; OfflineRL-Kit's default
-length is 1). Deviations are listed in docs/fidelity.md and docs/mopo.md.
+Defaults: penalty 5 and rollout length 1, inside the paper's MOPO grid (penalty 1, 5 or 10;
+rollout length 1, 2 or 3), which the paper tunes per task and does not report per task. (The
+paper's rule of thumb of 5 is for MOBODY's own β, not for MOPO.) OfflineRL-Kit's defaults are
+penalty 2.5 and length 1; its per-dataset suggestions are length 5 with penalty 0.5 / 5 / 0.5
+for halfcheetah / hopper / walker2d medium. Each refresh's mean uncertainty and penalty over the
+rows it kept are logged (`rollout_uncertainty`, `rollout_penalty`). Deviations are listed in
+docs/fidelity.md and docs/mopo.md.
 """
 
 from __future__ import annotations
@@ -96,6 +100,9 @@ class Config(Checked):
 class State(flax.struct.PyTreeNode):
     agent: sac.State
     buffer: model_buffer.ModelBuffer
+    refresh: dict
+    """The last rollout refresh's means over the rows it kept: `uncertainty` u and `penalty`
+    (penalty * u), logged every step as OfflineRL-Kit logs them per rollout."""
 
 
 def actor_lr(config: Config, total_steps: int) -> float | optax.Schedule:
@@ -130,6 +137,7 @@ def init(config: Config, spec: Spec, key: jax.Array) -> State:
     return State(
         agent=_agent(config, spec).init(key),
         buffer=model_buffer.empty(config.model_buffer_size, spec.obs_dim, spec.act_dim),
+        refresh={"uncertainty": jnp.zeros(()), "penalty": jnp.zeros(())},
     )
 
 
@@ -168,10 +176,13 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
     obs = real["observations"][rows]
     alive = jnp.ones(config.rollout_starts, bool)
     buffer = state.buffer
+    kept, total_uncertainty = jnp.zeros(()), jnp.zeros(())
     for t in range(config.rollout_length):  # a small static int (1-3)
         action_key, model_key = jax.random.split(jax.random.fold_in(rollout_key, t))
         act, _ = agent.sample_actions(state.agent.actor_params, obs, action_key)
-        next_obs, reward, _ = gaussian.step(dynamics, obs, act, model_key, penalty=config.penalty)
+        next_obs, reward, uncertainty = gaussian.step(dynamics, obs, act, model_key, penalty=config.penalty)
+        kept = kept + alive.sum()
+        total_uncertainty = total_uncertainty + jnp.where(alive, uncertainty, 0.0).sum()
         done = done_fn(next_obs)
         transitions = {
             "observations": obs,
@@ -182,7 +193,9 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
         }
         buffer = model_buffer.insert(buffer, transitions, alive)
         alive, obs = alive & ~done, next_obs
-    return state.replace(buffer=buffer)
+    mean_uncertainty = total_uncertainty / jnp.maximum(kept, 1.0)
+    refresh = {"uncertainty": mean_uncertainty, "penalty": config.penalty * mean_uncertainty}
+    return state.replace(buffer=buffer, refresh=refresh)
 
 
 # --- the per-step update ---
@@ -195,7 +208,10 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
     agent, metrics = _agent(config, spec).update(state.agent, mixed, update_key)
     metrics = metrics | {
         "model_rows": state.buffer.size.astype(jnp.float32),
+        "empty_model_buffer": model_buffer.is_empty(state.buffer).astype(jnp.float32),
         "model_reward": model_rows["rewards"].mean(),
+        "rollout_uncertainty": state.refresh["uncertainty"],
+        "rollout_penalty": state.refresh["penalty"],
     }
     return state.replace(agent=agent), metrics
 

@@ -102,11 +102,7 @@ def score_table(results: Results) -> Table:
         row, mark = [task], [""]
         for algo in algos:
             if task in results.scores[algo]:
-                values = results.scores[algo][task]
-                row.append(
-                    f"{values.mean():.2f} ± {values.std():.2f}"
-                    + (f" (n={values.size})" if values.size != _mode_n(results) else "")
-                )
+                row.append(score_text(results.scores[algo][task], _mode_n(results)))
             else:
                 row.append("–")
             mark.append(rank.get(algo, ""))
@@ -124,6 +120,16 @@ def score_table(results: Results) -> Table:
     )
     return Table(
         "Normalized score per task (this run)", ["task", *map(display_name, algos)], rows, marks, note
+    )
+
+
+def score_text(values: np.ndarray, usual_n: int) -> str:
+    """mean ± std over seeds; one seed has no spread to show, so it says "1 seed" instead of
+    "± 0.00"; a seed count other than the table's usual one is spelled out."""
+    if values.size == 1:
+        return f"{values.mean():.2f} (1 seed)"
+    return f"{values.mean():.2f} ± {values.std():.2f}" + (
+        f" (n={values.size})" if values.size != usual_n else ""
     )
 
 
@@ -228,11 +234,13 @@ def aggregate_table(results: Results, intervals: dict, reps: int) -> Table:
         value, low, high = intervals[algo]
         mean = float(np.mean(np.concatenate(list(per_task.values()))))
         runs = sum(v.size for v in per_task.values())
+        # resampling the seeds of one-seed tasks gives the same scores: no interval to show
+        interval = f"[{low:.2f}, {high:.2f}]" if runs > len(per_task) else "– (1 seed per task)"
         rows.append(
             [
                 display_name(algo),
                 f"{value:.2f}",
-                f"[{low:.2f}, {high:.2f}]",
+                interval,
                 f"{mean:.2f}",
                 f"{len(per_task)} / {runs}",
             ]
@@ -259,6 +267,9 @@ def improvement_table(results: Results, reps: int = 2000) -> Table | None:
                 row.append("–")
                 continue
             p = stats.probability_of_improvement(results.scores[x], results.scores[y])
+            if _one_seed_each(results.scores[x]) and _one_seed_each(results.scores[y]):
+                row.append(f"{p:.2f} (1 seed)")
+                continue
             low, high = stats.probability_of_improvement_ci(results.scores[x], results.scores[y], reps=reps)
             row.append(f"{p:.2f} [{low:.2f}, {high:.2f}]")
         rows.append(row)
@@ -269,6 +280,10 @@ def improvement_table(results: Results, reps: int = 2000) -> Table | None:
         [[""] * (len(algos) + 1) for _ in rows],
         "Averaged over the tasks both have; 95% stratified-bootstrap CIs in brackets.",
     )
+
+
+def _one_seed_each(per_task: dict) -> bool:
+    return all(values.size == 1 for values in per_task.values())
 
 
 def display_name(algo: str) -> str:

@@ -67,6 +67,7 @@ class DataMake:
         from mobody import envs
         from mobody.data.make import make_datasets
         from mobody.data.store import pair_name
+        from mobody.data.summary import behaviour_level
         from mobody.progress import phase_bars
 
         task = envs.get_task(self.task)
@@ -89,6 +90,13 @@ class DataMake:
                 f" in {behavior.get('training_seconds', 0):.0f} s",
                 highlight=False,
             )
+            if behavior and not behavior.get("in_band", True):
+                err_console.print(
+                    f"[bold yellow]warning:[/] the {domain} data's {behaviour_level(dataset.metadata)};"
+                    " it is not the level asked for (the closest checkpoint was kept). A larger"
+                    f" --{domain}-steps budget with --force trains again toward the band.",
+                    highlight=False,
+                )
         console.print(f"built: {', '.join(made.built) or 'nothing (all in the store; --force rebuilds)'}")
         name = pair_name(made.target_path)
         if name != f"{self.preset}-s{self.seed}":
@@ -186,7 +194,7 @@ class DataList:
             console.print(f"no datasets in {root}; build some with `mobody data make TASK --preset quick`")
             return 0
         table = Table(title=f"datasets in {root}")
-        for column in ("owner", "file", "size", "origin", "behaviour return", "normalized"):
+        for column in ("owner", "file", "size", "origin", "behaviour return", "normalized", "band"):
             table.add_column(column, no_wrap=True)
         for path in files:
             try:
@@ -202,6 +210,7 @@ class DataList:
                 meta.get("origin", "?"),
                 f"{behavior['return']:.1f}" if "return" in behavior else "-",
                 f"{behavior['normalized_score']:.1f}" if "normalized_score" in behavior else "-",
+                ("in" if behavior["in_band"] else "[bold yellow]MISSED[/]") if "in_band" in behavior else "-",
             )
         Console(width=max(console.width, 130)).print(table)
         return 0
@@ -219,6 +228,7 @@ class DataInspect:
 
     def run(self) -> int:
         from mobody.data import load_hdf5, summarize
+        from mobody.data.summary import behaviour_level
 
         dataset = load_hdf5(self.file, self.layout)
         summary = summarize(dataset)
@@ -246,6 +256,9 @@ class DataInspect:
         for key in ("task", "domain", "origin", "checksum"):
             if key in dataset.metadata:
                 console.print(f"{key}: {dataset.metadata[key]}", highlight=False)
+        level = behaviour_level(dataset.metadata)
+        if level is not None:
+            console.print(level, style=None if "MISSED" not in level else "bold yellow", highlight=False)
         return 0
 
 

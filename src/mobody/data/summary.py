@@ -51,3 +51,25 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
             "mean": float(dataset.rewards.mean(dtype=np.float64)),
         },
     }
+
+
+def behaviour_level(metadata: dict) -> str | None:
+    """One line on the behaviour policy of a made dataset: its normalized level, the band it was
+    built for and whether it reached it (None for data without a behaviour record)."""
+    behavior = metadata.get("behavior") if isinstance(metadata, dict) else None
+    if not isinstance(behavior, dict) or "return" not in behavior:
+        return None
+    low, high = behavior.get("accepted_returns", (None, None))
+    random, expert = behavior.get("reference_returns", (None, None))
+    if None in (low, high, random, expert) or expert == random:
+        return f"behaviour return {behavior['return']:.1f}"
+
+    def normalized(value: float) -> float:
+        return 100.0 * (value - random) / (expert - random)
+
+    verdict = "in its band" if behavior.get("in_band") else "MISSED its band"
+    return (
+        f"behaviour policy at normalized {normalized(behavior['return']):.1f}, {verdict}"
+        f" [{normalized(low):.1f}, {normalized(high):.1f}] after {behavior.get('trained_env_steps', 0)}"
+        " env steps of training"
+    )
