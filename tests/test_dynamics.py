@@ -281,6 +281,39 @@ def test_loss_terms_match_numpy(domain):
     )
     assert "encoder" not in metrics
 
+    # A3 as the paper states it: reconstruction and KL dropped, the representation loss kept
+    paper_a3 = LatentModel(variant_config("no_cycle_paper", TINY), OBS, ACT)
+    loss, _ = BATCH_LOSS(paper_a3, params, batch, noise, domain)
+    expected_a3 = sum(
+        expected[k].sum() * w for k, w in (("transition", 1), ("representation", w_e), ("reward", w_r))
+    )
+    assert float(loss) == pytest.approx(expected_a3, rel=1e-4)
+
+    # the code published with the paper (D24): the encoder loss is 0.01 x 5e-5 x sum ||W||^2
+    published = LatentModel(variant_config("encoder_2025", TINY), OBS, ACT)
+    loss, metrics = BATCH_LOSS(published, params, batch, noise, domain)
+    kernels = [np.asarray(leaf, np.float64) for path, leaf in jax.tree_util.tree_leaves_with_path(params)
+               if path[-1].key == "kernel"]  # fmt: skip
+    decay = 0.01 * 5e-5 * sum(float((k**2).sum()) for k in kernels)  # summed over members too
+    expected_2025 = expected["transition"].sum() + w_r * expected["reward"].sum() + w_e * decay
+    assert float(loss) == pytest.approx(expected_2025, rel=1e-4)
+    assert float(metrics["encoder"]) == pytest.approx(decay, rel=1e-4)
+
+
+def test_encoder_forms_are_named_variants_and_keep_old_cache_keys():
+    from mobody.dynamics.latent.cache import key_config
+
+    assert (
+        variant_config("mobody").encoder_loss == "full" and variant_config("no_cycle").encoder_loss == "none"
+    )
+    assert variant_config("encoder_2025").encoder_loss == "decay_2025"
+    assert "encoder_form" not in key_config(Config())  # models cached before the option keep their key
+    assert key_config(variant_config("encoder_2025"))["encoder_form"] == "decay_2025"
+    with pytest.raises(MobodyError, match="encoder_form"):
+        Config(encoder_form="sideways")
+    with pytest.raises(MobodyError, match="cycle_loss"):
+        Config(cycle_loss=False, encoder_form="representation_only")
+
 
 def test_padding_rows_do_not_change_the_losses():
     model = LatentModel(TINY, OBS, ACT)

@@ -18,7 +18,7 @@ from mobody.dynamics.latent.model import Params
 CACHE_FORMAT = 1
 """Part of the key: bump when a code change alters what training produces."""
 
-OPTIONAL_FIELDS = ("max_source_rows",)
+OPTIONAL_FIELDS = ("max_source_rows", "encoder_form")
 """Config fields added after CACHE_FORMAT 1: left out of the key while None (their old behaviour),
 so models cached before they existed keep their keys."""
 

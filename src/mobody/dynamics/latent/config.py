@@ -9,6 +9,7 @@ from mobody.checks import Checked, ConfigError
 
 DOMAINS = ("source", "target")
 TRAIN_DOMAINS = ("both", "target_only", "combined", "pretrain_finetune")
+ENCODER_FORMS = ("full", "none", "representation_only", "decay_2025")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,12 @@ class Config(Checked):
     """One action encoder psi for both domains (Table 3 baselines) instead of psi_src and psi_trg."""
     cycle_loss: bool = True
     """False drops the whole encoder loss (reconstruction, KL and representation), as `--no_vae 1`."""
+    encoder_form: str | None = None
+    """What the encoder loss is (None: `full` if `cycle_loss`, else `none`): `full` reconstruction
+    + KL + representation (the authors' HEAD); `representation_only` (ablation A3 as the paper
+    states it: the cycle terms dropped, the representation loss kept); `decay_2025` (the code
+    published with the paper, spec D24: the encoder loss is replaced by 0.01 x 5e-5 x the sum of
+    every kernel's squared norm, so the encoder learns only through the transition and reward)."""
     train_domains: str = "both"
     """both (MOBODY), target_only (A1), combined (union of both) or pretrain_finetune (Table 3)."""
 
@@ -80,8 +87,19 @@ class Config(Checked):
             raise ConfigError(f"train_domains must be one of {TRAIN_DOMAINS}, got {self.train_domains!r}")
         if self.batch_size < 1 or self.target_passes < 1:
             raise ConfigError("batch_size and target_passes must be >= 1")
+        if self.encoder_form is not None and self.encoder_form not in ENCODER_FORMS:
+            raise ConfigError(f"encoder_form must be one of {ENCODER_FORMS}, got {self.encoder_form!r}")
+        if self.encoder_form not in (None, "none") and not self.cycle_loss:
+            raise ConfigError("cycle_loss=False drops the encoder loss; leave encoder_form unset")
         if self.max_source_rows is not None and self.max_source_rows < 1:
             raise ConfigError(f"max_source_rows must be >= 1 or None, got {self.max_source_rows}")
+
+    @property
+    def encoder_loss(self) -> str:
+        """The encoder loss in effect: full, none, representation_only or decay_2025."""
+        if self.encoder_form is not None:
+            return self.encoder_form
+        return "full" if self.cycle_loss else "none"
 
     def encoder_weight(self, domain: str) -> float:
         return self.target_encoder_weight if domain == "target" else self.source_encoder_weight
@@ -99,14 +117,25 @@ class Config(Checked):
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items() if k in fields})
 
 
-VARIANTS = ("mobody", "no_cycle", "target_only", "combined", "pretrain_finetune")
+VARIANTS = (
+    "mobody",
+    "no_cycle",
+    "no_cycle_paper",
+    "encoder_2025",
+    "target_only",
+    "combined",
+    "pretrain_finetune",
+)
 """The names `variant_config` knows."""
 
 
 def variant_config(name: str, base: Config | None = None) -> Config:
     """The paper's dynamics variants as configs.
 
-    `mobody` (the default), `no_cycle` (ablation A3, `--no_vae 1`), `target_only` (A1 and Table 3),
+    `mobody` (the default), `no_cycle` (ablation A3 as the code runs it, `--no_vae 1`: the whole
+    encoder loss dropped), `no_cycle_paper` (A3 as the paper states it: reconstruction and KL
+    dropped, the representation loss kept), `encoder_2025` (the code published with the paper,
+    spec D24: the encoder loss replaced by a tiny weight decay), `target_only` (A1 and Table 3),
     `combined` and `pretrain_finetune` (Table 3). The Table-3 baselines share MOBODY's architecture
     "but use a single action encoder and omit the cycle-transition loss" (paper §5.3).
     """
@@ -115,6 +144,10 @@ def variant_config(name: str, base: Config | None = None) -> Config:
         return base
     if name == "no_cycle":
         return dataclasses.replace(base, cycle_loss=False)
+    if name == "no_cycle_paper":
+        return dataclasses.replace(base, encoder_form="representation_only")
+    if name == "encoder_2025":
+        return dataclasses.replace(base, encoder_form="decay_2025")
     if name in ("target_only", "combined", "pretrain_finetune"):
         return dataclasses.replace(base, train_domains=name, single_action_encoder=True, cycle_loss=False)
     raise ValueError(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")

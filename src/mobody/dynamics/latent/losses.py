@@ -133,19 +133,46 @@ def loss_terms(
     return terms
 
 
+LAYER_DECAY = 5e-5
+"""The weight decay every layer of the authors' model stores (MOD:93)."""
+
+DECAY_2025_WEIGHT = 0.01
+"""The factor of `0.01 * self.model.get_decay_loss()` in the code published with the paper (D24)."""
+
+
+def decay_loss(params: Params) -> jax.Array:
+    """sum over every kernel of LAYER_DECAY * ||W||^2, per member (E,) (spec D24, literally)."""
+    kernels = [
+        leaf
+        for path, leaf in jax.tree_util.tree_leaves_with_path(params)
+        if getattr(path[-1], "key", None) == "kernel"
+    ]
+    return LAYER_DECAY * sum(jnp.sum(k**2, axis=tuple(range(1, k.ndim))) for k in kernels)
+
+
 def batch_loss(
     model: LatentModel, params: Params, batch: Batch, noise: Noise, domain: str
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The loss of one domain's batch: sum_k [T_k + w_E(d) E_k + w_R(d) R_k], and every term summed.
 
-    Source: T + 1 E + 0.01 R; target: T + 5 E + 1 R. With `cycle_loss=False` the whole E term is
-    left out (the authors' `--no_vae 1`).
+    Source: T + 1 E + 0.01 R; target: T + 5 E + 1 R. E is `config.encoder_loss`: the full
+    encoder loss; none (`cycle_loss=False`, the authors' `--no_vae 1`); the representation term
+    alone (A3 as the paper states it); or 0.01 x the decay loss (the 2025 code, D24).
     """
     config = model.config
-    terms = loss_terms(model, params, batch, noise, domain, with_encoder=config.cycle_loss)
+    form = config.encoder_loss
+    terms = loss_terms(
+        model, params, batch, noise, domain, with_encoder=form in ("full", "representation_only")
+    )
     loss = jnp.sum(terms["transition"]) + config.reward_weight(domain) * jnp.sum(terms["reward"])
-    if config.cycle_loss:
-        loss = loss + config.encoder_weight(domain) * jnp.sum(terms["encoder"])
+    if form != "none":
+        encoder = {
+            "full": lambda: terms["encoder"],
+            "representation_only": lambda: terms["representation"],
+            "decay_2025": lambda: DECAY_2025_WEIGHT * decay_loss(params),
+        }[form]()
+        terms["encoder"] = encoder
+        loss = loss + config.encoder_weight(domain) * jnp.sum(encoder)
     metrics = {name: jnp.sum(value) for name, value in terms.items()}
     metrics["loss"] = loss
     return loss, metrics
