@@ -94,7 +94,13 @@ def killed_run(index: int, work: Path, env: dict, rng: random.Random, reference_
         command = mobody("train", "--resume", str(run_dir)) if (run_dir / "config.json").exists() else fresh
         process = start(command, env, log)
         if attempt < 2:  # the last attempt runs to the end
-            time.sleep(rng.uniform(0.5, reference_wall))
+            if damage:  # a damaged checkpoint needs one: kill soon after the first one appears
+                deadline = time.time() + 120
+                while not list((run_dir / "checkpoints").glob("[0-9]*")) and time.time() < deadline:
+                    time.sleep(0.05)
+                time.sleep(rng.uniform(0.0, 1.0))
+            else:
+                time.sleep(rng.uniform(0.5, reference_wall))
             if process.poll() is None:
                 process.send_signal(signal.SIGKILL)
                 kills += 1
@@ -150,7 +156,11 @@ def main() -> int:
     )
     parser.add_argument("--work", default="/tmp/mobody-faults", help="scratch directory (made fresh)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--scenarios", default="run,truncate,grid,two-drivers", help="comma-separated subset to run"
+    )
     args = parser.parse_args()
+    scenarios = set(args.scenarios.split(","))
     work = Path(args.work)
     if work.exists() and any(work.iterdir()):
         sys.exit(f"{work} is not empty; choose another --work")
@@ -178,6 +188,8 @@ def main() -> int:
     print(f"reference run: {run_wall:.1f} s", flush=True)
 
     for name, count, damage in (("run", args.kills, False), ("truncate", max(1, args.kills // 4), True)):
+        if name not in scenarios:
+            continue
         same = kills = 0
         for i in range(count):
             k, result = killed_run(i, work, env, rng, run_wall, damage)
@@ -192,6 +204,8 @@ def main() -> int:
             (name, count, kills, same, f"fell back past a damaged checkpoint {fallbacks}x" if damage else "-")
         )
 
+    if not scenarios & {"grid", "two-drivers"}:
+        return _table(rows, run_wall, None)
     grid_reference_root = work / "grids" / "reference"
     start_time = time.perf_counter()
     run(
@@ -203,7 +217,7 @@ def main() -> int:
     grid_reference = grid_outcome(grid_reference_root)
     assert grid_reference is not None, "the reference grid failed; see logs/grid-ref.log"
     same = kills = orphans = 0
-    grids = max(1, args.kills // 4)
+    grids = max(1, args.kills // 4) if "grid" in scenarios else 0
     for i in range(grids):
         killed, orphan_count, code, result = killed_grid(i, work, env, rng, grid_wall)
         kills += killed
@@ -214,8 +228,14 @@ def main() -> int:
             f" {'identical' if result == grid_reference else 'DIFFERENT'}",
             flush=True,
         )
-    rows.append(("grid (2 cells)", grids, kills, same, f"orphan cells after the kill: {orphans}"))
+    if grids:
+        rows.append(("grid (2 cells)", grids, kills, same, f"orphan cells after the kill: {orphans}"))
+    if "two-drivers" in scenarios:
+        rows.append(two_drivers(work, env, grid_reference))
+    return _table(rows, run_wall, grid_wall)
 
+
+def two_drivers(work: Path, env: dict, grid_reference: dict) -> tuple:
     root = work / "grids" / "two-drivers"
     command = mobody("bench", "run", *GRID, "--out", str(root), "--workers", "2")
     first = start(command, env, work / "logs" / "two-1.log")
@@ -224,14 +244,17 @@ def main() -> int:
     first.wait()
     refused = second == 2 and "in use by another mobody process" in (work / "logs" / "two-2.log").read_text()
     identical = first.returncode == 0 and grid_outcome(root) == grid_reference
-    rows.append(("two drivers, one directory", 1, 0, int(identical), f"second refused: {refused}"))
+    return ("two drivers, one directory", 1, 0, int(identical), f"second refused: {refused}")
 
+
+def _table(rows: list, run_wall: float, grid_wall: float | None) -> int:
     print("\n| scenario | runs | SIGKILLs | ended identical to the reference | notes |")
     print("|---|---|---|---|---|")
     for name, count, kills, same, notes in rows:
         print(f"| {name} | {count} | {kills} | {same}/{count} | {notes} |")
     total_kills = sum(row[2] for row in rows)
-    print(f"\n{total_kills} kills in all; reference run {run_wall:.1f} s, reference grid {grid_wall:.1f} s")
+    grid_text = "" if grid_wall is None else f", reference grid {grid_wall:.1f} s"
+    print(f"\n{total_kills} kills in all; reference run {run_wall:.1f} s{grid_text}")
     return 0 if all(row[3] == row[1] for row in rows) else 1
 
 

@@ -200,3 +200,29 @@ def test_ant_uncertainty_uses_every_real_observation_dim():
     assert float(pairwise_diff_uncertainty(means, uncertainty_drops_last_dim("ant"))[0]) > 0.5
     assert float(pairwise_diff_uncertainty(means, uncertainty_drops_last_dim("hopper"))[0]) == 0.0
     assert [uncertainty_drops_last_dim(r) for r in ("halfcheetah", "hopper", "walker2d")] == [True] * 3
+
+
+def test_a1_with_a_gaussian_ensemble_on_target_data_feeds_the_rollouts(tmp_path, monkeypatch):
+    """A1 with a black-box model: MOPO's Gaussian ensemble, trained on the target data only,
+    plugged into MOBODY's rollouts."""
+    from mobody.dynamics import gaussian
+
+    config = dataclasses.replace(SMOKE, dynamics_model="gaussian", uncertainty_filter=1e9)
+    (artifact,) = mobody.artifacts(config).values()
+    assert isinstance(artifact, gaussian.GaussianArtifact) and artifact.target_only
+    # the source data does not enter the model (its cache key ignores it)
+    other_source = {"source": DATA["target"], "target": DATA["target"]}
+    assert artifact.cache_path(DATA) == artifact.cache_path(other_source)
+    buffers = buffers_from(DATA)
+    models = untrained_models(from_module(mobody), config, SPEC, jax.random.PRNGKey(0))
+    state = mobody.init(config, SPEC, jax.random.PRNGKey(1))
+    new = jax.jit(lambda s, b, m, k: mobody.periodic(config, SPEC, s, b, m, k))(
+        state, buffers, models, jax.random.PRNGKey(2)
+    )
+    assert int(new.buffer.size) == SMOKE.source_starts + SMOKE.target_starts + SMOKE.source_starts
+    assert np.all(np.isfinite(np.asarray(new.buffer.data["rewards"][: int(new.buffer.size)])))
+    # end to end: the artifact trains on target rows and the run finishes
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    train = TrainConfig(steps=20, eval_every=10, eval_episodes=1, final_eval_episodes=1)
+    result = Run(tmp_path / "run", "mobody", TASK, config, train, DATA).run()
+    assert np.isfinite(result.final_score)

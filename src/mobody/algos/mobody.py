@@ -26,6 +26,7 @@ Table-3 alternatives). Deviations are listed in docs/fidelity.md.
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import flax.struct
 import jax
@@ -37,6 +38,7 @@ from mobody.algos import dara
 from mobody.algos.base import Spec, concat, init_actor_critic, real_draws
 from mobody.algos.iql import expectile_loss
 from mobody.checks import Checked
+from mobody.dynamics import gaussian as gaussian_dynamics
 from mobody.dynamics import latent, termination
 from mobody.envs import get_task
 from mobody.nets import (
@@ -113,7 +115,14 @@ class Config(Checked):
     dynamics: latent.Config = latent.Config()
     """The latent dynamics model (see docs/dynamics.md)."""
     dynamics_variant: str = "mobody"
-    """mobody, no_cycle (A3), target_only (A1), combined or pretrain_finetune (Table 3)."""
+    """mobody, no_cycle / no_cycle_paper (A3 as the code / the paper has it), encoder_2025 (the
+    published code's encoder loss), target_only (A1), combined or pretrain_finetune (Table 3)."""
+    dynamics_model: Literal["latent", "gaussian"] = "latent"
+    """latent: MOBODY's model (`dynamics`, `dynamics_variant`); gaussian: A1 with a black-box
+    model, MOPO's Gaussian ensemble (`gaussian`) trained on the target data only, its aleatoric
+    uncertainty in the penalty and the filter."""
+    gaussian: gaussian_dynamics.Config = gaussian_dynamics.Config()
+    """The Gaussian ensemble of `dynamics_model=gaussian` (MOPO's settings, see docs/mopo.md)."""
     dynamics_seed: int = 0
     """Seed of dynamics training (the model is cached per config, data and seed)."""
 
@@ -189,6 +198,11 @@ def artifacts(config: Config) -> dict:
     engine trains it once per config, data and `dynamics_seed`, and caches it."""
     if not config.use_rollouts:
         return {}
+    if config.dynamics_model == "gaussian":
+        artifact = gaussian_dynamics.GaussianArtifact(
+            config.gaussian, config.dynamics_seed, label="gaussian target dynamics", target_only=True
+        )
+        return {"dynamics": artifact}
     return {"dynamics": latent.LatentArtifact(dynamics_config(config), config.dynamics_seed)}
 
 
@@ -263,10 +277,17 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
     buffer = state.buffer
 
     def model_steps(obs, actions, k):
-        """[(next_obs, reward, uncertainty, done)] per action set, phi_E(obs) computed once."""
-        results = latent.step_actions(
-            dynamics, obs, actions, k, penalty=config.penalty, drop_last_dim=drop_last_dim
-        )
+        """[(next_obs, reward, uncertainty, done)] per action set (latent: phi_E(obs) once)."""
+        if config.dynamics_model == "gaussian":
+            keys = jax.random.split(k, len(actions))
+            results = [
+                gaussian_dynamics.step(dynamics, obs, a, ki, penalty=config.penalty)
+                for a, ki in zip(actions, keys, strict=True)
+            ]
+        else:
+            results = latent.step_actions(
+                dynamics, obs, actions, k, penalty=config.penalty, drop_last_dim=drop_last_dim
+            )
         return [(next_obs, reward, u, done_fn(next_obs)) for next_obs, reward, u in results]
 
     def insert(buffer, obs, act, outcome, keep):
@@ -429,4 +450,12 @@ def smoke(config: Config) -> Config:
         target_starts=50,
         model_buffer_size=5_000,
         dynamics=tiny_dynamics,
+        gaussian=dataclasses.replace(
+            config.gaussian,
+            hidden_dims=(16, 16),
+            weight_decays=(2.5e-5, 5e-5, 1e-4),
+            num_members=3,
+            num_elites=2,
+            max_epochs=2,
+        ),
     )

@@ -23,20 +23,24 @@ from mobody.dynamics.gaussian.training import train_gaussian
 
 @dataclasses.dataclass(frozen=True)
 class GaussianArtifact:
-    """MOPO's Gaussian ensemble trained on the run's `source` and `target` datasets, pooled
-    (no `source`, or None: the target alone)."""
+    """MOPO's Gaussian ensemble trained on the run's `source` and `target` datasets, pooled (no
+    `source`, or `target_only`: the target alone, as MOBODY's A1 with a black-box model)."""
 
     config: Config
     seed: int = 0
     label: str = "gaussian dynamics"
+    target_only: bool = False
+
+    def _source(self, datasets: Mapping[str, Dataset]) -> Dataset | None:
+        return None if self.target_only else datasets.get("source")
 
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
-        return cache_path(self.config, datasets.get("source"), datasets["target"], self.seed)
+        return cache_path(self.config, self._source(datasets), datasets["target"], self.seed)
 
     def train(
         self, datasets: Mapping[str, Dataset], progress: Progress | None = None
     ) -> tuple[GaussianDynamics, GaussianInfo]:
-        return train_gaussian(self.config, datasets.get("source"), datasets["target"], self.seed, progress)
+        return train_gaussian(self.config, self._source(datasets), datasets["target"], self.seed, progress)
 
     def save(self, path: Path, trained: tuple[GaussianDynamics, GaussianInfo]) -> None:
         save(path, *trained)
