@@ -583,19 +583,36 @@ def test_two_makes_into_one_store_build_once(data_dir):
     assert answers[0][1:] == answers[1][1:]
 
 
-def test_when_no_checkpoint_restores_nothing_is_moved(tmp_path):
+def test_when_no_checkpoint_restores_the_run_starts_over_or_names_the_versions(tmp_path, capfd):
     import dataclasses
 
     from mobody.train import Run
 
     config, train, data = run_inputs()
-    train = dataclasses.replace(train, steps=10, keep_checkpoints=1)
-    finished = Run(tmp_path / "run", "td3bc", RUN_TASK, config, train, data).run()
-    (finished.run_dir / "result.json").unlink()
-    only = finished.run_dir / "checkpoints" / "10"
+    whole = Run(tmp_path / "whole", "td3bc", RUN_TASK, config, train, data).run()
+    cut = Run(
+        tmp_path / "cut", "td3bc", RUN_TASK, config, dataclasses.replace(train, keep_checkpoints=1), data
+    )
+
+    def stop_after_the_first_checkpoint(step, total, evaluation):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cut.run(progress=stop_after_the_first_checkpoint)
+    only = cut.run_dir / "checkpoints" / "10"
     for path in only.rglob("*"):
         if path.is_file():
             path.write_bytes(b"")
-    with pytest.raises(MobodyError, match="no checkpoint restores"):
-        Run.resume(finished.run_dir, data).run()
-    assert only.exists() and not (finished.run_dir / "corrupt-checkpoints").exists()
+    saved = json.loads((cut.run_dir / "config.json").read_text())
+    # started by another mobody version: nothing is moved, the error names the version
+    other = saved | {"versions": saved["versions"] | {"mobody": "0.0.1"}}
+    (cut.run_dir / "config.json").write_text(json.dumps(other))
+    with pytest.raises(MobodyError, match="started with mobody 0.0.1"):
+        Run.resume(cut.run_dir, data).run()
+    assert only.exists() and not (cut.run_dir / "corrupt-checkpoints").exists()
+    # the same versions: the checkpoint is damaged; set aside, and the run starts over, exactly
+    (cut.run_dir / "config.json").write_text(json.dumps(saved))
+    resumed = Run.resume(cut.run_dir, data).run()
+    assert "training again from step 0" in capfd.readouterr().err
+    assert metrics_lines(resumed.run_dir) == metrics_lines(whole.run_dir)
+    assert any((cut.run_dir / "corrupt-checkpoints").iterdir())

@@ -480,8 +480,10 @@ class Run:
 
     def _restore(self, state):
         """(state, step) of the newest checkpoint that restores. Newer ones that do not (truncated,
-        edited) are moved to `corrupt-checkpoints/`, with a warning. When none restores, nothing
-        is moved: that is more likely a checkpoint of another mobody version than damage."""
+        edited) are moved to `corrupt-checkpoints/`, with a warning. When none restores: with the
+        mobody and orbax versions that started the run they are damaged, so they are set aside
+        too and training starts again from step 0 (it reproduces the lost steps exactly); with
+        other versions nothing is moved and the error says which versions to resume with."""
         steps = sorted(self.checkpoints.all_steps(), reverse=True)
         failed = []
         for step in steps:
@@ -490,18 +492,28 @@ class Run:
             except Exception as error:  # noqa: BLE001 - orbax raises many kinds for a damaged file
                 failed.append((step, error))
                 continue
-            for bad_step, error in failed:
-                self._set_aside(bad_step, error)
-            if failed:
-                self.checkpoints.reload()
+            self._set_aside_all(failed)
             return restored, step
         if failed:
-            step, error = failed[0]
-            raise MobodyError(
-                f"{self.run_dir}: no checkpoint restores (step {step}: {type(error).__name__}); a run"
-                " started by another mobody version resumes with that version (config.json records it)"
-            )
+            started = read_run_config(self.run_dir).get("versions", {})
+            now = package_versions()
+            differ = [k for k in ("mobody", "orbax-checkpoint") if started.get(k) != now.get(k)]
+            if differ:
+                step, error = failed[0]
+                was = ", ".join(f"{k} {started.get(k)}" for k in differ)
+                raise MobodyError(
+                    f"{self.run_dir}: no checkpoint restores (step {step}: {type(error).__name__}); the run"
+                    f" was started with {was}: resume it with those versions"
+                )
+            self._set_aside_all(failed)
+            _warn(f"no checkpoint of {self.run_dir} restores; training again from step 0")
         return state, 0
+
+    def _set_aside_all(self, failed: list) -> None:
+        for bad_step, error in failed:
+            self._set_aside(bad_step, error)
+        if failed:
+            self.checkpoints.reload()
 
     def _set_aside(self, step: int, error: Exception) -> None:
         bad = self.run_dir / "checkpoints" / str(step)
