@@ -40,29 +40,33 @@ def _open(lock_path: Path):
 
 
 @contextlib.contextmanager
-def waiting_lock(lock_path: str | os.PathLike, what: str) -> Iterator[None]:
+def _locked(lock_path: str | os.PathLike, when_held) -> Iterator[None]:
+    """Hold an exclusive lock on `lock_path`; `when_held(handle)` runs while another process has
+    it (it raises, or returns once the lock is ours)."""
+    with _open(Path(lock_path)) as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            when_held(handle)
+        _claim(handle)
+        yield
+
+
+def waiting_lock(lock_path: str | os.PathLike, what: str):
     """Hold an exclusive lock on `lock_path`, waiting for another holder (and saying so on stderr)."""
-    with _open(Path(lock_path)) as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            print(
-                f"mobody: waiting for another mobody process{_holder(handle)} making {what}", file=sys.stderr
-            )
-            fcntl.flock(handle, fcntl.LOCK_EX)
-        _claim(handle)
-        yield
+
+    def wait(handle) -> None:
+        holder = _holder(handle)
+        print(f"mobody: waiting for another mobody process{holder} making {what}", file=sys.stderr)
+        fcntl.flock(handle, fcntl.LOCK_EX)
+
+    return _locked(lock_path, wait)
 
 
-@contextlib.contextmanager
-def exclusive_lock(lock_path: str | os.PathLike, what: str) -> Iterator[None]:
+def exclusive_lock(lock_path: str | os.PathLike, what: str):
     """Hold an exclusive lock on `lock_path`, or raise MobodyError at once if another process has it."""
-    with _open(Path(lock_path)) as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise MobodyError(
-                f"{what} is in use by another mobody process{_holder(handle)}; wait for it to end"
-            ) from None
-        _claim(handle)
-        yield
+
+    def refuse(handle) -> None:
+        raise MobodyError(f"{what} is in use by another mobody process{_holder(handle)}; wait for it to end")
+
+    return _locked(lock_path, refuse)

@@ -450,12 +450,5 @@ def smoke(config: Config) -> Config:
         target_starts=50,
         model_buffer_size=5_000,
         dynamics=tiny_dynamics,
-        gaussian=dataclasses.replace(
-            config.gaussian,
-            hidden_dims=(16, 16),
-            weight_decays=(2.5e-5, 5e-5, 1e-4),
-            num_members=3,
-            num_elites=2,
-            max_epochs=2,
-        ),
+        gaussian=gaussian_dynamics.smoke_config(config.gaussian),
     )

@@ -224,19 +224,11 @@ def act(config: Config, spec: Spec, state: State, observations: jax.Array) -> ja
 
 def smoke(config: Config) -> Config:
     """A tiny configuration for tests and smoke runs (minutes -> seconds)."""
-    tiny_dynamics = dataclasses.replace(
-        config.dynamics,
-        hidden_dims=(16, 16),
-        weight_decays=(2.5e-5, 5e-5, 1e-4),
-        num_members=3,
-        num_elites=2,
-        max_epochs=2,
-    )
     return dataclasses.replace(
         config,
         sac=dataclasses.replace(config.sac, hidden_dims=(32, 32)),
         batch_size=64,
         rollout_period=100,
         rollout_starts=300,
-        dynamics=tiny_dynamics,
+        dynamics=gaussian.smoke_config(config.dynamics),
     )

@@ -41,7 +41,7 @@ Modules: `config` (Config, GaussianInfo), `model` (GaussianModel, standardiser),
 
 from mobody.dynamics.gaussian.artifact import GaussianArtifact, load_or_train
 from mobody.dynamics.gaussian.cache import CACHE_FORMAT, cache_key, cache_path, load, save
-from mobody.dynamics.gaussian.config import Config, GaussianInfo
+from mobody.dynamics.gaussian.config import Config, GaussianInfo, smoke_config
 from mobody.dynamics.gaussian.inference import (
     GaussianDynamics,
     StepDetails,
@@ -63,6 +63,7 @@ from mobody.dynamics.gaussian.training import (
 )
 
 __all__ = [
+    "smoke_config",
     "CACHE_FORMAT",
     "Config",
     "GaussianArtifact",

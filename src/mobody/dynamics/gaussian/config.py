@@ -107,3 +107,15 @@ class GaussianInfo:
             values[name] = tuple(values[name])
         values["val_history"] = tuple(tuple(row) for row in values["val_history"])
         return cls(**values)
+
+
+def smoke_config(config: Config) -> Config:
+    """A tiny ensemble for tests and smoke runs (MOPO's and MOBODY's A1 `smoke`)."""
+    return dataclasses.replace(
+        config,
+        hidden_dims=(16, 16),
+        weight_decays=(2.5e-5, 5e-5, 1e-4),
+        num_members=3,
+        num_elites=2,
+        max_epochs=2,
+    )
