@@ -217,3 +217,17 @@ def test_overwrite_replaces_a_run_but_never_a_foreign_directory(tmp_path):
         fresh_run_dir(run, overwrite=False)
     assert fresh_run_dir(run, overwrite=True) == run and run.is_dir()
     assert [entry.name for entry in run.iterdir()] == [".lock"]  # only the (free) lock file stays
+
+
+def test_source_domain_evaluation_is_logged_beside_the_target_one(tmp_path):
+    train = dataclasses.replace(FAST, steps=10, source_eval=True)
+    run = Run(tmp_path / "run", "td3bc", TASK, TINY, train, DATA).run()
+    lines = metrics_of(run.run_dir)
+    assert all({"eval_score", "source_eval_score", "source_eval_return"} <= set(line) for line in lines)
+    # another domain, other dynamics: other returns (same policy, same seeds)
+    assert lines[-1]["source_eval_return"] != lines[-1]["eval_return"]
+    plain = Run(
+        tmp_path / "plain", "td3bc", TASK, TINY, dataclasses.replace(train, source_eval=False), DATA
+    ).run()
+    assert "source_eval_score" not in metrics_of(plain.run_dir)[-1]
+    assert metrics_of(plain.run_dir)[-1]["eval_score"] == lines[-1]["eval_score"]

@@ -66,6 +66,9 @@ class TrainConfig(Checked):
     """Seed of initialisation, sampling and evaluation."""
     keep_checkpoints: int = 2
     """Checkpoints kept in the run directory."""
+    source_eval: bool = False
+    """Also evaluate in the source domain at every evaluation (`source_eval_return`,
+    `source_eval_score` in metrics.jsonl; the score uses the task's reference returns too)."""
     logger: typing.Literal["none", "tensorboard", "wandb"] = "none"
     """Also log metrics to TensorBoard (tensorboardX) or Weights & Biases."""
 
@@ -428,7 +431,10 @@ class Run:
         state = self.algo.attach(self.config, self.spec, state, models)
         chunks: dict[int, Callable] = {}
         policy = jax.jit(lambda s, obs: self.algo.act(self.config, self.spec, s, obs))
-        evaluator = VectorRollout(self.task, "target", train.eval_episodes)
+        # metric prefix -> envs: the target domain always, the source one with `source_eval`
+        evaluator = {"": VectorRollout(self.task, "target", train.eval_episodes)}
+        if train.source_eval:
+            evaluator["source_"] = VectorRollout(self.task, "source", train.eval_episodes)
         logger = _external_logger(train.logger, self.run_dir, self.resolved_config())
         timings = {"train_seconds": 0.0, "eval_seconds": 0.0, "compile_seconds": 0.0}
         try:
@@ -472,7 +478,8 @@ class Run:
                     progress(step, train.steps, evaluations[-1])
             result = self._finish(policy, state, evaluations, timings)
         finally:
-            evaluator.close()
+            for envs in evaluator.values():
+                envs.close()
             self.checkpoints.close()
             if logger is not None:
                 logger.close()
@@ -524,18 +531,19 @@ class Run:
         log.warning("%s does not restore (%s); moved to %s", bad, " ".join(str(error).split())[:200], aside)
         _warn(f"checkpoint {bad} does not restore ({type(error).__name__}); moved to {aside}")
 
-    def _evaluate(self, policy, state, evaluator: VectorRollout, step: int, timings: dict) -> dict:
+    def _evaluate(self, policy, state, evaluator: dict[str, VectorRollout], step: int, timings: dict):
         start = time.perf_counter()
 
         def act(obs):
             return np.asarray(policy(state, jnp.asarray(obs, jnp.float32)))
 
-        returns = evaluator.returns(act, seed=self.train_config.seed + 100 + step)
+        evaluation = {}
+        for prefix, envs in evaluator.items():
+            returns = envs.returns(act, seed=self.train_config.seed + 100 + step)
+            evaluation[f"{prefix}eval_return"] = float(np.mean(returns))
+            evaluation[f"{prefix}eval_score"] = float(np.mean(normalized_score(self.task, returns)))
         timings["eval_seconds"] += time.perf_counter() - start
-        return {
-            "eval_return": float(np.mean(returns)),
-            "eval_score": float(np.mean(normalized_score(self.task, returns))),
-        }
+        return evaluation
 
     def _log(self, step: int, metrics: dict, evaluation: dict, logger) -> dict:
         line = {"step": step, **evaluation, **metrics}

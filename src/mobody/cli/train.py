@@ -47,6 +47,8 @@ class TrainOptions:
     and datasets; `--data` may name another copy of the same data)."""
     overwrite: bool = False
     """Replace an existing run directory."""
+    source_eval: bool = False
+    """Also evaluate in the source domain at every evaluation (logged beside the target score)."""
     logger: Literal["none", "tensorboard", "wandb"] = "none"
     """Also log to TensorBoard or W&B."""
 
@@ -119,7 +121,9 @@ class TrainOptions:
         counts = {
             k: getattr(self, k) for k in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
         }
-        train_config = dataclasses.replace(preset.train_config(self.seed, **counts), logger=self.logger)
+        train_config = dataclasses.replace(
+            preset.train_config(self.seed, **counts), logger=self.logger, source_eval=self.source_eval
+        )
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
         out = Path(self.out or f"runs/{self.algo}-{task.name}-s{self.seed}")
         fresh_run_dir(out, self.overwrite)  # refused before any dataset is built
