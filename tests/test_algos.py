@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, bosa, dara, iql, mobody, mopo, srpo, td3bc
-from mobody.algos.base import Spec
+from mobody.algos import ALGORITHMS, bosa, cql, dara, iql, mobody, mopo, srpo, td3bc
+from mobody.algos.base import Spec, concat
 from mobody.train import buffers_from
 
 SPEC = Spec(obs_dim=5, act_dim=2, total_steps=1000)
@@ -33,6 +33,7 @@ SMALL = {
         iql=iql.Config(hidden_dims=(16, 16), source_batch=8, target_batch=8),
         discriminator_batch=8,
     ),
+    "cql": dataclasses.replace(ALGORITHMS["cql"].smoke(cql.Config()), source_batch=8, target_batch=8),
 }
 
 
@@ -231,3 +232,58 @@ def test_every_parameter_receives_a_gradient(name):
     log_std_head = "actor_params['params']['Dense_1']"
     unchanged = [p for p, old, new in params if np.allclose(old, new) and log_std_head not in p]
     assert not unchanged, unchanged
+
+
+def test_cql_conservative_term_matches_numpy():
+    """weight * [T * mean_rows logsumexp_j((Q_j - log mu_j) / T) - mean Q(s, a_data)] per critic."""
+    rng = np.random.default_rng(0)
+    q_data = rng.normal(size=(2, 4))
+    q_sampled = rng.normal(size=(2, 4, 6)) * 3
+    log_density = rng.normal(size=(1, 4, 6))
+    for weight, temperature in ((5.0, 1.0), (1.0, 0.5)):
+        got = cql.conservative_term(
+            jnp.asarray(q_data), jnp.asarray(q_sampled), jnp.asarray(log_density), weight, temperature
+        )
+        x = (q_sampled - log_density) / temperature
+        lse = np.log(np.exp(x).sum(-1))
+        expected = weight * (temperature * lse.mean(-1) - q_data.mean(-1))
+        np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5)
+
+
+def test_cql_samples_uniform_and_policy_actions_with_their_log_densities():
+    config = SMALL["cql"]
+    agent = cql._agent(config, SPEC)
+    state = cql.init(config, SPEC, jax.random.PRNGKey(0))
+    rows = random_rows(4, 0)
+    actions, log_density = cql.sampled_actions(
+        agent, state.actor_params, rows["observations"], rows["next_observations"], jax.random.PRNGKey(1), 3
+    )
+    assert actions.shape == (4, 9, SPEC.act_dim) and log_density.shape == (4, 9)
+    assert np.all(np.abs(np.asarray(actions)) <= 1.0)
+    # the uniform actions' density on [-1, 1]^|A| is 0.5^|A|
+    np.testing.assert_allclose(np.asarray(log_density[:, :3]), SPEC.act_dim * np.log(0.5), rtol=1e-6)
+    # the policy's actions carry log pi(a|s) of the sampling distribution (finite, not the uniform's)
+    assert np.all(np.isfinite(np.asarray(log_density[:, 3:])))
+
+
+def test_cql_penalises_out_of_distribution_actions():
+    """The critic step lowers Q at sampled actions relative to the data's actions."""
+    config = dataclasses.replace(SMALL["cql"], cql_weight=5.0)
+    state = cql.init(config, SPEC, jax.random.PRNGKey(0))
+    batch = batch_for(cql, config)
+    step = jax.jit(lambda s, b, k: cql.update(config, SPEC, s, b, k))
+    for i in range(30):
+        state, metrics = step(state, batch, jax.random.PRNGKey(i))
+    real = concat(batch["source"], batch["target"])
+    agent = cql._agent(config, SPEC)
+    q_data = agent.critic.apply(state.critic_params, real["observations"], real["actions"]).mean()
+    uniform = jax.random.uniform(jax.random.PRNGKey(9), real["actions"].shape, minval=-1, maxval=1)
+    q_random = agent.critic.apply(state.critic_params, real["observations"], uniform).mean()
+    assert float(q_data) > float(q_random)
+    assert float(metrics["conservative_loss"]) > 0 and np.isfinite(float(metrics["critic_loss"]))
+
+
+def test_cql_single_domain_draws_all_rows_from_one_dataset():
+    target_only = dataclasses.replace(SMALL["cql"], domain="target")
+    assert cql.draws(target_only) == {"target": ("target", 16)}
+    assert cql.draws(SMALL["cql"]) == {"source": ("source", 8), "target": ("target", 8)}

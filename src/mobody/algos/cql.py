@@ -1,0 +1,192 @@
+"""CQL (Kumar et al., "Conservative Q-Learning for Offline RL", NeurIPS 2020) on source + target data.
+
+OfflineRL-Kit's CQL (spec `baselines.md` §8, the critics REAG's return transport uses), on the
+ODRL batch of 128 source + 128 target rows:
+
+- a SAC actor (tanh Gaussian) with automatic entropy tuning (target -|A|, alpha lr 1e-4), actor lr
+  1e-4, twin critics 3 x 256 with lr 3e-4, Polyak targets (tau 0.005);
+- per step, in OfflineRL-Kit's order: the actor step, the temperature step, then the critics on
+  the **deterministic backup** y = r + gamma (1 - d) min_i Q'_i(s', a'), a' ~ pi(s') (no entropy
+  term), plus the conservative term of each critic
+
+      cql_weight * [ temperature * mean_rows logsumexp_j(Q(s, a_j) / temperature) - mean Q(s, a_data) ]
+
+  over 3 x 10 sampled actions a_j per state: uniform in [-1, 1]^|A| (minus their log density
+  |A| log 0.5), the current policy's at s and the policy's at s' (both minus their detached
+  log-probabilities, both valued at s). All 30 are evaluated in one batched critic call.
+- no Lagrange version, no max-Q backup (OfflineRL-Kit's defaults).
+
+`domain` trains on one dataset only (REAG's separate source and target critics). Evaluation is
+the deterministic policy tanh(mean).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mobody import sac
+from mobody.algos.base import Spec, concat, real_draws
+from mobody.checks import Checked
+from mobody.nets import adam_step, soft_update
+
+NAME = "cql"
+
+State = sac.State
+"""The SAC state: actor, twin critics and their targets, log alpha, optimiser states, step."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(Checked):
+    sac: sac.Config = sac.Config(hidden_dims=(256, 256, 256), actor_lr=1e-4, critic_lr=3e-4, alpha_lr=1e-4)
+    """Actor, critics and temperature (OfflineRL-Kit: 3 x 256, actor lr 1e-4, critic lr 3e-4,
+    alpha lr 1e-4, initial alpha 1)."""
+    cql_weight: float = 5.0
+    """Weight of the conservative term (OfflineRL-Kit's `cql_weight`)."""
+    temperature: float = 1.0
+    """Temperature of the logsumexp over sampled actions."""
+    num_repeat_actions: int = 10
+    """Sampled actions per kind (random, pi(s), pi(s')) and state."""
+    deterministic_backup: bool = True
+    """The TD target without the entropy term (OfflineRL-Kit's default); False adds -alpha log pi."""
+    domain: Literal["both", "source", "target"] = "both"
+    """Rows per step from both datasets (source_batch + target_batch), or all of them from one."""
+    source_batch: int = 128
+    """Source rows per step (domain both)."""
+    target_batch: int = 128
+    """Target rows per step (domain both)."""
+
+
+def _agent(config: Config, spec: Spec) -> sac.SAC:
+    return sac.SAC(config.sac, spec.obs_dim, spec.act_dim)
+
+
+def draws(config: Config) -> dict:
+    if config.domain == "both":
+        return real_draws(config)
+    return {config.domain: (config.domain, config.source_batch + config.target_batch)}
+
+
+def init(config: Config, spec: Spec, key: jax.Array) -> State:
+    return _agent(config, spec).init(key)
+
+
+def conservative_term(
+    q_data: jax.Array,
+    q_sampled: jax.Array,
+    log_density: jax.Array,
+    weight: float,
+    temperature: float,
+) -> jax.Array:
+    """weight * [temperature * mean_rows logsumexp_j((Q_j - log mu_j) / temperature) - mean Q_data]
+    per critic: `q_data` (C, B), `q_sampled` and `log_density` (C or 1, B, J) -> (C,)."""
+    values = (q_sampled - log_density) / temperature
+    soft_max = temperature * jax.scipy.special.logsumexp(values, axis=-1).mean(-1)
+    return weight * (soft_max - q_data.mean(-1))
+
+
+def sampled_actions(agent: sac.SAC, actor_params, obs, next_obs, key, repeats: int):
+    """(actions (B, 3R, A), log densities (B, 3R)): R uniform, R from pi(s), R from pi(s')."""
+    rows, act_dim = obs.shape[0], agent.act_dim
+    uniform_key, pi_key, next_key = jax.random.split(key, 3)
+    uniform = jax.random.uniform(uniform_key, (rows, repeats, act_dim), minval=-1.0, maxval=1.0)
+    repeated = jnp.repeat(obs[:, None], repeats, axis=1)
+    repeated_next = jnp.repeat(next_obs[:, None], repeats, axis=1)
+    pi_actions, pi_log = agent.sample_actions(actor_params, repeated, pi_key)
+    next_actions, next_log = agent.sample_actions(actor_params, repeated_next, next_key)
+    actions = jnp.concatenate([uniform, pi_actions, next_actions], axis=1)
+    uniform_log = jnp.full((rows, repeats), act_dim * math.log(0.5))
+    log_density = jnp.concatenate([uniform_log, pi_log, next_log], axis=1)
+    return actions, jax.lax.stop_gradient(log_density)
+
+
+def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array) -> tuple[State, dict]:
+    agent = _agent(config, spec)
+    batch = concat(*(batch[name] for name in draws(config)))
+    obs, actions = batch["observations"], batch["actions"]
+    actor_key, target_key, sample_key = jax.random.split(key, 3)
+    alpha = agent.temperature(state.log_alpha)
+
+    # 1. actor: alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi(s)
+    def actor_loss_fn(params):
+        pi, log_prob = agent.sample_actions(params, obs, actor_key)
+        q = agent.critic.apply(state.critic_params, obs, pi).min(0)
+        return (alpha * log_prob - q).mean(), log_prob.mean()
+
+    (actor_loss, log_prob_mean), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
+    actor_params, actor_opt = adam_step(agent.actor_tx, grads, state.actor_opt, state.actor_params)
+
+    # 2. temperature (OfflineRL-Kit updates it before the critics, which then use the new alpha)
+    entropy_gap = jax.lax.stop_gradient(-log_prob_mean - agent.target_entropy)
+    alpha_loss, alpha_grad = jax.value_and_grad(lambda log_alpha: log_alpha * entropy_gap)(state.log_alpha)
+    updates, alpha_opt = agent.alpha_tx.update(alpha_grad, state.alpha_opt, state.log_alpha)
+    log_alpha = optax.apply_updates(state.log_alpha, updates)
+    alpha = agent.temperature(log_alpha)
+
+    # 3. critics: TD target (deterministic backup) with the updated actor
+    next_actions, next_log_prob = agent.sample_actions(actor_params, batch["next_observations"], target_key)
+    next_q = agent.critic.apply(state.target_critic_params, batch["next_observations"], next_actions).min(0)
+    if not config.deterministic_backup:
+        next_q = next_q - alpha * next_log_prob
+    target_q = jax.lax.stop_gradient(
+        batch["rewards"] + config.sac.discount * (1.0 - batch["terminals"]) * next_q
+    )
+    sampled, log_density = sampled_actions(
+        agent, actor_params, obs, batch["next_observations"], sample_key, config.num_repeat_actions
+    )
+    rows, count = sampled.shape[:2]
+    sampled_obs = jnp.repeat(obs[:, None], count, axis=1).reshape(rows * count, -1)
+
+    def critic_loss_fn(params):
+        q_data = agent.critic.apply(params, obs, actions)  # (C, B)
+        q_sampled = agent.critic.apply(params, sampled_obs, sampled.reshape(rows * count, -1))
+        q_sampled = q_sampled.reshape(q_data.shape[0], rows, count)
+        bellman = ((q_data - target_q) ** 2).mean(-1)
+        conservative = conservative_term(
+            q_data, q_sampled, log_density[None], config.cql_weight, config.temperature
+        )
+        return (bellman + conservative).sum(), (bellman.sum(), conservative.mean(), q_data.mean())
+
+    (critic_loss, (bellman, conservative, q_mean)), grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+        state.critic_params
+    )
+    critic_params, critic_opt = adam_step(agent.critic_tx, grads, state.critic_opt, state.critic_params)
+    new_state = State(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=soft_update(critic_params, state.target_critic_params, config.sac.tau),
+        log_alpha=log_alpha,
+        actor_opt=actor_opt,
+        critic_opt=critic_opt,
+        alpha_opt=alpha_opt,
+        step=state.step + 1,
+    )
+    metrics = {
+        "critic_loss": critic_loss,
+        "bellman_loss": bellman,
+        "conservative_loss": conservative,
+        "actor_loss": actor_loss,
+        "alpha_loss": alpha_loss,
+        "alpha": alpha,
+        "q": q_mean,
+        "entropy": -log_prob_mean,
+    }
+    return new_state, metrics
+
+
+def act(config: Config, spec: Spec, state: State, observations: jax.Array) -> jax.Array:
+    """The deterministic policy tanh(mean) (evaluation)."""
+    mean, _ = _agent(config, spec).actor.apply(state.actor_params, observations)
+    return jnp.tanh(mean)
+
+
+def smoke(config: Config) -> Config:
+    """A tiny configuration for tests and smoke runs."""
+    return dataclasses.replace(
+        config, sac=dataclasses.replace(config.sac, hidden_dims=(32, 32)), num_repeat_actions=3
+    )
