@@ -583,7 +583,24 @@ def test_two_makes_into_one_store_build_once(data_dir):
     assert answers[0][1:] == answers[1][1:]
 
 
-def test_when_no_checkpoint_restores_the_run_starts_over_or_names_the_versions(tmp_path, capfd):
+def test_a_checkpoint_of_another_state_layout_is_refused_and_kept(tmp_path):
+    """Code whose state has other fields or shapes (here: other hidden sizes in config.json, as a
+    version upgrade would have) does not treat the run's checkpoints as damage."""
+    from mobody.train import Run
+
+    config, train, data = run_inputs()
+    finished = Run(tmp_path / "run", "td3bc", RUN_TASK, config, train, data).run()
+    (finished.run_dir / "result.json").unlink()
+    saved = json.loads((finished.run_dir / "config.json").read_text())
+    saved["algo_config"]["hidden_dims"] = [8, 8]
+    (finished.run_dir / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(MobodyError, match="another state layout"):
+        Run.resume(finished.run_dir, data).run()
+    assert sorted(p.name for p in (finished.run_dir / "checkpoints").iterdir()) == ["20", "30"]
+    assert not (finished.run_dir / "corrupt-checkpoints").exists()
+
+
+def test_when_no_checkpoint_restores_the_run_starts_over(tmp_path, capfd):
     import dataclasses
 
     from mobody.train import Run
@@ -603,15 +620,7 @@ def test_when_no_checkpoint_restores_the_run_starts_over_or_names_the_versions(t
     for path in only.rglob("*"):
         if path.is_file():
             path.write_bytes(b"")
-    saved = json.loads((cut.run_dir / "config.json").read_text())
-    # started by another mobody version: nothing is moved, the error names the version
-    other = saved | {"versions": saved["versions"] | {"mobody": "0.0.1"}}
-    (cut.run_dir / "config.json").write_text(json.dumps(other))
-    with pytest.raises(MobodyError, match="started with mobody 0.0.1"):
-        Run.resume(cut.run_dir, data).run()
-    assert only.exists() and not (cut.run_dir / "corrupt-checkpoints").exists()
-    # the same versions: the checkpoint is damaged; set aside, and the run starts over, exactly
-    (cut.run_dir / "config.json").write_text(json.dumps(saved))
+    # damaged: set aside, and the run starts over from step 0, exactly
     resumed = Run.resume(cut.run_dir, data).run()
     assert "training again from step 0" in capfd.readouterr().err
     assert metrics_lines(resumed.run_dir) == metrics_lines(whole.run_dir)

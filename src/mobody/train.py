@@ -29,6 +29,7 @@ import typing
 from collections.abc import Callable
 from pathlib import Path
 
+import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -486,35 +487,48 @@ class Run:
         return result
 
     def _restore(self, state):
-        """(state, step) of the newest checkpoint that restores. Newer ones that do not (truncated,
-        edited) are moved to `corrupt-checkpoints/`, with a warning. When none restores: with the
-        mobody and orbax versions that started the run they are damaged, so they are set aside
-        too and training starts again from step 0 (it reproduces the lost steps exactly); with
-        other versions nothing is moved and the error says which versions to resume with."""
+        """(state, step) of the newest checkpoint that restores. One that does not is either
+        damaged (truncated, edited: its files do not read) or of another layout (saved by code
+        whose state had other fields or shapes). A damaged one is moved to `corrupt-checkpoints/`
+        with a warning and the one before is used; when none is left, training starts again from
+        step 0 (it reproduces the lost steps exactly). Another layout is never touched: the run
+        is refused, naming the versions that started it."""
         steps = sorted(self.checkpoints.all_steps(), reverse=True)
-        failed = []
+        damaged = []
         for step in steps:
             try:
                 restored = self.checkpoints.restore(step, args=ocp.args.StandardRestore(state))
             except Exception as error:  # noqa: BLE001 - orbax raises many kinds for a damaged file
-                failed.append((step, error))
+                if self._other_layout(step, state):
+                    started = read_run_config(self.run_dir).get("versions", {})
+                    raise MobodyError(
+                        f"{self.run_dir / 'checkpoints' / str(step)}: saved with another state layout"
+                        f" than this code's (the run was started with mobody {started.get('mobody', '?')});"
+                        " resume it with that version"
+                    ) from None
+                damaged.append((step, error))
                 continue
-            self._set_aside_all(failed)
+            self._set_aside_all(damaged)
             return restored, step
-        if failed:
-            started = read_run_config(self.run_dir).get("versions", {})
-            now = package_versions()
-            differ = [k for k in ("mobody", "orbax-checkpoint") if started.get(k) != now.get(k)]
-            if differ:
-                step, error = failed[0]
-                was = ", ".join(f"{k} {started.get(k)}" for k in differ)
-                raise MobodyError(
-                    f"{self.run_dir}: no checkpoint restores (step {step}: {type(error).__name__}); the run"
-                    f" was started with {was}: resume it with those versions"
-                )
-            self._set_aside_all(failed)
+        if damaged:
+            self._set_aside_all(damaged)
             _warn(f"no checkpoint of {self.run_dir} restores; training again from step 0")
         return state, 0
+
+    def _other_layout(self, step: int, state) -> bool:
+        """Whether checkpoint `step` reads as a state of other fields or shapes (False when its
+        metadata itself does not read: that is damage)."""
+        try:
+            saved = {
+                (leaf.name, tuple(leaf.shape))
+                for leaf in jax.tree.leaves(self.checkpoints.item_metadata(step))
+            }
+        except Exception:  # noqa: BLE001
+            return False
+        flat = jax.tree_util.tree_flatten_with_path(flax.serialization.to_state_dict(state))[0]
+        ours = {(".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path), tuple(np.shape(leaf)))
+                for path, leaf in flat}  # fmt: skip
+        return saved != ours
 
     def _set_aside_all(self, failed: list) -> None:
         for bad_step, error in failed:
