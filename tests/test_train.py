@@ -143,7 +143,7 @@ def test_train_cli_errors(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.count("mobody: error:") == 3
     with pytest.raises(SystemExit):  # tyro refuses an unknown algorithm with its own message
-        main(["train", "--algo", "cql", "--task", TASK])
+        main(["train", "--algo", "reag", "--task", TASK])
 
 
 class CountingAlgo:
