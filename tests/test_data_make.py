@@ -156,7 +156,7 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     # 300 SAC steps cannot reach the medium band: said loudly, with the band and the budget
     err = " ".join(captured.err.split())
     assert "warning: the source data's behaviour policy at normalized" in err and "MISSED its band" in err
-    assert "--source-steps budget" in err
+    assert "--source-steps budget trains a new policy" in err
     assert "source: 500 transitions" in out and "target: 200 transitions" in out
     # not the quick preset's own sizes and budgets: a name of its own, printed for --data
     name = re.search(r"dataset pair (quick-s0-[0-9a-f]{8})", out).group(1)

@@ -94,7 +94,8 @@ class DataMake:
                 err_console.print(
                     f"[bold yellow]warning:[/] the {domain} data's {behaviour_level(dataset.metadata)};"
                     " it is not the level asked for (the closest checkpoint was kept). A larger"
-                    f" --{domain}-steps budget with --force trains again toward the band.",
+                    f" --{domain}-steps budget trains a new policy toward the band"
+                    " (a dataset of its own name).",
                     highlight=False,
                 )
         console.print(f"built: {', '.join(made.built) or 'nothing (all in the store; --force rebuilds)'}")
