@@ -226,3 +226,41 @@ def test_a1_with_a_gaussian_ensemble_on_target_data_feeds_the_rollouts(tmp_path,
     train = TrainConfig(steps=20, eval_every=10, eval_episodes=1, final_eval_episodes=1)
     result = Run(tmp_path / "run", "mobody", TASK, config, train, DATA).run()
     assert np.isfinite(result.final_score)
+
+
+def test_a2_cql_learns_on_mobody_rows_and_drives_the_rollouts(tmp_path, monkeypatch):
+    """Ablation A2: MOBODY's data (relabelled source, target, model rows) with CQL as the learner."""
+    from mobody.algos import cql
+
+    config = dataclasses.replace(SMOKE, learner="cql", uncertainty_filter=1e9)
+    buffers = buffers_from(DATA)
+    models = untrained_models(from_module(mobody), config, SPEC, jax.random.PRNGKey(0))
+    state = mobody.init(config, SPEC, jax.random.PRNGKey(1))
+    state = jax.jit(lambda s, b, m, k: mobody.periodic(config, SPEC, s, b, m, k))(
+        state, buffers, models, jax.random.PRNGKey(2)
+    )
+    # the rollouts' first source actions are the CQL policy's tanh(mean) at the start states
+    first = state.buffer.data["observations"][: SMOKE.source_starts]
+    np.testing.assert_allclose(
+        np.asarray(state.buffer.data["actions"][: SMOKE.source_starts]),
+        np.asarray(cql.act(config.cql, SPEC, state.cql, first)),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    batch = {
+        name: {k: v[:size] for k, v in buffers[buffer].items()}
+        for name, (buffer, size) in mobody.draws(config).items()
+    }
+    new, metrics = jax.jit(lambda s, b, k: mobody.update(config, SPEC, s, b, k))(
+        state, batch, jax.random.PRNGKey(3)
+    )
+    assert {"conservative_loss", "bellman_loss", "model_rows"} <= set(metrics)
+    for name in ("actor_params", "critic_params"):
+        before, after = jax.tree.leaves(getattr(state.cql, name)), jax.tree.leaves(getattr(new.cql, name))
+        assert all(not np.allclose(a, b) for a, b in zip(before, after, strict=True)), name
+    np.testing.assert_array_equal(  # MOBODY's own actor is not the learner here
+        np.asarray(jax.tree.leaves(new.actor_params)[0]), np.asarray(jax.tree.leaves(state.actor_params)[0])
+    )
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    train = TrainConfig(steps=20, eval_every=10, eval_episodes=1, final_eval_episodes=1)
+    assert np.isfinite(Run(tmp_path / "run", "mobody", TASK, config, train, DATA).run().final_score)

@@ -106,8 +106,13 @@ def sampled_actions(agent: sac.SAC, actor_params, obs, next_obs, key, repeats: i
 
 
 def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array) -> tuple[State, dict]:
+    return learn(config, spec, state, concat(*(batch[name] for name in draws(config))), key)
+
+
+def learn(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array) -> tuple[State, dict]:
+    """One CQL step on a batch of rows (observations, actions, rewards, next_observations,
+    terminals): `update` on the drawn rows, and MOBODY's A2 on its real + model rows."""
     agent = _agent(config, spec)
-    batch = concat(*(batch[name] for name in draws(config)))
     obs, actions = batch["observations"], batch["actions"]
     actor_key, target_key, sample_key = jax.random.split(key, 3)
     alpha = agent.temperature(state.log_alpha)
@@ -180,7 +185,7 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
 
 
 def act(config: Config, spec: Spec, state: State, observations: jax.Array) -> jax.Array:
-    """The deterministic policy tanh(mean) (evaluation)."""
+    """The deterministic policy tanh(mean) (evaluation; MOBODY-A2's rollouts)."""
     mean, _ = _agent(config, spec).actor.apply(state.actor_params, observations)
     return jnp.tanh(mean)
 

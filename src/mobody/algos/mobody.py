@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import optax
 
 from mobody import model_buffer
+from mobody.algos import cql as cql_algo
 from mobody.algos import dara
 from mobody.algos.base import Spec, concat, init_actor_critic, real_draws
 from mobody.algos.iql import expectile_loss
@@ -125,6 +126,13 @@ class Config(Checked):
     """The Gaussian ensemble of `dynamics_model=gaussian` (MOPO's settings, see docs/mopo.md)."""
     dynamics_seed: int = 0
     """Seed of dynamics training (the model is cached per config, data and seed)."""
+    learner: Literal["q_weighted_bc", "cql"] = "q_weighted_bc"
+    """The policy learner on MOBODY's data (DARA-relabelled source, target, model rows):
+    q_weighted_bc, MOBODY's own (TD3-BC critics, target-Q-weighted BC actor); cql, the paper's
+    ablation A2 (`cql`'s settings; its rollouts use the CQL policy's tanh(mean))."""
+    cql: cql_algo.Config = cql_algo.Config()
+    """CQL's settings for `learner=cql` (its batch and domain fields are not used: the rows are
+    MOBODY's source_batch + target_batch real rows and model_batch model rows)."""
 
 
 class State(flax.struct.PyTreeNode):
@@ -138,6 +146,8 @@ class State(flax.struct.PyTreeNode):
     value_opt: optax.OptState
     buffer: model_buffer.ModelBuffer
     step: jax.Array
+    cql: cql_algo.State | None = None
+    """The CQL learner's state (`learner=cql`, ablation A2); None for MOBODY's own learner."""
 
 
 def _nets(config: Config, spec: Spec):
@@ -183,6 +193,7 @@ def init(config: Config, spec: Spec, key: jax.Array) -> State:
         value_opt=value_tx.init(value_params),
         buffer=model_buffer.empty(capacity, spec.obs_dim, spec.act_dim),
         step=jnp.zeros((), jnp.int32),
+        cql=cql_algo.init(config.cql, spec, jax.random.fold_in(key, 3)) if config.learner == "cql" else None,
     )
 
 
@@ -265,7 +276,6 @@ def uncertainty_drops_last_dim(robot: str) -> bool:
 
 def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: dict, key: jax.Array) -> State:
     """Refresh the model data (spec §7) with the current deterministic actor."""
-    actor = _nets(config, spec)[0]
     dynamics = models["dynamics"]
     robot = get_task(spec.task).robot
     done_fn = termination(robot)
@@ -302,7 +312,7 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
             if t == 0 and first is not None:
                 act, outcome = first
             else:
-                act = actor.apply(state.actor_params, obs)
+                act = policy(config, spec, state, obs)
                 (outcome,) = model_steps(obs, (act,), jax.random.fold_in(k, t))
             next_obs, _, uncertainty, done = outcome
             buffer = insert(buffer, obs, act, outcome, alive & (uncertainty <= config.uncertainty_filter))
@@ -315,7 +325,7 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
     source_obs = source["observations"][source_rows]
     first_actions = []
     if config.source_rollout_length > 0:
-        first_actions.append(actor.apply(state.actor_params, source_obs))
+        first_actions.append(policy(config, spec, state, source_obs))
     if config.relabel_source_pairs:
         first_actions.append(source["actions"][source_rows])
     outcomes = model_steps(source_obs, tuple(first_actions), k_first) if first_actions else []
@@ -339,6 +349,13 @@ def q_weights(config: Config, q_data: jax.Array) -> jax.Array:
     return jax.lax.stop_gradient(jnp.minimum(jnp.exp(scaled), config.bc_max_weight))
 
 
+def policy(config: Config, spec: Spec, state: State, observations: jax.Array) -> jax.Array:
+    """The deterministic policy (evaluation and rollouts): MOBODY's actor, or A2's CQL policy."""
+    if config.learner == "cql":
+        return cql_algo.act(config.cql, spec, state.cql, observations)
+    return _nets(config, spec)[0].apply(state.actor_params, observations)
+
+
 def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array) -> tuple[State, dict]:
     actor, critic, actor_tx, critic_tx = _nets(config, spec)
     real = concat(batch["source"], batch["target"])
@@ -346,6 +363,14 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
         everything = concat(real, model_buffer.sample(state.buffer, key, config.model_batch))
     else:
         everything = real
+    model_metrics = {
+        "model_rows": state.buffer.size.astype(jnp.float32),
+        "empty_model_buffer": float(config.use_rollouts and config.model_batch > 0)
+        * model_buffer.is_empty(state.buffer).astype(jnp.float32),
+    }
+    if config.learner == "cql":  # ablation A2: CQL on MOBODY's rows
+        learned, metrics = cql_algo.learn(config.cql, spec, state.cql, everything, jax.random.fold_in(key, 1))
+        return state.replace(cql=learned, step=state.step + 1), metrics | model_metrics
 
     value, value_tx = _value(config)
     value_params, value_opt, value_loss = state.value_params, state.value_opt, jnp.zeros(())
@@ -417,15 +442,12 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
         "q": q_mean,
         "bc_row_weight": weights.mean(),
         "value_loss": value_loss,
-        "model_rows": state.buffer.size.astype(jnp.float32),
-        "empty_model_buffer": float(config.use_rollouts and config.model_batch > 0)
-        * model_buffer.is_empty(state.buffer).astype(jnp.float32),
-    }
+    } | model_metrics
     return new_state, metrics
 
 
 def act(config: Config, spec: Spec, state: State, observations: jax.Array) -> jax.Array:
-    return _nets(config, spec)[0].apply(state.actor_params, observations)
+    return policy(config, spec, state, observations)
 
 
 def smoke(config: Config) -> Config:
@@ -451,4 +473,5 @@ def smoke(config: Config) -> Config:
         model_buffer_size=5_000,
         dynamics=tiny_dynamics,
         gaussian=gaussian_dynamics.smoke_config(config.gaussian),
+        cql=cql_algo.smoke(config.cql),
     )
