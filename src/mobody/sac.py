@@ -106,6 +106,39 @@ class SAC:
         sampled, _ = sample_tanh_gaussian(mean, log_std, key)
         return jnp.where(deterministic, jnp.tanh(mean), sampled)
 
+    def actor_and_temperature_step(
+        self, state: State, critic_params, observations: jax.Array, key: jax.Array
+    ):
+        """One Adam step of the actor on alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi (Q from
+        `critic_params`), then of the temperature toward the target entropy.
+
+        Returns ((actor_params, actor_opt, log_alpha, alpha_opt), metrics). SAC runs it after
+        its critic step; CQL (OfflineRL-Kit's order) before."""
+        alpha = self.temperature(state.log_alpha)
+
+        def actor_loss_fn(params):
+            actions, log_prob = self.sample_actions(params, observations, key)
+            q = self.critic.apply(critic_params, observations, actions).min(0)
+            return (alpha * log_prob - q).mean(), log_prob.mean()
+
+        (actor_loss, log_prob_mean), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
+            state.actor_params
+        )
+        updates, actor_opt = self.actor_tx.update(grads, state.actor_opt, state.actor_params)
+        actor_params = optax.apply_updates(state.actor_params, updates)
+
+        # temperature: keep the policy's entropy near the target
+        entropy_gap = jax.lax.stop_gradient(-log_prob_mean - self.target_entropy)
+
+        def alpha_loss_fn(log_alpha):
+            return log_alpha * entropy_gap
+
+        alpha_loss, grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
+        updates, alpha_opt = self.alpha_tx.update(grad, state.alpha_opt, state.log_alpha)
+        log_alpha = optax.apply_updates(state.log_alpha, updates)
+        metrics = {"actor_loss": actor_loss, "alpha_loss": alpha_loss, "entropy": -log_prob_mean}
+        return (actor_params, actor_opt, log_alpha, alpha_opt), metrics
+
     def update(self, state: State, batch: dict, key: jax.Array) -> tuple[State, dict]:
         """One gradient step on critics, actor and temperature. `batch` holds observations,
         actions, rewards, next_observations and terminals (1 = no bootstrap)."""
@@ -129,27 +162,9 @@ class SAC:
             self.critic, self.critic_tx, state.critic_params, state.critic_opt, obs, actions, target_q
         )
 
-        # actor: alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi
-        def actor_loss_fn(params):
-            actions, log_prob = self.sample_actions(params, batch["observations"], actor_key)
-            q = self.critic.apply(critic_params, batch["observations"], actions).min(0)
-            return (alpha * log_prob - q).mean(), log_prob.mean()
-
-        (actor_loss, log_prob_mean), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
-            state.actor_params
+        (actor_params, actor_opt, log_alpha, alpha_opt), policy_metrics = self.actor_and_temperature_step(
+            state, critic_params, batch["observations"], actor_key
         )
-        updates, actor_opt = self.actor_tx.update(grads, state.actor_opt, state.actor_params)
-        actor_params = optax.apply_updates(state.actor_params, updates)
-
-        # temperature: keep the policy's entropy near the target
-        entropy_gap = jax.lax.stop_gradient(-log_prob_mean - self.target_entropy)
-
-        def alpha_loss_fn(log_alpha):
-            return log_alpha * entropy_gap
-
-        alpha_loss, grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
-        updates, alpha_opt = self.alpha_tx.update(grad, state.alpha_opt, state.log_alpha)
-        log_alpha = optax.apply_updates(state.log_alpha, updates)
 
         target_critic_params = optax.incremental_update(critic_params, state.target_critic_params, config.tau)
         new_state = State(
@@ -162,15 +177,7 @@ class SAC:
             alpha_opt=alpha_opt,
             step=state.step + 1,
         )
-        metrics = {
-            "critic_loss": critic_loss,
-            "actor_loss": actor_loss,
-            "alpha_loss": alpha_loss,
-            "alpha": alpha,
-            "q": q_mean,
-            "entropy": -log_prob_mean,
-        }
-        return new_state, metrics
+        return new_state, {"critic_loss": critic_loss, "alpha": alpha, "q": q_mean} | policy_metrics
 
 
 def replay_update_chunk(agent: SAC, batch_size: int, steps: int):

@@ -28,7 +28,6 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from mobody import sac
 from mobody.algos.base import Spec, concat, real_draws
@@ -115,22 +114,11 @@ def learn(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array)
     agent = _agent(config, spec)
     obs, actions = batch["observations"], batch["actions"]
     actor_key, target_key, sample_key = jax.random.split(key, 3)
-    alpha = agent.temperature(state.log_alpha)
-
-    # 1. actor: alpha log pi(a|s) - min_i Q_i(s, a), a ~ pi(s)
-    def actor_loss_fn(params):
-        pi, log_prob = agent.sample_actions(params, obs, actor_key)
-        q = agent.critic.apply(state.critic_params, obs, pi).min(0)
-        return (alpha * log_prob - q).mean(), log_prob.mean()
-
-    (actor_loss, log_prob_mean), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
-    actor_params, actor_opt = adam_step(agent.actor_tx, grads, state.actor_opt, state.actor_params)
-
-    # 2. temperature (OfflineRL-Kit updates it before the critics, which then use the new alpha)
-    entropy_gap = jax.lax.stop_gradient(-log_prob_mean - agent.target_entropy)
-    alpha_loss, alpha_grad = jax.value_and_grad(lambda log_alpha: log_alpha * entropy_gap)(state.log_alpha)
-    updates, alpha_opt = agent.alpha_tx.update(alpha_grad, state.alpha_opt, state.log_alpha)
-    log_alpha = optax.apply_updates(state.log_alpha, updates)
+    # 1-2. actor, then temperature, on the current critics (OfflineRL-Kit's order: the critics
+    # then use the new actor and alpha)
+    (actor_params, actor_opt, log_alpha, alpha_opt), policy_metrics = agent.actor_and_temperature_step(
+        state, state.critic_params, obs, actor_key
+    )
     alpha = agent.temperature(log_alpha)
 
     # 3. critics: TD target (deterministic backup) with the updated actor
@@ -175,12 +163,9 @@ def learn(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array)
         "critic_loss": critic_loss,
         "bellman_loss": bellman,
         "conservative_loss": conservative,
-        "actor_loss": actor_loss,
-        "alpha_loss": alpha_loss,
         "alpha": alpha,
         "q": q_mean,
-        "entropy": -log_prob_mean,
-    }
+    } | policy_metrics
     return new_state, metrics
 
 
