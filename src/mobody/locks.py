@@ -20,6 +20,9 @@ from pathlib import Path
 
 from mobody.errors import MobodyError
 
+PARENT_ENV = "MOBODY_PARENT_PID"
+"""Set for a grid cell's process: the pid of the driver it must not outlive (`mobody.cli.follow_parent`)."""
+
 
 def _holder(handle) -> str:
     handle.seek(0)

@@ -41,7 +41,7 @@ from mobody.algos.protocol import from_module
 from mobody.artifacts import Progress, obtain_models
 from mobody.checks import Checked
 from mobody.data.dataset import Dataset
-from mobody.data.store import atomic_path
+from mobody.data.store import atomic_path, read_json_object
 from mobody.envs import get_task, normalized_score
 from mobody.errors import MobodyError
 from mobody.evaluate import VectorRollout
@@ -266,15 +266,8 @@ def read_run_config(run_dir: str | os.PathLike) -> dict:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise MobodyError(f"{run_dir}: not a run directory (no config.json)")
-    try:
-        saved = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise MobodyError(f"{path}: unreadable or not JSON ({error})") from None
-    missing = (
-        [k for k in ("algo", "task", "algo_config", "train", "data") if k not in saved]
-        if isinstance(saved, dict)
-        else ["everything"]
-    )
+    saved = read_json_object(path, "config.json")
+    missing = [k for k in ("algo", "task", "algo_config", "train", "data") if k not in saved]
     if missing:
         raise MobodyError(f"{path}: not a mobody run config (missing {', '.join(missing)})")
     if saved["algo"] not in ALGORITHMS:
@@ -542,7 +535,6 @@ class Run:
         aside.parent.mkdir(exist_ok=True)
         if bad.exists():
             bad.rename(aside)
-        log.warning("%s does not restore (%s); moved to %s", bad, " ".join(str(error).split())[:200], aside)
         _warn(f"checkpoint {bad} does not restore ({type(error).__name__}); moved to {aside}")
 
     def _evaluate(self, policy, state, evaluator: dict[str, VectorRollout], step: int, timings: dict):

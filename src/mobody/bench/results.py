@@ -19,7 +19,7 @@ import socket
 from pathlib import Path
 
 from mobody.bench.grid import Cell
-from mobody.data.store import atomic_path
+from mobody.data.store import atomic_path, read_json_object
 from mobody.errors import MobodyError
 
 GRID_FORMAT = 1
@@ -75,7 +75,7 @@ class ResultsDir:
         path = self.root / "grid.json"
         wanted = self._options_entry(options)
         if path.exists():
-            saved = _read_json(path, "grid.json")
+            saved = read_json_object(path, "grid.json")
             if saved != wanted:
                 differ = [
                     k for k in wanted["options"] if saved.get("options", {}).get(k) != wanted["options"][k]
@@ -93,22 +93,12 @@ class ResultsDir:
                 tmp.write_text(json.dumps(self._options_entry(options), indent=1))
 
 
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as error:
-        raise MobodyError(f"{path}: damaged {what} ({' '.join(str(error).split())[:120]})") from None
-    if not isinstance(value, dict):
-        raise MobodyError(f"{path}: damaged {what} (not a JSON object)")
-    return value
-
-
 RECORD_KEYS = ("cell", "final_score", "last5_score", "final_returns", "steps", "curve", "config")
 
 
 def read_record(path: Path) -> dict:
     """One record, checked for what the report uses (a MobodyError naming the file if damaged)."""
-    record = _read_json(path, "record")
+    record = read_json_object(path, "record")
     missing = [key for key in RECORD_KEYS if key not in record]
     if missing or not isinstance(record.get("cell"), dict) or set(record["cell"]) != {"algo", "task", "seed"}:
         raise MobodyError(f"{path}: damaged record (missing {', '.join(missing) or 'cell fields'})")
@@ -119,7 +109,7 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
     from mobody.train import read_metrics, read_run_config
 
     config = read_run_config(run_dir)
-    result = _read_json(run_dir / "result.json", "result.json")
+    result = read_json_object(run_dir / "result.json", "result.json")
     curve = []
     metrics = run_dir / "metrics.jsonl"
     if metrics.exists():

@@ -31,10 +31,8 @@ from mobody.algos import ALGORITHMS
 from mobody.bench.grid import Cell
 from mobody.bench.results import ResultsDir, build_record
 from mobody.errors import MobodyError
+from mobody.locks import PARENT_ENV
 from mobody.train import PRESETS, Run, describe_datasets, fresh_run_dir
-
-PARENT_ENV = "MOBODY_PARENT_PID"
-"""Set for a cell's process: the pid of the process it must not outlive."""
 
 _RUNNING: set[subprocess.Popen] = set()
 """The cells' `mobody train` processes this process is waiting on (stopped on Ctrl-C)."""

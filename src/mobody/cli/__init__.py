@@ -50,7 +50,9 @@ Command = Union[  # noqa: UP007
 def follow_parent() -> None:
     """In a grid cell's process (`$MOBODY_PARENT_PID` set by the runner): get SIGTERM when the
     driver dies (Linux PR_SET_PDEATHSIG), and stop at once if it is already gone."""
-    parent = os.environ.pop("MOBODY_PARENT_PID", None)
+    from mobody.locks import PARENT_ENV
+
+    parent = os.environ.pop(PARENT_ENV, None)
     if parent is None or not parent.isdigit():
         return
     if sys.platform.startswith("linux"):

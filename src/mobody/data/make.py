@@ -18,8 +18,6 @@ same machine -> the same dataset (checksum).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -88,6 +86,10 @@ PRESETS = {
 }
 
 
+if not all(store.MADE_NAME_PATTERN.fullmatch(f"{name}-s0") for name in PRESETS):
+    raise RuntimeError("store.MADE_NAME_PATTERN must reserve the name of every data-make preset")
+
+
 def source_level(robot: str, config: MakeConfig) -> Level:
     random, expert = D4RL_REFERENCE_RETURNS[robot]
     score = D4RL_MEDIUM_SCORE[robot]
@@ -133,8 +135,7 @@ Reporter = Callable[[str, int, int, str], None]
 
 
 def _short_hash(value) -> str:
-    text = json.dumps(dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value, sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:8]
+    return store.content_key(dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value)[:8]
 
 
 def dataset_name(preset: str, seed: int, config: MakeConfig) -> str:

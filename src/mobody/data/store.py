@@ -11,6 +11,8 @@ The data directory is `$MOBODY_DATA` (default `~/.cache/mobody`):
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
 import re
 import tempfile
@@ -77,6 +79,23 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def content_key(identity: dict) -> str:
+    """sha256 of a JSON-able description of what determines a stored result (a model, a build)."""
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+
+
+def read_json_object(path: str | os.PathLike, what: str) -> dict:
+    """The JSON object in `path`, or a one-line MobodyError naming the file when it does not read
+    or is not an object (a torn write, an editor)."""
+    try:
+        value = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as error:
+        raise MobodyError(f"{path}: damaged {what} ({' '.join(str(error).split())[:120]})") from None
+    if not isinstance(value, dict):
+        raise MobodyError(f"{path}: damaged {what} (not a JSON object)")
+    return value
 
 
 def _umask() -> int:

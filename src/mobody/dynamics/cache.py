@@ -11,7 +11,6 @@ users train a model once is `mobody.artifacts.cached`.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -20,12 +19,9 @@ import flax.serialization
 import jax
 import numpy as np
 
-from mobody.data.store import atomic_path, data_dir
+from mobody.data.store import atomic_path, content_key, data_dir
 
-
-def content_key(identity: dict) -> str:
-    """sha256 of a JSON-able description of what determines a model."""
-    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()
+__all__ = ["content_key", "model_path", "read_model", "write_model"]
 
 
 def model_path(name: str) -> Path:
