@@ -13,7 +13,7 @@ import pytest
 
 from mobody import sac
 from mobody.cli import main
-from mobody.data import load_hdf5, validate
+from mobody.data import load_hdf5, summary, validate
 from mobody.data.behavior import BehaviorConfig, Level, _choose, sampling_policy
 from mobody.data.collect import collect
 from mobody.data.make import MakeConfig, make_datasets, source_level, target_level
@@ -147,6 +147,102 @@ def test_make_is_deterministic_and_uses_the_store(data_dir):
     assert other.source.checksum() != checksums[0]
 
 
+def _continued(steps: int, segment: int = 100) -> MakeConfig:
+    training = dataclasses.replace(TINY.source_training, continue_steps=steps, continue_segment=segment)
+    return dataclasses.replace(TINY, source_training=training)
+
+
+def test_a_policy_that_missed_its_band_trains_on_in_segments_and_resumes(tmp_path, monkeypatch):
+    # uninterrupted: the base policy (400 steps, far below hopper's medium band), then 2 x 100 more
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "a"))
+    whole = make_datasets(TASK, preset="tiny", seed=0, config=_continued(200))
+    assert whole.built[:3] == [
+        "source policy",
+        "source policy (continued, 100 more env steps)",
+        "source policy (continued, 200 more env steps)",
+    ]
+    behavior = whole.source.metadata["behavior"]
+    assert behavior["continued_env_steps"] == 200 and behavior["in_band"] is False
+    assert behavior["trained_env_steps"] == 400 + 200
+    assert behavior["continued_from"].startswith("hopper-source-tiny-s0-")
+    assert behavior["policy_file"] != behavior["continued_from"]
+    assert whole.source.metadata["make"]["config"]["source_training"]["continue_steps"] == 200
+    assert "(200 of them a continuation)" in summary.behaviour_level(whole.source.metadata)
+
+    # interrupted after the first segment (a run asked for 100 only), then asked for 200: it
+    # trains the second segment only and ends with the same policy and data
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "b"))
+    make_datasets(TASK, preset="tiny", seed=0, config=_continued(100))
+    resumed = make_datasets(TASK, preset="tiny", seed=0, config=_continued(200))
+    assert resumed.built[0] == "source policy (continued, 200 more env steps)"
+    assert resumed.source.checksum() == whole.source.checksum()
+    assert resumed.target.checksum() == whole.target.checksum()  # warm-started from the same policy
+
+    # the base policy keeps its own name and data: a continuation never replaces it
+    base = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    assert base.built == ["source data", "target policy", "target data"]
+    assert base.source.checksum() != whole.source.checksum()
+    assert base.source_path != whole.source_path
+
+
+def test_a_policy_in_its_band_is_not_continued(data_dir):
+    wide = dataclasses.replace(_continued(200), source_band=1_000.0)  # any return is in the band
+    made = make_datasets(TASK, preset="tiny", seed=0, config=wide)
+    assert made.built[0] == "source policy" and "continued" not in " ".join(made.built)
+    assert made.source.metadata["behavior"]["in_band"] is True
+    assert "continued_env_steps" not in made.source.metadata["behavior"]
+
+
+def test_a_shipped_policy_is_copied_into_the_store_and_collects_the_same(data_dir, tmp_path, monkeypatch):
+    from mobody.data import make
+
+    first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    for domain in ("source", "target"):
+        stored = make._Build(TASK, "tiny", 0, TINY, False, None)._policy_path(domain)
+        (shipped / stored.name).write_bytes(make.actor_only(stored))
+        assert (shipped / stored.name).stat().st_size < stored.stat().st_size / 3
+    monkeypatch.setattr(make, "SHIPPED_POLICIES", shipped)
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "fresh-store"))
+    copied = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    assert copied.built == [
+        "source policy (copied from the shipped one)",
+        "source data",
+        "target policy (copied from the shipped one)",
+        "target data",
+    ]
+    assert copied.source.checksum() == first.source.checksum()
+    assert copied.target.checksum() == first.target.checksum()
+    assert copied.source.metadata["behavior"]["actor_only"] is True
+    assert "shipped with mobody" in summary.behaviour_level(copied.source.metadata)
+    # --force trains anew instead of copying
+    forced = make_datasets(TASK, preset="tiny", seed=0, config=TINY, force=True)
+    assert forced.built == ["source policy", "source data", "target policy", "target data"]
+
+
+def test_the_demo_preset_shares_the_medium_policies_and_ships_them_for_the_demo_task():
+    from mobody.cli.demo import DEMO_TASK
+    from mobody.data import make
+
+    for domain in ("source", "target"):
+        assert make.policy_name("demo", 0, make.PRESETS["demo"], domain) == "medium-s0"
+        build = make._Build(DEMO_TASK, "demo", 0, make.PRESETS["demo"], False, None)
+        shipped = make.shipped_policy(build._policy_path(domain))
+        assert shipped is not None, f"no shipped {domain} policy for {DEMO_TASK}"
+        _, behavior = make._load_policy(build.agent(domain), shipped)
+        assert behavior["in_band"] is True and behavior["actor_only"] is True
+    assert make.dataset_name("demo", 0, make.PRESETS["demo"]) == "demo-s0"
+
+
+def test_cli_make_continue_options(data_dir, capsys):
+    assert main(["data", "make", TASK, "--preset", "smoke", "--continue-segment", "10"]) == 2
+    assert "needs --source-continue-steps" in capsys.readouterr().err
+    assert main(["data", "make", TASK, "--preset", "smoke", "--target-continue-steps", "0"]) == 2
+    assert "--target-continue-steps 0" in capsys.readouterr().err
+    assert not data_dir.exists()  # refused before anything is written
+
+
 def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, capsys):
     argv = ["data", "make", TASK, "--preset", "quick", "--source-size", "500", "--target-size", "200"]
     argv += ["--source-steps", "300", "--target-steps", "100"]
@@ -156,7 +252,7 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     # 300 SAC steps cannot reach the medium band: said loudly, with the band and the budget
     err = " ".join(captured.err.split())
     assert "warning: the source data's behaviour policy at normalized" in err and "MISSED its band" in err
-    assert "--source-steps budget trains a new policy" in err
+    assert "--source-continue-steps N trains this policy on toward the band (resumable" in err
     assert "source: 500 transitions" in out and "target: 200 transitions" in out
     # not the quick preset's own sizes and budgets: a name of its own, printed for --data
     name = re.search(r"dataset pair (quick-s0-[0-9a-f]{8})", out).group(1)

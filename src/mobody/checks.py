@@ -22,9 +22,11 @@ class ConfigError(MobodyError):
     """A config value out of its range (one line, names the option)."""
 
 
-ZERO_ALLOWED_INTS = ("seed", "starts", "random_steps", "dara_steps", "rollout_length", "model_batch")
+ZERO_ALLOWED_INTS = (
+    "seed", "starts", "random_steps", "dara_steps", "rollout_length", "model_batch", "continue_steps"
+)  # fmt: skip
 """Integer fields (by name ending) that may be 0 (off: no such rollouts, no model rows, no
-classifier steps); every other integer must be at least 1."""
+classifier steps, no continuation); every other integer must be at least 1."""
 
 NON_NEGATIVE_FLOATS = ("weight", "coef", "penalty", "clip", "noise", "std", "band", "filter", "eta", "alpha")
 """Float fields (by name ending) that may be 0 but not negative (loss weights, noise, clips)."""

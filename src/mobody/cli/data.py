@@ -21,7 +21,8 @@ class DataMake:
 
     task: tyro.conf.Positional[str]
     preset: str = "medium"
-    """medium (1M source / 5k target, policies at D4RL/ODRL medium level) or quick (small, minutes)."""
+    """medium (1M source / 5k target, policies at D4RL/ODRL medium level), demo (medium policies,
+    50k source rows), quick (small, minutes) or smoke (random behaviour, for tests)."""
     seed: int = 0
     """Seed of training and collection: same seed, same dataset."""
     source_size: int | None = None
@@ -32,6 +33,13 @@ class DataMake:
     """Step budget of the source behaviour policy's training (default: the preset's)."""
     target_steps: int | None = None
     """Step budget of the target behaviour policy's training (default: the preset's)."""
+    source_continue_steps: int | None = None
+    """Train a source behaviour policy that ended its budget outside its band on for up to this
+    many more env steps toward the band (in saved segments: a rerun resumes)."""
+    target_continue_steps: int | None = None
+    """The same for the target behaviour policy."""
+    continue_segment: int | None = None
+    """Env steps per saved segment of a continuation (default 50,000)."""
     warm_start: bool | None = None
     """Start the target behaviour policy from the source one (default: the preset's; medium and
     quick do, smoke does not)."""
@@ -45,20 +53,28 @@ class DataMake:
         if self.preset not in PRESETS:
             raise MobodyError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}")
         config = PRESETS[self.preset]
-        counts = ("source_size", "target_size", "source_steps", "target_steps")
+        counts = ("source_size", "target_size", "source_steps", "target_steps", "continue_segment")
+        counts += ("source_continue_steps", "target_continue_steps")
         given = {name: getattr(self, name) for name in counts if getattr(self, name) is not None}
         bad = [f"--{name.replace('_', '-')} {value}" for name, value in given.items() if value < 1]
         if bad:
             raise MobodyError(f"sizes and step budgets must be at least 1 ({', '.join(bad)})")
+        continuing = self.source_continue_steps or self.target_continue_steps
+        if self.continue_segment is not None and not continuing:
+            raise MobodyError("--continue-segment needs --source-continue-steps or --target-continue-steps")
         overrides = {}
         for name in ("source_size", "target_size"):
             if getattr(self, name) is not None:
                 overrides[name] = getattr(self, name)
-        for name, field in (("source_steps", "source_training"), ("target_steps", "target_training")):
-            if getattr(self, name) is not None:
-                overrides[field] = dataclasses.replace(
-                    getattr(config, field), max_env_steps=getattr(self, name)
-                )
+        for domain in ("source", "target"):
+            training = getattr(config, f"{domain}_training")
+            changes = {"max_env_steps": getattr(self, f"{domain}_steps")}
+            changes["continue_steps"] = getattr(self, f"{domain}_continue_steps")
+            if changes["continue_steps"] is not None:
+                changes["continue_segment"] = self.continue_segment
+            changes = {key: value for key, value in changes.items() if value is not None}
+            if changes:
+                overrides[f"{domain}_training"] = dataclasses.replace(training, **changes)
         if self.warm_start is not None:
             overrides["warm_start"] = self.warm_start
         return dataclasses.replace(config, **overrides)
@@ -93,9 +109,9 @@ class DataMake:
             if behavior and not behavior.get("in_band", True):
                 err_console.print(
                     f"[bold yellow]warning:[/] the {domain} data's {behaviour_level(dataset.metadata)};"
-                    " it is not the level asked for (the closest checkpoint was kept). A larger"
-                    f" --{domain}-steps budget trains a new policy toward the band"
-                    " (a dataset of its own name).",
+                    " it is not the level asked for (the closest checkpoint was kept)."
+                    f" --{domain}-continue-steps N trains this policy on toward the band (resumable;"
+                    " the data gets a name of its own).",
                     highlight=False,
                 )
         console.print(f"built: {', '.join(made.built) or 'nothing (all in the store; --force rebuilds)'}")

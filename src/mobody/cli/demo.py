@@ -11,6 +11,7 @@ from rich.table import Table
 from mobody.algos import ALGORITHMS
 from mobody.cli.bench import grid_options, print_outcomes
 from mobody.cli.common import console, err_console
+from mobody.data.make import PRESETS as DATA_PRESETS
 from mobody.errors import MobodyError
 
 DEMO_TASK = "halfcheetah-gravity-5.0"
@@ -18,15 +19,18 @@ DEMO_TASK = "halfcheetah-gravity-5.0"
 BaselineName = Literal[tuple(name for name in ALGORITHMS if name != "mobody")]
 """Every registered algorithm but MOBODY."""
 
+DataPreset = Literal[tuple(DATA_PRESETS)]
+
 
 @dataclasses.dataclass(frozen=True)
 class Demo:
-    """Build quick datasets for one task, train MOBODY and a baseline at a small budget, compare them."""
+    """Build medium-level datasets for one task, train MOBODY and two baselines at a small budget,
+    compare them."""
 
     task: str = DEMO_TASK
-    """Task (a large gravity shift by default)."""
-    baseline: BaselineName = "td3bc"
-    """The baseline trained next to MOBODY."""
+    """Task (a large gravity shift by default; its behaviour policies ship with mobody)."""
+    baselines: tuple[BaselineName, ...] = ("td3bc", "dara")
+    """The baselines trained next to MOBODY."""
     steps: int = 20_000
     """Gradient steps per algorithm."""
     out: str = "mobody-demo"
@@ -34,6 +38,9 @@ class Demo:
     dynamics_epochs: int = 20
     """Epochs of MOBODY's dynamics training (a cap; the full method trains to early stopping).
     20 took the target-holdout MSE from 3.2 (4 epochs) to 1.3 on the default task, in 5.6 min."""
+    data_preset: DataPreset = "demo"
+    """demo: medium-level behaviour policies (shipped for the default task, else trained: about an
+    hour on 2 cores), 50k source + 5k target rows; quick: SAC trained for minutes, a lower level."""
     workers: int | None = None
     """Cells at once (default: one per two CPU cores)."""
 
@@ -44,23 +51,44 @@ class Demo:
         from mobody.bench.report import write_report
         from mobody.bench.results import ResultsDir
         from mobody.bench.runner import run_grid
+        from mobody.data.make import PRESETS, has_shipped_policies, make_datasets
+        from mobody.data.summary import behaviour_level
         from mobody.envs import get_task
+        from mobody.progress import phase_bars
 
         if self.steps < 1_000 or self.dynamics_epochs < 1:
             raise MobodyError("--steps must be at least 1,000 and --dynamics-epochs at least 1")
+        baselines = list(dict.fromkeys(self.baselines))
+        if not baselines:
+            raise MobodyError("--baselines needs at least one algorithm")
         start = time.perf_counter()
         task = get_task(self.task).name
+        data = PRESETS[self.data_preset]
         err_console.print(
-            f"mobody demo: {self.baseline} and MOBODY on {task}, {self.steps} steps each, on quick datasets"
-            " (50k source + 5k target transitions, built locally on the first run)",
+            f"mobody demo: MOBODY, {', '.join(baselines)} on {task}, {self.steps} steps each; data:"
+            f" {data.source_size // 1000}k source + {data.target_size // 1000}k target transitions"
+            f" ({self.data_preset} preset, collected on the first run)",
             highlight=False,
         )
+        if self.data_preset == "demo" and not has_shipped_policies(task, self.data_preset):
+            err_console.print(
+                f"[bold yellow]note:[/] no behaviour policies ship for {task}: training medium-level"
+                " SAC policies first (about an hour on 2 cores; --data-preset quick takes minutes,"
+                " at a lower level)",
+                highlight=False,
+            )
+        with phase_bars(err_console) as reporter:
+            made = make_datasets(task, self.data_preset, 0, reporter=reporter)
+        levels = {
+            domain: behaviour_level(dataset.metadata) or "no behaviour record"
+            for domain, dataset in (("source", made.source), ("target", made.target))
+        }
         options = grid_options(
-            "default", "quick", None, self.steps, max(1_000, self.steps // 4), 5, 10,
+            "default", self.data_preset, None, self.steps, max(1_000, self.steps // 4), 5, 10,
             (f"mobody.dynamics.max-epochs={self.dynamics_epochs}",),
         )  # fmt: skip
         outcomes = run_grid(
-            self.out, expand([self.baseline, "mobody"], [task], [0]), options, "local", self.workers,
+            self.out, expand([*baselines, "mobody"], [task], [0]), options, "local", self.workers,
             console=err_console,
         )  # fmt: skip
         status = print_outcomes(outcomes)
@@ -90,6 +118,8 @@ class Demo:
                 f"{record['timings']['cell_wall_seconds']:.0f} s",
             )
         console.print(table)
+        for domain, level in levels.items():
+            console.print(f"{domain} data: {level}", highlight=False)
         console.print(
             f"report: {written['html']}\ntotal time {time.perf_counter() - start:.0f} s", highlight=False
         )

@@ -43,6 +43,20 @@ class BehaviorConfig(Checked):
     """SAC mini-batch."""
     sac: sac.Config = dataclasses.field(default_factory=sac.Config)
     """SAC hyperparameters."""
+    continue_steps: int = 0
+    """Further env steps for a policy that ended its budget outside its band: trained on from it
+    (warm start, fresh replay buffer) toward the band, in segments of `continue_segment` steps,
+    each saved, so a rerun resumes from the last finished one (`mobody data make --continue-steps`)."""
+    continue_segment: int = 50_000
+    """Env steps per saved segment of a continuation."""
+
+    def identity(self) -> dict:
+        """What determines the policy this trains: every field, the continuation only when asked
+        for (so names of policies trained before it existed do not change)."""
+        fields = dataclasses.asdict(self)
+        if self.continue_steps == 0:
+            del fields["continue_steps"], fields["continue_segment"]
+        return fields
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,6 +13,12 @@ What "medium" means here (also written into every dataset's metadata):
 Datasets are collected with sampled actions, exactly `size` transitions. Behaviour policies
 are saved beside the datasets; when one exists, `make` only re-collects (minutes). Same seed,
 same machine -> the same dataset (checksum).
+
+A few behaviour policies ship with mobody (`SHIPPED_POLICIES`, the demo task's medium-level
+pair): a build that finds no policy in the store copies the shipped one in and only collects.
+They are what `mobody data make TASK --force` would train (`scripts/ship_policies.py` rebuilds
+them). A policy that ends its budget outside its band can be trained on toward it with
+`BehaviorConfig.continue_steps` (resumable, see `_Build.policy`).
 """
 
 from __future__ import annotations
@@ -71,6 +77,8 @@ PRESETS = {
         warm_start=False,
         num_envs=4,
     ),
+    # the demo's data: medium-level policies (shipped for the demo task), 50k source rows
+    "demo": MakeConfig(source_size=50_000, target_size=5_000),
     "quick": MakeConfig(
         source_size=50_000,
         target_size=5_000,
@@ -134,8 +142,15 @@ Reporter = Callable[[str, int, int, str], None]
 """reporter(phase, done, total, info): progress of one phase."""
 
 
-def _short_hash(value) -> str:
-    return store.content_key(dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value)[:8]
+def _short_hash(identity: dict) -> str:
+    return store.content_key(identity)[:8]
+
+
+def _config_identity(config: MakeConfig) -> dict:
+    fields = dataclasses.asdict(config)
+    fields["source_training"] = config.source_training.identity()
+    fields["target_training"] = config.target_training.identity()
+    return fields
 
 
 def dataset_name(preset: str, seed: int, config: MakeConfig) -> str:
@@ -143,25 +158,48 @@ def dataset_name(preset: str, seed: int, config: MakeConfig) -> str:
     config, else `<preset>-s<seed>-<hash of the config>` (a size, budget, band or warm start that
     differs from the preset's names different data; metadata `make_config` spells it out)."""
     base = PRESETS.get(preset)
-    return f"{preset}-s{seed}" if config == base else f"{preset}-s{seed}-{_short_hash(config)}"
+    if config == base:
+        return f"{preset}-s{seed}"
+    return f"{preset}-s{seed}-{_short_hash(_config_identity(config))}"
+
+
+def _policy_identity(config: MakeConfig, domain: str) -> dict:
+    """What determines a behaviour policy: its training, its selection band, and for a
+    warm-started target policy the source policy's."""
+    source = {"training": config.source_training.identity(), "band": config.source_band}
+    if domain == "source":
+        return source
+    target = {"training": config.target_training.identity(), "score": config.target_score}
+    target |= {"band": config.target_band, "warm_start": config.warm_start}
+    return target | ({"source": source} if config.warm_start else {})
 
 
 def policy_name(preset: str, seed: int, config: MakeConfig, domain: str) -> str:
-    """The store name of a behaviour policy: what determines it (its training, its selection band,
-    and for a warm-started target policy the source policy's) is hashed in when it differs from the
-    preset's, so a policy trained on another budget is never reused by mistake."""
+    """The store name of a behaviour policy: `<preset>-s<seed>` after the first preset whose
+    policies are the same (the demo preset's are medium's: one policy, trained or shipped once),
+    else `<preset>-s<seed>-<hash of its identity>`, so a policy trained on another budget is never
+    reused by mistake."""
+    identity = _policy_identity(config, domain)
+    for name, base in PRESETS.items():
+        if _policy_identity(base, domain) == identity:
+            return f"{name}-s{seed}"
+    return f"{preset}-s{seed}-{_short_hash(identity)}"
 
-    def identity(c: MakeConfig) -> dict:
-        source = {"training": dataclasses.asdict(c.source_training), "band": c.source_band}
-        if domain == "source":
-            return source
-        target = {"training": dataclasses.asdict(c.target_training), "score": c.target_score}
-        target |= {"band": c.target_band, "warm_start": c.warm_start}
-        return target | ({"source": source} if c.warm_start else {})
 
-    base = PRESETS.get(preset)
-    same = base is not None and identity(config) == identity(base)
-    return f"{preset}-s{seed}" if same else f"{preset}-s{seed}-{_short_hash(identity(config))}"
+SHIPPED_POLICIES = Path(__file__).parent / "policies"
+"""Behaviour policies that come with mobody, named like their store files (actor only)."""
+
+
+def has_shipped_policies(task: str, preset: str, seed: int = 0) -> bool:
+    """Whether mobody ships both behaviour policies the preset's build of `task` needs."""
+    build = _Build(get_task(task).name, preset, seed, PRESETS[preset], False, None)
+    return all(shipped_policy(build._policy_path(domain)) is not None for domain in ("source", "target"))
+
+
+def shipped_policy(store_path: Path) -> Path | None:
+    """The shipped copy of the behaviour policy stored at `store_path`, if mobody has one."""
+    path = SHIPPED_POLICIES / store_path.name
+    return path if path.is_file() else None
 
 
 def make_datasets(
@@ -229,32 +267,105 @@ class _Build:
             return None
         return lambda done, total, info="": self.reporter(phase, done, total, info)
 
-    def _policy_path(self, domain: str) -> Path:
+    def _policy_path(self, domain: str, config: MakeConfig | None = None) -> Path:
         spec = get_task(self.task)
-        name = policy_name(self.preset, self.seed, self.config, domain)
+        name = policy_name(self.preset, self.seed, config or self.config, domain)
         return store.policy_path(spec.name, spec.robot, domain, name)
+
+    def agent(self, domain: str) -> sac.SAC:
+        spec = get_task(self.task).robot_spec
+        return sac.SAC(self._training(domain).sac, spec.obs_dim, spec.act_dim)
 
     def has_policy(self, domain: str) -> bool:
         return self._policy_path(domain).exists() and not self.force
 
     def policy(self, domain: str, warm_start: sac.State | None = None) -> tuple[sac.State, dict]:
-        """The behaviour policy of one domain: loaded from the store, or trained and saved (under
-        the policy file's lock, so two builds train it once)."""
-        with store.entry_lock(self._policy_path(domain)):
-            return self._policy(domain, warm_start)
+        """The behaviour policy of one domain: loaded from the store, copied from the shipped ones,
+        or trained and saved (under the policy file's lock, so two builds train it once).
+
+        With `continue_steps` > 0 it is the policy of the same training without them, trained on
+        toward its band when it missed it: segment after segment of `continue_segment` env steps,
+        each warm-started from the one before and saved under its own name (the continuation so
+        far), so a rerun after a kill resumes from the last saved segment and ends where an
+        uninterrupted run ends. It stops at the first segment that reaches the band.
+        """
+        training = self._training(domain)
+        if training.continue_steps == 0:
+            with store.entry_lock(self._policy_path(domain)):
+                return self._policy(domain, warm_start)
+        base = self._with_continuation(domain, 0)
+        state, behavior = dataclasses.replace(self, config=base).policy(domain, warm_start)
+        previous = self._policy_path(domain, base)
+        segment, total = training.continue_segment, training.continue_steps
+        for done in range(segment, total + segment, segment):
+            if behavior["in_band"]:
+                break
+            path = self._policy_path(domain, self._with_continuation(domain, min(done, total)))
+            with store.entry_lock(path):
+                state, behavior = self._continued(domain, path, previous, state, behavior)
+            previous = path
+        return state, behavior
+
+    def _with_continuation(self, domain: str, steps: int) -> MakeConfig:
+        field = "source_training" if domain == "source" else "target_training"
+        training = dataclasses.replace(self._training(domain), continue_steps=steps)
+        return dataclasses.replace(self.config, **{field: training})
+
+    def _continued(self, domain, path, previous, state, behavior) -> tuple[sac.State, dict]:
+        """One saved segment of a continuation, trained on from the policy saved at `previous`
+        (loaded instead when a run before this one finished it)."""
+        spec = get_task(self.task)
+        training = self._training(domain)
+        agent = self.agent(domain)
+        if path.exists() and not self.force:
+            return _load_policy(agent, path)
+        level = self._level(domain)
+        done = behavior.get("continued_env_steps", 0)
+        steps = min(training.continue_segment, training.continue_steps - done)
+        progress = self._report(f"{domain} policy (continued)")
+        result = train_behavior(
+            spec.name,
+            domain,
+            level,
+            dataclasses.replace(training, max_env_steps=steps, continue_steps=0),
+            self._seed(domain) + done + steps,  # each segment its own noise
+            warm_start=state,
+            progress=None if progress is None else _training_progress(progress, steps),
+        )
+        done += steps
+        continued = _behavior_metadata(result, level, spec.name, domain, True)
+        continued |= {
+            "warm_started_from_source": behavior.get("warm_started_from_source", False),
+            "continued_from": previous.name,
+            "continued_env_steps": done,
+            "trained_env_steps": behavior.get("trained_env_steps", 0) + result.env_steps,
+            "training_seconds": behavior.get("training_seconds", 0.0) + result.seconds,
+            "checkpoint_env_steps": behavior.get("trained_env_steps", 0) + result.chosen.env_steps,
+        }
+        _save_policy(result.state, continued, path)
+        self.built.append(f"{domain} policy (continued, {done} more env steps)")
+        return result.state, _with_file(continued, path)
+
+    def _level(self, domain: str) -> Level:
+        spec = get_task(self.task)
+        if domain == "source":
+            return source_level(spec.robot, self.config)
+        return target_level(spec.name, self.config)
 
     def _policy(self, domain: str, warm_start: sac.State | None) -> tuple[sac.State, dict]:
         spec = get_task(self.task)
         training = self._training(domain)
-        agent = sac.SAC(training.sac, spec.robot_spec.obs_dim, spec.robot_spec.act_dim)
+        agent = self.agent(domain)
         path = self._policy_path(domain)
         if self.has_policy(domain):
             return _load_policy(agent, path)
-        level = (
-            source_level(spec.robot, self.config)
-            if domain == "source"
-            else target_level(spec.name, self.config)
-        )
+        shipped = None if self.force else shipped_policy(path)
+        if shipped is not None:
+            with store.atomic_path(path) as tmp:
+                tmp.write_bytes(shipped.read_bytes())
+            self.built.append(f"{domain} policy (copied from the shipped one)")
+            return _load_policy(agent, path)
+        level = self._level(domain)
         progress = self._report(f"{domain} policy")
         result = train_behavior(
             spec.name,
@@ -268,7 +379,7 @@ class _Build:
         behavior = _behavior_metadata(result, level, spec.name, domain, warm_start is not None)
         _save_policy(result.state, behavior, path)
         self.built.append(f"{domain} policy")
-        return result.state, behavior
+        return result.state, _with_file(behavior, path)
 
     def collect(self, domain: str, state: sac.State, behavior: dict, name: str, path: Path) -> Dataset:
         size = self.config.source_size if domain == "source" else self.config.target_size
@@ -338,10 +449,36 @@ def _load_policy(agent: sac.SAC, path: Path) -> tuple[sac.State, dict]:
 
     try:
         payload = flax.serialization.msgpack_restore(path.read_bytes())
-        state = flax.serialization.from_state_dict(agent.init(jax.random.PRNGKey(0)), payload["state"])
+        fresh = agent.init(jax.random.PRNGKey(0))
+        if "state" in payload:
+            state = flax.serialization.from_state_dict(fresh, payload["state"])
+        else:  # an actor-only (shipped) policy: what collects data; critics start fresh
+            actor = flax.serialization.from_state_dict(fresh.actor_params, payload["actor_params"])
+            state = fresh.replace(actor_params=actor)
+        behavior = json.loads(payload["behavior"])
     except Exception as error:  # a file we did not write, or another network size
         raise MobodyError(f"{path}: not a behaviour policy for this task and config ({error})") from None
-    return state, json.loads(payload["behavior"])
+    return state, _with_file(behavior, path)
+
+
+def _with_file(behavior: dict, path: Path) -> dict:
+    """The policy's metadata with the file it is stored in and that file's sha256 (what the data's
+    metadata records of the policy that collected it)."""
+    import hashlib
+
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return behavior | {"policy_file": path.name, "policy_sha256": digest}
+
+
+def actor_only(path: Path) -> bytes:
+    """The bytes of an actor-only copy of the behaviour policy saved at `path` (what ships: the
+    actor is what collects; a tenth of the full training state)."""
+    import json
+
+    payload = flax.serialization.msgpack_restore(path.read_bytes())
+    behavior = json.loads(payload["behavior"]) | {"actor_only": True}
+    slim = {"actor_params": payload["state"]["actor_params"], "behavior": json.dumps(behavior)}
+    return flax.serialization.msgpack_serialize(slim)
 
 
 def _collect(task, domain, state, training, size, num_envs, seed, behavior, progress) -> Dataset:

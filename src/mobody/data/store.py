@@ -24,7 +24,7 @@ from mobody.errors import MobodyError
 NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 """A store entry's name: letters, digits, '.', '_', '-' (no separator, no '..'), 100 at most."""
 
-MADE_NAME_PATTERN = re.compile(r"(medium|quick|smoke)-s\d+(-[0-9a-f]{8})?")
+MADE_NAME_PATTERN = re.compile(r"(medium|demo|quick|smoke)-s\d+(-[0-9a-f]{8})?")
 """Names `mobody data make` gives (`make.dataset_name`): reserved for it."""
 
 

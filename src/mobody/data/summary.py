@@ -68,8 +68,12 @@ def behaviour_level(metadata: dict) -> str | None:
         return 100.0 * (value - random) / (expert - random)
 
     verdict = "in its band" if behavior.get("in_band") else "MISSED its band"
+    continued = behavior.get("continued_env_steps", 0)
+    notes = [f"{continued} of them a continuation" if continued else ""]
+    notes.append("policy shipped with mobody" if behavior.get("actor_only") else "")
+    notes = "; ".join(note for note in notes if note)
     return (
         f"behaviour policy at normalized {normalized(behavior['return']):.1f}, {verdict}"
         f" [{normalized(low):.1f}, {normalized(high):.1f}] after {behavior.get('trained_env_steps', 0)}"
-        " env steps of training"
+        " env steps of training" + (f" ({notes})" if notes else "")
     )
