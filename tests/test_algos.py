@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, bosa, cql, dara, iql, mobody, mopo, srpo, td3bc
+from mobody.algos import ALGORITHMS, bosa, cql, dara, iql, mobody, mopo, reag, srpo, td3bc
 from mobody.algos.base import Spec, concat
 from mobody.train import buffers_from
 
@@ -34,6 +34,7 @@ SMALL = {
         discriminator_batch=8,
     ),
     "cql": dataclasses.replace(ALGORITHMS["cql"].smoke(cql.Config()), source_batch=8, target_batch=8),
+    "reag": dataclasses.replace(reag.smoke(reag.Config()), batch_size=4),
 }
 
 
@@ -48,10 +49,21 @@ def random_rows(n: int, seed: int) -> dict:
     }
 
 
+def random_windows(n: int, length: int, seed: int) -> dict:
+    """`n` windows of `length` rows (a window draw), the last row of each padding."""
+    rows = random_rows(n * length, seed)
+    windows = {k: v.reshape(n, length, *v.shape[1:]) for k, v in rows.items()}
+    rtg = jnp.asarray(np.random.default_rng(seed).normal(size=(n, length)), jnp.float32)
+    timesteps = jnp.tile(jnp.arange(length, dtype=jnp.int32), (n, 1))
+    mask = jnp.ones((n, length)).at[:, -1].set(0.0)
+    return windows | {"rtg": rtg, "timesteps": timesteps, "mask": mask}
+
+
 def batch_for(algo, config, seed=0) -> dict:
-    return {
-        name: random_rows(size, seed + i) for i, (name, (_, size)) in enumerate(algo.draws(config).items())
-    }
+    batch = {}
+    for i, (name, (_, size, *window)) in enumerate(algo.draws(config).items()):
+        batch[name] = random_windows(size, window[0], seed + i) if window else random_rows(size, seed + i)
+    return batch
 
 
 def test_expectile_loss_matches_numpy():
@@ -230,7 +242,10 @@ def test_every_parameter_receives_a_gradient(name):
     assert params
     # IQL's MSE actor never trains the log-std head (top-level Dense_1; ODRL form); all else must move
     log_std_head = "actor_params['params']['Dense_1']"
-    unchanged = [p for p, old, new in params if np.allclose(old, new) and log_std_head not in p]
+    # an attention key bias adds the same amount to every score of a query: softmax ignores it
+    key_bias = "['key']['bias']"
+    exempt = (log_std_head, key_bias)
+    unchanged = [p for p, old, new in params if np.allclose(old, new) and not any(e in p for e in exempt)]
     assert not unchanged, unchanged
 
 

@@ -84,7 +84,7 @@ def test_named_grids_and_parsing():
         "mobody-hopper-gravity-0.5-s1",
     ]
     with pytest.raises(MobodyError, match="unknown algorithm"):
-        expand(["reag"], ["hopper-gravity-0.5"], [0])
+        expand(["nosuchalgo"], ["hopper-gravity-0.5"], [0])
     with pytest.raises(MobodyError, match="integers"):
         parse_seeds("0,x")
     with pytest.raises(MobodyError, match="unknown grid"):
@@ -184,7 +184,7 @@ def test_grid_runs_resumes_and_reports(store):
 
 def test_bench_run_cli_errors(store, capsys):
     assert main(["bench", "run", "--algos", "td3bc", "--tasks", "hopper-gravity-9"]) == 2
-    assert main(["bench", "run", "--algos", "reag", "--tasks", TASK]) == 2
+    assert main(["bench", "run", "--algos", "nosuchalgo", "--tasks", TASK]) == 2
     assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "iql.expectile=0.9"]) == 2
     out = str(store / "r")
     assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--out", out,

@@ -11,7 +11,7 @@ import flax.struct
 import pytest
 
 from mobody.algos import ALGORITHMS, Algorithm, from_module
-from mobody.algos.protocol import DEFAULTS, OPTIONAL, REQUIRED, hook_parameters
+from mobody.algos.protocol import DEFAULTS, MODULE_DEFAULTS, OPTIONAL, REQUIRED, hook_parameters
 from mobody.artifacts import Artifact
 from mobody.checks import Checked
 from mobody.cli import main
@@ -36,7 +36,7 @@ def test_registered_module_follows_the_protocol(name):
     # what the engine calls works on the default config
     config = module.Config()
     draws = algo.draws(config)
-    assert draws and all(isinstance(b, str) and n > 0 for b, n in draws.values())
+    assert draws and all(isinstance(b, str) and n > 0 for b, n, *_ in draws.values())
     assert dataclasses.is_dataclass(algo.smoke(config)) and isinstance(algo.smoke(config), module.Config)
     for artifact in algo.artifacts(config).values():
         assert isinstance(artifact, Artifact)
@@ -49,8 +49,12 @@ def test_registered_module_follows_the_protocol(name):
 def test_defaults_fill_missing_optional_hooks_and_missing_required_ones_are_refused():
     bare = types.SimpleNamespace(**{hook: object() for hook in REQUIRED})
     algo = from_module(bare)
-    for hook in OPTIONAL:
+    for hook in DEFAULTS:
         assert getattr(algo, hook) is DEFAULTS[hook]
+    # act_in_episode defaults to act, the context passed through
+    bare.act = lambda config, spec, state, observations: observations * 2
+    context, actions = from_module(bare).act_in_episode(None, None, None, "ctx", 3, 0)
+    assert (context, actions) == ("ctx", 6)
     assert algo.period(None) is None and algo.artifacts(None) == {}
     for hook in ("update", "Config"):
         incomplete = types.SimpleNamespace(**{h: object() for h in REQUIRED if h != hook})
@@ -61,7 +65,7 @@ def test_defaults_fill_missing_optional_hooks_and_missing_required_ones_are_refu
 def test_every_protocol_hook_is_documented():
     for hook in HOOKS:
         assert inspect.getdoc(getattr(Algorithm, hook)), hook
-    assert set(DEFAULTS) == set(OPTIONAL)
+    assert set(DEFAULTS) | set(MODULE_DEFAULTS) == set(OPTIONAL) and not set(DEFAULTS) & set(MODULE_DEFAULTS)
 
 
 def test_train_help_lists_every_registered_algorithm_and_its_options(capsys):

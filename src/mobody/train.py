@@ -44,7 +44,7 @@ from mobody.data.dataset import Dataset
 from mobody.data.store import atomic_path, read_json_object
 from mobody.envs import get_task, normalized_score
 from mobody.errors import MobodyError
-from mobody.evaluate import VectorRollout
+from mobody.evaluate import EpisodePolicy, VectorRollout
 from mobody.locks import exclusive_lock
 from mobody.versions import package_versions
 
@@ -145,10 +145,13 @@ def make_step(algo, config, spec: Spec) -> Callable:
     def sample(buffers, key):
         keys = jax.random.split(key, len(draws))
         batch = {}
-        for k, (name, (buffer, size)) in zip(keys, draws.items(), strict=True):
+        for k, (name, (buffer, size, *window)) in zip(keys, draws.items(), strict=True):
             arrays = buffers[buffer]
             rows = jax.random.randint(k, (size,), 0, arrays["rewards"].shape[0])
-            batch[name] = {field: array[rows] for field, array in arrays.items()}
+            if window:
+                batch[name] = windows_at(arrays, rows, window[0])
+            else:
+                batch[name] = {field: array[rows] for field, array in arrays.items()}
         return batch
 
     def step(state, buffers, key):
@@ -156,6 +159,18 @@ def make_step(algo, config, spec: Spec) -> Callable:
         return algo.update(config, spec, state, sample(buffers, sample_key), update_key)
 
     return step
+
+
+def windows_at(arrays: dict, starts: jax.Array, length: int) -> dict:
+    """The windows of `length` consecutive rows from each start, cut at the end of the start's
+    episode (`arrays["episode_last"]`, the index of its last row): every field (rows, length, ...)
+    and `mask` (rows, length), 1 on rows of the episode, 0 on the padding after its end (which
+    repeats the episode's last row)."""
+    last = arrays["episode_last"][starts][:, None]
+    index = starts[:, None] + jnp.arange(length)
+    mask = index <= last
+    index = jnp.minimum(index, last)
+    return {field: array[index] for field, array in arrays.items()} | {"mask": mask.astype(jnp.float32)}
 
 
 def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
@@ -210,6 +225,18 @@ def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
         return state, jax.tree.map(jnp.mean, metrics)
 
     return jax.jit(chunk)
+
+
+def episode_policy(algo, config, spec: Spec) -> Callable:
+    """state -> the `EpisodePolicy` evaluation runs: the algorithm's `episode_start` and
+    `act_in_episode` hooks, each jitted once (a context such as a Decision Transformer's last
+    steps stays on the device between calls; for the others it is empty and `act` decides)."""
+    algo = from_module(algo)
+    start = jax.jit(lambda state, obs: algo.episode_start(config, spec, state, obs))
+    step = jax.jit(
+        lambda state, context, obs, rewards: algo.act_in_episode(config, spec, state, context, obs, rewards)
+    )
+    return lambda state: EpisodePolicy(state, start, step)
 
 
 def describe_datasets(datasets: dict[str, Dataset]) -> dict:
@@ -424,7 +451,7 @@ class Run:
         buffers = self.algo.setup(self.config, self.spec, buffers, models, jax.random.fold_in(key, 7))
         state = self.algo.attach(self.config, self.spec, state, models)
         chunks: dict[int, Callable] = {}
-        policy = jax.jit(lambda s, obs: self.algo.act(self.config, self.spec, s, obs))
+        policy = episode_policy(self.algo, self.config, self.spec)
         # metric prefix -> envs: the target domain always, the source one with `source_eval`
         evaluator = {"": VectorRollout(self.task, "target", train.eval_episodes)}
         if train.source_eval:
@@ -539,13 +566,9 @@ class Run:
 
     def _evaluate(self, policy, state, evaluator: dict[str, VectorRollout], step: int, timings: dict):
         start = time.perf_counter()
-
-        def act(obs):
-            return np.asarray(policy(state, jnp.asarray(obs, jnp.float32)))
-
         evaluation = {}
         for prefix, envs in evaluator.items():
-            returns = envs.returns(act, seed=self.train_config.seed + 100 + step)
+            returns = envs.returns(policy(state), seed=self.train_config.seed + 100 + step)
             evaluation[f"{prefix}eval_return"] = float(np.mean(returns))
             evaluation[f"{prefix}eval_score"] = float(np.mean(normalized_score(self.task, returns)))
         timings["eval_seconds"] += time.perf_counter() - start
@@ -574,14 +597,17 @@ class Run:
         final_env = VectorRollout(self.task, "target", min(train.final_eval_episodes, 25))
         start = time.perf_counter()
         returns = final_env.returns(
-            lambda obs: np.asarray(policy(state, jnp.asarray(obs, jnp.float32))),
+            policy(state),
             seed=train.seed + 1_000_000,
             episodes=train.final_eval_episodes,
         )
         timings["final_eval_seconds"] = time.perf_counter() - start
         final_env.close()
         scores = normalized_score(self.task, returns)
-        last5 = [e["eval_score"] for e in evaluations[-5:]]
+        # the last five evaluations of training (the one at step 0, before any update, only when
+        # there is no other)
+        trained = [e for e in evaluations if e["step"] > 0] or evaluations
+        last5 = [e["eval_score"] for e in trained[-5:]]
         timings["max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         result = {
             "algo": self.algo_name,

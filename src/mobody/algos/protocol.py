@@ -95,6 +95,20 @@ class Algorithm(Protocol):
         the period does not divide the chunk."""
         ...
 
+    def episode_start(self, config, spec: Spec, state, observations: jax.Array):
+        """The evaluation context of a round of episodes from their first observations (default:
+        none). With `act_in_episode`, for a policy that conditions on more than the current
+        observation (REAG's Decision Transformer: a return target and the last steps)."""
+        ...
+
+    def act_in_episode(
+        self, config, spec: Spec, state, context, observations: jax.Array, rewards: jax.Array
+    ) -> tuple[Any, jax.Array]:
+        """(new context, deterministic actions) for one evaluation step, given the rewards of the
+        step before (zeros at the first); jitted by the engine, the context stays on the device
+        (default: the context unchanged and `act`'s actions)."""
+        ...
+
     def smoke(self, config):
         """A tiny config of the same algorithm for tests and smoke runs (default: every
         `*hidden_dims` field, nested configs included, set to 32 x 32)."""
@@ -102,7 +116,10 @@ class Algorithm(Protocol):
 
 
 REQUIRED = ("NAME", "Config", "State", "draws", "init", "update", "act")
-OPTIONAL = ("artifacts", "setup", "attach", "period", "periodic", "step_count", "smoke")
+OPTIONAL = (
+    "artifacts", "setup", "attach", "period", "periodic", "step_count", "episode_start", "act_in_episode",
+    "smoke",
+)  # fmt: skip
 
 
 def shrink_hidden_dims(config):
@@ -141,6 +158,10 @@ def _state_step(state):
     return state.step
 
 
+def _no_context(config, spec, state, observations):
+    return ()
+
+
 DEFAULTS = {
     "artifacts": _no_artifacts,
     "setup": _unchanged_buffers,
@@ -148,8 +169,20 @@ DEFAULTS = {
     "period": _no_period,
     "periodic": _unchanged_state,
     "step_count": _state_step,
+    "episode_start": _no_context,
     "smoke": shrink_hidden_dims,
 }
+
+
+def _act_without_context(module):
+    def act_in_episode(config, spec, state, context, observations, rewards):
+        return context, module.act(config, spec, state, observations)
+
+    return act_in_episode
+
+
+MODULE_DEFAULTS = {"act_in_episode": _act_without_context}
+"""Defaults made from the module's own hooks (`act_in_episode`: `act`, the context unchanged)."""
 
 
 def hook_parameters(function) -> list[str]:
@@ -168,6 +201,9 @@ class AlgorithmModule:
         for hook in REQUIRED + OPTIONAL:
             if hasattr(module, hook) or hook in DEFAULTS:
                 setattr(self, hook, getattr(module, hook, DEFAULTS.get(hook)))
+        for hook, default in MODULE_DEFAULTS.items():
+            if not hasattr(module, hook):
+                setattr(self, hook, default(module))
 
     def __repr__(self) -> str:
         return (

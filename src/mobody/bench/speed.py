@@ -65,7 +65,7 @@ def measure(algo_name: str, task: str, steps: int = 5_000, chunk: int = 1_000, c
         state, metrics = run(state, buffers, models, jax.random.PRNGKey(2 + i))
     jax.block_until_ready(state)
     seconds = time.perf_counter() - start
-    batch = sum(size for _, size in algo.draws(config).values()) + getattr(config, "model_batch", 0)
+    batch = sum(draw[1] for draw in algo.draws(config).values()) + getattr(config, "model_batch", 0)
     return {
         "algo": algo_name,
         "impl": "mobody-jax",
