@@ -120,8 +120,11 @@ def test_result_json(tmp_path):
     assert saved["final_score"] == pytest.approx(result.final_score)
     assert len(saved["final_returns"]) == 2
     assert [m["step"] for m in metrics_of(result.run_dir)] == [0, 10, 20, 30]
-    assert saved["last5_score"] == pytest.approx(  # the step-0 evaluation is not one of training's
-        np.mean([m["eval_score"] for m in metrics_of(result.run_dir)[1:][-5:]])
+    assert (
+        saved["last5_score"]
+        == pytest.approx(  # the step-0 evaluation is not one of training's
+            np.mean([m["eval_score"] for m in metrics_of(result.run_dir)[1:][-5:]])
+        )
     )
     assert {"train_seconds", "eval_seconds", "max_rss_mb"} <= set(saved["timings"])
 
