@@ -211,7 +211,7 @@ def test_the_return_target_and_its_choices():
 def test_labels_only_train_the_models_their_transport_uses():
     identity = reag._label_identity
     mv, glob = reag.ReturnConfig(), reag.ReturnConfig(transport="global_mv")
-    assert identity(glob) == identity(dataclasses.replace(glob, source_critic_steps=5, seed=3))
+    assert identity(glob) == identity(dataclasses.replace(glob, source_critic_steps=5))
     assert identity(mv) != identity(dataclasses.replace(mv, source_critic_steps=5))
     assert identity(mv) == identity(dataclasses.replace(mv, dara_steps=5))
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -72,6 +73,9 @@ class TrainConfig(Checked):
     `source_eval_score` in metrics.jsonl; the score uses the task's reference returns too)."""
     logger: typing.Literal["none", "tensorboard", "wandb"] = "none"
     """Also log metrics to TensorBoard (tensorboardX) or Weights & Biases."""
+    fqe_steps: int = 0
+    """Fitted-Q evaluation of the final policy on the target data, this many steps
+    (`offline_value` in result.json: a value from data alone, for offline model selection)."""
 
 
 COUNT_OPTIONS = ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
@@ -603,6 +607,15 @@ class Run:
         )
         timings["final_eval_seconds"] = time.perf_counter() - start
         final_env.close()
+        offline = None
+        if train.fqe_steps > 0:
+            from mobody.offline_eval import FQEConfig, fqe_value
+
+            start = time.perf_counter()
+            act = functools.partial(self.algo.act, self.config, self.spec, state)
+            rows = buffers_from({"target": self.datasets["target"]})["target"]
+            offline = fqe_value(act, rows, FQEConfig(steps=train.fqe_steps, seed=train.seed))
+            timings["fqe_seconds"] = time.perf_counter() - start
         scores = normalized_score(self.task, returns)
         # the last five evaluations of training (the one at step 0, before any update, only when
         # there is no other)
@@ -619,6 +632,11 @@ class Run:
             "last5_score": float(np.mean(last5)),
             "final_returns": [float(r) for r in returns],
             "timings": timings,
+            **(
+                {}
+                if offline is None
+                else {"offline_value": offline["value"], "fqe_td_loss": offline["td_loss"]}
+            ),
         }
         with deferred_interrupt(), atomic_path(self.run_dir / "result.json") as tmp:
             tmp.write_text(json.dumps(result, indent=2))

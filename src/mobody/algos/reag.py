@@ -91,14 +91,14 @@ class ReturnConfig(Checked):
     """Classifier steps of the dara transport."""
     episode_len: int = 1000
     """Episode length of the tasks (the horizon of the unit conversion)."""
-    seed: int = 0
-    """Seed of the critics' and classifiers' training."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Config(Checked):
     returns: ReturnConfig = ReturnConfig()
     """The return labels (transport, critics)."""
+    returns_seed: int = 0
+    """Seed of the return labels' critics and classifiers (a pretrained artifact's seed)."""
     embed_dim: int = 128
     """Token embedding width."""
     num_layers: int = 3
@@ -261,6 +261,7 @@ class ReturnLabels:
     """REAG's return labels of the run's source and target datasets, with what made them."""
 
     config: ReturnConfig
+    seed: int = 0
     label: str = "REAG return labels"
 
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
@@ -270,13 +271,14 @@ class ReturnLabels:
             "model": "reag-returns",
             "format": CACHE_FORMAT,
             "config": _label_identity(self.config),
+            "seed": None if self.config.transport in ("global_mv", "none") else int(self.seed),
             "source": datasets["source"].checksum(),
             "target": datasets["target"].checksum(),
         }
         return model_path(f"reag-returns-{content_key(identity)}.msgpack")
 
     def train(self, datasets: Mapping[str, Dataset], progress=None) -> tuple[dict, dict]:
-        return make_labels(self.config, datasets["source"], datasets["target"], progress)
+        return make_labels(self.config, datasets["source"], datasets["target"], self.seed, progress)
 
     def save(self, path: Path, trained: tuple[dict, dict]) -> None:
         from mobody.dynamics.cache import write_model
@@ -314,12 +316,12 @@ def _label_identity(config: ReturnConfig) -> dict:
         unused += ["critic_patience", "holdout_fraction"]
     if config.transport != "dara":
         unused += ["dara", "dara_steps"]
-    if config.transport in ("global_mv", "none"):
-        unused.append("seed")
     return {name: value for name, value in fields.items() if name not in unused}
 
 
-def make_labels(config: ReturnConfig, source: Dataset, target: Dataset, progress=None) -> tuple[dict, dict]:
+def make_labels(
+    config: ReturnConfig, source: Dataset, target: Dataset, seed: int = 0, progress=None
+) -> tuple[dict, dict]:
     """({source: {rtg, timestep, episode_last}, target: ..., obs_mean, obs_std}, summary)."""
     start = time.perf_counter()
     domains = {}
@@ -329,7 +331,7 @@ def make_labels(config: ReturnConfig, source: Dataset, target: Dataset, progress
     g_source, g_target = domains["source"]["rtg"], domains["target"]["rtg"]
     summary: dict = {"transport": config.transport}
     if config.transport in ("mv", "mean_shift"):
-        q = _critic_values(config, source, target, domains, progress, summary)
+        q = _critic_values(config, source, target, domains, seed, progress, summary)
         sigma_s = float(np.std(g_source - q["source_on_source"]))
         sigma_t = float(np.std(g_target - q["target_on_target"]))
         relabelled = transport(
@@ -346,7 +348,7 @@ def make_labels(config: ReturnConfig, source: Dataset, target: Dataset, progress
         summary |= {"source_mean": float(m_s), "source_std": float(s_s)}
         summary |= {"target_mean": float(m_t), "target_std": float(s_t)}
     elif config.transport == "dara":
-        delta = _dara_delta(config, source, target, progress, summary)
+        delta = _dara_delta(config, source, target, seed, progress, summary)
         rewards = np.asarray(source.rewards, np.float64) + config.dara.eta * delta
         relabelled = returns_to_go(rewards, domains["source"]["episode_last"])
         summary["mean_delta_r"] = float(delta.mean())
@@ -374,17 +376,17 @@ def _one_domain_buffers(data: Dataset) -> dict:
     return buffers_from({"only": data})["only"]
 
 
-def _train_cql(config: ReturnConfig, data: dict, holdout: dict | None, steps: int, label: str, progress):
+def _train_cql(config: ReturnConfig, data: dict, holdout, steps: int, label: str, seed: int, progress):
     """CQL on one buffer for `steps` steps (early stopping on `holdout`'s Bellman error when given):
     (critic params, steps done, best holdout error or None)."""
     from mobody.train import make_chunk
 
     cfg = dataclasses.replace(config.cql, domain="source")
     spec = Spec(data["observations"].shape[1], data["actions"].shape[1], steps)
-    state = cql.init(cfg, spec, jax.random.PRNGKey(config.seed))
+    state = cql.init(cfg, spec, jax.random.PRNGKey(seed))
     length = min(config.critic_eval_every, steps)
     chunk = make_chunk(cql, cfg, spec, length)
-    key = jax.random.PRNGKey(config.seed + 1)
+    key = jax.random.PRNGKey(seed + 1)
     best, best_params, since_best, done = math.inf, state.critic_params, 0, 0
     started = time.perf_counter()
     while done < steps:
@@ -427,10 +429,10 @@ def _bellman_error(cfg: cql.Config, spec: Spec, state, rows: dict) -> jax.Array:
     return ((q - target) ** 2).mean()
 
 
-def _critic_values(config, source: Dataset, target: Dataset, domains: dict, progress, summary) -> dict:
+def _critic_values(config, source: Dataset, target: Dataset, domains: dict, seed, progress, summary) -> dict:
     """Per-row critic values, read as returns: the source critic and the target critic on the
     source rows, the target critic on the target rows."""
-    order = np.random.default_rng(config.seed).permutation(len(target))
+    order = np.random.default_rng(seed).permutation(len(target))
     count = min(max(1, round(len(target) * config.holdout_fraction)), len(target) - 1)
     held, kept = np.sort(order[:count]), np.sort(order[count:])
     target_buffer = _one_domain_buffers(target)
@@ -438,10 +440,10 @@ def _critic_values(config, source: Dataset, target: Dataset, domains: dict, prog
     holdout_rows = {k: v[held] for k, v in target_buffer.items()}
     source_buffer = _one_domain_buffers(source)
     source_params, source_steps, _ = _train_cql(
-        config, source_buffer, None, config.source_critic_steps, "source critic", progress
+        config, source_buffer, None, config.source_critic_steps, "source critic", seed, progress
     )
     target_params, target_steps, best = _train_cql(
-        config, train_rows, holdout_rows, config.target_critic_steps, "target critic", progress
+        config, train_rows, holdout_rows, config.target_critic_steps, "target critic", seed, progress
     )
     summary |= {"source_critic_steps": source_steps, "target_critic_steps": target_steps}
     summary["target_critic_holdout_bellman"] = best
@@ -470,7 +472,9 @@ def _in_chunks(function, *arrays, rows: int = 8_192) -> np.ndarray:
     return np.concatenate([np.asarray(b) for b in blocks]).astype(np.float64)
 
 
-def _dara_delta(config: ReturnConfig, source: Dataset, target: Dataset, progress, summary) -> np.ndarray:
+def _dara_delta(
+    config: ReturnConfig, source: Dataset, target: Dataset, seed, progress, summary
+) -> np.ndarray:
     """delta_r on every source row from DARA's classifiers, pretrained on both datasets."""
     import types
 
@@ -487,9 +491,9 @@ def _dara_delta(config: ReturnConfig, source: Dataset, target: Dataset, progress
         draws=lambda c: {"source": ("source", n), "target": ("target", n)}, update=update
     )
     buffers = buffers_from({"source": source, "target": target})
-    state = dara.init(cfg, spec, jax.random.PRNGKey(config.seed))
+    state = dara.init(cfg, spec, jax.random.PRNGKey(seed))
     done, length, started = 0, min(config.dara_steps, 5_000), time.perf_counter()
-    key = jax.random.PRNGKey(config.seed + 2)
+    key = jax.random.PRNGKey(seed + 2)
     while done < config.dara_steps:
         length = min(length, config.dara_steps - done)
         state, metrics = make_chunk(classifiers, cfg, spec, length)(
@@ -518,7 +522,7 @@ def _dara_delta(config: ReturnConfig, source: Dataset, target: Dataset, progress
 
 
 def artifacts(config: Config) -> dict:
-    return {"returns": ReturnLabels(config.returns)}
+    return {"returns": ReturnLabels(config.returns, config.returns_seed)}
 
 
 def _window_counts(config: Config) -> dict:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import re
 
 from mobody.envs import get_task, tasks
 from mobody.errors import MobodyError
@@ -32,15 +34,62 @@ GRIDS: dict[str, tuple[str, ...]] = {
 
 @dataclasses.dataclass(frozen=True, order=True)
 class Cell:
-    """One training run of a grid."""
+    """One training run of a grid: an algorithm (with the option values of one point of a
+    sweep, if any), a task and a seed."""
 
     algo: str
     task: str
     seed: int
+    variant: tuple[str, ...] = ()
+    """`OPTION=VALUE` items of the algorithm for this cell (a sweep's point), in sweep order."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "variant", tuple(self.variant))  # a record's JSON list
+
+    @property
+    def label(self) -> str:
+        """The algorithm as the report names it: `mobody` or `mobody[penalty=5,bc-coef=0.1]`."""
+        return f"{self.algo}[{','.join(self.variant)}]" if self.variant else self.algo
 
     @property
     def name(self) -> str:
-        return f"{self.algo}-{self.task}-s{self.seed}"
+        algo = "_".join((self.algo, *self.variant))
+        return f"{algo}-{self.task}-s{self.seed}"
+
+    def settings(self) -> tuple[str, ...]:
+        """The variant as `--set` items (`ALGO.OPTION=VALUE`)."""
+        return tuple(f"{self.algo}.{item}" for item in self.variant)
+
+
+SWEEP_VALUE = re.compile(r"[A-Za-z0-9.+-]+")
+"""A sweep value: a number or a word (it becomes part of the cell's directory name)."""
+
+
+def parse_sweeps(items: tuple[str, ...], algos: list[str]) -> dict[str, list[tuple[str, ...]]]:
+    """`ALGO.OPTION=V1,V2,...` items -> {algo: every point of its sweep (the product of its
+    options' values), each a tuple of `OPTION=VALUE`}; an algorithm without a sweep is absent."""
+    options: dict[str, list[tuple[str, list[str]]]] = {}
+    for item in items:
+        key, sep, values_text = item.partition("=")
+        head, dot, option = key.partition(".")
+        if not sep or not dot or not option:
+            raise MobodyError(f"--sweep {item!r}: expected ALGO.OPTION=V1,V2,... e.g. mobody.penalty=1,5,10")
+        if head not in algos:
+            known = ", ".join(algos)
+            raise MobodyError(f"--sweep {item!r}: {head!r} is not one of the grid's algorithms ({known})")
+        values = parse_names(values_text, f"sweep {key}")
+        bad = [v for v in values if not SWEEP_VALUE.fullmatch(v)]
+        if bad:
+            raise MobodyError(f"--sweep {item!r}: {bad[0]!r} is not a number or a word")
+        option = option.replace("_", "-")
+        if any(option == known for known, _ in options.get(head, [])):
+            raise MobodyError(f"--sweep names {head}.{option} twice")
+        options.setdefault(head, []).append((option, values))
+    return {
+        algo: [tuple(f"{o}={v}" for (o, _), v in zip(pairs, point, strict=True)) for point in
+               itertools.product(*(values for _, values in pairs))]
+        for algo, pairs in options.items()
+    }  # fmt: skip
 
 
 def parse_names(text: str, what: str) -> list[str]:
@@ -79,11 +128,15 @@ def resolve_tasks(text: str | None, grid: str | None) -> list[str]:
     return list(dict.fromkeys(resolved))
 
 
-def expand(algos: list[str], task_names: list[str], seeds: list[int]) -> list[Cell]:
-    """Every cell, task-major so the cells sharing a dataset run close together."""
+def expand(
+    algos: list[str], task_names: list[str], seeds: list[int], sweeps: dict | None = None
+) -> list[Cell]:
+    """Every cell (each algorithm at each point of its sweep), task-major so the cells sharing a
+    dataset run close together."""
     from mobody.algos import ALGORITHMS
 
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
         raise MobodyError(f"unknown algorithm {unknown[0]!r}; choose from {', '.join(ALGORITHMS)}")
-    return [Cell(a, t, s) for t in task_names for s in seeds for a in algos]
+    points = {a: (sweeps or {}).get(a, [()]) for a in algos}
+    return [Cell(a, t, s, v) for t in task_names for s in seeds for a in algos for v in points[a]]

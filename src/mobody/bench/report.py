@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mobody.bench import stats
-from mobody.bench.grid import GRIDS
+from mobody.bench.grid import GRIDS, Cell
 from mobody.errors import MobodyError
 
 ALGO_ORDER = ("bosa", "iql", "td3bc", "mopo", "dara", "reag", "srpo", "mobody")
@@ -60,8 +60,8 @@ def collect(records: list[dict], metric: str = "final") -> Results:
     field = "final_score" if metric == "final" else "last5_score"
     grouped: dict[tuple[str, str], list[dict]] = {}
     for record in records:
-        cell = record["cell"]
-        grouped.setdefault((cell["algo"], cell["task"]), []).append(record)
+        cell = Cell(**record["cell"])  # a sweep's point is an algorithm of its own here
+        grouped.setdefault((cell.label, cell.task), []).append(record)
     scores, curves, seeds, steps, wall = {}, {}, {}, {}, {}
     for (algo, task), group in sorted(grouped.items()):
         group.sort(key=lambda r: r["cell"]["seed"])
@@ -286,6 +286,129 @@ def _one_seed_each(per_task: dict) -> bool:
     return all(values.size == 1 for values in per_task.values())
 
 
+def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
+    """For each swept algorithm: the score (mean over seeds) of every point of its sweep per task,
+    the FQE value where the runs have one, and a table of each task's choice, by target score
+    (oracle: what the paper did) and by FQE value (offline: from data alone), with the oracle
+    score the offline choice gives up (its regret)."""
+    field = "final_score" if metric == "final" else "last5_score"
+    runs: dict[str, dict[tuple[str, tuple], list[dict]]] = {}
+    for record in records:
+        cell = Cell(**record["cell"])
+        if cell.variant:
+            runs.setdefault(cell.algo, {}).setdefault((cell.task, cell.variant), []).append(record)
+    tables = []
+    for algo, groups in sorted(runs.items()):
+        tasks = sorted({task for task, _ in groups})
+        variants = sorted({v for _, v in groups}, key=lambda v: [_sort_key(item) for item in v])
+        score = {k: float(np.mean([r[field] for r in g])) for k, g in groups.items()}
+        value = {}
+        for k, g in groups.items():
+            found = [r.get("offline_value") for r in g if r.get("offline_value") is not None]
+            if len(found) == len(g):
+                value[k] = float(np.mean(found))
+        rows, marks, choices = [], [], []
+        for variant in variants:
+            row, mark = [",".join(variant)], [""]
+            for task in tasks:
+                if (task, variant) not in score:
+                    row.append("–")
+                    mark.append("")
+                    continue
+                text = f"{score[(task, variant)]:.2f}"
+                if (task, variant) in value:
+                    text += f" (FQE {value[(task, variant)]:.1f})"
+                row.append(text)
+                best = max((score[(task, v)], v) for v in variants if (task, v) in score)[1]
+                mark.append("best" if variant == best else "")
+            rows.append(row)
+            marks.append(mark)
+        for task in tasks:
+            points = [v for v in variants if (task, v) in score]
+            oracle = max(points, key=lambda v: score[(task, v)])
+            line = [task, ",".join(oracle), f"{score[(task, oracle)]:.2f}"]
+            offline_points = [v for v in points if (task, v) in value]
+            if len(offline_points) == len(points):
+                offline = max(points, key=lambda v: value[(task, v)])
+                regret = score[(task, oracle)] - score[(task, offline)]
+                line += [",".join(offline), f"{score[(task, offline)]:.2f}", f"{regret:.2f}"]
+            else:
+                line += ["– (no FQE values: --fqe-steps)", "", ""]
+            choices.append(line)
+        n_seeds = sorted({len(g) for g in groups.values()})
+        seeds = "/".join(map(str, n_seeds))
+        tables.append(
+            Table(
+                f"Sweep of {display_name(algo)}: normalized score per setting ({seeds} seed(s) each)",
+                ["setting", *tasks],
+                rows,
+                marks,
+                "best per task marked; FQE: fitted-Q value of the final policy on the target data",
+            )
+        )
+        tables.append(
+            Table(
+                f"{display_name(algo)}: the setting chosen per task",
+                ["task", "oracle choice (best target score)", "its score", "offline choice (best FQE)",
+                 "its score", "regret"],
+                choices,
+                [[""] * len(line) for line in choices],
+                "oracle: the paper's protocol (it looks at target-environment scores); offline: chosen"
+                " from the target data alone; regret = oracle score - offline choice's score",
+            )
+        )  # fmt: skip
+    return tables
+
+
+def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:
+    """For each paper experiment (`mobody.bench.experiments`) of which the records hold cells of at
+    least two columns: ours (mean ± std over seeds) beside the paper's, per task and column."""
+    from mobody.bench.experiments import EXPERIMENTS, paper_tables
+
+    field = "final_score" if metric == "final" else "last5_score"
+    scores: dict[tuple[str, str], list[float]] = {}
+    for record in records:
+        cell = Cell(**record["cell"])
+        scores.setdefault((cell.task, cell.label), []).append(record[field])
+    tables = []
+    for name, experiment in EXPERIMENTS.items():
+        tasks = experiment.task_names()
+        labels = {Cell(algo, "", 0, variant).label: column for algo, variant, column in experiment.columns}
+        present = {label for label in labels for task in tasks if (task, label) in scores}
+        if len(present) < 2:
+            continue
+        table = paper_tables()[experiment.table]
+        header = ["task"] + [table["column_names"].get(labels[label], labels[label]) for label in labels]
+        rows, marks = [], []
+        for task in tasks:
+            if not any((task, label) in scores for label in labels):
+                continue
+            row = [task]
+            for label, column in labels.items():
+                ours = scores.get((task, label))
+                paper = experiment.paper_value(task, column)
+                text = "–" if ours is None else score_text(np.array(ours), len(ours))
+                if isinstance(paper, list):
+                    text += f" (paper {paper[0]:.2f})"
+                row.append(text)
+            rows.append(row)
+            marks.append([""] * len(row))
+        note = f"`mobody bench run --grid {name}`; {experiment.description}. Columns: " + "; ".join(
+            f"{table['column_names'].get(column, column)} = {label}" for label, column in labels.items()
+        )
+        tables.append(Table(f"{table['caption'][:90]} (ours, paper in brackets)", header, rows, marks, note))
+    return tables
+
+
+def _sort_key(item: str):
+    """`penalty=5` sorts by option, then numerically when the value is a number."""
+    option, _, value = item.partition("=")
+    try:
+        return (option, 0, float(value), "")
+    except ValueError:
+        return (option, 1, 0.0, value)
+
+
 def display_name(algo: str) -> str:
     return paper_table()["algorithms"].get(algo, algo)
 
@@ -436,6 +559,7 @@ def write_report(
     tables = [score_table(results), paper_comparison_table(results), level_table(results)]
     intervals = iqm_intervals(results, reps)
     tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
+    tables += sweep_tables(records, metric) + experiment_tables(records, metric)
     tables = [t for t in tables if t is not None]
     figures = {
         "Learning curves (target-domain evaluations, mean ± std over seeds)": plot_curves(results, out),

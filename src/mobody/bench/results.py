@@ -68,6 +68,9 @@ class ResultsDir:
     def _options_entry(options) -> dict:
         wanted = {"format": GRID_FORMAT, "options": dataclasses.asdict(options)}
         wanted["options"]["settings"] = list(options.settings)
+        for name, off in LATER_OPTIONS.items():  # grids written before these existed still match
+            if wanted["options"].get(name) in off:
+                del wanted["options"][name]
         return wanted
 
     def check_options(self, options) -> None:
@@ -93,14 +96,21 @@ class ResultsDir:
                 tmp.write_text(json.dumps(self._options_entry(options), indent=1))
 
 
+LATER_OPTIONS = {"per_seed_models": (False,), "fqe_steps": (None, 0)}
+"""Grid options added after GRID_FORMAT 1, and the values that mean "off" (left out of grid.json)."""
+
 RECORD_KEYS = ("cell", "final_score", "last5_score", "final_returns", "steps", "curve", "config")
+
+
+CELL_FIELDS = {field.name for field in dataclasses.fields(Cell)}
 
 
 def read_record(path: Path) -> dict:
     """One record, checked for what the report uses (a MobodyError naming the file if damaged)."""
     record = read_json_object(path, "record")
     missing = [key for key in RECORD_KEYS if key not in record]
-    if missing or not isinstance(record.get("cell"), dict) or set(record["cell"]) != {"algo", "task", "seed"}:
+    cell = record.get("cell")
+    if missing or not isinstance(cell, dict) or not {"algo", "task", "seed"} <= set(cell) <= CELL_FIELDS:
         raise MobodyError(f"{path}: damaged record (missing {', '.join(missing) or 'cell fields'})")
     return record
 
@@ -120,6 +130,7 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
         "final_score": result["final_score"],
         "last5_score": result["last5_score"],
         "final_returns": result["final_returns"],
+        "offline_value": result.get("offline_value"),
         "steps": result["steps"],
         "curve": curve,
         "timings": result["timings"] | {"cell_wall_seconds": wall_seconds},

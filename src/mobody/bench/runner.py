@@ -54,6 +54,13 @@ class GridOptions:
     final_eval_episodes: int | None = None
     settings: tuple[str, ...] = ()
     """`algo.option=value` items for that algorithm's cells (`parse_settings`)."""
+    per_seed_models: bool = False
+    """Each seed trains its own pretrained models (dynamics, CVAEs, critics): every `*_seed`
+    field of a cell's config is set to its seed (the paper's protocol); else all seeds of a task
+    share one."""
+    fqe_steps: int | None = None
+    """Fitted-Q evaluation steps of each cell's final policy on the target data (`offline_value`
+    in its record: offline model selection); None or 0: none."""
 
 
 def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
@@ -139,11 +146,46 @@ def cell_configs(algos: list[str], options: GridOptions) -> dict[str, object]:
     return {a: preset.algo_config(ALGORITHMS[a], parse_settings(a, options.settings)) for a in algos}
 
 
+def model_seeded(config, seed: int):
+    """`config` with every `*_seed` field (the seed of a pretrained artifact: MOBODY's and MOPO's
+    `dynamics_seed`, BOSA's `cvae_seed`, REAG's `returns_seed`) set to `seed`."""
+    changes = {f.name: seed for f in dataclasses.fields(config) if f.name.endswith("_seed")}
+    return dataclasses.replace(config, **changes)
+
+
+def configs_of(cells: list[Cell], options: GridOptions):
+    """cell -> its resolved Config: the grid's `--set` items and the cell's sweep point parsed on
+    the algorithm's Config (every point validated here, before anything runs), then the preset,
+    then the per-seed model seeds. A sweep may not also `--set` the option it sweeps."""
+    algos = list(dict.fromkeys(c.algo for c in cells))
+    check_settings(options.settings, algos)
+    preset = PRESETS[options.preset]
+    resolved = {}
+    for cell in cells:
+        key = (cell.algo, cell.variant)
+        if key in resolved:
+            continue
+        own = (i for i in options.settings if i.startswith(f"{cell.algo}."))
+        fixed = {i.partition("=")[0].replace("_", "-") for i in own}
+        swept = {i.partition("=")[0] for i in cell.settings()}
+        if fixed & swept:
+            raise MobodyError(f"--set and --sweep both give {', '.join(sorted(fixed & swept))}")
+        settings = options.settings + cell.settings()
+        resolved[key] = preset.algo_config(ALGORITHMS[cell.algo], parse_settings(cell.algo, settings))
+
+    def config_of(cell: Cell):
+        config = resolved[(cell.algo, cell.variant)]
+        return model_seeded(config, cell.seed) if options.per_seed_models else config
+
+    return config_of
+
+
 def train_config(cell: Cell, options: GridOptions):
     counts = {name: getattr(options, name) for name in ("steps", "eval_every", "eval_episodes")}
-    return PRESETS[options.preset].train_config(
+    train = PRESETS[options.preset].train_config(
         cell.seed, final_eval_episodes=options.final_eval_episodes, **counts
     )
+    return dataclasses.replace(train, fqe_steps=options.fqe_steps) if options.fqe_steps else train
 
 
 def train_command(run_dir: Path, data_name: str) -> list[str]:
@@ -200,7 +242,7 @@ def cell_progress(log_path: Path) -> tuple[int, int] | None:
 
 
 def prepare(
-    cells: list[Cell], configs: dict, data_preset: str, data: str | None, console=None
+    cells: list[Cell], config_of, data_preset: str, data: str | None, console=None
 ) -> tuple[dict[str, str], dict[str, dict]]:
     """Build (or find) each task's datasets and every artifact its cells need, once; the dataset
     pair names and the datasets of each task."""
@@ -221,8 +263,8 @@ def prepare(
             datasets = training_datasets(task, data_preset, 0, data, reporter=reporter)
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
-        for algo in dict.fromkeys(c.algo for c in cells if c.task == task):
-            for artifact in ALGORITHMS[algo].artifacts(configs[algo]).values():
+        for cell in (c for c in cells if c.task == task):
+            for artifact in ALGORITHMS[cell.algo].artifacts(config_of(cell)).values():
                 path = artifact.cache_path(datasets)
                 if path in done:
                     continue
@@ -255,7 +297,9 @@ def run_grid(
         raise MobodyError("the grid has no cells")
     if backend not in ("local", "ray"):
         raise MobodyError(f"unknown backend {backend!r} (local or ray)")
-    configs = cell_configs(list(dict.fromkeys(c.algo for c in cells)), options)
+    if len(set(cells)) != len(cells):
+        raise MobodyError("the grid names a cell twice")
+    config_of = configs_of(cells, options)
     results = ResultsDir(root)
     results.check_options(options)
     if results.root.exists():
@@ -266,7 +310,7 @@ def run_grid(
     pending = [cell for cell in cells if states[cell] != "done"]
     if not pending:
         return [outcomes[c] for c in cells]
-    data_names, datasets = prepare(pending, configs, options.data_preset, options.data, console)
+    data_names, datasets = prepare(pending, config_of, options.data_preset, options.data, console)
     with results.lock():
         results.check_options(options)  # again, now that no other driver can write it
         results.write_options(options)
@@ -275,7 +319,7 @@ def run_grid(
             if cell.task not in data_info:
                 data_info[cell.task] = describe_datasets(datasets[cell.task])
             run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
-            config, train = configs[cell.algo], train_config(cell, options)
+            config, train = config_of(cell), train_config(cell, options)
             Run(
                 run_dir, cell.algo, cell.task, config, train, datasets[cell.task], data_info[cell.task]
             ).create()

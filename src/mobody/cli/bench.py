@@ -8,6 +8,7 @@ from typing import Annotated, Literal, Union
 import tyro
 from rich.table import Table
 
+from mobody.bench.experiments import EXPERIMENTS
 from mobody.bench.grid import GRIDS
 from mobody.cli.common import console, err_console, subcommand
 from mobody.cli.measure import BenchCollect, BenchCost, BenchDynamics, BenchSpeed
@@ -65,13 +66,17 @@ def print_outcomes(outcomes) -> int:
 class BenchRun:
     """Train a grid of algorithms x tasks x seeds, resumably (finished cells are skipped)."""
 
-    algos: str = "mobody,mopo,dara,iql,td3bc"
-    """Algorithms, comma-separated (default: MOBODY and the paper's baselines that mobody has)."""
+    algos: str | None = None
+    """Algorithms, comma-separated (default: mobody,mopo,dara,iql,td3bc; with a paper experiment
+    --grid, its own; given there, only these of its columns run)."""
     tasks: str | None = None
     """Tasks, comma-separated (and/or --grid)."""
-    grid: Literal[tuple(GRIDS)] | None = None
+    grid: Literal[tuple(GRIDS) + tuple(EXPERIMENTS)] | None = None
     """A named task set: paper-table1 (the 32 gravity/friction tasks), paper-large-shift (their
-    levels 0.1 and 5.0), kinematic-morph (the appendix shifts)."""
+    levels 0.1 and 5.0), kinematic-morph (the appendix shifts); or a paper experiment, which also
+    fixes the algorithms and variants: paper-kinematic-morph, paper-ablation-walker2d,
+    paper-ablation-hopper (A1-A4), paper-dynamics (Table 3), paper-iql-weights, paper-bc-losses
+    (B1-B4), paper-hparams (bc x penalty)."""
     seeds: str = "0,1,2"
     """Seeds, comma-separated."""
     out: str = "results"
@@ -92,6 +97,16 @@ class BenchRun:
     """Dataset pair in the store for every task (default: imported if present, else data-preset's)."""
     settings: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
     """ALGO.OPTION=VALUE items for that algorithm's cells, e.g. mobody.dynamics.max-epochs=2."""
+    sweep: tuple[str, ...] = ()
+    """ALGO.OPTION=V1,V2,... items: that algorithm runs at every combination of its swept values
+    (e.g. mobody.penalty=1,5,10 mobody.bc-coef=0.05,0.1); the report prints the sweep table and
+    each task's choice, by target score (oracle) and by FQE value (offline, with --fqe-steps)."""
+    per_seed_models: bool | None = None
+    """Each seed trains its own dynamics model (and other pretrained models), as the paper's runs
+    do (default: yes for a named --grid, no otherwise: all seeds of a task share one)."""
+    fqe_steps: int | None = None
+    """Fitted-Q evaluation steps of every cell's final policy on the target data (the offline
+    selection of a sweep; e.g. 10000)."""
     backend: Literal["local", "ray"] = "local"
     """local: subprocesses on this machine; ray: Ray tasks (pip install 'mobody[ray]')."""
     workers: int | None = None
@@ -104,17 +119,33 @@ class BenchRun:
     """Write the report (`mobody bench report`) when the grid is done."""
 
     def run(self) -> int:
-        from mobody.bench.grid import expand, parse_names, parse_seeds, resolve_tasks
+        from mobody.bench.grid import expand, parse_names, parse_seeds, parse_sweeps, resolve_tasks
         from mobody.bench.runner import run_grid
 
         if self.workers is not None and self.workers < 1:
             raise MobodyError("--workers must be at least 1")
-        algos = parse_names(self.algos, "algos")
-        cells = expand(algos, resolve_tasks(self.tasks, self.grid), parse_seeds(self.seeds))
+        if self.fqe_steps is not None and self.fqe_steps < 1:
+            raise MobodyError("--fqe-steps must be at least 1")
+        if self.grid in EXPERIMENTS:
+            if self.tasks is not None or self.sweep:
+                raise MobodyError(f"--grid {self.grid} fixes its tasks and variants: no --tasks or --sweep")
+            algos = None if self.algos is None else parse_names(self.algos, "algos")
+            columns = {a for a, _, _ in EXPERIMENTS[self.grid].columns}
+            if algos is not None and set(algos) - columns:
+                raise MobodyError(f"--grid {self.grid} runs {', '.join(sorted(columns))}, not {self.algos}")
+            cells = EXPERIMENTS[self.grid].cells(parse_seeds(self.seeds), algos)
+            if not cells:
+                raise MobodyError(f"--algos leaves no cell of --grid {self.grid}")
+        else:
+            algos = parse_names(self.algos or "mobody,mopo,dara,iql,td3bc", "algos")
+            sweeps = parse_sweeps(self.sweep, algos)
+            cells = expand(algos, resolve_tasks(self.tasks, self.grid), parse_seeds(self.seeds), sweeps)
         options = grid_options(
             self.preset, self.data_preset, self.data, self.steps, self.eval_every,
             self.eval_episodes, self.final_eval_episodes, self.settings,
         )  # fmt: skip
+        per_seed = self.grid is not None if self.per_seed_models is None else self.per_seed_models
+        options = dataclasses.replace(options, per_seed_models=per_seed, fqe_steps=self.fqe_steps)
         outcomes = run_grid(
             self.out,
             cells,

@@ -51,8 +51,13 @@ class TrainOptions:
     """Also evaluate in the source domain at every evaluation (logged beside the target score)."""
     logger: Literal["none", "tensorboard", "wandb"] = "none"
     """Also log to TensorBoard or W&B."""
+    fqe_steps: int = 0
+    """Fitted-Q evaluation of the final policy on the target data (`offline_value` in result.json;
+    0: none)."""
 
     def run(self) -> int:
+        if self.fqe_steps < 0:
+            raise MobodyError("--fqe-steps must not be negative")
         run = self.resumed_run() if self.resume is not None else self.fresh_run()
         columns = (
             TextColumn(f"{run.algo_name} {run.task}"),
@@ -122,7 +127,10 @@ class TrainOptions:
             k: getattr(self, k) for k in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
         }
         train_config = dataclasses.replace(
-            preset.train_config(self.seed, **counts), logger=self.logger, source_eval=self.source_eval
+            preset.train_config(self.seed, **counts),
+            logger=self.logger,
+            source_eval=self.source_eval,
+            fqe_steps=self.fqe_steps,
         )
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
         out = Path(self.out or f"runs/{self.algo}-{task.name}-s{self.seed}")

@@ -1,0 +1,196 @@
+"""Sweeps of a grid, per-seed pretrained models, FQE and the oracle / offline choices."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mobody.bench.grid import Cell, expand, parse_sweeps
+from mobody.bench.report import sweep_tables, to_markdown
+from mobody.bench.results import ResultsDir, read_record
+from mobody.bench.runner import GridOptions, configs_of, model_seeded
+from mobody.cli import main
+from mobody.errors import MobodyError
+from mobody.offline_eval import FQEConfig, fqe_value
+
+TASK = "hopper-gravity-0.5"
+
+
+def test_a_sweep_is_the_product_of_its_options_values():
+    sweeps = parse_sweeps(
+        ("mobody.penalty=1,5,10", "mobody.bc_coef=0.05,0.1", "mopo.penalty=1,5"), ["mobody", "mopo", "iql"]
+    )
+    assert len(sweeps["mobody"]) == 6 and ("penalty=5", "bc-coef=0.1") in sweeps["mobody"]
+    assert sweeps["mopo"] == [("penalty=1",), ("penalty=5",)] and "iql" not in sweeps
+    cells = expand(["iql", "mobody"], [TASK], [0, 1], sweeps)
+    assert len(cells) == 2 * (1 + 6) and len({c.name for c in cells}) == len(cells)
+    cell = Cell("mobody", TASK, 1, ("penalty=5", "bc-coef=0.1"))
+    assert cell.name == f"mobody_penalty=5_bc-coef=0.1-{TASK}-s1"
+    assert cell.label == "mobody[penalty=5,bc-coef=0.1]"
+    assert cell.settings() == ("mobody.penalty=5", "mobody.bc-coef=0.1")
+    assert Cell(**json.loads(json.dumps(cell.__dict__))) == cell  # a record's JSON round-trips
+    for bad, message in [
+        (("mobody.penalty",), "expected ALGO.OPTION"),
+        (("td3bc.alpha=1,2",), "not one of the grid's algorithms"),
+        (("mobody.penalty=1,a/b",), "not a number or a word"),
+        (("mobody.penalty=1,1",), "twice"),
+        (("mobody.penalty=1", "mobody.penalty=2"), "twice"),
+    ]:
+        with pytest.raises(MobodyError, match=message):
+            parse_sweeps(bad, ["mobody"])
+
+
+def test_every_point_is_validated_and_seeds_its_own_models_when_asked():
+    cells = expand(["mobody"], [TASK], [0, 2], parse_sweeps(("mobody.penalty=1,10",), ["mobody"]))
+    config_of = configs_of(cells, GridOptions(settings=("mobody.bc-coef=0.5",)))
+    assert [config_of(c).penalty for c in cells] == [1.0, 10.0, 1.0, 10.0]
+    assert {config_of(c).bc_coef for c in cells} == {0.5}
+    assert {config_of(c).dynamics_seed for c in cells} == {0}  # shared model by default
+    per_seed = configs_of(cells, GridOptions(per_seed_models=True))
+    assert [per_seed(c).dynamics_seed for c in cells] == [0, 0, 2, 2]
+    from mobody.algos import reag
+
+    assert model_seeded(reag.Config(), 7).returns_seed == 7
+    with pytest.raises(MobodyError, match="both give mobody.penalty"):
+        configs_of(cells, GridOptions(settings=("mobody.penalty=3",)))
+    bad = expand(["mobody"], [TASK], [0], parse_sweeps(("mobody.penalty=1,-2",), ["mobody"]))
+    with pytest.raises(MobodyError, match="penalty"):
+        configs_of(bad, GridOptions())  # a negative penalty is refused before anything runs
+
+
+def test_fqe_ranks_policies_by_their_value_on_the_data():
+    # one-step rewards -a^2 on uniformly logged actions; a constant policy c is worth
+    # -c^2 / (1 - gamma) from every state
+    rng = np.random.default_rng(0)
+    n = 4_000
+    rows = {
+        "observations": rng.normal(size=(n, 3)),
+        "actions": rng.uniform(-1, 1, (n, 1)),
+        "next_observations": rng.normal(size=(n, 3)),
+        "terminals": np.zeros(n),
+    }
+    rows["rewards"] = -(rows["actions"][:, 0] ** 2)
+    config = FQEConfig(steps=3_000, hidden_dims=(64, 64), discount=0.5, tau=0.05, lr=1e-3)
+    values = {}
+    for c in (0.2, 0.8):
+        values[c] = fqe_value(lambda obs, c=c: jnp.full((obs.shape[0], 1), c), rows, config)["value"]
+        assert values[c] == pytest.approx(-(c**2) / 0.5, abs=0.12)
+    assert values[0.2] > values[0.8]
+
+
+def record(algo, variant, seed, score, value=None):
+    return {
+        "cell": {"algo": algo, "task": TASK, "seed": seed, "variant": list(variant)},
+        "final_score": score,
+        "last5_score": score,
+        "offline_value": value,
+    }
+
+
+def test_the_oracle_and_offline_choices_and_the_regret():
+    records = [
+        record("mopo", ("penalty=1",), 0, 10.0, 5.0),
+        record("mopo", ("penalty=1",), 1, 20.0, 7.0),
+        record("mopo", ("penalty=5",), 0, 30.0, 1.0),
+        record("mopo", ("penalty=5",), 1, 40.0, 1.0),
+        record("mopo", ("penalty=10",), 0, 25.0, 2.0),
+        record("mopo", ("penalty=10",), 1, 25.0, 2.0),
+        record("iql", (), 0, 50.0),  # not swept: no sweep table
+    ]
+    sweep, choice = sweep_tables(records)
+    assert [row[0] for row in sweep.rows] == ["penalty=1", "penalty=5", "penalty=10"]  # numeric order
+    assert sweep.rows[1][1] == "35.00 (FQE 1.0)" and sweep.marks[1][1] == "best"
+    # oracle: penalty 5 (35); offline: penalty 1 (FQE 6) scores 15, a regret of 20
+    assert choice.rows == [[TASK, "penalty=5", "35.00", "penalty=1", "15.00", "20.00"]]
+    text = to_markdown(choice)
+    assert "oracle choice" in text and "regret" in text
+    # without FQE values the offline column says how to get them
+    no_fqe = [r | {"offline_value": None} for r in records]
+    assert "--fqe-steps" in sweep_tables(no_fqe)[1].rows[0][3]
+
+
+def test_records_without_a_variant_still_read(tmp_path):
+    path = tmp_path / "old.json"
+    old = {"cell": {"algo": "td3bc", "task": TASK, "seed": 0}, "final_score": 1.0, "last5_score": 1.0}
+    old |= {"final_returns": [], "steps": 10, "curve": [], "config": {}}
+    path.write_text(json.dumps(old))
+    assert Cell(**read_record(path)["cell"]).variant == ()
+    path.write_text(json.dumps(old | {"cell": old["cell"] | {"colour": "red"}}))
+    with pytest.raises(MobodyError, match="damaged record"):
+        read_record(path)
+
+
+def test_a_smoke_sweep_end_to_end_then_a_wider_one_runs_only_the_new_points(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    out = tmp_path / "sweep"
+    argv = ["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--seeds", "0", "--preset", "smoke"]
+    argv += ["--out", str(out), "--fqe-steps", "50"]
+    assert main(argv + ["--sweep", "td3bc.alpha=1,4"]) == 0
+    records = ResultsDir(out).records()
+    assert sorted(tuple(r["cell"]["variant"]) for r in records) == [("alpha=1",), ("alpha=4",)]
+    assert all(np.isfinite(r["offline_value"]) for r in records)
+    assert all(r["config"]["algo_config"]["alpha"] in (1.0, 4.0) for r in records)
+    report = (out / "report" / "report.md").read_text()
+    assert "Sweep of TD3-BC" in report and "the setting chosen per task" in report
+    capsys.readouterr()
+    assert main(argv + ["--sweep", "td3bc.alpha=1,4,8"]) == 0
+    grid = capsys.readouterr().out
+    assert grid.count("done before") == 2 and len(ResultsDir(out).records()) == 3
+    # grid.json of a grid without the new options is unchanged by them
+    saved = json.loads((out / "grid.json").read_text())["options"]
+    assert saved["fqe_steps"] == 50 and "per_seed_models" not in saved
+
+
+def test_every_paper_experiment_names_real_tasks_and_valid_variants():
+    from mobody.bench.experiments import EXPERIMENTS, paper_tables
+    from mobody.envs import get_task
+
+    assert {"paper-ablation-walker2d", "paper-dynamics", "paper-hparams", "paper-kinematic-morph"} <= set(
+        EXPERIMENTS
+    )
+    for name, experiment in EXPERIMENTS.items():
+        table = paper_tables()[experiment.table]
+        assert {column for _, _, column in experiment.columns} <= set(table["columns"]), name
+        for task in experiment.task_names():
+            get_task(task)
+        cells = experiment.cells([0, 1])
+        assert len(cells) == 2 * len(experiment.task_names()) * len(experiment.columns)
+        config_of = configs_of(cells, GridOptions(per_seed_models=True))  # every variant parses
+        seeded = [c for c in cells if c.algo == "mobody"]
+        assert all(config_of(c).dynamics_seed == c.seed for c in seeded)
+    kinematic = EXPERIMENTS["paper-kinematic-morph"].task_names()
+    assert len(kinematic) == 32 and all(t.endswith(("-medium", "-hard")) for t in kinematic)
+    ablation = {c.label for c in EXPERIMENTS["paper-ablation-hopper"].cells([0])}
+    assert "mobody[learner=cql]" in ablation and "mobody[q-weighted=false]" in ablation
+
+
+def test_the_report_puts_an_experiment_beside_the_paper():
+    from mobody.bench.experiments import EXPERIMENTS
+    from mobody.bench.report import experiment_tables
+
+    experiment = EXPERIMENTS["paper-ablation-walker2d"]
+    task = experiment.task_names()[0]
+    records = []
+    for _, variant, _ in experiment.columns[:2]:
+        for seed in (0, 1):
+            cell = {"algo": "mobody", "task": task, "seed": seed, "variant": list(variant)}
+            records.append(record("mobody", variant, seed, 10.0 + seed) | {"cell": cell})
+    (table,) = experiment_tables(records)
+    assert table.header[:3] == ["task", "A1", "A2"]
+    paper = experiment.paper_value(task, "a1")[0]
+    assert table.rows[0][1] == f"10.50 ± 0.50 (paper {paper:.2f})" and table.rows[0][3].startswith("–")
+    assert experiment_tables(records[:2]) == []  # one column only: nothing to compare
+
+
+def test_an_experiment_grid_refuses_tasks_and_sweeps(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    base = ["bench", "run", "--grid", "paper-ablation-hopper", "--out", str(tmp_path / "r")]
+    assert main(base + ["--tasks", TASK]) == 2
+    assert main(base + ["--sweep", "mobody.penalty=1,5"]) == 2
+    assert main(base + ["--algos", "td3bc"]) == 2
+    err = capsys.readouterr().err
+    assert "fixes its tasks" in err and "runs mobody, not td3bc" in err
+    assert not (tmp_path / "r").exists()
