@@ -185,12 +185,28 @@ def test_the_report_puts_an_experiment_beside_the_paper():
     assert experiment_tables(records[:2]) == []  # one column only: nothing to compare
 
 
-def test_an_experiment_grid_refuses_tasks_and_sweeps(tmp_path, monkeypatch, capsys):
+def test_an_experiment_grid_refuses_other_tasks_and_sweeps(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     base = ["bench", "run", "--grid", "paper-ablation-hopper", "--out", str(tmp_path / "r")]
-    assert main(base + ["--tasks", TASK]) == 2
+    assert main(base + ["--tasks", "walker2d-gravity-0.5"]) == 2
     assert main(base + ["--sweep", "mobody.penalty=1,5"]) == 2
     assert main(base + ["--algos", "td3bc"]) == 2
     err = capsys.readouterr().err
-    assert "fixes its tasks" in err and "runs mobody, not td3bc" in err
+    assert "has no task walker2d-gravity-0.5" in err and "fixes its variants" in err
+    assert "runs mobody, not td3bc" in err
     assert not (tmp_path / "r").exists()
+
+
+def test_a_smoke_experiment_grid_on_one_task_reports_beside_the_paper(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    out = tmp_path / "iql-weights"
+    argv = ["bench", "run", "--grid", "paper-iql-weights", "--tasks", "halfcheetah-gravity-0.5"]
+    assert main(argv + ["--seeds", "0", "--preset", "smoke", "--out", str(out)]) == 0
+    labels = sorted(Cell(**r["cell"]).label for r in ResultsDir(out).records())
+    assert labels == ["mobody", "mobody[advantage=true]"]
+    advantage = [r for r in ResultsDir(out).records() if r["cell"]["variant"]][0]
+    assert advantage["config"]["algo_config"]["advantage"] is True
+    assert advantage["config"]["algo_config"]["dynamics_seed"] == 0  # per-seed models for a named grid
+    assert json.loads((out / "grid.json").read_text())["options"]["per_seed_models"] is True
+    report = (out / "report" / "report.md").read_text()
+    assert "IQL weight for BC" in report and "(paper 45.13)" in report and "(paper 47.18)" in report

@@ -42,7 +42,7 @@ import optax
 from mobody.artifacts import Progress
 from mobody.checks import Checked
 from mobody.data.dataset import Dataset
-from mobody.dynamics.cache import content_key, model_path, read_model, write_model
+from mobody.dynamics.cache import pair_model_path, read_model, write_model
 from mobody.errors import MobodyError
 from mobody.nets import MLP, adam_step
 
@@ -364,15 +364,8 @@ class CVAEArtifact:
     label: str = "BOSA CVAEs"
 
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
-        identity = {
-            "model": "bosa-cvae",
-            "format": CACHE_FORMAT,
-            "config": dataclasses.asdict(self.config),
-            "source": datasets["source"].checksum(),
-            "target": datasets["target"].checksum(),
-            "seed": int(self.seed),
-        }
-        return model_path(f"bosa-cvae-{content_key(identity)}.msgpack")
+        config = dataclasses.asdict(self.config)
+        return pair_model_path("bosa-cvae", CACHE_FORMAT, config, datasets, int(self.seed))
 
     def train(self, datasets: Mapping[str, Dataset], progress: Progress | None = None):
         return pretrain(self.config, datasets["source"], datasets["target"], self.seed, progress)

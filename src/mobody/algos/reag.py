@@ -265,17 +265,13 @@ class ReturnLabels:
     label: str = "REAG return labels"
 
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
-        from mobody.dynamics.cache import content_key, model_path
+        from mobody.dynamics.cache import pair_model_path
 
-        identity = {
-            "model": "reag-returns",
-            "format": CACHE_FORMAT,
-            "config": _label_identity(self.config),
-            "seed": None if self.config.transport in ("global_mv", "none") else int(self.seed),
-            "source": datasets["source"].checksum(),
-            "target": datasets["target"].checksum(),
-        }
-        return model_path(f"reag-returns-{content_key(identity)}.msgpack")
+        uses_seed = self.config.transport not in ("global_mv", "none")
+        config = _label_identity(self.config)
+        return pair_model_path(
+            "reag-returns", CACHE_FORMAT, config, datasets, int(self.seed) if uses_seed else None
+        )
 
     def train(self, datasets: Mapping[str, Dataset], progress=None) -> tuple[dict, dict]:
         return make_labels(self.config, datasets["source"], datasets["target"], self.seed, progress)

@@ -70,7 +70,7 @@ class BenchRun:
     """Algorithms, comma-separated (default: mobody,mopo,dara,iql,td3bc; with a paper experiment
     --grid, its own; given there, only these of its columns run)."""
     tasks: str | None = None
-    """Tasks, comma-separated (and/or --grid)."""
+    """Tasks, comma-separated (and/or --grid; with a paper experiment, a subset of its tasks)."""
     grid: Literal[tuple(GRIDS) + tuple(EXPERIMENTS)] | None = None
     """A named task set: paper-table1 (the 32 gravity/friction tasks), paper-large-shift (their
     levels 0.1 and 5.0), kinematic-morph (the appendix shifts); or a paper experiment, which also
@@ -127,13 +127,20 @@ class BenchRun:
         if self.fqe_steps is not None and self.fqe_steps < 1:
             raise MobodyError("--fqe-steps must be at least 1")
         if self.grid in EXPERIMENTS:
-            if self.tasks is not None or self.sweep:
-                raise MobodyError(f"--grid {self.grid} fixes its tasks and variants: no --tasks or --sweep")
+            experiment = EXPERIMENTS[self.grid]
+            if self.sweep:
+                raise MobodyError(f"--grid {self.grid} fixes its variants: no --sweep")
             algos = None if self.algos is None else parse_names(self.algos, "algos")
-            columns = {a for a, _, _ in EXPERIMENTS[self.grid].columns}
+            columns = {a for a, _, _ in experiment.columns}
             if algos is not None and set(algos) - columns:
                 raise MobodyError(f"--grid {self.grid} runs {', '.join(sorted(columns))}, not {self.algos}")
-            cells = EXPERIMENTS[self.grid].cells(parse_seeds(self.seeds), algos)
+            cells = experiment.cells(parse_seeds(self.seeds), algos)
+            if self.tasks is not None:  # a subset of the experiment's tasks
+                chosen = resolve_tasks(self.tasks, None)
+                outside = [t for t in chosen if t not in experiment.task_names()]
+                if outside:
+                    raise MobodyError(f"--grid {self.grid} has no task {outside[0]}")
+                cells = [c for c in cells if c.task in chosen]
             if not cells:
                 raise MobodyError(f"--algos leaves no cell of --grid {self.grid}")
         else:

@@ -21,12 +21,26 @@ import numpy as np
 
 from mobody.data.store import atomic_path, content_key, data_dir
 
-__all__ = ["content_key", "model_path", "read_model", "write_model"]
+__all__ = ["content_key", "model_path", "pair_model_path", "read_model", "write_model"]
 
 
 def model_path(name: str) -> Path:
     """Where the dynamics model file `name` lives: `data_dir()/dynamics/name`."""
     return data_dir() / "dynamics" / name
+
+
+def pair_model_path(model: str, cache_format: int, config: dict, datasets, seed: int | None) -> Path:
+    """The cache file of a model trained on a run's `source` and `target` datasets:
+    `<model>-<sha256 of the model, format, config, both checksums and seed>.msgpack`."""
+    identity = {
+        "model": model,
+        "format": cache_format,
+        "config": config,
+        "source": datasets["source"].checksum(),
+        "target": datasets["target"].checksum(),
+        "seed": seed,
+    }
+    return model_path(f"{model}-{content_key(identity)}.msgpack")
 
 
 def write_model(path: str | os.PathLike, cache_format: int, info: dict, arrays: dict) -> None:
