@@ -18,6 +18,13 @@ def test_bench_speed_json_line(capsys):
     assert result["steps"] == 20 and result["steps_per_sec"] > 0
 
 
+def test_bench_speed_of_reag_windows_on_untrained_labels(capsys):
+    argv = ["bench", "speed", "--algo", "reag", "--task", "hopper-gravity-0.5", "--steps", "10", "--json"]
+    assert main(argv) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert result["batch"] == 64 and result["steps"] == 10 and result["steps_per_sec"] > 0
+
+
 def test_bench_cost_reports_memory_and_eval_share(capsys):
     argv = ["bench", "cost", "--algo", "td3bc", "--task", "hopper-gravity-0.5", "--steps", "10"]
     assert main(argv + ["--source-rows", "3000", "--json"]) == 0

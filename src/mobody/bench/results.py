@@ -83,9 +83,12 @@ class ResultsDir:
                 differ = [
                     k for k in wanted["options"] if saved.get("options", {}).get(k) != wanted["options"][k]
                 ]
+                hint = ""
+                if "per_seed_models" in differ:
+                    hint = " (a grid of one shared model per task continues with --per-seed-models False)"
                 raise MobodyError(
                     f"{self.root} holds a grid trained with other options ({', '.join(differ) or 'format'});"
-                    " rerun with the same options, or use another results directory"
+                    f" rerun with the same options, or use another results directory{hint}"
                 )
 
     def write_options(self, options) -> None:
