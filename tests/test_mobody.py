@@ -139,6 +139,25 @@ def test_dynamics_cli_train_then_eval(tmp_path, monkeypatch, capsys):
     assert "no such dynamics model" in capsys.readouterr().err
 
 
+def test_dynamics_eval_along_the_trajectories_of_a_runs_own_policy(tmp_path, monkeypatch, capsys):
+    from mobody.cli import main
+
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    run_dir = tmp_path / "run"
+    argv = ["train", "--algo", "mobody", "--task", TASK, "--preset", "smoke", "--out", str(run_dir)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    argv = ["dynamics", "eval", str(run_dir), "--preset", "smoke", "--horizon", "3"]
+    assert main(argv + ["--policy-transitions", "300", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert result["policy_transitions"] == 300 and result["policy_rollout_starts"] > 0
+    assert result["policy_one_step_mse"] > 0 and result["policy_rollout_mse"] > 0
+    assert result["policy_one_step_mse"] != result["one_step_mse_holdout"]  # other transitions
+    (model,) = (tmp_path / "store" / "dynamics").glob("*.msgpack")
+    assert main(["dynamics", "eval", str(model), "--task", TASK, "--policy-transitions", "10"]) == 2
+    assert "needs a MOBODY run directory" in capsys.readouterr().err
+
+
 def test_awr_variant_trains_value_and_every_parameter():
     config = dataclasses.replace(SMOKE, advantage=True, use_rollouts=False, source_batch=8, target_batch=8)
     state = mobody.init(config, SPEC, jax.random.PRNGKey(0))

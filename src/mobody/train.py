@@ -430,6 +430,28 @@ class Run:
             with atomic_path(config_path) as tmp:
                 tmp.write_text(json.dumps(self.resolved_config(), indent=2))
 
+    def trained_state(self):
+        """(state, step) of the run's newest checkpoint, pretrained models attached: the policy a
+        finished (or interrupted) run has, for evaluating it elsewhere. Reads only."""
+        directory = (self.run_dir / "checkpoints").absolute()
+        manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(create=False))
+        try:
+            step = manager.latest_step()
+            if step is None:
+                raise MobodyError(f"{self.run_dir}: no checkpoint to take the policy from")
+            key = jax.random.split(jax.random.PRNGKey(self.train_config.seed))[0]
+            template = self.algo.init(self.config, self.spec, key)
+            try:
+                state = manager.restore(step, args=ocp.args.StandardRestore(template))
+            except Exception as error:  # noqa: BLE001 - orbax raises many kinds for a damaged file
+                raise MobodyError(
+                    f"{directory / str(step)}: does not restore ({type(error).__name__})"
+                ) from None
+        finally:
+            manager.close()
+        models = obtain_models(self.algo.artifacts(self.config), self.datasets, self.artifact_progress)
+        return self.algo.attach(self.config, self.spec, state, models), step
+
     def run(self, progress: Callable[[int, int, dict], None] | None = None) -> RunResult:
         """Train to the end (from the last checkpoint that restores); one process per run directory."""
         self.run_dir.mkdir(parents=True, exist_ok=True)

@@ -105,6 +105,9 @@ class DynamicsEval:
     """Dataset pair in the store."""
     seed: int = 0
     """Seed of the model's sampling noise."""
+    policy_transitions: int = 0
+    """With a MOBODY run directory: also collect this many target-domain transitions with the
+    run's final policy and report the model's MSE along them (the paper's Table 3 measure)."""
     json: bool = False
     """Print one JSON line."""
 
@@ -116,6 +119,10 @@ class DynamicsEval:
 
         path = Path(self.model)
         task = self.task
+        if self.policy_transitions < 0:
+            raise MobodyError("--policy-transitions must not be negative")
+        if self.policy_transitions and not path.is_dir():
+            raise MobodyError("--policy-transitions needs a MOBODY run directory (its policy collects them)")
         if path.is_dir():
             from mobody.algos import mobody as mobody_algo
             from mobody.train import from_dict, read_run_config
@@ -152,6 +159,13 @@ class DynamicsEval:
         rollout = latent.rollout_mse(dynamics, target, self.horizon, jax.random.fold_in(key, 1))
         result["rollout_mse"] = float(rollout["mse"])
         result["rollout_starts"] = int(rollout["num_starts"])
+        if self.policy_transitions:
+            own = self._policy_data(datasets)
+            result["policy_transitions"] = len(own)
+            result["policy_one_step_mse"] = latent.one_step_mse(dynamics, own, jax.random.fold_in(key, 2))
+            along = latent.rollout_mse(dynamics, own, self.horizon, jax.random.fold_in(key, 3))
+            result["policy_rollout_mse"] = float(along["mse"])
+            result["policy_rollout_starts"] = int(along["num_starts"])
         if self.json:
             print(json.dumps(result))
             return 0
@@ -162,7 +176,29 @@ class DynamicsEval:
             f" ({result['rollout_starts']} starts)",
             highlight=False,
         )
+        if self.policy_transitions:
+            console.print(
+                f"along {result['policy_transitions']} target transitions of the run's policy: one-step MSE"
+                f" {result['policy_one_step_mse']:.4g}; {self.horizon}-step rollout MSE"
+                f" {result['policy_rollout_mse']:.4g} ({result['policy_rollout_starts']} starts)",
+                highlight=False,
+            )
         return 0
+
+    def _policy_data(self, datasets):
+        """Target-domain transitions of the run's final policy (deterministic actions)."""
+        import jax
+        import jax.numpy as jnp
+
+        from mobody.data.collect import collect
+        from mobody.train import Run
+
+        run = Run.resume(Path(self.model), datasets)
+        state, _ = run.trained_state()
+        act = jax.jit(lambda obs: run.algo.act(run.config, run.spec, state, obs))
+        policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
+        size = self.policy_transitions
+        return collect(run.task, "target", policy, size, num_envs=min(10, size), seed=self.seed + 7)
 
 
 @dataclasses.dataclass(frozen=True)
