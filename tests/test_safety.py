@@ -500,12 +500,23 @@ def test_ctrl_c_waits_for_the_write_in_progress():
     from mobody.train import deferred_interrupt
 
     written = []
-    with pytest.raises(KeyboardInterrupt), deferred_interrupt():
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.1)
-        written.append("the whole file")  # still runs: the interrupt waits for the block
-    assert written == ["the whole file"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # pytest started in the background by a non-interactive shell inherits SIGINT ignored
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt), deferred_interrupt():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.1)
+            written.append("the whole file")  # still runs: the interrupt waits for the block
+        assert written == ["the whole file"]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        # a process told to ignore Ctrl-C still ignores it inside the block
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with deferred_interrupt():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.1)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, inherited)
 
 
 @pytest.mark.parametrize(

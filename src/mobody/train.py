@@ -333,7 +333,9 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
 def deferred_interrupt():
     """Hold back SIGINT (Ctrl-C) while a file is written, then raise it: the write is never torn
     and orbax never sees the interrupt in its threads. Outside the main thread it does nothing."""
-    if threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread() or (
+        signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # a process told to ignore Ctrl-C
+    ):
         yield
         return
     caught = []
