@@ -153,7 +153,8 @@ def test_every_paper_experiment_names_real_tasks_and_valid_variants():
     )
     for name, experiment in EXPERIMENTS.items():
         table = paper_tables()[experiment.table]
-        assert {column for _, _, column in experiment.columns} <= set(table["columns"]), name
+        known = table["rows"] if experiment.runtime else table["columns"]
+        assert {column for _, _, column in experiment.columns} <= set(known), name
         for task in experiment.task_names():
             get_task(task)
         cells = experiment.cells([0, 1])
@@ -210,3 +211,19 @@ def test_a_smoke_experiment_grid_on_one_task_reports_beside_the_paper(tmp_path, 
     assert json.loads((out / "grid.json").read_text())["options"]["per_seed_models"] is True
     report = (out / "report" / "report.md").read_text()
     assert "IQL weight for BC" in report and "(paper 45.13)" in report and "(paper 47.18)" in report
+
+
+def test_the_runtime_table_sets_our_wall_times_beside_the_papers():
+    from mobody.bench.experiments import EXPERIMENTS
+    from mobody.bench.report import experiment_tables
+
+    records = []
+    for algo, minutes in (("dara", 3.0), ("mobody", 6.0), ("mobody", 8.0)):
+        entry = record(algo, (), len(records), 1.0) | {"timings": {"cell_wall_seconds": minutes * 60}}
+        entry["cell"]["task"], entry["steps"] = "walker2d-gravity-0.5", 20_000
+        records.append(entry)
+    (table,) = [t for t in experiment_tables(records) if t.title.startswith("Running time")]
+    assert EXPERIMENTS["paper-runtime"].task_names() == ("walker2d-gravity-0.5", "halfcheetah-gravity-0.5")
+    rows = {row[0]: row[1:] for row in table.rows}
+    assert rows["MOBODY"][0] == "7.0 min for 20,000 steps (paper ~2.5 hours for 1M)"
+    assert rows["DARA"][1] == "– (paper ~2.5 hours for 1M)" and rows["BOSA"][0].startswith("–")

@@ -33,12 +33,16 @@ class Experiment:
     row_suffix: str = ""
     """The suffix of the table's score rows (`:score` in the dynamics table)."""
     description: str = ""
+    runtime: bool = False
+    """The table is the paper's runtime one (rows: algorithms; columns: tasks; cells: wall time)."""
 
     def task_names(self) -> tuple[str, ...]:
         if self.tasks:
             return self.tasks
-        rows = paper_tables()[self.table]["rows"]
-        return tuple(dict.fromkeys(row.split(":")[0] for row in rows))
+        table = paper_tables()[self.table]
+        if self.runtime:
+            return tuple(table["columns"])
+        return tuple(dict.fromkeys(row.split(":")[0] for row in table["rows"]))
 
     def cells(self, seeds: list[int], algos: list[str] | None = None):
         from mobody.bench.grid import Cell
@@ -47,8 +51,10 @@ class Experiment:
         return [Cell(a, t, s, v) for t in self.task_names() for s in seeds for a, v in chosen]
 
     def paper_value(self, task: str, column: str):
-        row = paper_tables()[self.table]["rows"].get(task + self.row_suffix, {})
-        return row.get(column)
+        rows = paper_tables()[self.table]["rows"]
+        if self.runtime:
+            return rows.get(column, {}).get(task)
+        return rows.get(task + self.row_suffix, {}).get(column)
 
 
 def _plain(algos) -> tuple:
@@ -110,7 +116,12 @@ EXPERIMENTS: dict[str, Experiment] = {
         ),
         description="the hyperparameter table: MOBODY over bc weight x uncertainty penalty",
     ),
+    "paper-runtime": Experiment(
+        "runtime",
+        _plain(("bosa", "dara", "mopo", "mobody")),
+        runtime=True,
+        description="wall time per run (the paper's: 1M steps on an A5000 and a 24-core CPU)",
+    ),
 }
 """The paper's experiments by grid name (the target-transitions table needs target datasets of
-other sizes, `data make --target-size`, one grid per size; the runtime table is the report's
-wall-time column)."""
+other sizes, `data make --target-size`, and is not a grid yet)."""

@@ -367,11 +367,20 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
 
     field = "final_score" if metric == "final" else "last5_score"
     scores: dict[tuple[str, str], list[float]] = {}
+    walls: dict[tuple[str, str], list[float]] = {}
     for record in records:
         cell = Cell(**record["cell"])
         scores.setdefault((cell.task, cell.label), []).append(record[field])
+        wall = record.get("timings", {}).get("cell_wall_seconds")
+        if wall is not None:
+            walls.setdefault((cell.task, cell.label), []).append(wall)
     tables = []
     for name, experiment in EXPERIMENTS.items():
+        if experiment.runtime:
+            table = _runtime_table(name, experiment, records, walls)
+            if table is not None:
+                tables.append(table)
+            continue
         tasks = experiment.task_names()
         labels = {Cell(algo, "", 0, variant).label: column for algo, variant, column in experiment.columns}
         present = {label for label in labels for task in tasks if (task, label) in scores}
@@ -398,6 +407,31 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         )
         tables.append(Table(f"{table['caption'][:90]} (ours, paper in brackets)", header, rows, marks, note))
     return tables
+
+
+def _runtime_table(name, experiment, records, walls) -> Table | None:
+    """Our mean wall time per run (and its steps) beside the paper's, algorithms as rows."""
+    from mobody.bench.experiments import paper_tables
+
+    tasks = experiment.task_names()
+    algos = [algo for algo, _, _ in experiment.columns]
+    if sum((task, algo) in walls for task in tasks for algo in algos) < 2:
+        return None
+    steps = {(r["cell"]["task"], r["cell"]["algo"]): r.get("steps") for r in records}
+    rows = []
+    for algo in algos:
+        row = [display_name(algo)]
+        for task in tasks:
+            paper = experiment.paper_value(task, algo) or "–"
+            wall = walls.get((task, algo))
+            ours = "–" if wall is None else f"{np.mean(wall) / 60:.1f} min for {steps[(task, algo)]:,} steps"
+            row.append(f"{ours} (paper {paper} for 1M)")
+        rows.append(row)
+    table = paper_tables()[experiment.table]
+    header = ["algorithm"] + [table["column_names"].get(t, t) for t in tasks]
+    note = f"`mobody bench run --grid {name}`; {experiment.description}; ours: each cell's wall time here"
+    marks = [[""] * len(row) for row in rows]
+    return Table("Running time per run (ours, paper in brackets)", header, rows, marks, note)
 
 
 def _sort_key(item: str):

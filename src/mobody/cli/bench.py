@@ -76,7 +76,7 @@ class BenchRun:
     levels 0.1 and 5.0), kinematic-morph (the appendix shifts); or a paper experiment, which also
     fixes the algorithms and variants: paper-kinematic-morph, paper-ablation-walker2d,
     paper-ablation-hopper (A1-A4), paper-dynamics (Table 3), paper-iql-weights, paper-bc-losses
-    (B1-B4), paper-hparams (bc x penalty)."""
+    (B1-B4), paper-hparams (bc x penalty), paper-runtime."""
     seeds: str = "0,1,2"
     """Seeds, comma-separated."""
     out: str = "results"
