@@ -432,6 +432,11 @@ class Run:
             with atomic_path(config_path) as tmp:
                 tmp.write_text(json.dumps(self.resolved_config(), indent=2))
 
+    def _keys(self) -> tuple[jax.Array, jax.Array]:
+        """(initialisation key, chunk key) of the run's seed."""
+        init_key, chunk_key = jax.random.split(jax.random.PRNGKey(self.train_config.seed))
+        return init_key, chunk_key
+
     def trained_state(self):
         """(state, step) of the run's newest checkpoint, pretrained models attached: the policy a
         finished (or interrupted) run has, for evaluating it elsewhere. Reads only."""
@@ -441,8 +446,7 @@ class Run:
             step = manager.latest_step()
             if step is None:
                 raise MobodyError(f"{self.run_dir}: no checkpoint to take the policy from")
-            key = jax.random.split(jax.random.PRNGKey(self.train_config.seed))[0]
-            template = self.algo.init(self.config, self.spec, key)
+            template = self.algo.init(self.config, self.spec, self._keys()[0])
             try:
                 state = manager.restore(step, args=ocp.args.StandardRestore(template))
             except Exception as error:  # noqa: BLE001 - orbax raises many kinds for a damaged file
@@ -470,7 +474,7 @@ class Run:
         )
         train = self.train_config
         key = jax.random.PRNGKey(train.seed)
-        init_key, chunk_key = jax.random.split(key)
+        init_key, chunk_key = self._keys()
         state, step = self._restore(self.algo.init(self.config, self.spec, init_key))
         evaluations = self._read_metrics(upto=step)
         buffers = buffers_from(self.datasets)

@@ -307,6 +307,10 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
             found = [r.get("offline_value") for r in g if r.get("offline_value") is not None]
             if len(found) == len(g):
                 value[k] = float(np.mean(found))
+        oracle = {
+            task: max((v for v in variants if (task, v) in score), key=lambda v: score[(task, v)])
+            for task in tasks
+        }
         rows, marks, choices = [], [], []
         for variant in variants:
             row, mark = [",".join(variant)], [""]
@@ -319,18 +323,17 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
                 if (task, variant) in value:
                     text += f" (FQE {value[(task, variant)]:.1f})"
                 row.append(text)
-                best = max((score[(task, v)], v) for v in variants if (task, v) in score)[1]
-                mark.append("best" if variant == best else "")
+                mark.append("best" if variant == oracle[task] else "")
             rows.append(row)
             marks.append(mark)
         for task in tasks:
             points = [v for v in variants if (task, v) in score]
-            oracle = max(points, key=lambda v: score[(task, v)])
-            line = [task, ",".join(oracle), f"{score[(task, oracle)]:.2f}"]
+            best = oracle[task]
+            line = [task, ",".join(best), f"{score[(task, best)]:.2f}"]
             offline_points = [v for v in points if (task, v) in value]
             if len(offline_points) == len(points):
                 offline = max(points, key=lambda v: value[(task, v)])
-                regret = score[(task, oracle)] - score[(task, offline)]
+                regret = score[(task, best)] - score[(task, offline)]
                 line += [",".join(offline), f"{score[(task, offline)]:.2f}", f"{regret:.2f}"]
             else:
                 line += ["– (no FQE values: --fqe-steps)", "", ""]

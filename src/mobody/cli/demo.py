@@ -51,7 +51,7 @@ class Demo:
         from mobody.bench.report import write_report
         from mobody.bench.results import ResultsDir
         from mobody.bench.runner import run_grid
-        from mobody.data.make import PRESETS, has_shipped_policies, make_datasets
+        from mobody.data.make import has_shipped_policies, make_datasets
         from mobody.data.summary import behaviour_level
         from mobody.envs import get_task
         from mobody.progress import phase_bars
@@ -63,7 +63,7 @@ class Demo:
             raise MobodyError("--baselines needs at least one algorithm")
         start = time.perf_counter()
         task = get_task(self.task).name
-        data = PRESETS[self.data_preset]
+        data = DATA_PRESETS[self.data_preset]
         err_console.print(
             f"mobody demo: MOBODY, {', '.join(baselines)} on {task}, {self.steps} steps each; data:"
             f" {data.source_size // 1000}k source + {data.target_size // 1000}k target transitions"

@@ -342,9 +342,9 @@ class _Build:
             "training_seconds": behavior.get("training_seconds", 0.0) + result.seconds,
             "checkpoint_env_steps": behavior.get("trained_env_steps", 0) + result.chosen.env_steps,
         }
-        _save_policy(result.state, continued, path)
+        written = _save_policy(result.state, continued, path)
         self.built.append(f"{domain} policy (continued, {done} more env steps)")
-        return result.state, _with_file(continued, path)
+        return result.state, _with_file(continued, path, written)
 
     def _level(self, domain: str) -> Level:
         spec = get_task(self.task)
@@ -377,9 +377,9 @@ class _Build:
             progress=None if progress is None else _training_progress(progress, training.max_env_steps),
         )
         behavior = _behavior_metadata(result, level, spec.name, domain, warm_start is not None)
-        _save_policy(result.state, behavior, path)
+        written = _save_policy(result.state, behavior, path)
         self.built.append(f"{domain} policy")
-        return result.state, _with_file(behavior, path)
+        return result.state, _with_file(behavior, path, written)
 
     def collect(self, domain: str, state: sac.State, behavior: dict, name: str, path: Path) -> Dataset:
         size = self.config.source_size if domain == "source" else self.config.target_size
@@ -436,19 +436,23 @@ def _behavior_metadata(result: BehaviorResult, level: Level, task: str, domain: 
     }
 
 
-def _save_policy(state: sac.State, behavior: dict, path: Path) -> None:
+def _save_policy(state: sac.State, behavior: dict, path: Path) -> bytes:
+    """Write the policy file atomically; the bytes written."""
     import json
 
     payload = {"state": flax.serialization.to_state_dict(state), "behavior": json.dumps(behavior)}
+    data = flax.serialization.msgpack_serialize(payload)
     with store.atomic_path(path) as tmp:
-        tmp.write_bytes(flax.serialization.msgpack_serialize(payload))
+        tmp.write_bytes(data)
+    return data
 
 
 def _load_policy(agent: sac.SAC, path: Path) -> tuple[sac.State, dict]:
     import json
 
+    data = path.read_bytes()
     try:
-        payload = flax.serialization.msgpack_restore(path.read_bytes())
+        payload = flax.serialization.msgpack_restore(data)
         fresh = agent.init(jax.random.PRNGKey(0))
         if "state" in payload:
             state = flax.serialization.from_state_dict(fresh, payload["state"])
@@ -458,15 +462,15 @@ def _load_policy(agent: sac.SAC, path: Path) -> tuple[sac.State, dict]:
         behavior = json.loads(payload["behavior"])
     except Exception as error:  # a file we did not write, or another network size
         raise MobodyError(f"{path}: not a behaviour policy for this task and config ({error})") from None
-    return state, _with_file(behavior, path)
+    return state, _with_file(behavior, path, data)
 
 
-def _with_file(behavior: dict, path: Path) -> dict:
-    """The policy's metadata with the file it is stored in and that file's sha256 (what the data's
-    metadata records of the policy that collected it)."""
+def _with_file(behavior: dict, path: Path, data: bytes) -> dict:
+    """The policy's metadata with the file it is stored in and the sha256 of its bytes `data`
+    (what the data's metadata records of the policy that collected it)."""
     import hashlib
 
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    digest = hashlib.sha256(data).hexdigest()
     return behavior | {"policy_file": path.name, "policy_sha256": digest}
 
 
