@@ -153,8 +153,8 @@ def test_every_paper_experiment_names_real_tasks_and_valid_variants():
     )
     for name, experiment in EXPERIMENTS.items():
         table = paper_tables()[experiment.table]
-        known = table["rows"] if experiment.runtime else table["columns"]
-        assert {column for _, _, column in experiment.columns} <= set(known), name
+        known = table["rows"] if experiment.runtime or experiment.transposed else table["columns"]
+        assert {column.id for column in experiment.columns} <= set(known), name
         for task in experiment.task_names():
             get_task(task)
         cells = experiment.cells([0, 1])
@@ -175,7 +175,7 @@ def test_the_report_puts_an_experiment_beside_the_paper():
     experiment = EXPERIMENTS["paper-ablation-walker2d"]
     task = experiment.task_names()[0]
     records = []
-    for _, variant, _ in experiment.columns[:2]:
+    for variant in (column.variant for column in experiment.columns[:2]):
         for seed in (0, 1):
             cell = {"algo": "mobody", "task": task, "seed": seed, "variant": list(variant)}
             records.append(record("mobody", variant, seed, 10.0 + seed) | {"cell": cell})
@@ -227,3 +227,161 @@ def test_the_runtime_table_sets_our_wall_times_beside_the_papers():
     rows = {row[0]: row[1:] for row in table.rows}
     assert rows["MOBODY"][0] == "7.0 min for 20,000 steps (paper ~2.5 hours for 1M)"
     assert rows["DARA"][1] == "– (paper ~2.5 hours for 1M)" and rows["BOSA"][0].startswith("–")
+
+
+# --- the target-data-size table and Table 3's model MSE ---
+
+
+def test_the_first_rows_of_a_collection_are_the_smaller_collection():
+    """`--target-rows N` trains on what `data make --target-size N` would collect: a collection
+    keeps episodes in the order they end, so its first N rows are the collection of N rows."""
+    from mobody.data.collect import collect
+
+    weights = np.linspace(-1.0, 1.0, 11 * 3, dtype=np.float32).reshape(11, 3)
+    policy = lambda obs: np.tanh(obs @ weights)  # noqa: E731 - deterministic
+    large = collect(TASK, "target", policy, 700, num_envs=4, seed=3)
+    small = collect(TASK, "target", policy, 300, num_envs=4, seed=3)
+    cut = large.first(300)
+    for name, array in small.arrays().items():
+        np.testing.assert_array_equal(getattr(cut, name), array, err_msg=name)
+    assert cut.metadata["first_rows"] == [300, 700] and cut.timeouts[-1] | cut.terminals[-1]
+    assert len(large.first(700)) == 700
+    with pytest.raises(ValueError):
+        large.first(701)
+
+
+def test_a_run_on_the_first_target_rows_measures_its_model_along_its_policy(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    out = tmp_path / "results"
+    argv = ["bench", "run", "--algos", "mobody", "--tasks", TASK, "--seeds", "0", "--preset", "smoke"]
+    argv += ["--target-rows", "300", "--model-mse-transitions", "120", "--out", str(out), "--no-report"]
+    assert main(argv) == 0
+    (entry,) = ResultsDir(out).records()
+    cell = Cell(**entry["cell"])
+    assert cell.target_rows == 300 and cell.name == f"mobody_target-rows=300-{TASK}-s0"
+    assert cell.label == "mobody[target-rows=300]"
+    data = entry["config"]["data"]["target"]
+    assert data["size"] == 300 and data["first_rows_of"] == 500
+    mse = entry["model_mse"]
+    assert mse["transitions"] == 120 and mse["horizon"] == 5 and mse["rollout_starts"] > 0
+    assert np.isfinite(mse["one_step"]) and mse["one_step"] > 0 and np.isfinite(mse["rollout"])
+    # the model was trained on the 300 rows: its cache key is not the full data's
+    from mobody.algos import mobody as mobody_algo
+    from mobody.data.make import training_datasets
+    from mobody.dynamics import latent
+    from mobody.train import TrainConfig, from_dict, run_datasets
+
+    full = training_datasets(TASK, "smoke", 0)
+    config = from_dict(mobody_algo.Config, entry["config"]["algo_config"])
+    artifact = latent.LatentArtifact(mobody_algo.dynamics_config(config), config.dynamics_seed)
+    cut = run_datasets(full, from_dict(TrainConfig, entry["config"]["train"]))
+    assert artifact.cache_path(cut).exists() and not artifact.cache_path(full).exists()
+    # a td3bc cell has no latent model: the grid leaves its MSE off instead of refusing it
+    from mobody.algos import td3bc
+    from mobody.bench.runner import train_config
+
+    td3 = train_config(Cell("td3bc", TASK, 0), GridOptions(model_mse_transitions=100), td3bc.Config())
+    assert td3.model_mse_transitions == 0
+    gaussian = mobody_algo.Config(dynamics_model="gaussian")
+    assert (
+        train_config(
+            Cell("mobody", TASK, 0), GridOptions(model_mse_transitions=9), gaussian
+        ).model_mse_transitions
+        == 0
+    )
+
+
+def test_bad_target_rows_and_model_mse_requests_are_refused_before_writing(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    run = ["train", "--task", TASK, "--preset", "smoke", "--out", str(tmp_path / "run")]
+    assert main(run + ["--algo", "td3bc", "--target-rows", "501"]) == 2
+    assert main(run + ["--algo", "td3bc", "--model-mse-transitions", "50"]) == 2
+    assert main(run + ["--algo", "td3bc", "--target-rows", "0"]) == 2
+    grid = [
+        "bench",
+        "run",
+        "--algos",
+        "td3bc",
+        "--tasks",
+        TASK,
+        "--preset",
+        "smoke",
+        "--out",
+        str(tmp_path / "r"),
+    ]
+    assert main(grid + ["--target-rows", "501"]) == 2
+    assert (
+        main(
+            [
+                "bench",
+                "run",
+                "--grid",
+                "paper-target-transitions",
+                "--target-rows",
+                "5",
+                "--out",
+                str(tmp_path / "r"),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "the target dataset has only 500 transitions" in err and "no latent dynamics model" in err
+    assert "target-rows must be at least 1" in err and "fixes the target data" in err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "r" / "grid.json").exists()
+
+
+def test_the_report_prints_the_target_data_table_and_table_3s_mse_rows():
+    from mobody.bench.experiments import EXPERIMENTS
+    from mobody.bench.report import experiment_tables
+
+    sizes = EXPERIMENTS["paper-target-transitions"]
+    assert [c.label for c in sizes.cells([0])][:4] == [
+        f"mobody[target-rows={n}]" for n in (5000, 2000, 1000, 500)
+    ]
+    task = sizes.task_names()[0]
+    records = []
+    for rows, score in ((5000, 40.0), (500, 30.0)):
+        cell = {"algo": "mobody", "task": task, "seed": 0, "variant": [], "target_rows": rows}
+        records.append(record("mobody", (), 0, score) | {"cell": cell})
+    dynamics = EXPERIMENTS["paper-dynamics"]
+    walker = dynamics.task_names()[0]
+    for variant, mse in (("dynamics-variant=combined", 2.5), (None, 1.5)):
+        cell = {"algo": "mobody", "task": walker, "seed": 0, "variant": [variant] if variant else []}
+        entry = record("mobody", (), 0, 50.0) | {"cell": cell, "model_mse": {"one_step": mse, "rollout": 9.0}}
+        records.append(entry)
+    tables = {t.title: t for t in experiment_tables(records)}
+    (size_table,) = [t for title, t in tables.items() if "target transitions" in title]
+    assert size_table.header == ["task"] + [f"{n} target transitions" for n in (5000, 2000, 1000, 500)]
+    paper = sizes.paper_value(task, "500")[0]
+    assert size_table.rows[0][0] == task and size_table.rows[0][4] == f"30.00 (1 seed) (paper {paper:.2f})"
+    (mse_table,) = [t for title, t in tables.items() if "dynamics learning" in title]
+    rows = {row[0]: row for row in mse_table.rows}
+    paper_mse = dynamics.paper_value(walker, "mobody", ":mse")[0]
+    assert rows[f"{walker} (model MSE)"][4] == f"1.500 (1 seed) (paper {paper_mse:.2f})"
+    assert rows[walker][2].startswith("50.00 (1 seed) (paper")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(__import__("mobody.bench.experiments").bench.experiments.EXPERIMENTS))
+def test_every_experiment_grid_runs_in_smoke_and_reports_beside_the_paper(name, tmp_path, monkeypatch):
+    """Each paper experiment end to end on its first task, one seed, smoke sizes (45 cells in all:
+    about 20 minutes on 2 cores, so not in CI; CI runs paper-iql-weights end to end above)."""
+    from mobody.bench.experiments import EXPERIMENTS, paper_tables
+
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    experiment = EXPERIMENTS[name]
+    task = experiment.task_names()[0]
+    out = tmp_path / name
+    argv = ["bench", "run", "--grid", name, "--tasks", task, "--seeds", "0", "--preset", "smoke"]
+    assert main(argv + ["--out", str(out)]) == 0
+    records = ResultsDir(out).records()
+    assert sorted(Cell(**r["cell"]).label for r in records) == sorted(
+        column.cell(task, 0).label for column in experiment.columns
+    )
+    report = (out / "report" / "report.md").read_text()
+    title = "Running time per run" if experiment.runtime else paper_tables()[experiment.table]["caption"][:90]
+    assert title in report and "(paper " in report
+    if experiment.model_mse:
+        assert all(r["model_mse"]["transitions"] == 10_000 for r in records)
+        assert f"{task} (model MSE)" in report

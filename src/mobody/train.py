@@ -76,6 +76,15 @@ class TrainConfig(Checked):
     fqe_steps: int = 0
     """Fitted-Q evaluation of the final policy on the target data, this many steps
     (`offline_value` in result.json: a value from data alone, for offline model selection)."""
+    target_rows: int | None = None
+    """Train on the first this many target transitions only (the paper's target-data-size
+    table; None: all of them). Pretrained models are trained on the same rows."""
+    model_mse_transitions: int = 0
+    """At the end, collect this many target-domain transitions with the final policy and record
+    the dynamics model's MSE along them (`model_mse` in result.json: the paper's Table 3 measure;
+    algorithms with MOBODY's latent model only)."""
+    model_mse_horizon: int = 5
+    """Rollout length of that MSE (the model stepped open-loop with the policy's actions)."""
 
 
 COUNT_OPTIONS = ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
@@ -243,12 +252,33 @@ def episode_policy(algo, config, spec: Spec) -> Callable:
     return lambda state: EpisodePolicy(state, start, step)
 
 
+def run_datasets(datasets: dict[str, Dataset], train: TrainConfig) -> dict[str, Dataset]:
+    """The datasets a run trains on: the pair it was given, the target cut to its first
+    `target_rows` (idempotent: a cut pair is returned as it is)."""
+    rows = train.target_rows
+    target = datasets.get("target")
+    if rows is None or target is None or len(target) == rows:
+        return datasets
+    if rows > len(target):
+        raise MobodyError(f"--target-rows {rows}: the target dataset has only {len(target)} transitions")
+    return dict(datasets) | {"target": target.first(rows)}
+
+
 def describe_datasets(datasets: dict[str, Dataset]) -> dict:
     """What config.json records of each dataset: checksum (hashes every array), size, store path."""
-    return {
-        name: {"checksum": d.checksum(), "size": len(d), "path": d.metadata.get("path")}
-        for name, d in datasets.items()
-    }
+    described = {}
+    for name, d in datasets.items():
+        described[name] = {"checksum": d.checksum(), "size": len(d), "path": d.metadata.get("path")}
+        if "first_rows" in d.metadata:  # `target_rows`: the first rows of the file at `path`
+            described[name]["first_rows_of"] = d.metadata["first_rows"][1]
+    return described
+
+
+def has_latent_model(algo, config) -> bool:
+    """Whether the algorithm with this config trains on MOBODY's latent dynamics model."""
+    from mobody.dynamics.latent import LatentArtifact
+
+    return any(isinstance(a, LatentArtifact) for a in algo.artifacts(config).values())
 
 
 def all_finite(tree) -> bool:
@@ -379,9 +409,15 @@ class Run:
         self.algo, self.algo_name = ALGORITHMS[algo_name], algo_name
         self.task = get_task(task).name
         self.config, self.train_config = algo_config, train_config
+        datasets = run_datasets(datasets, train_config)
         first = next(iter(datasets.values()))
         self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps, self.task)
         self.datasets = datasets
+        if train_config.model_mse_transitions and not has_latent_model(self.algo, algo_config):
+            raise MobodyError(
+                f"--model-mse-transitions: {algo_name} with this config has no latent dynamics model"
+                " (MOBODY's; not with --mobody.dynamics-model gaussian or --mobody.no-use-rollouts)"
+            )
         self.artifact_progress = artifact_progress
         self.data_info = data_info or describe_datasets(datasets)
         self.checkpoints: ocp.CheckpointManager | None = None
@@ -404,15 +440,16 @@ class Run:
     def resume(cls, run_dir: Path, datasets: dict[str, Dataset], artifact_progress=None) -> Run:
         saved = read_run_config(run_dir)
         config_path = Path(run_dir) / "config.json"
-        for name, dataset in datasets.items():
-            if dataset.checksum() != saved["data"].get(name, {}).get("checksum"):
-                raise MobodyError(f"{run_dir}: the {name} dataset changed since the run started (checksum)")
         algo = ALGORITHMS[saved["algo"]]
         try:
             algo_config = from_dict(algo.Config, saved["algo_config"])
             train_config = from_dict(TrainConfig, saved["train"])
         except (TypeError, ValueError, AttributeError, MobodyError) as error:
             raise MobodyError(f"{config_path}: damaged configs ({error})") from None
+        datasets = run_datasets(datasets, train_config)
+        for name, dataset in datasets.items():
+            if dataset.checksum() != saved["data"].get(name, {}).get("checksum"):
+                raise MobodyError(f"{run_dir}: the {name} dataset changed since the run started (checksum)")
         return cls(
             run_dir,
             saved["algo"],
@@ -529,7 +566,7 @@ class Run:
                     self.checkpoints.save(step, args=ocp.args.StandardSave(state))
                 if progress is not None:
                     progress(step, train.steps, evaluations[-1])
-            result = self._finish(policy, state, evaluations, timings)
+            result = self._finish(policy, state, models, evaluations, timings)
         finally:
             for envs in evaluator.values():
                 envs.close()
@@ -624,7 +661,7 @@ class Run:
             tmp.write_text("".join(json.dumps(line) + "\n" for line in kept))
         return kept
 
-    def _finish(self, policy, state, evaluations: list[dict], timings: dict) -> RunResult:
+    def _finish(self, policy, state, models: dict, evaluations: list[dict], timings: dict) -> RunResult:
         train = self.train_config
         final_env = VectorRollout(self.task, "target", min(train.final_eval_episodes, 25))
         start = time.perf_counter()
@@ -644,6 +681,10 @@ class Run:
             rows = buffers_from({"target": self.datasets["target"]})["target"]
             offline = fqe_value(act, rows, FQEConfig(steps=train.fqe_steps, seed=train.seed))
             timings["fqe_seconds"] = time.perf_counter() - start
+        model_mse = None
+        if train.model_mse_transitions > 0:
+            model_mse = self._model_mse(state, models)
+            timings["model_mse_seconds"] = model_mse.pop("seconds")
         scores = normalized_score(self.task, returns)
         # the last five evaluations of training (the one at step 0, before any update, only when
         # there is no other)
@@ -665,12 +706,29 @@ class Run:
                 if offline is None
                 else {"offline_value": offline["value"], "fqe_td_loss": offline["td_loss"]}
             ),
+            **({} if model_mse is None else {"model_mse": model_mse}),
         }
         with deferred_interrupt(), atomic_path(self.run_dir / "result.json") as tmp:
             tmp.write_text(json.dumps(result, indent=2))
         return RunResult(
             self.run_dir, result["final_score"], result["last5_score"], result["final_returns"], evaluations
         )
+
+    def _model_mse(self, state, models: dict) -> dict:
+        """The latent dynamics model's MSE along target transitions of the final policy."""
+        from mobody.dynamics import latent
+
+        start = time.perf_counter()
+        train = self.train_config
+        dynamics = next(m for m in models.values() if isinstance(m, latent.LatentDynamics))
+        act = jax.jit(functools.partial(self.algo.act, self.config, self.spec, state))
+        policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
+        key = jax.random.PRNGKey(train.seed + 2_000_000)
+        along = latent.policy_mse(
+            dynamics, self.task, policy, train.model_mse_transitions, train.model_mse_horizon, key,
+            seed=train.seed + 2_000_000,
+        )  # fmt: skip
+        return along | {"seconds": time.perf_counter() - start}
 
 
 class _TensorBoard:

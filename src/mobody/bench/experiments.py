@@ -13,6 +13,7 @@ import dataclasses
 import functools
 import json
 from importlib import resources
+from typing import NamedTuple
 
 PAPER_BASELINES = ("bosa", "iql", "td3bc", "dara", "mopo", "reag", "srpo", "mobody")
 
@@ -22,12 +23,36 @@ def paper_tables() -> dict:
     return json.loads(resources.files("mobody.bench").joinpath("paper_tables.json").read_text())
 
 
+class Column(NamedTuple):
+    """One column of an experiment: the cells of an algorithm at one variant."""
+
+    algo: str
+    variant: tuple[str, ...]
+    """`OPTION=VALUE` items of the algorithm (A1: `dynamics-model=gaussian`, ...)."""
+    id: str
+    """The column's id in the paper table (a row id where the table is `transposed`)."""
+    target_rows: int = 0
+    """The cells train on the first this many target transitions (0: all)."""
+
+    def cell(self, task: str, seed: int):
+        from mobody.bench.grid import Cell
+
+        return Cell(self.algo, task, seed, self.variant, self.target_rows)
+
+
+MSE_ROW = ":mse"
+"""The suffix of a table's rows of model MSE (Table 3: MSE along the MOBODY policy's trajectories)."""
+
+MODEL_MSE_TRANSITIONS = 10_000
+"""Target transitions of each cell's final policy the model MSE is measured along (the grid's
+default for an experiment with MSE rows)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Experiment:
     table: str
     """Its table in `paper_tables.json`."""
-    columns: tuple[tuple[str, tuple[str, ...], str], ...]
-    """(algorithm, variant, the table's column id) for each column."""
+    columns: tuple[Column, ...]
     tasks: tuple[str, ...] = ()
     """Tasks (default: the table's rows; a row id `TASK:score` counts as TASK)."""
     row_suffix: str = ""
@@ -35,38 +60,44 @@ class Experiment:
     description: str = ""
     runtime: bool = False
     """The table is the paper's runtime one (rows: algorithms; columns: tasks; cells: wall time)."""
+    transposed: bool = False
+    """The paper prints our columns as its rows and our tasks as its columns (the target-data
+    table: a row per data size)."""
+    model_mse: bool = False
+    """The table also has `TASK:mse` rows: the dynamics model's MSE along the final policy's
+    target-domain trajectories, measured at the end of each cell (`--model-mse-transitions`)."""
 
     def task_names(self) -> tuple[str, ...]:
         if self.tasks:
             return self.tasks
         table = paper_tables()[self.table]
-        if self.runtime:
+        if self.runtime or self.transposed:
             return tuple(table["columns"])
         return tuple(dict.fromkeys(row.split(":")[0] for row in table["rows"]))
 
     def cells(self, seeds: list[int], algos: list[str] | None = None):
-        from mobody.bench.grid import Cell
+        chosen = [c for c in self.columns if algos is None or c.algo in algos]
+        return [column.cell(t, s) for t in self.task_names() for s in seeds for column in chosen]
 
-        chosen = [(a, v) for a, v, _ in self.columns if algos is None or a in algos]
-        return [Cell(a, t, s, v) for t in self.task_names() for s in seeds for a, v in chosen]
-
-    def paper_value(self, task: str, column: str):
+    def paper_value(self, task: str, column: str, suffix: str | None = None):
+        """The paper's [mean, std] (or runtime text) of one task and column; `suffix` picks a
+        block of rows (default `row_suffix`, the scores)."""
         rows = paper_tables()[self.table]["rows"]
-        if self.runtime:
+        if self.runtime or self.transposed:
             return rows.get(column, {}).get(task)
-        return rows.get(task + self.row_suffix, {}).get(column)
+        return rows.get(task + (self.row_suffix if suffix is None else suffix), {}).get(column)
 
 
 def _plain(algos) -> tuple:
-    return tuple((a, (), a) for a in algos)
+    return tuple(Column(a, (), a) for a in algos)
 
 
 ABLATION = (
-    ("mobody", ("dynamics-model=gaussian",), "a1"),  # A1: a black-box model of the target
-    ("mobody", ("learner=cql",), "a2"),  # A2: CQL on MOBODY's data
-    ("mobody", ("dynamics-variant=no_cycle",), "a3"),  # A3: no cycle-transition loss
-    ("mobody", ("q-weighted=false",), "a4"),  # A4: vanilla BC
-    ("mobody", (), "mobody"),
+    Column("mobody", ("dynamics-model=gaussian",), "a1"),  # A1: a black-box model of the target
+    Column("mobody", ("learner=cql",), "a2"),  # A2: CQL on MOBODY's data
+    Column("mobody", ("dynamics-variant=no_cycle",), "a3"),  # A3: no cycle-transition loss
+    Column("mobody", ("q-weighted=false",), "a4"),  # A4: vanilla BC
+    Column("mobody", (), "mobody"),
 )
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -78,26 +109,28 @@ EXPERIMENTS: dict[str, Experiment] = {
     "paper-dynamics": Experiment(
         "dynamics_comparison",
         (
-            ("mobody", ("dynamics-variant=target_only",), "trained_only_on_target_data"),
-            ("mobody", ("dynamics-variant=combined",), "combined_data"),
-            ("mobody", ("dynamics-variant=pretrain_finetune",), "pretrained_finetune"),
-            ("mobody", (), "mobody"),
+            Column("mobody", ("dynamics-variant=target_only",), "trained_only_on_target_data"),
+            Column("mobody", ("dynamics-variant=combined",), "combined_data"),
+            Column("mobody", ("dynamics-variant=pretrain_finetune",), "pretrained_finetune"),
+            Column("mobody", (), "mobody"),
         ),
         row_suffix=":score",
-        description="Table 3: dynamics models (scores; the paper's rollout MSE rows are not measured here)",
+        model_mse=True,
+        description="Table 3: dynamics models, their scores and the one-step MSE of each model along"
+        " its final policy's target trajectories",
     ),
     "paper-iql-weights": Experiment(
         "iql_vs_targetq",
-        (("mobody", ("advantage=true",), "iql_weight_for_bc"), ("mobody", (), "mobody")),
+        (Column("mobody", ("advantage=true",), "iql_weight_for_bc"), Column("mobody", (), "mobody")),
         description="IQL-style AWR weights vs target-Q weights in the BC loss",
     ),
     "paper-bc-losses": Experiment(
         "bc_losses",
         (
-            ("mobody", ("advantage=true", "use-rollouts=false"), "b1"),
-            ("mobody", ("advantage=true",), "b2"),
-            ("mobody", ("use-rollouts=false",), "b3"),
-            ("mobody", (), "b4"),
+            Column("mobody", ("advantage=true", "use-rollouts=false"), "b1"),
+            Column("mobody", ("advantage=true",), "b2"),
+            Column("mobody", ("use-rollouts=false",), "b3"),
+            Column("mobody", (), "b4"),
         ),
         tasks=(
             "halfcheetah-gravity-0.5",
@@ -110,11 +143,17 @@ EXPERIMENTS: dict[str, Experiment] = {
     "paper-hparams": Experiment(
         "policy_hparams",
         tuple(
-            ("mobody", (f"bc-coef={bc}", f"penalty={penalty}"), f"bc_{bc}_penalty_{penalty}")
+            Column("mobody", (f"bc-coef={bc}", f"penalty={penalty}"), f"bc_{bc}_penalty_{penalty}")
             for bc in ("0.05", "0.1", "1")
             for penalty in ("1", "5", "10")
         ),
         description="the hyperparameter table: MOBODY over bc weight x uncertainty penalty",
+    ),
+    "paper-target-transitions": Experiment(
+        "target_transitions",
+        tuple(Column("mobody", (), size, int(size)) for size in ("5000", "2000", "1000", "500")),
+        transposed=True,
+        description="MOBODY on the first 5000, 2000, 1000 and 500 target transitions (`--target-rows`)",
     ),
     "paper-runtime": Experiment(
         "runtime",
@@ -123,5 +162,4 @@ EXPERIMENTS: dict[str, Experiment] = {
         description="wall time per run (the paper's: 1M steps on an A5000 and a 24-core CPU)",
     ),
 }
-"""The paper's experiments by grid name (the target-transitions table needs target datasets of
-other sizes, `data make --target-size`, and is not a grid yet)."""
+"""The paper's experiments by grid name."""

@@ -42,18 +42,26 @@ class Cell:
     seed: int
     variant: tuple[str, ...] = ()
     """`OPTION=VALUE` items of the algorithm for this cell (a sweep's point), in sweep order."""
+    target_rows: int = 0
+    """Train on the first this many target transitions (`mobody train --target-rows`); 0: all."""
 
     def __post_init__(self):
         object.__setattr__(self, "variant", tuple(self.variant))  # a record's JSON list
 
+    def _items(self) -> tuple[str, ...]:
+        rows = (f"target-rows={self.target_rows}",) if self.target_rows else ()
+        return (*self.variant, *rows)
+
     @property
     def label(self) -> str:
-        """The algorithm as the report names it: `mobody` or `mobody[penalty=5,bc-coef=0.1]`."""
-        return f"{self.algo}[{','.join(self.variant)}]" if self.variant else self.algo
+        """The algorithm as the report names it: `mobody`, `mobody[penalty=5,bc-coef=0.1]` or
+        `mobody[target-rows=500]`."""
+        items = self._items()
+        return f"{self.algo}[{','.join(items)}]" if items else self.algo
 
     @property
     def name(self) -> str:
-        algo = "_".join((self.algo, *self.variant))
+        algo = "_".join((self.algo, *self._items()))
         return f"{algo}-{self.task}-s{self.seed}"
 
     def settings(self) -> tuple[str, ...]:
@@ -129,14 +137,20 @@ def resolve_tasks(text: str | None, grid: str | None) -> list[str]:
 
 
 def expand(
-    algos: list[str], task_names: list[str], seeds: list[int], sweeps: dict | None = None
+    algos: list[str],
+    task_names: list[str],
+    seeds: list[int],
+    sweeps: dict | None = None,
+    target_rows: int = 0,
 ) -> list[Cell]:
-    """Every cell (each algorithm at each point of its sweep), task-major so the cells sharing a
-    dataset run close together."""
+    """Every cell (each algorithm at each point of its sweep, on the first `target_rows` target
+    transitions if given), task-major so the cells sharing a dataset run close together."""
     from mobody.algos import ALGORITHMS
 
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:
         raise MobodyError(f"unknown algorithm {unknown[0]!r}; choose from {', '.join(ALGORITHMS)}")
     points = {a: (sweeps or {}).get(a, [()]) for a in algos}
-    return [Cell(a, t, s, v) for t in task_names for s in seeds for a in algos for v in points[a]]
+    return [
+        Cell(a, t, s, v, target_rows) for t in task_names for s in seeds for a in algos for v in points[a]
+    ]

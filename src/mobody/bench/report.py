@@ -123,12 +123,12 @@ def score_table(results: Results) -> Table:
     )
 
 
-def score_text(values: np.ndarray, usual_n: int) -> str:
+def score_text(values: np.ndarray, usual_n: int, digits: int = 2) -> str:
     """mean ± std over seeds; one seed has no spread to show, so it says "1 seed" instead of
     "± 0.00"; a seed count other than the table's usual one is spelled out."""
     if values.size == 1:
-        return f"{values.mean():.2f} (1 seed)"
-    return f"{values.mean():.2f} ± {values.std():.2f}" + (
+        return f"{values.mean():.{digits}f} (1 seed)"
+    return f"{values.mean():.{digits}f} ± {values.std():.{digits}f}" + (
         f" (n={values.size})" if values.size != usual_n else ""
     )
 
@@ -365,15 +365,20 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
 
 def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:
     """For each paper experiment (`mobody.bench.experiments`) of which the records hold cells of at
-    least two columns: ours (mean ± std over seeds) beside the paper's, per task and column."""
-    from mobody.bench.experiments import EXPERIMENTS, paper_tables
+    least two columns: ours (mean ± std over seeds) beside the paper's, per task and column; for
+    an experiment with model MSE rows (Table 3), also each cell's one-step model MSE along its
+    final policy's target trajectories."""
+    from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, paper_tables
 
     field = "final_score" if metric == "final" else "last5_score"
     scores: dict[tuple[str, str], list[float]] = {}
+    mses: dict[tuple[str, str], list[float]] = {}
     walls: dict[tuple[str, str], list[float]] = {}
     for record in records:
         cell = Cell(**record["cell"])
         scores.setdefault((cell.task, cell.label), []).append(record[field])
+        if record.get("model_mse"):
+            mses.setdefault((cell.task, cell.label), []).append(record["model_mse"]["one_step"])
         wall = record.get("timings", {}).get("cell_wall_seconds")
         if wall is not None:
             walls.setdefault((cell.task, cell.label), []).append(wall)
@@ -385,29 +390,40 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
                 tables.append(table)
             continue
         tasks = experiment.task_names()
-        labels = {Cell(algo, "", 0, variant).label: column for algo, variant, column in experiment.columns}
+        labels = {column.cell("", 0).label: column.id for column in experiment.columns}
         present = {label for label in labels for task in tasks if (task, label) in scores}
         if len(present) < 2:
             continue
         table = paper_tables()[experiment.table]
-        header = ["task"] + [table["column_names"].get(labels[label], labels[label]) for label in labels]
-        rows, marks = [], []
-        for task in tasks:
-            if not any((task, label) in scores for label in labels):
-                continue
-            row = [task]
-            for label, column in labels.items():
-                ours = scores.get((task, label))
-                paper = experiment.paper_value(task, column)
-                text = "–" if ours is None else score_text(np.array(ours), len(ours))
-                if isinstance(paper, list):
-                    text += f" (paper {paper[0]:.2f})"
-                row.append(text)
-            rows.append(row)
-            marks.append([""] * len(row))
-        note = f"`mobody bench run --grid {name}`; {experiment.description}. Columns: " + "; ".join(
-            f"{table['column_names'].get(column, column)} = {label}" for label, column in labels.items()
+        names = table["column_names"]
+        header = ["task"] + [names.get(column, column) for column in labels.values()]
+        if experiment.transposed:  # the paper's row ids are our columns
+            header = ["task"] + [f"{column} target transitions" for column in labels.values()]
+        blocks = [("", scores, None, 2)] + (
+            [(" (model MSE)", mses, MSE_ROW, 3)] if experiment.model_mse else []
         )
+        rows, marks = [], []
+        for suffix, values, paper_suffix, digits in blocks:
+            for task in tasks:
+                if not any((task, label) in values for label in labels):
+                    continue
+                row = [task + suffix]
+                for label, column in labels.items():
+                    ours = values.get((task, label))
+                    paper = experiment.paper_value(task, column, paper_suffix)
+                    text = "–" if ours is None else score_text(np.array(ours), len(ours), digits)
+                    if isinstance(paper, list):
+                        text += f" (paper {paper[0]:.2f})"
+                    row.append(text)
+                rows.append(row)
+                marks.append([""] * len(row))
+        columns_note = "; ".join(f"{names.get(column, column)} = {label}" for label, column in labels.items())
+        note = f"`mobody bench run --grid {name}`; {experiment.description}. Columns: {columns_note}"
+        if experiment.model_mse:
+            note += (
+                "; model MSE: one-step next-state MSE (mean over rows and dims) of the cell's dynamics"
+                " model along target transitions of its final policy (`model_mse` in its record)"
+            )
         tables.append(Table(f"{table['caption'][:90]} (ours, paper in brackets)", header, rows, marks, note))
     return tables
 
@@ -417,7 +433,7 @@ def _runtime_table(name, experiment, records, walls) -> Table | None:
     from mobody.bench.experiments import paper_tables
 
     tasks = experiment.task_names()
-    algos = [algo for algo, _, _ in experiment.columns]
+    algos = [column.algo for column in experiment.columns]
     if sum((task, algo) in walls for task in tasks for algo in algos) < 2:
         return None
     steps = {(r["cell"]["task"], r["cell"]["algo"]): r.get("steps") for r in records}

@@ -99,7 +99,7 @@ class ResultsDir:
                 tmp.write_text(json.dumps(self._options_entry(options), indent=1))
 
 
-LATER_OPTIONS = {"per_seed_models": (False,), "fqe_steps": (None, 0)}
+LATER_OPTIONS = {"per_seed_models": (False,), "fqe_steps": (None, 0), "model_mse_transitions": (None, 0)}
 """Grid options added after GRID_FORMAT 1, and the values that mean "off" (left out of grid.json)."""
 
 RECORD_KEYS = ("cell", "final_score", "last5_score", "final_returns", "steps", "curve", "config")
@@ -134,6 +134,7 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
         "last5_score": result["last5_score"],
         "final_returns": result["final_returns"],
         "offline_value": result.get("offline_value"),
+        "model_mse": result.get("model_mse"),
         "steps": result["steps"],
         "curve": curve,
         "timings": result["timings"] | {"cell_wall_seconds": wall_seconds},

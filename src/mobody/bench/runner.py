@@ -32,7 +32,7 @@ from mobody.bench.grid import Cell
 from mobody.bench.results import ResultsDir, build_record
 from mobody.errors import MobodyError
 from mobody.locks import PARENT_ENV
-from mobody.train import PRESETS, Run, describe_datasets, fresh_run_dir
+from mobody.train import PRESETS, Run, describe_datasets, fresh_run_dir, has_latent_model, run_datasets
 
 _RUNNING: set[subprocess.Popen] = set()
 """The cells' `mobody train` processes this process is waiting on (stopped on Ctrl-C)."""
@@ -61,6 +61,9 @@ class GridOptions:
     fqe_steps: int | None = None
     """Fitted-Q evaluation steps of each cell's final policy on the target data (`offline_value`
     in its record: offline model selection); None or 0: none."""
+    model_mse_transitions: int | None = None
+    """Target transitions of each MOBODY cell's final policy along which its dynamics model's MSE
+    is measured (`model_mse` in its record; the paper's Table 3); None or 0: none."""
 
 
 def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
@@ -180,12 +183,16 @@ def configs_of(cells: list[Cell], options: GridOptions):
     return config_of
 
 
-def train_config(cell: Cell, options: GridOptions):
+def train_config(cell: Cell, options: GridOptions, config):
+    """A cell's TrainConfig (`config`: its algorithm's resolved Config)."""
     counts = {name: getattr(options, name) for name in ("steps", "eval_every", "eval_episodes")}
     train = PRESETS[options.preset].train_config(
         cell.seed, final_eval_episodes=options.final_eval_episodes, **counts
     )
-    return dataclasses.replace(train, fqe_steps=options.fqe_steps) if options.fqe_steps else train
+    extra = {"fqe_steps": options.fqe_steps, "target_rows": cell.target_rows}
+    if has_latent_model(ALGORITHMS[cell.algo], config):  # the MSE is of that model
+        extra["model_mse_transitions"] = options.model_mse_transitions
+    return dataclasses.replace(train, **{name: value for name, value in extra.items() if value})
 
 
 def train_command(run_dir: Path, data_name: str) -> list[str]:
@@ -242,10 +249,10 @@ def cell_progress(log_path: Path) -> tuple[int, int] | None:
 
 
 def prepare(
-    cells: list[Cell], config_of, data_preset: str, data: str | None, console=None
+    cells: list[Cell], config_of, options: GridOptions, console=None
 ) -> tuple[dict[str, str], dict[str, dict]]:
-    """Build (or find) each task's datasets and every artifact its cells need, once; the dataset
-    pair names and the datasets of each task."""
+    """Build (or find) each task's datasets and every artifact its cells need (on the rows each
+    cell trains on), once; the dataset pair names and the datasets of each task."""
     import contextlib
 
     from mobody.artifacts import obtain
@@ -260,19 +267,22 @@ def prepare(
             console.print(f"datasets for {task}", highlight=False)
         bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
         with bars as reporter:
-            datasets = training_datasets(task, data_preset, 0, data, reporter=reporter)
+            datasets = training_datasets(task, options.data_preset, 0, options.data, reporter=reporter)
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
         for cell in (c for c in cells if c.task == task):
+            rows = run_datasets(
+                datasets, train_config(cell, options, config_of(cell))
+            )  # refused here if too few rows
             for artifact in ALGORITHMS[cell.algo].artifacts(config_of(cell)).values():
-                path = artifact.cache_path(datasets)
+                path = artifact.cache_path(rows)
                 if path in done:
                     continue
                 label = f"{artifact.label} for {task}"
                 if console is not None:
                     console.print(f"{label} (trained once, then cached)", highlight=False)
                 progress = epoch_lines(console, label) if console is not None else None
-                obtain(artifact, datasets, progress, path=path)
+                obtain(artifact, rows, progress, path=path)
                 done.add(path)
     return names, datasets_of
 
@@ -310,19 +320,20 @@ def run_grid(
     pending = [cell for cell in cells if states[cell] != "done"]
     if not pending:
         return [outcomes[c] for c in cells]
-    data_names, datasets = prepare(pending, config_of, options.data_preset, options.data, console)
+    data_names, datasets = prepare(pending, config_of, options, console)
     with results.lock():
         results.check_options(options)  # again, now that no other driver can write it
         results.write_options(options)
-        data_info = {}  # checksums hash every row: once per task, not once per cell
+        data_info = {}  # checksums hash every row: once per task (and target cut), not per cell
         for cell in (c for c in pending if results.state(c) == "fresh"):
-            if cell.task not in data_info:
-                data_info[cell.task] = describe_datasets(datasets[cell.task])
+            config = config_of(cell)
+            train = train_config(cell, options, config)
+            rows = run_datasets(datasets[cell.task], train)
+            if (cell.task, cell.target_rows) not in data_info:
+                data_info[(cell.task, cell.target_rows)] = describe_datasets(rows)
             run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
-            config, train = config_of(cell), train_config(cell, options)
-            Run(
-                run_dir, cell.algo, cell.task, config, train, datasets[cell.task], data_info[cell.task]
-            ).create()
+            info = data_info[(cell.task, cell.target_rows)]
+            Run(run_dir, cell.algo, cell.task, config, train, rows, info).create()
         jobs = {
             cell: (
                 train_command(results.run_dir(cell), data_names[cell.task]),

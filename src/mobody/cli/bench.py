@@ -8,7 +8,7 @@ from typing import Annotated, Literal, Union
 import tyro
 from rich.table import Table
 
-from mobody.bench.experiments import EXPERIMENTS
+from mobody.bench.experiments import EXPERIMENTS, MODEL_MSE_TRANSITIONS
 from mobody.bench.grid import GRIDS
 from mobody.cli.common import console, err_console, subcommand
 from mobody.cli.measure import BenchCollect, BenchCost, BenchDynamics, BenchSpeed
@@ -76,7 +76,7 @@ class BenchRun:
     levels 0.1 and 5.0), kinematic-morph (the appendix shifts); or a paper experiment, which also
     fixes the algorithms and variants: paper-kinematic-morph, paper-ablation-walker2d,
     paper-ablation-hopper (A1-A4), paper-dynamics (Table 3), paper-iql-weights, paper-bc-losses
-    (B1-B4), paper-hparams (bc x penalty), paper-runtime."""
+    (B1-B4), paper-hparams (bc x penalty), paper-target-transitions, paper-runtime."""
     seeds: str = "0,1,2"
     """Seeds, comma-separated."""
     out: str = "results"
@@ -107,6 +107,12 @@ class BenchRun:
     fqe_steps: int | None = None
     """Fitted-Q evaluation steps of every cell's final policy on the target data (the offline
     selection of a sweep; e.g. 10000)."""
+    target_rows: int | None = None
+    """Every cell trains on the first this many target transitions (`mobody train --target-rows`;
+    default: all; --grid paper-target-transitions sets its own)."""
+    model_mse_transitions: int | None = None
+    """Each MOBODY cell measures its dynamics model's MSE along this many target transitions of its
+    final policy (the paper's Table 3 measure; default: 10000 for --grid paper-dynamics, else none)."""
     backend: Literal["local", "ray"] = "local"
     """local: subprocesses on this machine; ray: Ray tasks (pip install 'mobody[ray]')."""
     workers: int | None = None
@@ -124,14 +130,20 @@ class BenchRun:
 
         if self.workers is not None and self.workers < 1:
             raise MobodyError("--workers must be at least 1")
-        if self.fqe_steps is not None and self.fqe_steps < 1:
-            raise MobodyError("--fqe-steps must be at least 1")
+        for name in ("fqe_steps", "target_rows", "model_mse_transitions"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise MobodyError(f"--{name.replace('_', '-')} must be at least 1")
+        model_mse = self.model_mse_transitions
         if self.grid in EXPERIMENTS:
             experiment = EXPERIMENTS[self.grid]
             if self.sweep:
                 raise MobodyError(f"--grid {self.grid} fixes its variants: no --sweep")
+            if self.target_rows is not None:
+                raise MobodyError(f"--grid {self.grid} fixes the target data: no --target-rows")
+            if experiment.model_mse and model_mse is None:
+                model_mse = MODEL_MSE_TRANSITIONS
             algos = None if self.algos is None else parse_names(self.algos, "algos")
-            columns = {a for a, _, _ in experiment.columns}
+            columns = {column.algo for column in experiment.columns}
             if algos is not None and set(algos) - columns:
                 raise MobodyError(f"--grid {self.grid} runs {', '.join(sorted(columns))}, not {self.algos}")
             cells = experiment.cells(parse_seeds(self.seeds), algos)
@@ -146,13 +158,16 @@ class BenchRun:
         else:
             algos = parse_names(self.algos or "mobody,mopo,dara,iql,td3bc", "algos")
             sweeps = parse_sweeps(self.sweep, algos)
-            cells = expand(algos, resolve_tasks(self.tasks, self.grid), parse_seeds(self.seeds), sweeps)
+            tasks = resolve_tasks(self.tasks, self.grid)
+            cells = expand(algos, tasks, parse_seeds(self.seeds), sweeps, self.target_rows or 0)
         options = grid_options(
             self.preset, self.data_preset, self.data, self.steps, self.eval_every,
             self.eval_episodes, self.final_eval_episodes, self.settings,
         )  # fmt: skip
         per_seed = self.grid is not None if self.per_seed_models is None else self.per_seed_models
-        options = dataclasses.replace(options, per_seed_models=per_seed, fqe_steps=self.fqe_steps)
+        options = dataclasses.replace(
+            options, per_seed_models=per_seed, fqe_steps=self.fqe_steps, model_mse_transitions=model_mse
+        )
         outcomes = run_grid(
             self.out,
             cells,

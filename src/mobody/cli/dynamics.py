@@ -118,21 +118,23 @@ class DynamicsEval:
         from mobody.dynamics import latent
 
         path = Path(self.model)
-        task = self.task
+        task, datasets = self.task, None
         if self.policy_transitions < 0:
             raise MobodyError("--policy-transitions must not be negative")
         if self.policy_transitions and not path.is_dir():
             raise MobodyError("--policy-transitions needs a MOBODY run directory (its policy collects them)")
         if path.is_dir():
             from mobody.algos import mobody as mobody_algo
-            from mobody.train import from_dict, read_run_config
+            from mobody.train import TrainConfig, from_dict, read_run_config, run_datasets
 
             saved = read_run_config(self.model)
             if saved["algo"] != "mobody":
                 raise MobodyError(f"{self.model}: a {saved['algo']} run has no dynamics model")
             task = saved["task"]
             config = from_dict(mobody_algo.Config, saved["algo_config"])
-            datasets = _dynamics_datasets(task, self.preset, self.data)
+            # the rows the run trained on (and its model with them): `--target-rows` cuts the target
+            train = from_dict(TrainConfig, saved["train"])
+            datasets = run_datasets(_dynamics_datasets(task, self.preset, self.data), train)
             path = latent.LatentArtifact(
                 mobody_algo.dynamics_config(config), config.dynamics_seed
             ).cache_path(datasets)
@@ -146,7 +148,9 @@ class DynamicsEval:
             params, info = latent.load(path)
         except Exception as error:
             raise MobodyError(f"{path}: not a dynamics model ({error})") from None
-        target = _dynamics_datasets(task, self.preset, self.data)["target"]
+        if datasets is None:
+            datasets = _dynamics_datasets(task, self.preset, self.data)
+        target = datasets["target"]
         dynamics = latent.make_dynamics(params, info)
         key = jax.random.PRNGKey(self.seed)
         holdout = target.select(np.asarray(info.target_holdout, dtype=np.int64))
@@ -160,12 +164,11 @@ class DynamicsEval:
         result["rollout_mse"] = float(rollout["mse"])
         result["rollout_starts"] = int(rollout["num_starts"])
         if self.policy_transitions:
-            own = self._policy_data(datasets)
-            result["policy_transitions"] = len(own)
-            result["policy_one_step_mse"] = latent.one_step_mse(dynamics, own, jax.random.fold_in(key, 2))
-            along = latent.rollout_mse(dynamics, own, self.horizon, jax.random.fold_in(key, 3))
-            result["policy_rollout_mse"] = float(along["mse"])
-            result["policy_rollout_starts"] = int(along["num_starts"])
+            along = self._along_policy(datasets, dynamics, jax.random.fold_in(key, 2))
+            result["policy_transitions"] = along["transitions"]
+            result["policy_one_step_mse"] = along["one_step"]
+            result["policy_rollout_mse"] = along["rollout"]
+            result["policy_rollout_starts"] = along["rollout_starts"]
         if self.json:
             print(json.dumps(result))
             return 0
@@ -185,20 +188,22 @@ class DynamicsEval:
             )
         return 0
 
-    def _policy_data(self, datasets):
-        """Target-domain transitions of the run's final policy (deterministic actions)."""
+    def _along_policy(self, datasets, dynamics, key) -> dict:
+        """The model's MSE along target-domain transitions of the run's final policy
+        (deterministic actions)."""
         import jax
         import jax.numpy as jnp
 
-        from mobody.data.collect import collect
+        from mobody.dynamics import latent
         from mobody.train import Run
 
         run = Run.resume(Path(self.model), datasets)
         state, _ = run.trained_state()
         act = jax.jit(lambda obs: run.algo.act(run.config, run.spec, state, obs))
         policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
-        size = self.policy_transitions
-        return collect(run.task, "target", policy, size, num_envs=min(10, size), seed=self.seed + 7)
+        return latent.policy_mse(
+            dynamics, run.task, policy, self.policy_transitions, self.horizon, key, seed=self.seed + 7
+        )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from pathlib import Path
 from typing import Annotated, Literal
@@ -54,10 +55,18 @@ class TrainOptions:
     fqe_steps: int = 0
     """Fitted-Q evaluation of the final policy on the target data (`offline_value` in result.json;
     0: none)."""
+    target_rows: int | None = None
+    """Train on the first this many target transitions only (default: all; the paper's
+    target-data-size experiment uses 2000, 1000 and 500)."""
+    model_mse_transitions: int = 0
+    """MOBODY: at the end, the dynamics model's MSE along this many target transitions of the final
+    policy (`model_mse` in result.json; the paper's Table 3 measure; 0: none)."""
 
     def run(self) -> int:
         if self.fqe_steps < 0:
             raise MobodyError("--fqe-steps must not be negative")
+        if self.model_mse_transitions < 0:
+            raise MobodyError("--model-mse-transitions must not be negative")
         run = self.resumed_run() if self.resume is not None else self.fresh_run()
         columns = (
             TextColumn(f"{run.algo_name} {run.task}"),
@@ -131,15 +140,24 @@ class TrainOptions:
             logger=self.logger,
             source_eval=self.source_eval,
             fqe_steps=self.fqe_steps,
+            target_rows=self.target_rows,
+            model_mse_transitions=self.model_mse_transitions,
         )
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
         out = Path(self.out or f"runs/{self.algo}-{task.name}-s{self.seed}")
+        existed = out.exists()
         fresh_run_dir(out, self.overwrite)  # refused before any dataset is built
-        data_seed = self.seed if self.preset == "smoke" else 0
-        datasets = training_datasets(task.name, preset.data, data_seed, self.data)
-        return Run(
-            out, self.algo, task.name, algo_config, train_config, datasets, None, self.artifact_progress
-        )
+        try:
+            data_seed = self.seed if self.preset == "smoke" else 0
+            datasets = training_datasets(task.name, preset.data, data_seed, self.data)
+            return Run(
+                out, self.algo, task.name, algo_config, train_config, datasets, None, self.artifact_progress
+            )
+        except BaseException:
+            if not existed:  # refused (or interrupted) before the run began: no empty directory left
+                with contextlib.suppress(OSError):
+                    out.rmdir()  # only an empty one: nothing else was written there yet
+            raise
 
     @staticmethod
     def artifact_progress(label: str):

@@ -96,6 +96,18 @@ class Dataset:
     def arrays(self) -> dict[str, np.ndarray]:
         return {name: getattr(self, name) for name in ARRAY_FIELDS}
 
+    def first(self, rows: int) -> Dataset:
+        """The dataset's first `rows` transitions (a smaller dataset of the same behaviour, its
+        episodes intact): the last one kept ends an episode (a timeout unless it is terminal), and
+        `metadata["first_rows"]` says how many of how many rows were kept."""
+        if not 1 <= rows <= len(self):
+            raise ValueError(f"first {rows} rows of a dataset of {len(self)}")
+        subset = self.select(np.arange(rows))
+        if not subset.terminals[-1]:
+            subset.timeouts[-1] = True
+        subset.metadata["first_rows"] = [rows, len(self)]
+        return subset
+
     def select(self, rows: np.ndarray) -> Dataset:
         """A dataset of some rows (same metadata)."""
         arrays = {name: getattr(self, name)[rows] for name in ARRAY_FIELDS}

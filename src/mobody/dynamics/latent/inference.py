@@ -309,3 +309,22 @@ def rollout_mse(
         per_step += np.asarray(errors, dtype=np.float64)
     per_step /= len(starts) * dataset.obs_dim
     return {"mse": float(per_step.mean()), "per_step": per_step, "num_starts": len(starts)}
+
+
+def policy_mse(
+    dynamics: LatentDynamics, task: str, policy, transitions: int, horizon: int, key: jax.Array, seed: int = 0
+) -> dict:
+    """The model's MSE along the policy's own target-domain trajectories (the paper's Table 3
+    measure): `transitions` rows collected with `policy` (obs -> actions, NumPy) on 10 target
+    envs, then the one-step MSE on them and the `horizon`-step open-loop rollout MSE along them."""
+    from mobody.data.collect import collect
+
+    own = collect(task, "target", policy, transitions, num_envs=min(10, transitions), seed=seed)
+    along = rollout_mse(dynamics, own, horizon, jax.random.fold_in(key, 1))
+    return {
+        "transitions": len(own),
+        "one_step": one_step_mse(dynamics, own, key),
+        "rollout": float(along["mse"]),
+        "horizon": horizon,
+        "rollout_starts": int(along["num_starts"]),
+    }
