@@ -186,9 +186,10 @@ def windows_at(arrays: dict, starts: jax.Array, length: int) -> dict:
     return {field: array[index] for field, array in arrays.items()} | {"mask": mask.astype(jnp.float32)}
 
 
-def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
+def make_chunk(algo, config, spec: Spec, length: int, jit: bool = True) -> Callable:
     """jit(state, buffers, models, key) -> (state, mean metrics): `length` scanned steps, the i-th
-    with key `split(key, length)[i]` (so a chunk equals the same steps done one by one).
+    with key `split(key, length)[i]` (so a chunk equals the same steps done one by one);
+    `jit=False` gives the function itself (`SeedGroup` vmaps it over seeds).
 
     An algorithm with a periodic phase (`period(config)` steps apart, e.g. MOBODY's model
     rollouts) gets `periodic(config, spec, state, buffers, models, key)` before every step whose
@@ -237,7 +238,7 @@ def make_chunk(algo, config, spec: Spec, length: int) -> Callable:
             state, metrics = jax.lax.scan(body, state, keys)
         return state, jax.tree.map(jnp.mean, metrics)
 
-    return jax.jit(chunk)
+    return jax.jit(chunk) if jit else chunk
 
 
 def episode_policy(algo, config, spec: Spec) -> Callable:
@@ -385,6 +386,47 @@ def _warn(message: str) -> None:
 # --- the run ---
 
 
+@dataclasses.dataclass
+class _Session:
+    """A run's training in progress (`Run._open`): its state and step, what its chunks read, and
+    what it evaluates and logs with."""
+
+    run: Run
+    state: typing.Any
+    step: int
+    evaluations: list[dict]
+    buffers: dict
+    models: dict
+    chunk_key: jax.Array
+    policy: Callable
+    evaluator: dict[str, VectorRollout]
+    logger: typing.Any
+    timings: dict
+
+    def key_at(self, step: int) -> jax.Array:
+        """The key of the chunk starting at `step` (so a resumed run repeats an uninterrupted one)."""
+        return jax.random.fold_in(self.chunk_key, step)
+
+    def compiled(self, function, *args):
+        """`function` (a jitted chunk) compiled for these arguments, the time counted."""
+        start = time.perf_counter()
+        compiled = function.lower(*args).compile()
+        self.timings["compile_seconds"] += time.perf_counter() - start
+        return compiled
+
+    def close(self) -> None:
+        self.close_parts(self.run, self.evaluator, self.logger)
+
+    @staticmethod
+    def close_parts(run: Run, evaluator: dict, logger) -> None:
+        for envs in evaluator.values():
+            envs.close()
+        if run.checkpoints is not None:
+            run.checkpoints.close()
+        if logger is not None:
+            logger.close()
+
+
 class Run:
     """One training run in a run directory: fresh, or resumed from its last checkpoint."""
 
@@ -502,6 +544,35 @@ class Run:
             return self._run(progress)
 
     def _run(self, progress: Callable[[int, int, dict], None] | None) -> RunResult:
+        session = self._open()
+        try:
+            chunks: dict[int, Callable] = {}
+            while session.step < self.train_config.steps:
+                length = self._next_length(session)
+                if length not in chunks:
+                    chunk = make_chunk(self.algo, self.config, self.spec, length)
+                    chunks[length] = session.compiled(
+                        chunk, session.state, session.buffers, session.models, session.chunk_key
+                    )
+                start = time.perf_counter()
+                new_state, metrics = chunks[length](
+                    session.state, session.buffers, session.models, session.key_at(session.step)
+                )
+                metrics = {k: float(v) for k, v in metrics.items()}
+                session.timings["train_seconds"] += time.perf_counter() - start
+                self._advance(session, new_state, metrics, length)
+                if progress is not None:
+                    progress(session.step, self.train_config.steps, session.evaluations[-1])
+            return self._finish(
+                session.policy, session.state, session.models, session.evaluations, session.timings
+            )
+        finally:
+            session.close()
+
+    def _open(self) -> _Session:
+        """Everything a training loop of this run needs: config.json written, the checkpoint
+        manager open, the newest checkpoint restored (metrics after it dropped), the buffers and
+        pretrained models, the evaluation envs, and the step-0 evaluation of a fresh run."""
         self.create()
         self.checkpoints = ocp.CheckpointManager(
             (self.run_dir / "checkpoints").absolute(),
@@ -512,68 +583,63 @@ class Run:
         train = self.train_config
         key = jax.random.PRNGKey(train.seed)
         init_key, chunk_key = self._keys()
-        state, step = self._restore(self.algo.init(self.config, self.spec, init_key))
-        evaluations = self._read_metrics(upto=step)
-        buffers = buffers_from(self.datasets)
-        # pretrained artifacts (e.g. MOBODY's dynamics model): loaded from the cache or trained once
-        models = obtain_models(self.algo.artifacts(self.config), self.datasets, self.artifact_progress)
-        buffers = self.algo.setup(self.config, self.spec, buffers, models, jax.random.fold_in(key, 7))
-        state = self.algo.attach(self.config, self.spec, state, models)
-        chunks: dict[int, Callable] = {}
-        policy = episode_policy(self.algo, self.config, self.spec)
-        # metric prefix -> envs: the target domain always, the source one with `source_eval`
-        evaluator = {"": VectorRollout(self.task, "target", train.eval_episodes)}
-        if train.source_eval:
-            evaluator["source_"] = VectorRollout(self.task, "source", train.eval_episodes)
-        logger = _external_logger(train.logger, self.run_dir, self.resolved_config())
-        timings = {"train_seconds": 0.0, "eval_seconds": 0.0, "compile_seconds": 0.0}
+        evaluator: dict[str, VectorRollout] = {}
+        logger = None
         try:
+            state, step = self._restore(self.algo.init(self.config, self.spec, init_key))
+            evaluations = self._read_metrics(upto=step)
+            buffers = buffers_from(self.datasets)
+            # pretrained artifacts (e.g. MOBODY's dynamics model): from the cache or trained once
+            models = obtain_models(self.algo.artifacts(self.config), self.datasets, self.artifact_progress)
+            buffers = self.algo.setup(self.config, self.spec, buffers, models, jax.random.fold_in(key, 7))
+            state = self.algo.attach(self.config, self.spec, state, models)
+            policy = episode_policy(self.algo, self.config, self.spec)
+            # metric prefix -> envs: the target domain always, the source one with `source_eval`
+            evaluator[""] = VectorRollout(self.task, "target", train.eval_episodes)
+            if train.source_eval:
+                evaluator["source_"] = VectorRollout(self.task, "source", train.eval_episodes)
+            logger = _external_logger(train.logger, self.run_dir, self.resolved_config())
+            timings = {"train_seconds": 0.0, "eval_seconds": 0.0, "compile_seconds": 0.0}
+            session = _Session(
+                self, state, step, evaluations, buffers, models, chunk_key, policy, evaluator, logger, timings
+            )
             if step == 0:
-                evaluations.append(
-                    self._log(0, {}, self._evaluate(policy, state, evaluator, 0, timings), logger)
-                )
-            while step < train.steps:
-                length = min(train.eval_every, train.steps - step)
-                if length not in chunks:
-                    chunks[length] = make_chunk(self.algo, self.config, self.spec, length)
-                    start = time.perf_counter()
-                    chunks[length] = chunks[length].lower(state, buffers, models, chunk_key).compile()
-                    timings["compile_seconds"] += time.perf_counter() - start
-                start = time.perf_counter()
-                new_state, metrics = chunks[length](
-                    state, buffers, models, jax.random.fold_in(chunk_key, step)
-                )
-                metrics = {k: float(v) for k, v in metrics.items()}
-                timings["train_seconds"] += time.perf_counter() - start
-                if metrics.get("empty_model_buffer", 0.0) > 0:
-                    raise TrainingDiverged(
-                        f"steps {step + 1}-{step + length} sampled an empty model buffer: the last model"
-                        " refresh kept no rollout row (all filtered as too uncertain, or terminated);"
-                        " loosen the uncertainty filter or check the dynamics model"
-                    )
-                if not (all(np.isfinite(list(metrics.values()))) and all_finite(new_state)):
-                    good = self.checkpoints.latest_step()
-                    where = f"{self.run_dir / 'checkpoints' / str(good)}" if good is not None else "none"
-                    bad = [k for k, v in metrics.items() if not np.isfinite(v)]
-                    raise TrainingDiverged(
-                        f"non-finite {'losses ' + ', '.join(bad) if bad else 'parameters'} in steps"
-                        f" {step + 1}-{step + length}; last good checkpoint: {where}"
-                    )
-                state, step = new_state, step + length
-                evaluation = self._evaluate(policy, state, evaluator, step, timings)
-                evaluations.append(self._log(step, metrics, evaluation, logger))
-                with deferred_interrupt():  # a Ctrl-C waits for the checkpoint to be whole
-                    self.checkpoints.save(step, args=ocp.args.StandardSave(state))
-                if progress is not None:
-                    progress(step, train.steps, evaluations[-1])
-            result = self._finish(policy, state, models, evaluations, timings)
-        finally:
-            for envs in evaluator.values():
-                envs.close()
-            self.checkpoints.close()
-            if logger is not None:
-                logger.close()
-        return result
+                evaluation = self._evaluate(policy, state, evaluator, 0, timings)
+                evaluations.append(self._log(0, {}, evaluation, logger))
+            return session
+        except BaseException:
+            _Session.close_parts(self, evaluator, logger)
+            raise
+
+    def _next_length(self, session: _Session) -> int:
+        """Steps of the next chunk: to the next evaluation, or to the end."""
+        return min(self.train_config.eval_every, self.train_config.steps - session.step)
+
+    def _advance(self, session: _Session, new_state, metrics: dict[str, float], length: int) -> None:
+        """After a chunk of `length` steps: the divergence checks, then evaluation, the metrics
+        line and the checkpoint of the new state."""
+        step = session.step
+        if metrics.get("empty_model_buffer", 0.0) > 0:
+            raise TrainingDiverged(
+                f"steps {step + 1}-{step + length} sampled an empty model buffer: the last model"
+                " refresh kept no rollout row (all filtered as too uncertain, or terminated);"
+                " loosen the uncertainty filter or check the dynamics model"
+            )
+        if not (all(np.isfinite(list(metrics.values()))) and all_finite(new_state)):
+            good = self.checkpoints.latest_step()
+            where = f"{self.run_dir / 'checkpoints' / str(good)}" if good is not None else "none"
+            bad = [k for k, v in metrics.items() if not np.isfinite(v)]
+            raise TrainingDiverged(
+                f"{self.run_dir}: non-finite {'losses ' + ', '.join(bad) if bad else 'parameters'} in steps"
+                f" {step + 1}-{step + length}; last good checkpoint: {where}"
+            )
+        session.state, session.step = new_state, step + length
+        evaluation = self._evaluate(
+            session.policy, session.state, session.evaluator, session.step, session.timings
+        )
+        session.evaluations.append(self._log(session.step, metrics, evaluation, session.logger))
+        with deferred_interrupt():  # a Ctrl-C waits for the checkpoint to be whole
+            self.checkpoints.save(session.step, args=ocp.args.StandardSave(session.state))
 
     def _restore(self, state):
         """(state, step) of the newest checkpoint that restores. One that does not is either
@@ -731,6 +797,131 @@ class Run:
         return along | {"seconds": time.perf_counter() - start}
 
 
+class SeedGroup:
+    """Runs that differ only in their seed, trained as one program: every chunk is the algorithm's
+    chunk vmapped over the seeds (one compilation and one dispatch for all of them, what fills a
+    GPU), after which each run evaluates, logs and checkpoints its own state in its own run
+    directory, as it would alone. A resumed group first brings any seed that is a chunk behind
+    (a kill between two seeds' checkpoints) up to the others, on its own.
+
+    The results equal separate runs' to float rounding, not bit for bit: XLA's batched kernels
+    sum in another order (about 1e-7 per step, which training can amplify). Configs may differ in
+    their `*_seed` fields (per-seed pretrained models: the models are vmapped too).
+    """
+
+    def __init__(self, runs: list[Run]):
+        if not runs:
+            raise MobodyError("a seed group needs at least one run")
+        first = runs[0]
+        for run in runs[1:]:
+            same = (run.algo_name, run.task) == (first.algo_name, first.task)
+            same = same and _without_seeds(run.config) == _without_seeds(first.config)
+            same = same and dataclasses.replace(run.train_config, seed=0) == dataclasses.replace(
+                first.train_config, seed=0
+            )
+            if not same:
+                raise MobodyError(
+                    f"{run.run_dir} and {first.run_dir} differ in more than their seed: not one group"
+                )
+            shapes = {n: (len(d), d.obs_dim) for n, d in run.datasets.items()}
+            if shapes != {n: (len(d), d.obs_dim) for n, d in first.datasets.items()}:
+                raise MobodyError(f"{run.run_dir} and {first.run_dir} train on datasets of other sizes")
+        seeds = [run.train_config.seed for run in runs]
+        if len(set(seeds)) != len(seeds):
+            raise MobodyError(f"a seed group names a seed twice: {seeds}")
+        self.runs = runs
+
+    def run(self, progress: Callable[[int, int, dict], None] | None = None) -> list[RunResult]:
+        with contextlib.ExitStack() as stack:
+            for run in self.runs:
+                run.run_dir.mkdir(parents=True, exist_ok=True)
+                stack.enter_context(exclusive_lock(run.run_dir / RUN_LOCK, f"run directory {run.run_dir}"))
+            sessions: list[_Session] = []
+            try:
+                for run in self.runs:
+                    sessions.append(run._open())
+                return self._train(sessions, progress)
+            finally:
+                for session in sessions:
+                    session.close()
+
+    def _train(self, sessions: list[_Session], progress) -> list[RunResult]:
+        first, train = self.runs[0], self.runs[0].train_config
+        ahead = max(session.step for session in sessions)
+        for run, session in zip(self.runs, sessions, strict=True):
+            while session.step < ahead:  # a seed left a chunk behind: it catches up alone
+                length = min(run._next_length(session), ahead - session.step)
+                chunk = session.compiled(
+                    make_chunk(run.algo, run.config, run.spec, length),
+                    session.state, session.buffers, session.models, session.chunk_key,
+                )  # fmt: skip
+                new_state, metrics = chunk(
+                    session.state, session.buffers, session.models, session.key_at(session.step)
+                )
+                run._advance(session, new_state, {k: float(v) for k, v in metrics.items()}, length)
+        buffers, buffer_axes = _stack_shared([session.buffers for session in sessions])
+        models = _stack([session.models for session in sessions])
+        for session in sessions:  # one copy of the rows, not one per seed
+            session.buffers = None
+        chunks: dict[int, Callable] = {}
+        n = len(sessions)
+        while sessions[0].step < train.steps:
+            length = first._next_length(sessions[0])
+            states = _stack([session.state for session in sessions])
+            keys = jnp.stack([session.key_at(session.step) for session in sessions])
+            if length not in chunks:
+                chunk = make_chunk(first.algo, first.config, first.spec, length, jit=False)
+                vmapped = jax.jit(jax.vmap(chunk, in_axes=(0, buffer_axes, 0, 0)))
+                chunks[length] = sessions[0].compiled(vmapped, states, buffers, models, keys)
+            start = time.perf_counter()
+            new_states, metrics = chunks[length](states, buffers, models, keys)
+            metrics = jax.tree.map(np.asarray, metrics)
+            elapsed = time.perf_counter() - start
+            for i, (run, session) in enumerate(zip(self.runs, sessions, strict=True)):
+                session.timings["train_seconds"] += elapsed
+                session.timings["vmapped_seeds"] = n
+                state = jax.tree.map(lambda x, i=i: x[i], new_states)
+                run._advance(session, state, {k: float(v[i]) for k, v in metrics.items()}, length)
+            if progress is not None:
+                scores = [session.evaluations[-1]["eval_score"] for session in sessions]
+                progress(sessions[0].step, train.steps, {"eval_score": float(np.mean(scores))})
+        return [
+            run._finish(session.policy, session.state, session.models, session.evaluations, session.timings)
+            for run, session in zip(self.runs, sessions, strict=True)
+        ]
+
+
+def _without_seeds(config):
+    """The config with every `*_seed` field (a pretrained artifact's seed) at 0."""
+    changes = {f.name: 0 for f in dataclasses.fields(config) if f.name.endswith("_seed")}
+    return dataclasses.replace(config, **changes)
+
+
+def _stack(trees: list):
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+def _stack_shared(trees: list) -> tuple[typing.Any, typing.Any]:
+    """(tree, vmap axes): a leaf equal in every tree (the datasets, unless a seed's setup changed
+    it, as DARA's relabelled rewards) stays one array (axis None); the others are stacked over the
+    seeds (axis 0)."""
+    leaves = [jax.tree.leaves(tree) for tree in trees]
+    treedef = jax.tree.structure(trees[0])
+    merged, axes = [], []
+
+    def same(a, b) -> bool:
+        return a is b or (a.shape == b.shape and a.dtype == b.dtype and bool(jnp.array_equal(a, b)))
+
+    for column in zip(*leaves, strict=True):
+        if all(same(leaf, column[0]) for leaf in column):
+            merged.append(column[0])
+            axes.append(None)
+        else:
+            merged.append(jnp.stack(column))
+            axes.append(0)
+    return jax.tree.unflatten(treedef, merged), jax.tree.unflatten(treedef, axes)
+
+
 class _TensorBoard:
     def __init__(self, run_dir: Path):
         try:
@@ -798,9 +989,9 @@ def _is_run_config(path: Path) -> bool:
     return isinstance(saved, dict) and {"algo", "task", "algo_config", "train"} <= set(saved)
 
 
-def fresh_run_dir(path: Path, overwrite: bool) -> Path:
-    """`path`, empty or absent, for a new run. With `overwrite`, a previous *run* there is removed;
-    a directory holding anything a run does not write is never touched."""
+def check_run_dir(path: Path, overwrite: bool) -> bool:
+    """Refuse `path` as a new run's directory unless it is absent, empty, or (with `overwrite`) a
+    previous run; whether there is a previous run to remove. Reads only."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise MobodyError(f"{path} is a file, not a run directory")
@@ -814,6 +1005,15 @@ def fresh_run_dir(path: Path, overwrite: bool) -> Path:
                 f"{path} is not a mobody run directory ({shown}); --overwrite only replaces runs:"
                 " choose another --out"
             )
+        return True
+    return False
+
+
+def fresh_run_dir(path: Path, overwrite: bool) -> Path:
+    """`path`, empty or absent, for a new run. With `overwrite`, a previous *run* there is removed;
+    a directory holding anything a run does not write is never touched."""
+    path = Path(path)
+    if check_run_dir(path, overwrite):
         with exclusive_lock(path / RUN_LOCK, f"run directory {path}"):  # never under a live run
             for entry in path.iterdir():
                 if entry.name != RUN_LOCK:

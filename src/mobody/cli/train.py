@@ -43,9 +43,14 @@ class TrainOptions:
     """Episodes of the final evaluation (default 50)."""
     data: str | None = None
     """Dataset pair in the store (default: imported if present, else the preset's, built if missing)."""
-    resume: str | None = None
+    seeds: str | None = None
+    """Train these seeds (comma-separated, e.g. 0,1,2) as one program, the chunk vmapped over them
+    (one compilation; what fills a GPU): one run directory per seed, OUT/s<seed> (default
+    runs/<algo>-<task>-s<seed>), each as a separate run writes it (scores equal to float rounding)."""
+    resume: tuple[str, ...] = ()
     """Continue the interrupted run in this directory (its config.json gives the algorithm, task, options
-    and datasets; `--data` may name another copy of the same data)."""
+    and datasets; `--data` may name another copy of the same data); several directories of one
+    `--seeds` run continue as one group."""
     overwrite: bool = False
     """Replace an existing run directory."""
     source_eval: bool = False
@@ -67,9 +72,26 @@ class TrainOptions:
             raise MobodyError("--fqe-steps must not be negative")
         if self.model_mse_transitions < 0:
             raise MobodyError("--model-mse-transitions must not be negative")
-        run = self.resumed_run() if self.resume is not None else self.fresh_run()
+        if self.seeds is not None and (self.resume or self.seed != 0):
+            raise MobodyError("--seeds names every seed: no --seed or --resume with it")
+        if self.resume:
+            runs = [self.resumed_run(directory) for directory in self.resume]
+        elif self.seeds is not None:
+            runs = self.fresh_runs(_parse_seeds(self.seeds))
+        else:
+            runs = [self.fresh_run()]
+        if len(runs) == 1:
+            return self._train(runs[0], runs)
+        from mobody.train import SeedGroup
+
+        return self._train(SeedGroup(runs), runs)
+
+    def _train(self, trainer, runs) -> int:
+        """Train (one run, or a `SeedGroup` of `runs`) with a progress bar; print each result."""
+        run = runs[0]
+        seeds = "" if len(runs) == 1 else f" seeds {','.join(str(r.train_config.seed) for r in runs)}"
         columns = (
-            TextColumn(f"{run.algo_name} {run.task}"),
+            TextColumn(f"{run.algo_name} {run.task}{seeds}"),
             BarColumn(),
             TextColumn("{task.completed}/{task.total} steps"),
             TextColumn("{task.fields[speed]}"),
@@ -96,32 +118,49 @@ class TrainOptions:
                     err_console.print(f"step {step}/{total} {speed} {score}", highlight=False)
 
             try:
-                result = run.run(progress=on_chunk)
+                results = trainer.run(progress=on_chunk)
             except KeyboardInterrupt:
                 progress.stop()
+                directories = " ".join(str(r.run_dir) for r in runs)
                 err_console.print(
-                    f"mobody: interrupted; continue with: mobody train --resume {run.run_dir}",
+                    f"mobody: interrupted; continue with: mobody train --resume {directories}",
                     highlight=False,
                     soft_wrap=True,
                 )
                 return 130
-        console.print(
-            f"{run.algo_name} on {run.task}: final normalized score {result.final_score:.1f}"
-            f" ({len(result.final_returns)} episodes),"
-            f" mean of the last 5 evaluations {result.last5_score:.1f}\n"
-            f"run directory: {result.run_dir}",
-            highlight=False,
-        )
+        for result in results if isinstance(results, list) else [results]:
+            console.print(
+                f"{run.algo_name} on {run.task}: final normalized score {result.final_score:.1f}"
+                f" ({len(result.final_returns)} episodes),"
+                f" mean of the last 5 evaluations {result.last5_score:.1f}\n"
+                f"run directory: {result.run_dir}",
+                highlight=False,
+            )
         return 0
 
-    def resumed_run(self):
+    def resumed_run(self, directory: str):
         from mobody.data.make import datasets_named
         from mobody.train import Run, read_run_config
 
-        saved = read_run_config(self.resume)
-        name = self.data or data_pair_name(saved, self.resume)
+        saved = read_run_config(directory)
+        name = self.data or data_pair_name(saved, directory)
         datasets = datasets_named(saved["task"], name)
-        return Run.resume(Path(self.resume), datasets, artifact_progress=self.artifact_progress)
+        return Run.resume(Path(directory), datasets, artifact_progress=self.artifact_progress)
+
+    def fresh_runs(self, seeds: list[int]) -> list:
+        """One fresh run per seed (`--seeds`), every directory checked before any data is built."""
+        base = None if self.out is None else Path(self.out)
+        outs = [
+            str(base / f"s{seed}") if base is not None else None
+            for seed in seeds
+        ]  # fmt: skip
+        options = [
+            dataclasses.replace(self, seed=seed, seeds=None, out=out)
+            for seed, out in zip(seeds, outs, strict=True)
+        ]
+        for option in options:  # refused before anything is built or written
+            option._out_dir(check_only=True)
+        return [option.fresh_run() for option in options]
 
     def fresh_run(self):
         from mobody.data.make import training_datasets
@@ -144,7 +183,7 @@ class TrainOptions:
             model_mse_transitions=self.model_mse_transitions,
         )
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
-        out = Path(self.out or f"runs/{self.algo}-{task.name}-s{self.seed}")
+        out = self._out_dir()
         existed = out.exists()
         fresh_run_dir(out, self.overwrite)  # refused before any dataset is built
         try:
@@ -159,11 +198,29 @@ class TrainOptions:
                     out.rmdir()  # only an empty one: nothing else was written there yet
             raise
 
+    def _out_dir(self, check_only: bool = False) -> Path:
+        """The run directory; `check_only`: refuse one that holds something else, write nothing."""
+        from mobody.envs import get_task
+        from mobody.train import check_run_dir
+
+        if self.task is None or self.algo is None:
+            raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
+        out = Path(self.out or f"runs/{self.algo}-{get_task(self.task).name}-s{self.seed}")
+        if check_only:
+            check_run_dir(out, self.overwrite)
+        return out
+
     @staticmethod
     def artifact_progress(label: str):
         from mobody.progress import epoch_lines
 
         return epoch_lines(err_console, label)
+
+
+def _parse_seeds(text: str) -> list[int]:
+    from mobody.bench.grid import parse_seeds
+
+    return parse_seeds(text)
 
 
 def data_pair_name(saved: dict, run_dir: str) -> str:
