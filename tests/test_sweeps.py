@@ -374,6 +374,14 @@ def test_every_experiment_grid_runs_in_smoke_and_reports_beside_the_paper(name, 
     task = experiment.task_names()[0]
     out = tmp_path / name
     argv = ["bench", "run", "--grid", name, "--tasks", task, "--seeds", "0", "--preset", "smoke"]
+    rows = max(column.target_rows for column in experiment.columns)
+    if rows:  # smoke data has 500 target rows: make a smoke pair with enough of them
+        import dataclasses
+
+        from mobody.data.make import PRESETS, dataset_name
+
+        assert main(["data", "make", task, "--preset", "smoke", "--target-size", str(rows)]) == 0
+        argv += ["--data", dataset_name("smoke", 0, dataclasses.replace(PRESETS["smoke"], target_size=rows))]
     assert main(argv + ["--out", str(out)]) == 0
     records = ResultsDir(out).records()
     assert sorted(Cell(**r["cell"]).label for r in records) == sorted(
