@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from mobody.cli import main
 
 
@@ -85,4 +87,36 @@ def test_bench_dynamics_json_line(capsys):
     result = json.loads(capsys.readouterr().out.strip())
     assert (result["model"], result["obs_dim"], result["act_dim"]) == ("gaussian", 11, 3)
     assert result["steps_per_sec"] > 0
-    assert main(["bench", "dynamics", "--model", "gaussian", "--torch-script", "x.py"]) == 2
+    assert main(["bench", "dynamics", "--model", "gaussian", "--torch-script", "no-such.py"]) == 2
+
+
+def test_bench_dynamics_runs_each_comparator_form_in_one_go(tmp_path, capsys):
+    # a stand-in for the torch scripts: records its call structure in its answer
+    script = tmp_path / "comparator.py"
+    script.write_text(
+        "import json, sys\n"
+        "obs, act, steps = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])\n"
+        "mode = sys.argv[4] if len(sys.argv) > 4 else 'one'\n"
+        "assert (obs, act) == (11, 3) and steps >= 20\n"
+        "print(json.dumps({'steps_per_sec': {'lean': 2.0, 'authors': 1.0, 'one': 4.0}[mode]}))\n"
+    )
+    argv = [
+        "bench",
+        "dynamics",
+        "--task",
+        "hopper-gravity-0.5",
+        "--steps",
+        "3",
+        "--torch-script",
+        str(script),
+    ]
+    assert main(argv + ["--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip())
+    assert set(result["torch"]) == {"lean", "authors"}
+    assert result["torch"]["authors"]["ratio"] == pytest.approx(result["steps_per_sec"] / 1.0)
+    assert result["torch"]["lean"]["ratio"] == pytest.approx(result["steps_per_sec"] / 2.0)
+    assert main(argv + ["--torch-mode", "authors", "--json"]) == 0
+    assert set(json.loads(capsys.readouterr().out.strip())["torch"]) == {"authors"}
+    assert main(argv + ["--model", "gaussian", "--json"]) == 0
+    gaussian = json.loads(capsys.readouterr().out.strip())
+    assert gaussian["torch"]["offlinerl_kit"]["steps_per_sec"] == 4.0

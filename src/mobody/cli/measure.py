@@ -121,7 +121,11 @@ class BenchDynamics:
     steps: int = 300
     """Timed gradient steps (one compiled pass, compilation excluded)."""
     torch_script: str | None = None
-    """The PyTorch-eager comparator (`shared/bench/torch_dynamics_step.py`; latent model only)."""
+    """The PyTorch-eager comparator: `shared/bench/torch_dynamics_step.py` for the latent model,
+    `scripts/torch_gaussian_step.py` for the Gaussian one."""
+    torch_mode: Literal["lean", "authors", "both"] = "both"
+    """The latent comparator's call structure: lean (encoder calls shared), authors (the authors'
+    code's calls), or both, each timed in this run."""
     torch_python: str | None = None
     """Python interpreter that has torch, for the comparator (default: this one)."""
     json: bool = False
@@ -132,26 +136,34 @@ class BenchDynamics:
 
         if self.steps < 1:
             raise MobodyError("--steps must be at least 1")
-        if self.torch_script is not None and (
-            self.model != "latent" or not Path(self.torch_script).is_file()
-        ):
-            raise MobodyError("--torch-script needs --model latent and an existing file")
+        if self.torch_script is not None and not Path(self.torch_script).is_file():
+            raise MobodyError(f"--torch-script {self.torch_script}: no such file")
         result = measure_dynamics(self.model, self.task, self.steps)
         rate = result["steps_per_sec"]
         if self.torch_script is not None:
             args = [result["obs_dim"], result["act_dim"], max(20, self.steps // 3)]
-            try:
-                torch = torch_comparator(self.torch_script, self.torch_python or sys.executable, args)
-            except RuntimeError as error:
-                raise MobodyError(str(error)) from None
-            result["torch_steps_per_sec"] = torch["steps_per_sec"]
-            result["ratio"] = rate / result["torch_steps_per_sec"]
+            modes = [[]]  # the Gaussian comparator has one form
+            if self.model == "latent":
+                modes = [["lean"], ["authors"]] if self.torch_mode == "both" else [[self.torch_mode]]
+            result["torch"] = {}
+            for mode in modes:
+                try:
+                    torch = torch_comparator(
+                        self.torch_script, self.torch_python or sys.executable, args + mode
+                    )
+                except RuntimeError as error:
+                    raise MobodyError(str(error)) from None
+                name = mode[0] if mode else "offlinerl_kit"
+                result["torch"][name] = {
+                    "steps_per_sec": torch["steps_per_sec"],
+                    "ratio": rate / torch["steps_per_sec"],
+                }
         if self.json:
             print(json.dumps(result))
             return 0
         text = f"{self.model} dynamics on {result['task']} dims: {rate:.1f} ensemble steps/s"
-        if "ratio" in result:
-            text += f"; torch eager {result['torch_steps_per_sec']:.1f} ({result['ratio']:.2f}x)"
+        for name, entry in result.get("torch", {}).items():
+            text += f"; torch eager ({name}) {entry['steps_per_sec']:.1f}: {entry['ratio']:.2f}x"
         console.print(text, highlight=False)
         return 0
 
