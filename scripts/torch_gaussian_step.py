@@ -40,7 +40,7 @@ class EnsembleLinear(nn.Module):
 
 
 dims = (S + A, *HIDDEN)
-layers = nn.ModuleList(EnsembleLinear(i, o, d) for i, o, d in zip(dims[:-1], dims[1:], DECAYS))
+layers = nn.ModuleList(EnsembleLinear(i, o, d) for i, o, d in zip(dims[:-1], dims[1:], DECAYS, strict=False))
 out_dim = S + 1
 head = EnsembleLinear(HIDDEN[-1], 2 * out_dim, DECAYS[-1])
 max_logvar = nn.Parameter(torch.ones(out_dim) * 0.5)

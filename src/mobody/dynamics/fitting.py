@@ -142,9 +142,19 @@ class EarlyStopping:
     its metric drops by more than `threshold` of its best; stop after `patience` epochs in which
     no member improved, or at `max_epochs`."""
 
-    def __init__(self, members: int, threshold: float, patience: int, max_epochs: int | None) -> None:
+    def __init__(
+        self,
+        members: int,
+        threshold: float,
+        patience: int,
+        max_epochs: int | None,
+        deadline: float | None = None,
+    ) -> None:
+        """`deadline`: a `time.perf_counter()` value after which the epoch in progress is the last
+        (a wall-clock budget, e.g. a GPU lease; not part of any config)."""
         self.best = np.full(members, INITIAL_BEST)
         self.threshold, self.patience, self.max_epochs = threshold, patience, max_epochs
+        self.deadline = deadline
         self.since_update = 0
         self.epochs = 0
 
@@ -158,11 +168,13 @@ class EarlyStopping:
         return improved
 
     def stop_reason(self) -> str | None:
-        """early_stop, max_epochs, or None to go on."""
+        """early_stop, max_epochs, time_limit, or None to go on."""
         if self.since_update >= self.patience:
             return "early_stop"
         if self.max_epochs is not None and self.epochs >= self.max_epochs:
             return "max_epochs"
+        if self.deadline is not None and time.perf_counter() >= self.deadline:
+            return "time_limit"
         return None
 
     def elites(self, count: int) -> tuple[int, ...]:

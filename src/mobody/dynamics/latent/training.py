@@ -216,12 +216,18 @@ def _fit(
     clock: _Clock,
     progress: Progress | None,
     phase: str,
+    deadline: float | None = None,
 ) -> _PhaseResult:
-    """Epochs of `blocks` until early stopping on `val_data`; returns the restored snapshots."""
+    """Epochs of `blocks` until early stopping on `val_data` (or `deadline`); returns the restored
+    snapshots."""
     config = model.config
     opt_state = init_optimiser(config, params)
     stopping = EarlyStopping(
-        config.num_members, config.improvement_threshold, config.max_epochs_since_update, config.max_epochs
+        config.num_members,
+        config.improvement_threshold,
+        config.max_epochs_since_update,
+        config.max_epochs,
+        deadline,
     )
     best_params = params
     val_history, source_history = [], []
@@ -275,11 +281,13 @@ def train_latent(
     target: Dataset,
     seed: int,
     progress: Progress | None = None,
+    deadline: float | None = None,
 ) -> tuple[Params, LatentInfo]:
     """Train the ensemble; returns the restored snapshot parameters and a `LatentInfo`.
 
     `source` may be None only for `train_domains="target_only"`. `progress`, if given, is called
-    after every epoch with a dict of that epoch's numbers.
+    after every epoch with a dict of that epoch's numbers. `deadline` (a `time.perf_counter()`
+    value) ends training after the epoch that passes it (`stop_reason` "time_limit").
     """
     needs_source = config.train_domains != "target_only"
     if needs_source and source is None:
@@ -340,11 +348,12 @@ def train_latent(
             clock,
             progress,
             "pretrain",
+            deadline,
         )
         params, pretrain_epochs = finetune_start(config, pre.params), pre.epochs
         blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
     phase = {"pretrain_finetune": "finetune"}.get(mode, mode)
-    result = _fit(model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase)
+    result = _fit(model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase, deadline)
     elites = tuple(int(i) for i in np.argsort(result.best, kind="stable")[: config.num_elites])
     info = LatentInfo(
         config=config,
