@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -83,3 +84,40 @@ def test_bad_seed_groups_are_refused_before_anything_is_written(tmp_path, monkey
     )
     assert main(["train", "--resume", str(tmp_path / "d"), str(tmp_path / "e")]) == 2
     assert "differ in more than their seed" in capsys.readouterr().err
+
+
+def test_a_periodic_phase_stays_a_branch_when_seeds_are_vmapped(tmp_path, monkeypatch):
+    """Chunks whose length is not a multiple of the rollout period decide per step whether the
+    rollouts are due; vmapped over seeds that test must stay one branch for all of them (a
+    batched one would turn into a select and run the rollouts at every step)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mobody.algos import mobody
+    from mobody.algos.base import Spec
+    from mobody.train import make_chunk
+
+    config = dataclasses.replace(mobody.smoke(mobody.Config()), rollout_period=30)
+    spec = Spec(11, 3, 100, TASK)
+    rng = np.random.default_rng(0)
+    rows = {
+        "observations": rng.normal(size=(400, 11)), "actions": rng.uniform(-1, 1, (400, 3)),
+        "rewards": rng.normal(size=400), "next_observations": rng.normal(size=(400, 11)),
+        "terminals": np.zeros(400), "next_observation_missing": np.zeros(400),
+    }  # fmt: skip
+    buffers = {d: {k: jnp.asarray(v, jnp.float32) for k, v in rows.items()} for d in ("source", "target")}
+    dynamics = mobody.artifacts(config)["dynamics"].untrained(11, 3, jax.random.PRNGKey(0))
+    states = [mobody.init(config, spec, jax.random.PRNGKey(s)) for s in (0, 1)]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    models = jax.tree.map(lambda x: jnp.stack([x, x]), {"dynamics": dynamics})
+    chunk = make_chunk(mobody, config, spec, 40, jit=False, seed_axis="seeds")
+    vmapped = jax.vmap(chunk, in_axes=(0, None, 0, 0), axis_name="seeds")
+    jaxpr = str(jax.make_jaxpr(vmapped)(stacked, buffers, models, jax.random.split(jax.random.PRNGKey(3), 2)))
+    assert "cond[" in jaxpr and "pmax" in jaxpr
+    # and the group trains as separate runs do with such a period
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    base = ["train", "--algo", "mobody", "--task", TASK, "--preset", "smoke", "--mobody.rollout-period", "30"]
+    assert main(base + ["--seeds", "0,1", "--out", str(tmp_path / "group")]) == 0
+    assert main(base + ["--seed", "1", "--out", str(tmp_path / "alone1")]) == 0
+    assert_close_runs(tmp_path / "group" / "s1", tmp_path / "alone1")

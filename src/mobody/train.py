@@ -186,10 +186,15 @@ def windows_at(arrays: dict, starts: jax.Array, length: int) -> dict:
     return {field: array[index] for field, array in arrays.items()} | {"mask": mask.astype(jnp.float32)}
 
 
-def make_chunk(algo, config, spec: Spec, length: int, jit: bool = True) -> Callable:
+def make_chunk(
+    algo, config, spec: Spec, length: int, jit: bool = True, seed_axis: str | None = None
+) -> Callable:
     """jit(state, buffers, models, key) -> (state, mean metrics): `length` scanned steps, the i-th
     with key `split(key, length)[i]` (so a chunk equals the same steps done one by one);
-    `jit=False` gives the function itself (`SeedGroup` vmaps it over seeds).
+    `jit=False` gives the function itself (`SeedGroup` vmaps it over seeds, under the vmap axis
+    name `seed_axis`: every seed is at the same step, so whether the periodic phase is due is
+    taken once for all of them, and stays a branch instead of becoming a select that would run
+    the periodic phase at every step).
 
     An algorithm with a periodic phase (`period(config)` steps apart, e.g. MOBODY's model
     rollouts) gets `periodic(config, spec, state, buffers, models, key)` before every step whose
@@ -226,6 +231,8 @@ def make_chunk(algo, config, spec: Spec, length: int, jit: bool = True) -> Calla
 
             def body(state, step_key):
                 due = (algo.step_count(state) % period) == 0
+                if seed_axis is not None:  # the same for every seed: unbatched, a real branch
+                    due = jax.lax.pmax(due.astype(jnp.int32), seed_axis) > 0
                 periodic_key = jax.random.fold_in(step_key, 1)
                 state = jax.lax.cond(
                     due,
@@ -870,8 +877,8 @@ class SeedGroup:
             states = _stack([session.state for session in sessions])
             keys = jnp.stack([session.key_at(session.step) for session in sessions])
             if length not in chunks:
-                chunk = make_chunk(first.algo, first.config, first.spec, length, jit=False)
-                vmapped = jax.jit(jax.vmap(chunk, in_axes=(0, buffer_axes, 0, 0)))
+                chunk = make_chunk(first.algo, first.config, first.spec, length, jit=False, seed_axis="seeds")
+                vmapped = jax.jit(jax.vmap(chunk, in_axes=(0, buffer_axes, 0, 0), axis_name="seeds"))
                 chunks[length] = sessions[0].compiled(vmapped, states, buffers, models, keys)
             start = time.perf_counter()
             new_states, metrics = chunks[length](states, buffers, models, keys)
