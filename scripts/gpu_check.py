@@ -42,7 +42,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--budget-s", type=float, default=540.0, help="wall-clock budget of all phases")
     parser.add_argument("--dynamics-share", type=float, default=0.5, help="of what is left after the data")
     parser.add_argument("--steps", type=int, default=1_000_000, help="policy steps per seed")
-    parser.add_argument("--eval-every", type=int, default=50_000)
+    parser.add_argument(
+        "--eval-every", type=int, default=25_000, help="a multiple of MOBODY's rollout period"
+    )
     parser.add_argument("--runs", type=Path, default=None, help="run directories (default OUT/runs)")
     parser.add_argument(
         "--store",
@@ -187,6 +189,7 @@ def policy_phase(args, report: dict, datasets: dict, runs_root: Path, deadline: 
             runs.append(
                 Run(directory, "mobody", args.task, config, dataclasses.replace(train, seed=seed), datasets)
             )
+    first_step = _latest_step(runs[0].run_dir)  # where a continued run starts
     chunks: list[tuple[int, float]] = []
     began = time.perf_counter()
 
@@ -204,8 +207,15 @@ def policy_phase(args, report: dict, datasets: dict, runs_root: Path, deadline: 
     seconds = time.perf_counter() - began
     phase = {"seeds": seeds, "finished": finished, "seconds": seconds, "steps_per_seed": args.steps}
     phase["steps_done"] = chunks[-1][0] if chunks else 0
+    if chunks:
+        phase["seconds_to_first_chunk"] = chunks[0][1] - began  # setup and compilation included
     if len(chunks) >= 2:  # the rate between the first and the last chunk: compilation excluded
         (s0, t0), (s1, t1) = chunks[0], chunks[-1]
+        phase["rate_basis"] = f"steps {s0}-{s1}"
+    elif chunks:  # one chunk only: its rate with the setup and compilation (a lower bound)
+        (s0, t0), (s1, t1) = (first_step, began), chunks[0]
+        phase["rate_basis"] = f"steps {s0}-{s1}, setup and compilation included (a lower bound)"
+    if chunks and s1 > s0:
         phase["steps_per_second_per_seed"] = (s1 - s0) / (t1 - t0)
         phase["seed_steps_per_second"] = phase["steps_per_second_per_seed"] * len(seeds)
         phase["hours_for_all_steps"] = args.steps / phase["steps_per_second_per_seed"] / 3600
@@ -222,6 +232,14 @@ def policy_phase(args, report: dict, datasets: dict, runs_root: Path, deadline: 
         f"policy: {'finished' if finished else 'stopped on time'} at step {phase['steps_done']},"
         f" {seconds:.0f} s"
     )
+
+
+def _latest_step(run_dir: Path) -> int:
+    metrics = run_dir / "metrics.jsonl"
+    if not metrics.exists():
+        return 0
+    lines = [json.loads(x) for x in metrics.read_text().splitlines() if x]
+    return lines[-1]["step"] if lines else 0
 
 
 def write_report(out: Path, report: dict) -> None:
@@ -254,6 +272,7 @@ def write_report(out: Path, report: dict) -> None:
         if rate is not None:
             text += f"; {rate:.0f} steps/s per seed ({p['seed_steps_per_second']:.0f} over all seeds);"
             text += f" all {p['steps_per_seed']} steps would take {p['hours_for_all_steps']:.2f} h"
+            text += f" (rate of {p['rate_basis']})"
         lines.append(text)
         for seed, entry in p["latest_evaluation"].items():
             lines.append(f"  - seed {seed}: score {entry['eval_score']:.1f} at step {entry['step']}")

@@ -30,6 +30,7 @@ def test_the_gpu_check_stops_on_time_then_continues_to_the_end(tmp_path, monkeyp
     assert dynamics["status"] == "trained" and dynamics["epochs"] == 1  # smoke: 1 epoch at most anyway
     policy = report["phases"]["policy"]
     assert policy["finished"] is False and policy["steps_done"] == 100 and policy["seeds"] == [0, 1]
+    assert "lower bound" in policy["rate_basis"] and policy["steps_per_second_per_seed"] > 0
     assert (runs / "s1" / "checkpoints" / "100").is_dir()
     assert "stopped on time" in (out / "report.md").read_text()
     # a second try continues the runs (and loads the model): to the end, with a rate and a forecast
@@ -39,6 +40,7 @@ def test_the_gpu_check_stops_on_time_then_continues_to_the_end(tmp_path, monkeyp
     policy = report["phases"]["policy"]
     assert policy["finished"] is True and policy["steps_done"] == 300
     assert policy["steps_per_second_per_seed"] > 0 and policy["hours_for_all_steps"] > 0
+    assert policy["rate_basis"] == "steps 200-300"
     assert set(policy["final_score"]) == {"s0", "s1"}
     lines = (out / "metrics-s1.jsonl").read_text().splitlines()
     assert [json.loads(line)["step"] for line in lines] == [0, 100, 200, 300]
