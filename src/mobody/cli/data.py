@@ -126,12 +126,14 @@ class DataMake:
 
 @dataclasses.dataclass(frozen=True)
 class DataImport:
-    """Import a D4RL or ODRL HDF5 file into the store (validated, boundaries repaired, report shown)."""
+    """Import a D4RL or ODRL HDF5 file, or a Minari dataset, into the store (validated, boundaries
+    repaired, report shown)."""
 
-    file: tyro.conf.Positional[str]
-    task: str
+    file: tyro.conf.Positional[str | None] = None
+    """The HDF5 file (or give --minari)."""
+    task: str = ""
     """Task the data is for (checks dims; names the store entry)."""
-    domain: str
+    domain: str = ""
     """source or target."""
     layout: str = "auto"
     """auto, d4rl (has next_observations), odrl (no next_observations) or mobody."""
@@ -141,13 +143,20 @@ class DataImport:
     """Episode length used to infer time limits when the file has no timeouts."""
     force: bool = False
     """Replace a store entry of this name that an earlier import wrote."""
+    minari: str | None = None
+    """A Minari dataset id to import instead of a file (local, or downloaded where Minari can;
+    needs the minari extra)."""
 
     def run(self) -> int:
         import json
 
         from mobody import envs
-        from mobody.data import load_hdf5, save_hdf5, store
+        from mobody.data import load_hdf5, load_minari, save_hdf5, store
 
+        if (self.file is None) == (self.minari is None):
+            raise MobodyError("give a FILE or --minari DATASET_ID (one of them)")
+        if not self.task or not self.domain:
+            raise MobodyError("--task and --domain are required")
         task = envs.get_task(self.task)
         if self.domain not in envs.DOMAINS:
             raise MobodyError(f"--domain must be source or target, not {self.domain!r}")
@@ -159,13 +168,16 @@ class DataImport:
             )
         path = store.dataset_path(task.name, task.robot, self.domain, self.name)
         self._check_replaceable(path)  # before the (long) load: a refused import reads nothing
-        dataset = load_hdf5(
-            self.file,
-            self.layout,
-            task=task.name,
-            domain=self.domain,
-            max_episode_steps=self.max_episode_steps,
-        )
+        if self.minari is not None:
+            dataset = load_minari(self.minari, task.name, self.domain)
+        else:
+            dataset = load_hdf5(
+                self.file,
+                self.layout,
+                task=task.name,
+                domain=self.domain,
+                max_episode_steps=self.max_episode_steps,
+            )
         dataset.metadata["dataset_name"] = self.name
         with store.entry_lock(path):
             self._check_replaceable(path)
@@ -179,10 +191,53 @@ class DataImport:
             return
         if not self.force:
             raise MobodyError(f"{path} exists; pass --force to replace it, or choose another --name")
-        if _origin(path) != "imported":
+        if _origin(path) not in ("imported", "minari"):
             raise MobodyError(
                 f"{path} was not written by `mobody data import`; --force only replaces imports"
             )
+
+
+@dataclasses.dataclass(frozen=True)
+class DataExport:
+    """Export a dataset of the store (or a mobody HDF5 file) as a local Minari dataset."""
+
+    dataset: tyro.conf.Positional[str]
+    """A store name (`mobody data list`: medium-s0, imported, ...) or a mobody HDF5 file."""
+    task: str
+    """Task of the dataset."""
+    domain: str
+    """source or target."""
+    minari: str
+    """The Minari dataset id to write, e.g. mobody/hopper-friction-medium-v0 (an id that exists
+    locally is refused; Minari ids take no '.' in their name)."""
+    description: str | None = None
+    """The Minari dataset's description."""
+
+    def run(self) -> int:
+        from pathlib import Path
+
+        from mobody import envs
+        from mobody.data import load_hdf5, store
+        from mobody.data.minari import save_minari
+
+        task = envs.get_task(self.task)
+        if self.domain not in envs.DOMAINS:
+            raise MobodyError(f"--domain must be source or target, not {self.domain!r}")
+        path = Path(self.dataset)
+        if not path.is_file():
+            path = store.dataset_path(task.name, task.robot, self.domain, store.check_name(self.dataset))
+            if not path.is_file():
+                raise MobodyError(
+                    f"no {self.domain} dataset {self.dataset!r} for {task.name} (`mobody data list`)"
+                )
+        dataset = load_hdf5(path, "mobody", task=task.name, domain=self.domain)
+        written = save_minari(dataset, self.minari, task.name, self.domain, self.description)
+        console.print(
+            f"exported {len(dataset)} transitions ({written.total_episodes} episodes) of {path}"
+            f" as the Minari dataset {self.minari}",
+            highlight=False,
+        )
+        return 0
 
 
 def _origin(path) -> str | None:
@@ -310,6 +365,7 @@ class Data:
     command: Union[  # noqa: UP007
         subcommand(DataMake, "make"),
         subcommand(DataImport, "import"),
+        subcommand(DataExport, "export"),
         subcommand(DataList, "list"),
         subcommand(DataInspect, "inspect"),
         subcommand(DataValidate, "validate"),

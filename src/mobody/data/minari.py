@@ -86,15 +86,78 @@ def _episode_fields(episode: Any, index: int) -> dict[str, np.ndarray]:
     return fields
 
 
-def load_minari(dataset_id: str, task: str | None = None, domain: str | None = None) -> Dataset:
-    """Download (if needed) and convert a Minari dataset; needs the optional `minari` package."""
-    resolve_task(task)  # fail on a bad task or domain before a download
-    check_domain(domain)
+def _minari():
     try:
         import minari
-    except ImportError as error:
-        raise MobodyError("install the minari extra: pip install 'mobody[minari]'") from error
-    source = minari.load_dataset(dataset_id, download=True)
+    except ImportError:
+        raise MobodyError("Minari datasets need the minari extra: pip install 'mobody[minari]'") from None
+    return minari
+
+
+def load_minari(dataset_id: str, task: str | None = None, domain: str | None = None) -> Dataset:
+    """A Minari dataset (local, else downloaded where Minari can) as a validated `Dataset`; needs
+    the optional `minari` package."""
+    resolve_task(task)  # fail on a bad task or domain before a download
+    check_domain(domain)
+    minari = _minari()
+    try:
+        source = minari.load_dataset(dataset_id, download=dataset_id not in minari.list_local_datasets())
+    except Exception as error:  # noqa: BLE001 - Minari raises many kinds (id, network, file)
+        raise MobodyError(f"Minari dataset {dataset_id!r}: {error}") from None
     dataset = episodes_to_dataset(source.iterate_episodes(), task, domain)
     dataset.metadata["minari_id"] = dataset_id
     return dataset
+
+
+def save_minari(dataset: Dataset, dataset_id: str, task: str, domain: str, description: str | None = None):
+    """Write `dataset` as the local Minari dataset `dataset_id` (its episodes, with the env spec of
+    the task's `domain` robot so Minari can recreate the env); refuses an id that exists."""
+    from mobody.envs import make
+
+    spec = resolve_task(task)
+    check_domain(domain)
+    minari = _minari()
+    from minari.data_collector import EpisodeBuffer
+
+    if dataset.next_observation_missing.any():
+        raise MobodyError(
+            f"{int(dataset.next_observation_missing.sum())} terminal rows have no next observation"
+            " (an ODRL target file): a Minari episode needs every one"
+        )
+    if dataset_id in minari.list_local_datasets():
+        raise MobodyError(f"a local Minari dataset {dataset_id!r} exists: choose another id")
+    ends = np.flatnonzero(dataset.terminals | dataset.timeouts)
+    if len(dataset) and (len(ends) == 0 or ends[-1] != len(dataset) - 1):
+        ends = np.append(ends, len(dataset) - 1)  # an unmarked last row ends its episode (a cut)
+    buffers, start = [], 0
+    for end in ends:
+        rows = slice(start, end + 1)
+        observations = np.concatenate([dataset.observations[rows], dataset.next_observations[end : end + 1]])
+        truncations = dataset.timeouts[rows].copy()
+        truncations[-1] = not dataset.terminals[end]
+        buffers.append(
+            EpisodeBuffer(
+                observations=observations,
+                actions=dataset.actions[rows],
+                rewards=dataset.rewards[rows],
+                terminations=dataset.terminals[rows],
+                truncations=truncations,
+            )
+        )
+        start = end + 1
+    env = make(spec.name, domain)
+    try:
+        return minari.create_dataset_from_buffers(
+            dataset_id,
+            buffers,
+            env=env.spec,
+            eval_env=env.spec,
+            algorithm_name=str(dataset.metadata.get("behavior", {}).get("algorithm", "unknown")),
+            author="mobody",
+            author_email="none",
+            description=description or f"{spec.name} {domain} data exported by mobody",
+        )
+    except ValueError as error:
+        raise MobodyError(f"Minari dataset {dataset_id!r}: {error}") from None
+    finally:
+        env.close()

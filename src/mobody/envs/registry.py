@@ -73,7 +73,8 @@ def register_task(task: Task) -> None:
     _TASKS[task.name] = task
     gymnasium.register(
         id=f"{GYM_NAMESPACE}/{task.name}",
-        entry_point=_gym_entry_point,
+        # a string and plain kwargs: the spec serialises (`env.spec.to_json()`, pickling, Minari)
+        entry_point=f"{__name__}:gym_entry_point",
         kwargs={"task": task.name},
         max_episode_steps=EPISODE_STEPS,
     )
@@ -167,7 +168,8 @@ def _check_domain(domain: str) -> str:
 # --- envs ---
 
 
-def _gym_entry_point(task: str, domain: str = "target", **kwargs) -> gymnasium.Env:
+def gym_entry_point(task: str, domain: str = "target", **kwargs) -> gymnasium.Env:
+    """What `gymnasium.make("mobody/<task>")` calls (named in the registered spec as a string)."""
     spec = get_task(task)
     return spec.robot_spec.env_class(xml_file=xml_path(task, domain), **kwargs)
 
