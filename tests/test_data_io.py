@@ -557,7 +557,7 @@ def test_load_minari_without_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "minari", None)  # makes `import minari` fail
     with pytest.raises(MobodyError) as info:
         load_minari("mujoco/hopper/medium-v0")
-    assert str(info.value) == "install the minari extra: pip install 'mobody[minari]'"
+    assert str(info.value) == "Minari datasets need the minari extra: pip install 'mobody[minari]'"
 
 
 # --- summary ---
