@@ -160,9 +160,11 @@ class TrainOptions:
         ]
         for option in options:  # refused before anything is built or written
             option._out_dir(check_only=True)
-        return [option.fresh_run() for option in options]
+        loaded: dict = {}  # seeds that train on the same dataset pair share one copy of it
+        return [option.fresh_run(loaded) for option in options]
 
-    def fresh_run(self):
+    def fresh_run(self, loaded: dict | None = None):
+        """A fresh run of these options (`loaded`: datasets already loaded, by what names them)."""
         from mobody.data.make import training_datasets
         from mobody.envs import get_task
         from mobody.train import PRESETS, Run, fresh_run_dir
@@ -188,7 +190,11 @@ class TrainOptions:
         fresh_run_dir(out, self.overwrite)  # refused before any dataset is built
         try:
             data_seed = self.seed if self.preset == "smoke" else 0
-            datasets = training_datasets(task.name, preset.data, data_seed, self.data)
+            which = (task.name, preset.data, data_seed, self.data)
+            loaded = {} if loaded is None else loaded
+            if which not in loaded:
+                loaded[which] = training_datasets(*which)
+            datasets = loaded[which]
             return Run(
                 out, self.algo, task.name, algo_config, train_config, datasets, None, self.artifact_progress
             )
