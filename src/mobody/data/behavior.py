@@ -22,8 +22,7 @@ import numpy as np
 
 from mobody import sac
 from mobody.checks import Checked
-from mobody.envs import make
-from mobody.envs.robots import EPISODE_STEPS
+from mobody.envs import get_task, make
 from mobody.evaluate import VectorRollout
 
 
@@ -106,6 +105,7 @@ def train_behavior(
     """Online SAC in one domain of a task until `level` is reached (see module doc)."""
     start = time.perf_counter()
     env = make(task, domain, **env_kwargs)
+    episode_limit = get_task(task).robot_spec.episode_steps
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     agent = sac.SAC(config.sac, obs_dim, act_dim)
     key = jax.random.PRNGKey(seed)
@@ -150,7 +150,7 @@ def train_behavior(
             rows["observations"][i], rows["actions"][i], rows["rewards"][i] = obs, action, reward
             rows["next_observations"][i], rows["terminals"][i] = next_obs, float(terminated)
             obs = next_obs
-            if terminated or truncated or episode_steps >= EPISODE_STEPS:
+            if terminated or truncated or episode_steps >= episode_limit:
                 obs, _ = env.reset()
                 episode_steps = 0
         buffer = _insert(buffer, {k: jnp.asarray(v) for k, v in rows.items()}, steps)

@@ -14,17 +14,16 @@ from collections.abc import Callable
 import numpy as np
 
 from mobody.data.dataset import Dataset
-from mobody.envs import make
-from mobody.envs.robots import EPISODE_STEPS
+from mobody.envs import get_task, make
 from mobody.evaluate import Policy
 
 
 class _Episode:
-    def __init__(self, obs_dim: int, act_dim: int):
-        self.observations = np.empty((EPISODE_STEPS, obs_dim), np.float32)
-        self.actions = np.empty((EPISODE_STEPS, act_dim), np.float32)
-        self.rewards = np.empty(EPISODE_STEPS, np.float32)
-        self.next_observations = np.empty((EPISODE_STEPS, obs_dim), np.float32)
+    def __init__(self, obs_dim: int, act_dim: int, steps: int):
+        self.observations = np.empty((steps, obs_dim), np.float32)
+        self.actions = np.empty((steps, act_dim), np.float32)
+        self.rewards = np.empty(steps, np.float32)
+        self.next_observations = np.empty((steps, obs_dim), np.float32)
         self.length = 0
 
     def rows(self, terminated: bool) -> dict[str, np.ndarray]:
@@ -62,7 +61,8 @@ def collect(
     envs = [make(task, domain, **env_kwargs) for _ in range(num_envs)]
     obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]).astype(np.float32)
     obs_dim, act_dim = obs.shape[1], envs[0].action_space.shape[0]
-    running = [_Episode(obs_dim, act_dim) for _ in envs]
+    episode_steps = get_task(task).robot_spec.episode_steps
+    running = [_Episode(obs_dim, act_dim, episode_steps) for _ in envs]
     finished: list[dict[str, np.ndarray]] = []
     rows, returns = 0, []
     while rows < size:

@@ -39,7 +39,7 @@ from mobody.data.collect import collect
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5, save_hdf5
 from mobody.envs import get_task
-from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS
+from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS, DEFAULT_EXPERT_RETURN, RANDOM_RETURN
 from mobody.errors import MobodyError
 from mobody.versions import package_versions
 
@@ -98,19 +98,31 @@ if not all(store.MADE_NAME_PATTERN.fullmatch(f"{name}-s0") for name in PRESETS):
     raise RuntimeError("store.MADE_NAME_PATTERN must reserve the name of every data-make preset")
 
 
+def source_reference(robot: str) -> tuple[float, float]:
+    """(random, expert) returns the source level is measured in: D4RL's for the locomotion robots,
+    ODRL's for Adroit (D4RL has no medium-level Adroit data to match)."""
+    if robot in D4RL_REFERENCE_RETURNS:
+        return D4RL_REFERENCE_RETURNS[robot]
+    return RANDOM_RETURN[robot], DEFAULT_EXPERT_RETURN[robot]
+
+
 def source_level(robot: str, config: MakeConfig) -> Level:
-    random, expert = D4RL_REFERENCE_RETURNS[robot]
-    score = D4RL_MEDIUM_SCORE[robot]
+    random, expert = source_reference(robot)
+    if robot in D4RL_MEDIUM_SCORE:
+        score, band = D4RL_MEDIUM_SCORE[robot], config.source_band
+        definition = f"D4RL medium-v2 level of {robot}: normalized {score} +- {band} (D4RL reference returns)"
+    else:  # Adroit: the paper's "about 50% of expert" on the unchanged hand, ODRL's references
+        score, band = config.target_score, config.target_band
+        definition = f"ODRL normalized {score} +- {band} on the unchanged {robot} hand (no D4RL medium level)"
 
     def to_return(s: float) -> float:
         return random + s / 100.0 * (expert - random)
 
     return Level(
         target_return=to_return(score),
-        low=to_return(score - config.source_band),
-        high=to_return(score + config.source_band),
-        definition=f"D4RL medium-v2 level of {robot}: normalized {score} +- {config.source_band}"
-        " (D4RL reference returns)",
+        low=to_return(score - band),
+        high=to_return(score + band),
+        definition=definition,
     )
 
 
@@ -416,7 +428,7 @@ def _training_progress(progress, total):
 def _behavior_metadata(result: BehaviorResult, level: Level, task: str, domain: str, warm: bool) -> dict:
     spec = get_task(task)
     if domain == "source":
-        random, expert = D4RL_REFERENCE_RETURNS[spec.robot]
+        random, expert = source_reference(spec.robot)
     else:
         random, expert = spec.ref_random, spec.ref_expert
     return {

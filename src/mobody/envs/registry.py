@@ -4,7 +4,10 @@ A task is `<robot>-<shift>-<level>` (gravity, friction) or `<robot>-<shift>-<var
 (kinematic, morph). Its *source* domain is the unchanged robot, its *target* domain the
 shifted one. Each task is also registered with Gymnasium as `mobody/<task>`.
 
-The registry is open: `register_task` adds tasks of new robots (Adroit comes later).
+Adroit tasks are `<pen|door>-<broken-joint|shrink-finger>-<level>` (ODRL's names); their shift
+is `kinematic` / `morph` with the variant `broken-joint` / `shrink-finger`.
+
+The registry is open: `register_task` adds tasks of new robots.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import gymnasium
 import mujoco
 
 from mobody.envs import shifts
-from mobody.envs.robots import EPISODE_STEPS, ROBOTS, Robot
+from mobody.envs.robots import ADROIT_ROBOTS, LOCOMOTION_ROBOTS, ROBOTS, Robot
 from mobody.envs.scores import reference_returns
 from mobody.errors import MobodyError, UnknownTaskError
 
@@ -76,7 +79,7 @@ def register_task(task: Task) -> None:
         # a string and plain kwargs: the spec serialises (`env.spec.to_json()`, pickling, Minari)
         entry_point=f"{__name__}:gym_entry_point",
         kwargs={"task": task.name},
-        max_episode_steps=EPISODE_STEPS,
+        max_episode_steps=task.robot_spec.episode_steps,
     )
 
 
@@ -111,7 +114,7 @@ def model_xml(name: str, domain: str = "target") -> str:
     """The MJCF of a task's target robot (Gymnasium's base file plus the shift's edits) or
     source robot (the base file unedited), both free of deprecated MuJoCo attributes."""
     task = get_task(name)
-    root = ET.parse(task.robot_spec.base_xml_path).getroot()
+    root = task.robot_spec.base_root()
     if _check_domain(domain) == "target":
         shifts.apply_edits(root, task.edits(root))
     _replace_settotalmass(root)
@@ -177,7 +180,7 @@ def gym_entry_point(task: str, domain: str = "target", **kwargs) -> gymnasium.En
 def make(task: str, domain: str = "target", **kwargs) -> gymnasium.Env:
     """A Gymnasium env of the task's target (shifted) or source (unchanged) robot.
 
-    1,000-step episodes. Options: `healthy_reward="v3"|"v5"` (default v3, as ODRL),
+    1,000-step episodes (Adroit: 200). Options: `healthy_reward="v3"|"v5"` (default v3, as ODRL),
     `ant_obs_dim=27|111` (Ant only; 111 pads ODRL's zero contact dims), and any keyword of
     the Gymnasium v5 env (e.g. `render_mode`, `reset_noise_scale`).
     """
@@ -194,7 +197,7 @@ _LEVEL_FACTOR = {"easy": "x0.8", "medium": "x0.5", "hard": "x0.2"}
 
 
 def _register_locomotion_tasks() -> None:
-    for robot in ROBOTS:
+    for robot in LOCOMOTION_ROBOTS:
         for level in shifts.GRAVITY_LEVELS:
             register_task(
                 Task(
@@ -258,3 +261,36 @@ def _register_locomotion_tasks() -> None:
 
 
 _register_locomotion_tasks()
+
+
+# --- the 12 ODRL Adroit tasks ---
+
+ADROIT_SHIFTS = {"broken-joint": ("kinematic", shifts.broken_joint_edits), "shrink-finger": ("morph", shifts.shrink_finger_edits)}
+
+
+def _register_adroit_tasks() -> None:
+    for robot in ADROIT_ROBOTS:
+        for variant, (shift, edits) in ADROIT_SHIFTS.items():
+            for level in shifts.DIFFICULTY_LEVELS:
+                note = ""
+                if variant == "shrink-finger" and level == "hard":
+                    note = (
+                        "ODRL's hard little finger keeps its distal segment 0.03125 beyond the middle one"
+                        " (the pattern gives 0.003125); kept for parity"
+                    )
+                register_task(
+                    Task(
+                        name=f"{robot}-{variant}-{level}",
+                        robot=robot,
+                        shift=shift,
+                        variant=variant,
+                        level=level,
+                        description=f"{shifts.ADROIT_DESCRIPTIONS[variant]},"
+                        f" x{shifts.ADROIT_LEVEL_FACTOR[level]}",
+                        edits=lambda root, e=edits, lv=level: e(root, lv),
+                        note=note,
+                    )
+                )
+
+
+_register_adroit_tasks()

@@ -1,4 +1,5 @@
-"""The four locomotion robots on Gymnasium v5, with ODRL parity options.
+"""The robots: four locomotion robots on Gymnasium v5, with ODRL parity options, and the Adroit
+hand's pen and door tasks (`envs/adroit.py`).
 
 ODRL evaluated on gym 0.18.3 v3 classes. To match them on v5 (spec `odrl-envs.md` §6.2):
 
@@ -15,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
 
 import gymnasium
 import numpy as np
@@ -24,6 +27,7 @@ from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 
+from mobody.envs import adroit
 from mobody.errors import MobodyError
 
 GYMNASIUM_ASSETS = os.path.join(os.path.dirname(mujoco_env.__file__), "assets")
@@ -94,13 +98,47 @@ class Robot:
     name: str
     env_class: type
     base_xml: str
-    """Gymnasium asset the shifts edit (for Walker2d the non-v5 file, see module doc)."""
+    """The asset file the shifts edit (for Walker2d the non-v5 file, see module doc)."""
     obs_dim: int
     act_dim: int
+    episode_steps: int = EPISODE_STEPS
+    """The time limit of the task's episodes (source and target domains)."""
+    imported_episode_steps: int = EPISODE_STEPS
+    """Episode length of the D4RL/ODRL files of this robot, from which an import without a
+    `timeouts` key infers time limits (D4RL's pen-v0 files: 100 steps, where the envs run 200)."""
+    assets: Callable[[], str] = dataclasses.field(default=lambda: GYMNASIUM_ASSETS, repr=False)
+    """The folder of `base_xml` and the files it includes (looked up only when a model is built)."""
 
     @property
     def base_xml_path(self) -> str:
-        return os.path.join(GYMNASIUM_ASSETS, self.base_xml)
+        return os.path.join(self.assets(), self.base_xml)
+
+    def base_root(self) -> ET.Element:
+        """The base MJCF as one tree: `<include>`s inlined, mesh and texture folders made absolute,
+        so the edited model can be written anywhere and still load."""
+        return _resolved(self.base_xml_path)
+
+
+def _resolved(path: str) -> ET.Element:
+    folder = os.path.dirname(path)
+    root = ET.parse(path).getroot()
+    _inline_includes(root, folder)
+    for compiler in root.iter("compiler"):
+        for attribute in ("meshdir", "texturedir", "assetdir"):
+            if attribute in compiler.attrib:
+                compiler.set(attribute, os.path.join(folder, compiler.get(attribute)))
+    return root
+
+
+def _inline_includes(parent: ET.Element, folder: str) -> None:
+    """Replace each `<include file=.../>` by the children of that file's root, as MuJoCo does."""
+    for index, child in reversed(list(enumerate(parent))):
+        if child.tag == "include":
+            included = ET.parse(os.path.join(folder, child.get("file"))).getroot()
+            _inline_includes(included, folder)
+            parent[index : index + 1] = list(included)
+        else:
+            _inline_includes(child, folder)
 
 
 ROBOTS = {
@@ -108,4 +146,14 @@ ROBOTS = {
     "hopper": Robot("hopper", Hopper, "hopper.xml", 11, 3),
     "walker2d": Robot("walker2d", Walker2d, "walker2d.xml", 17, 6),
     "ant": Robot("ant", Ant, "ant.xml", ANT_OBS_DIM, 8),
+    "pen": Robot(
+        "pen", adroit.AdroitPen, "adroit_pen.xml", 45, 24, adroit.ADROIT_EPISODE_STEPS,
+        adroit.D4RL_EPISODE_STEPS["pen"], adroit.assets_dir,
+    ),
+    "door": Robot(
+        "door", adroit.AdroitDoor, "adroit_door.xml", 39, 28, adroit.ADROIT_EPISODE_STEPS,
+        adroit.D4RL_EPISODE_STEPS["door"], adroit.assets_dir,
+    ),
 }
+LOCOMOTION_ROBOTS = ("halfcheetah", "hopper", "walker2d", "ant")
+ADROIT_ROBOTS = ("pen", "door")

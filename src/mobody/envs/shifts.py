@@ -245,3 +245,77 @@ MORPH_DESCRIPTIONS = {
     ("ant", "alllegs"): "shorter lower legs on all 4 legs",
     ("ant", "halflegs"): "shorter lower legs on the 2 front legs",
 }
+
+
+# --- Adroit (pen, door): broken joints and shrunken fingers, spec `odrl-envs.md` §2 ---
+
+ADROIT_LEVEL_FACTOR = {"easy": 0.5, "medium": 0.25, "hard": 0.125}
+BROKEN_JOINTS = ("FFJ3", "FFJ2", "FFJ1", "FFJ0", "THJ4", "THJ3", "THJ2", "THJ1", "THJ0")
+"""The index finger's and the thumb's joints; their ranges shrink, the actuators' ctrlrange does not."""
+SHRUNK_FINGERS = ("ff", "mf", "rf", "lf")
+"""First, middle, ring and little finger; the thumb keeps its size."""
+SEGMENTS = ("proximal", "middle", "distal")
+# ODRL's hard little finger: the distal body sits 0.03125 beyond the middle segment, where the
+# pattern gives 0.003125 (a typo, kept for parity; docs/fidelity.md).
+ODRL_HARD_LFDISTAL_Z = 0.03125
+# ODRL writes the index finger's middle touch-site depth as .0036 / .0018 / .0009 (the pattern
+# gives .0035 / ...); sites carry no physics, the values are kept only for parity.
+ODRL_FFMIDDLE_TOUCH_DEPTH = {"easy": 0.0036, "medium": 0.0018, "hard": 0.0009}
+UNSCALED_SITES = frozenset({"Tch_mfproximal"})
+"""ODRL leaves this touch site's position unscaled at every level."""
+
+
+def broken_joint_edits(root: ET.Element, level: str) -> list[Edit]:
+    factor = ADROIT_LEVEL_FACTOR[level]
+    edits = []
+    for joint in BROKEN_JOINTS:
+        low, high = (float(v) for v in _find(root, "joint", joint).attrib["range"].split())
+        edits.append(Edit("joint", joint, "range", f"{_number(low * factor)} {_number(high * factor)}"))
+    return edits
+
+
+def _scale_z(text: str, factor: float) -> str:
+    values = [float(v) for v in text.split()]
+    values[-1] *= factor
+    return " ".join(_number(v) for v in values)
+
+
+def shrink_finger_edits(root: ET.Element, level: str) -> list[Edit]:
+    """Shorten every segment of the four fingers along its length (z): capsules' half-lengths and
+    centres, the next segment's offset, inertial centres, fingertip and touch sites. Masses,
+    inertias, radii and the (visual) meshes stay as they are."""
+    factor = ADROIT_LEVEL_FACTOR[level]
+    edits = []
+    for finger in SHRUNK_FINGERS:
+        if finger == "lf":  # the little finger's knuckle sits on its own metacarpal segment
+            knuckle = _find(root, "body", "lfknuckle")
+            edits.append(Edit("body", "lfknuckle", "pos", _scale_z(knuckle.get("pos"), factor)))
+        for segment in SEGMENTS:
+            name = f"{finger}{segment}"
+            body = _find(root, "body", name)
+            if segment != "proximal":
+                edits.append(Edit("body", name, "pos", _scale_z(body.get("pos"), factor)))
+            inertial = body.find("inertial")
+            edits.append(Edit(f"body[@name='{name}']/inertial", None, "pos", _scale_z(inertial.get("pos"), factor)))
+            capsule = _find(root, "geom", f"C_{name}")
+            edits.append(Edit("geom", f"C_{name}", "size", _scale_z(capsule.get("size"), factor)))
+            edits.append(Edit("geom", f"C_{name}", "pos", _scale_z(capsule.get("pos"), factor)))
+            if segment == "distal" and finger in ("rf", "lf"):  # ODRL scales these two visual offsets only
+                visual = _find(root, "geom", f"V_{name}")
+                edits.append(Edit("geom", f"V_{name}", "pos", _scale_z(visual.get("pos"), factor)))
+            for site in body.findall("site"):
+                site_name = site.get("name")
+                if site_name not in UNSCALED_SITES:
+                    edits.append(Edit("site", site_name, "pos", _scale_z(site.get("pos"), factor)))
+                if "size" in site.attrib:
+                    edits.append(Edit("site", site_name, "size", _scale_z(site.get("size"), factor)))
+    edits.append(Edit("site", "Tch_ffmiddle", "size", f"0.009 0.002 {_number(ODRL_FFMIDDLE_TOUCH_DEPTH[level])}"))
+    if level == "hard":
+        edits.append(Edit("body", "lfdistal", "pos", f"0 0 {_number(ODRL_HARD_LFDISTAL_Z)}"))
+    return edits
+
+
+ADROIT_DESCRIPTIONS = {
+    "broken-joint": "range of the index finger's and thumb's joints",
+    "shrink-finger": "shorter segments of the four fingers (thumb, masses and radii unchanged)",
+}

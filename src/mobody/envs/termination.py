@@ -8,6 +8,8 @@ v5 environments' `terminated` (= not healthy) from the observation alone:
 - Hopper: healthy iff all(-100 < obs[1:] < 100) and obs[0] > 0.7 and -0.2 < obs[1] < 0.2.
 - Walker2d: healthy iff 0.8 < obs[0] < 2.0 and -1 < obs[1] < 1.
 - Ant: healthy iff obs is finite and 0.2 <= obs[0] <= 1.0.
+- Pen: terminates when the pen is dropped, pen z = obs[26] < 0.075 (ODRL/D4RL).
+- Door never terminates.
 
 Known limit (documented in docs/fidelity.md): the Hopper env checks the state range on the
 *unclipped* joint velocities, while the observation clips them to +-10, so a state whose
@@ -55,11 +57,23 @@ def ant_terminated(next_obs: Array, xp=np) -> Array:
     return xp.logical_not(healthy)
 
 
+def pen_terminated(next_obs: Array, xp=np) -> Array:
+    from mobody.envs.adroit import PEN_DROP_HEIGHT, PEN_Z_INDEX
+
+    return next_obs[..., PEN_Z_INDEX] < PEN_DROP_HEIGHT
+
+
+def never_terminated(next_obs: Array, xp=np) -> Array:
+    return xp.zeros(next_obs.shape[:-1], dtype=bool)
+
+
 RULES: dict[str, Callable[..., Array]] = {
     "halfcheetah": halfcheetah_terminated,
     "hopper": hopper_terminated,
     "walker2d": walker2d_terminated,
     "ant": ant_terminated,
+    "pen": pen_terminated,
+    "door": never_terminated,
 }
 
 
