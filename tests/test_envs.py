@@ -38,7 +38,7 @@ def geom(m: mujoco.MjModel, name: str):
     return m.geom(name)
 
 
-def test_the_80_task_names():
+def test_the_80_locomotion_and_12_adroit_task_names():
     expected = set()
     for robot in ROBOT_NAMES:
         for level in ("0.1", "0.5", "2.0", "5.0"):
@@ -48,8 +48,14 @@ def test_the_80_task_names():
         for variant in MORPH[robot]:
             expected |= {f"{robot}-morph-{variant}-{lv}" for lv in LEVELS}
     assert len(expected) == 80
-    assert set(envs.tasks()) == expected
-    assert len(envs.tasks()) == 80
+    adroit = {
+        f"{robot}-{shift}-{lv}"
+        for robot in ("pen", "door")
+        for shift in ("broken-joint", "shrink-finger")
+        for lv in LEVELS
+    }
+    assert set(envs.tasks()) == expected | adroit
+    assert len(envs.tasks()) == 92
 
 
 @pytest.mark.parametrize("task", envs.tasks())
@@ -60,7 +66,7 @@ def test_every_task_builds_and_steps(task):
         obs, _ = env.reset(seed=0)
         assert obs.shape == (spec.robot_spec.obs_dim,) == env.observation_space.shape
         assert env.action_space.shape == (spec.robot_spec.act_dim,)
-        assert env.spec.max_episode_steps == 1000
+        assert env.spec.max_episode_steps == spec.robot_spec.episode_steps
         for _ in range(5):
             obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
             assert np.all(np.isfinite(obs)) and np.isfinite(reward)
@@ -70,7 +76,23 @@ def test_every_task_builds_and_steps(task):
 
 def test_observation_and_action_dims():
     dims = {name: (r.obs_dim, r.act_dim) for name, r in ROBOTS.items()}
-    assert dims == {"halfcheetah": (17, 6), "hopper": (11, 3), "walker2d": (17, 6), "ant": (27, 8)}
+    assert dims == {
+        "halfcheetah": (17, 6),
+        "hopper": (11, 3),
+        "walker2d": (17, 6),
+        "ant": (27, 8),
+        "pen": (45, 24),
+        "door": (39, 28),
+    }
+    steps = {name: r.episode_steps for name, r in ROBOTS.items()}
+    assert steps == {
+        "halfcheetah": 1000,
+        "hopper": 1000,
+        "walker2d": 1000,
+        "ant": 1000,
+        "pen": 200,
+        "door": 200,
+    }
 
 
 # --- gravity ---

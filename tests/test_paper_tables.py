@@ -22,8 +22,15 @@ TABLES = {
     "policy_hparams",
     "runtime",
 }
-# tables whose row ids are mobody task names (Adroit tasks are not registered yet)
-TASK_ROWS = ["kinematic_morph", "ablation_walker2d", "ablation_hopper", "policy_hparams", "iql_vs_targetq"]
+# tables whose row ids are mobody task names
+TASK_ROWS = [
+    "kinematic_morph",
+    "adroit",
+    "ablation_walker2d",
+    "ablation_hopper",
+    "policy_hparams",
+    "iql_vs_targetq",
+]
 # (table, column) whose cells do not sum to the printed total; each is explained in that table's note
 TOTAL_MISMATCHES = {("kinematic_morph", "reag"): (971.64, 917.67)}
 

@@ -104,6 +104,9 @@ EXPERIMENTS: dict[str, Experiment] = {
     "paper-kinematic-morph": Experiment(
         "kinematic_morph", _plain(PAPER_BASELINES), description="appendix: 32 kinematic and morphology tasks"
     ),
+    "paper-adroit": Experiment(
+        "adroit", _plain(PAPER_BASELINES), description="appendix: 8 Adroit pen and door tasks (medium, hard)"
+    ),
     "paper-ablation-walker2d": Experiment("ablation_walker2d", ABLATION, description="A1-A4 on walker2d"),
     "paper-ablation-hopper": Experiment("ablation_hopper", ABLATION, description="A1-A4 on hopper"),
     "paper-dynamics": Experiment(

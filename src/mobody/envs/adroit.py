@@ -52,7 +52,7 @@ def assets_dir() -> str:
 
 
 def euler2quat(euler: np.ndarray) -> np.ndarray:
-    """Quaternion (w, x, y, z) of extrinsic x-y-z Euler angles, the convention of D4RL's `quatmath`."""
+    """Quaternion (w, x, y, z) of extrinsic x-y-z Euler angles (D4RL's `quatmath`; MuJoCo's "xyz")."""
     ai, aj, ak = euler[2] / 2, -euler[1] / 2, euler[0] / 2
     si, sj, sk = np.sin(ai), np.sin(aj), np.sin(ak)
     ci, cj, ck = np.cos(ai), np.cos(aj), np.cos(ak)
@@ -97,7 +97,9 @@ class AdroitPen(_AdroitHand):
         self._target = self.model.body("target").id
         self._pen = self.model.body("Object").id
         self._goal = self.model.site("eps_ball").id
-        self._ends = [self.model.site(n).id for n in ("object_top", "object_bottom", "target_top", "target_bottom")]
+        self._ends = [
+            self.model.site(n).id for n in ("object_top", "object_bottom", "target_top", "target_bottom")
+        ]
         self.pen_length = self.tar_length = 1.0  # set on reset, from the sites of the placed pen
 
     def _measure_lengths(self) -> None:
@@ -134,7 +136,15 @@ class AdroitPen(_AdroitHand):
         goal = self.data.site_xpos[self._goal].ravel()
         pen_orien, target_orien = self._orientations()
         return np.concatenate(
-            [qpos[:-6], pen_pos, self.data.qvel[-6:], pen_orien, target_orien, pen_pos - goal, pen_orien - target_orien]
+            [
+                qpos[:-6],
+                pen_pos,
+                self.data.qvel[-6:],
+                pen_orien,
+                target_orien,
+                pen_pos - goal,
+                pen_orien - target_orien,
+            ]
         )
 
     def reset_model(self):

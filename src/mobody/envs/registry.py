@@ -265,7 +265,10 @@ _register_locomotion_tasks()
 
 # --- the 12 ODRL Adroit tasks ---
 
-ADROIT_SHIFTS = {"broken-joint": ("kinematic", shifts.broken_joint_edits), "shrink-finger": ("morph", shifts.shrink_finger_edits)}
+ADROIT_SHIFTS = {
+    "broken-joint": ("kinematic", shifts.broken_joint_edits),
+    "shrink-finger": ("morph", shifts.shrink_finger_edits),
+}
 
 
 def _register_adroit_tasks() -> None:

@@ -147,12 +147,24 @@ ROBOTS = {
     "walker2d": Robot("walker2d", Walker2d, "walker2d.xml", 17, 6),
     "ant": Robot("ant", Ant, "ant.xml", ANT_OBS_DIM, 8),
     "pen": Robot(
-        "pen", adroit.AdroitPen, "adroit_pen.xml", 45, 24, adroit.ADROIT_EPISODE_STEPS,
-        adroit.D4RL_EPISODE_STEPS["pen"], adroit.assets_dir,
+        "pen",
+        adroit.AdroitPen,
+        "adroit_pen.xml",
+        45,
+        24,
+        adroit.ADROIT_EPISODE_STEPS,
+        adroit.D4RL_EPISODE_STEPS["pen"],
+        adroit.assets_dir,
     ),
     "door": Robot(
-        "door", adroit.AdroitDoor, "adroit_door.xml", 39, 28, adroit.ADROIT_EPISODE_STEPS,
-        adroit.D4RL_EPISODE_STEPS["door"], adroit.assets_dir,
+        "door",
+        adroit.AdroitDoor,
+        "adroit_door.xml",
+        39,
+        28,
+        adroit.ADROIT_EPISODE_STEPS,
+        adroit.D4RL_EPISODE_STEPS["door"],
+        adroit.assets_dir,
     ),
 }
 LOCOMOTION_ROBOTS = ("halfcheetah", "hopper", "walker2d", "ant")

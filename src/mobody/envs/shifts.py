@@ -296,7 +296,9 @@ def shrink_finger_edits(root: ET.Element, level: str) -> list[Edit]:
             if segment != "proximal":
                 edits.append(Edit("body", name, "pos", _scale_z(body.get("pos"), factor)))
             inertial = body.find("inertial")
-            edits.append(Edit(f"body[@name='{name}']/inertial", None, "pos", _scale_z(inertial.get("pos"), factor)))
+            edits.append(
+                Edit(f"body[@name='{name}']/inertial", None, "pos", _scale_z(inertial.get("pos"), factor))
+            )
             capsule = _find(root, "geom", f"C_{name}")
             edits.append(Edit("geom", f"C_{name}", "size", _scale_z(capsule.get("size"), factor)))
             edits.append(Edit("geom", f"C_{name}", "pos", _scale_z(capsule.get("pos"), factor)))
@@ -309,7 +311,9 @@ def shrink_finger_edits(root: ET.Element, level: str) -> list[Edit]:
                     edits.append(Edit("site", site_name, "pos", _scale_z(site.get("pos"), factor)))
                 if "size" in site.attrib:
                     edits.append(Edit("site", site_name, "size", _scale_z(site.get("size"), factor)))
-    edits.append(Edit("site", "Tch_ffmiddle", "size", f"0.009 0.002 {_number(ODRL_FFMIDDLE_TOUCH_DEPTH[level])}"))
+    edits.append(
+        Edit("site", "Tch_ffmiddle", "size", f"0.009 0.002 {_number(ODRL_FFMIDDLE_TOUCH_DEPTH[level])}")
+    )
     if level == "hard":
         edits.append(Edit("body", "lfdistal", "pos", f"0 0 {_number(ODRL_HARD_LFDISTAL_Z)}"))
     return edits
