@@ -457,6 +457,7 @@ class Run:
         self.run_dir = Path(run_dir)
         self.algo, self.algo_name = ALGORITHMS[algo_name], algo_name
         self.task = get_task(task).name
+        algo_config = self.algo.for_task(algo_config, self.task)
         self.config, self.train_config = algo_config, train_config
         datasets = run_datasets(datasets, train_config)
         first = next(iter(datasets.values()))

@@ -109,6 +109,12 @@ class Algorithm(Protocol):
         (default: the context unchanged and `act`'s actions)."""
         ...
 
+    def for_task(self, config, task: str):
+        """The config with its task-dependent defaults filled in (REAG: the episode length);
+        called once when a run starts, so config.json and every cache key hold the resolved
+        values; must leave a resolved config unchanged (default: the config as is)."""
+        ...
+
     def smoke(self, config):
         """A tiny config of the same algorithm for tests and smoke runs (default: every
         `*hidden_dims` field, nested configs included, set to 32 x 32)."""
@@ -118,7 +124,7 @@ class Algorithm(Protocol):
 REQUIRED = ("NAME", "Config", "State", "draws", "init", "update", "act")
 OPTIONAL = (
     "artifacts", "setup", "attach", "period", "periodic", "step_count", "episode_start", "act_in_episode",
-    "smoke",
+    "for_task", "smoke",
 )  # fmt: skip
 
 
@@ -162,6 +168,10 @@ def _no_context(config, spec, state, observations):
     return ()
 
 
+def _config_as_is(config, task):
+    return config
+
+
 DEFAULTS = {
     "artifacts": _no_artifacts,
     "setup": _unchanged_buffers,
@@ -170,6 +180,7 @@ DEFAULTS = {
     "periodic": _unchanged_state,
     "step_count": _state_step,
     "episode_start": _no_context,
+    "for_task": _config_as_is,
     "smoke": shrink_hidden_dims,
 }
 

@@ -60,6 +60,8 @@ from mobody.errors import MobodyError
 
 NAME = "reag"
 
+DEFAULT_EPISODE_LEN = 1000
+
 CORL_RETURN_TARGETS = {"halfcheetah": 12_000.0, "hopper": 3_600.0, "walker2d": 5_000.0}
 """CORL's DT evaluation targets (the first of each pair), per robot."""
 
@@ -89,8 +91,9 @@ class ReturnConfig(Checked):
     """DARA's classifiers and eta (transport dara)."""
     dara_steps: int = 100_000
     """Classifier steps of the dara transport."""
-    episode_len: int = 1000
-    """Episode length of the tasks (the horizon of the unit conversion)."""
+    episode_len: int | None = None
+    """Episode length of the task (the horizon of the unit conversion; the timestep embedding's
+    range). None: the task's own, filled in when the run starts (1000; Adroit 200)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,13 +198,29 @@ class DecisionTransformer(nn.Module):
         return jnp.tanh(nn.Dense(self.act_dim, kernel_init=init, name="action_head")(state_tokens))
 
 
+def episode_length(returns: ReturnConfig) -> int:
+    """The resolved episode length (`for_task`); 1000 where no task resolved it (benchmarks)."""
+    return DEFAULT_EPISODE_LEN if returns.episode_len is None else returns.episode_len
+
+
+def for_task(config: Config, task: str) -> Config:
+    """The task's episode length where none was given (the locomotion tasks keep 1000, and with
+    it every cache key of labels made before the field could be left unset)."""
+    if config.returns.episode_len is not None:
+        return config
+    from mobody.envs import get_task
+
+    steps = get_task(task).robot_spec.episode_steps
+    return dataclasses.replace(config, returns=dataclasses.replace(config.returns, episode_len=steps))
+
+
 def _network(config: Config, spec: Spec) -> DecisionTransformer:
     return DecisionTransformer(
         act_dim=spec.act_dim,
         embed_dim=config.embed_dim,
         num_layers=config.num_layers,
         num_heads=config.num_heads,
-        max_timestep=config.returns.episode_len + config.context_len,
+        max_timestep=episode_length(config.returns) + config.context_len,
         dropout=config.dropout,
     )
 
@@ -451,7 +470,7 @@ def _critic_values(config, source: Dataset, target: Dataset, domains: dict, seed
         q = _in_chunks(
             lambda o, a: critic.apply(params, o, a).min(0), buffer["observations"], buffer["actions"]
         )
-        return as_return(q, timestep, discount, config.episode_len)
+        return as_return(q, timestep, discount, episode_length(config))
 
     t_source, t_target = domains["source"]["timestep"], domains["target"]["timestep"]
     return {
@@ -542,7 +561,7 @@ def setup(config: Config, spec: Spec, buffers: dict, models: dict, key: jax.Arra
         n = rows["rewards"].shape[0]
         if label["rtg"].shape[0] == 0:  # untrained labels
             index = jnp.arange(n, dtype=jnp.int32)
-            length = config.returns.episode_len
+            length = episode_length(config.returns)
             last = jnp.minimum((index // length + 1) * length - 1, n - 1)
             label = {"rtg": jnp.zeros(n), "timestep": index % length, "episode_last": last}
         elif label["rtg"].shape[0] != n:
@@ -552,7 +571,9 @@ def setup(config: Config, spec: Spec, buffers: dict, models: dict, key: jax.Arra
             "actions": rows["actions"],
             "rewards": rows["rewards"],
             "rtg": label["rtg"] * config.rtg_scale,
-            "timesteps": jnp.minimum(label["timestep"], config.returns.episode_len + config.context_len - 1),
+            "timesteps": jnp.minimum(
+                label["timestep"], episode_length(config.returns) + config.context_len - 1
+            ),
             "episode_last": label["episode_last"] + offset,
         }
 
@@ -655,7 +676,7 @@ def act_in_episode(config: Config, spec: Spec, state: State, context: dict, obse
     window["observations"] = window["observations"].at[rows, at].set(normalised)
     window["actions"] = window["actions"].at[rows, at].set(0.0)
     window["rtg"] = window["rtg"].at[rows, at].set(rtg)
-    last_time = config.returns.episode_len + k - 1
+    last_time = episode_length(config.returns) + k - 1
     window["timesteps"] = window["timesteps"].at[rows, at].set(jnp.minimum(length, last_time))
     predicted = _network(config, spec).apply(
         state.dt_params, window["observations"], window["actions"], window["rtg"], window["timesteps"]

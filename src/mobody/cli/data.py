@@ -139,8 +139,9 @@ class DataImport:
     """auto, d4rl (has next_observations), odrl (no next_observations) or mobody."""
     name: str = "imported"
     """Name of the store entry."""
-    max_episode_steps: int = 1000
-    """Episode length used to infer time limits when the file has no timeouts."""
+    max_episode_steps: int | None = None
+    """Episode length used to infer time limits when the file has no timeouts; by default the
+    task's D4RL/ODRL episode length (pen 100, door 200, locomotion 1000)."""
     force: bool = False
     """Replace a store entry of this name that an earlier import wrote."""
     minari: str | None = None
@@ -160,6 +161,11 @@ class DataImport:
         task = envs.get_task(self.task)
         if self.domain not in envs.DOMAINS:
             raise MobodyError(f"--domain must be source or target, not {self.domain!r}")
+        if self.max_episode_steps is not None:
+            if self.minari is not None:
+                raise MobodyError("--max-episode-steps is for HDF5 files; a Minari dataset marks its ends")
+            if self.max_episode_steps < 1:
+                raise MobodyError(f"--max-episode-steps must be at least 1, not {self.max_episode_steps}")
         store.check_name(self.name)
         if store.MADE_NAME_PATTERN.fullmatch(self.name):
             raise MobodyError(
@@ -297,12 +303,15 @@ class DataInspect:
     """auto, d4rl, odrl or mobody."""
     json: bool = False
     """Print the summary as JSON."""
+    max_episode_steps: int | None = None
+    """Episode length used to infer time limits when the file has no timeouts; by default 1000
+    (give 100 for D4RL's pen files, 200 for door)."""
 
     def run(self) -> int:
         from mobody.data import load_hdf5, summarize
         from mobody.data.summary import behaviour_level
 
-        dataset = load_hdf5(self.file, self.layout)
+        dataset = load_hdf5(self.file, self.layout, max_episode_steps=self.max_episode_steps)
         summary = summarize(dataset)
         if self.json:
             print(json.dumps({"summary": summary, "metadata": dataset.metadata}, default=str))
@@ -346,13 +355,22 @@ class DataValidate:
     target data, this task)."""
     layout: str = "auto"
     """auto, d4rl, odrl or mobody."""
+    max_episode_steps: int | None = None
+    """Episode length used to infer time limits when the file has no timeouts; by default the
+    task's D4RL/ODRL episode length (pen 100, door 200, locomotion 1000)."""
 
     def run(self) -> int:
         from mobody import envs
         from mobody.data import load_hdf5, validate
 
         task = envs.get_task(self.task)
-        dataset = load_hdf5(self.file, self.layout, task=task.name, domain=self.domain)
+        dataset = load_hdf5(
+            self.file,
+            self.layout,
+            task=task.name,
+            domain=self.domain,
+            max_episode_steps=self.max_episode_steps,
+        )
         validate(dataset, task.name, source=self.file, domain=self.domain)
         console.print(f"{self.file}: valid for {task.name} ({len(dataset)} transitions)", highlight=False)
         return 0

@@ -12,7 +12,10 @@ Three layouts (all with `observations`, `actions`, `rewards`, `terminals` at the
   A timeout row's next observation is not in the file, so the row is dropped and the row before
   ends the episode as a timeout. A terminal row is kept for its reward and terminal flag, with
   its next observation marked missing. Without a `timeouts` key, time-limit ends are inferred
-  from `max_episode_steps`, as `d4rl.qlearning_dataset` does.
+  from `max_episode_steps`, as `d4rl.qlearning_dataset` does: by default the episode length of
+  the task robot's D4RL/ODRL files (`Robot.imported_episode_steps`: pen 100, door 200,
+  locomotion 1000), 1000 without a task. D4RL's Adroit v0 files (`pen-human-v0`, ...) and ODRL's
+  Adroit target files take this path; their `infos/*` and `metadata/*` groups are not read.
 
 Every load returns a validated `Dataset` whose `metadata["import"]` reports what was changed.
 """
@@ -48,6 +51,8 @@ METADATA_ATTR = "mobody_metadata"
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 ANT_OBS_DIM = 27
 TWO_D_FIELDS = ("observations", "actions", "next_observations")
+DEFAULT_EPISODE_STEPS = 1000
+"""`max_episode_steps` of an import without a task (the locomotion files' episode length)."""
 
 
 def save_hdf5(dataset: Dataset, path: str | os.PathLike) -> Path:
@@ -75,7 +80,7 @@ def load_hdf5(
     path: str | os.PathLike,
     layout: str = "auto",
     *,
-    max_episode_steps: int = 1000,
+    max_episode_steps: int | None = None,
     ant_obs_dim: int | None = None,
     task: str | None = None,
     domain: str | None = None,
@@ -86,13 +91,17 @@ def load_hdf5(
     `next_observations`, else odrl. `task` checks the dims (and for ant tasks drops the 84
     all-zero contact columns of 111-dim files unless `ant_obs_dim=111`); `task` and `domain` are
     recorded in the metadata of imported files. A mobody file is returned exactly as saved.
+
+    `max_episode_steps` is the episode length from which an odrl-layout file without `timeouts`
+    gets its time-limit ends; `None` takes the task robot's `imported_episode_steps` (pen 100,
+    door 200, locomotion 1000), or 1000 without a task; an explicit value wins. The import report
+    records the value used (`max_episode_steps`, None when the file has `timeouts`).
     """
     if layout not in LAYOUTS:
         raise DatasetError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}")
-    if max_episode_steps < 1:
-        raise DatasetError(f"max_episode_steps must be at least 1, not {max_episode_steps}")
     spec = resolve_task(task)
     check_domain(domain)
+    max_episode_steps = _episode_steps(max_episode_steps, spec)
     slice_ant = _wants_ant_slice(spec, ant_obs_dim)
     source = os.fspath(path)
     if not Path(path).is_file():
@@ -143,6 +152,17 @@ def _json_value(value: Any) -> Any:
     if isinstance(value, os.PathLike):
         return os.fspath(value)
     raise TypeError(f"metadata value {value!r} of type {type(value).__name__} is not JSON-serializable")
+
+
+def _episode_steps(max_episode_steps: int | None, spec: Task | None) -> int:
+    """The explicit value, else the episode length of the task robot's D4RL/ODRL files."""
+    if max_episode_steps is None:
+        return DEFAULT_EPISODE_STEPS if spec is None else spec.robot_spec.imported_episode_steps
+    if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer):
+        raise DatasetError(f"max_episode_steps must be a whole number, not {max_episode_steps!r}")
+    if max_episode_steps < 1:
+        raise DatasetError(f"max_episode_steps must be at least 1, not {max_episode_steps}")
+    return int(max_episode_steps)
 
 
 def _wants_ant_slice(spec: Task | None, ant_obs_dim: int | None) -> bool:
