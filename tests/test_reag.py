@@ -280,7 +280,9 @@ def test_episode_length_is_the_tasks_unless_given():
     assert algo.for_task(config, "pen-broken-joint-hard").returns.episode_len == 200
     hopper = algo.for_task(config, "hopper-gravity-2.0")
     # the locomotion tasks resolve to the old default, so the labels' cache keys stay what they were
-    assert hopper == dataclasses.replace(config, returns=dataclasses.replace(config.returns, episode_len=1000))
+    assert hopper == dataclasses.replace(
+        config, returns=dataclasses.replace(config.returns, episode_len=1000)
+    )
     given = dataclasses.replace(config, returns=dataclasses.replace(config.returns, episode_len=300))
     assert algo.for_task(given, "door-broken-joint-easy") is given
     assert ALGORITHMS["td3bc"].for_task(ALGORITHMS["td3bc"].Config(), "pen-broken-joint-hard").alpha == 2.5
