@@ -29,6 +29,8 @@ GRIDS: dict[str, tuple[str, ...]] = {
     ),
     # the kinematic and morphology shifts of the appendix table (all three levels)
     "kinematic-morph": tuple(t for t in tasks() if "-kinematic-" in t or "-morph-" in t),
+    # the 12 Adroit tasks (pen, door; broken joint, shrunken fingers; all three levels)
+    "adroit": tuple(t for t in tasks() if t.startswith(("pen-", "door-"))),
 }
 
 

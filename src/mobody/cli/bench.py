@@ -73,8 +73,9 @@ class BenchRun:
     """Tasks, comma-separated (and/or --grid; with a paper experiment, a subset of its tasks)."""
     grid: Literal[tuple(GRIDS) + tuple(EXPERIMENTS)] | None = None
     """A named task set: paper-table1 (the 32 gravity/friction tasks), paper-large-shift (their
-    levels 0.1 and 5.0), kinematic-morph (the appendix shifts); or a paper experiment, which also
-    fixes the algorithms and variants: paper-kinematic-morph, paper-ablation-walker2d,
+    levels 0.1 and 5.0), kinematic-morph (the appendix shifts), adroit (the 12 pen/door tasks); or a
+    paper experiment, which also fixes the algorithms and variants: paper-kinematic-morph,
+    paper-adroit (the appendix's 8 Adroit tasks), paper-ablation-walker2d,
     paper-ablation-hopper (A1-A4), paper-dynamics (Table 3), paper-iql-weights, paper-bc-losses
     (B1-B4), paper-hparams (bc x penalty), paper-target-transitions, paper-runtime."""
     seeds: str = "0,1,2"
