@@ -72,6 +72,8 @@ def test_named_grids_and_parsing():
     assert len(GRIDS["paper-table1"]) == 32
     assert set(GRIDS["paper-table1"]) == set(paper_table()["cells"])
     assert len(GRIDS["paper-large-shift"]) == 16
+    assert len(GRIDS["kinematic-morph"]) == 48 and len(GRIDS["adroit"]) == 12
+    assert not set(GRIDS["kinematic-morph"]) & set(GRIDS["adroit"])
     both = resolve_tasks("hopper-friction-0.1,hopper-morph-foot-hard", "paper-large-shift")
     assert len(both) == 17 and both[-1] == "hopper-morph-foot-hard"  # a task in both is kept once
     with pytest.raises(MobodyError, match="twice"):
