@@ -253,3 +253,21 @@ def test_a_minari_recording_of_a_pen_task_imports_back_exactly(data_dir, tmp_pat
     assert not data.next_observation_missing.any()  # Minari keeps the observation after the drop
     assert data.metadata["minari_id"] == "mobody/pen-broken-joint-random-v0"
     assert data.metadata["import"]["episodes"] == 3  # Minari itself truncates the cut episode
+
+
+def test_the_adroit_source_level_is_half_of_odrls_expert_on_the_unchanged_hand():
+    from mobody.data.make import PRESETS, source_level, target_level
+    from mobody.envs.scores import reference_returns
+
+    random, expert = reference_returns("pen", "kinematic", "hard")
+    level = source_level("pen", PRESETS["medium"])
+    assert level.target_return == pytest.approx(random + 0.5 * (expert - random))
+    assert (level.low, level.high) == pytest.approx(
+        (random + 0.4 * (expert - random), random + 0.6 * (expert - random))
+    )
+    assert "ODRL normalized 50.0 +- 10.0 on the unchanged pen hand" in level.definition
+    # the target level is the same band on the shifted hand (one reference table for both)
+    target = target_level("pen-broken-joint-hard", PRESETS["medium"])
+    assert (target.low, target.high) == pytest.approx((level.low, level.high))
+    hopper = source_level("hopper", PRESETS["medium"])  # locomotion keeps D4RL's medium level
+    assert "D4RL medium-v2 level of hopper: normalized 44.3" in hopper.definition
