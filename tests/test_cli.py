@@ -13,8 +13,9 @@ from mobody.cli import main
 def test_envs_list(capsys):
     assert main(["envs", "list"]) == 0
     out = capsys.readouterr().out
-    assert "80 ODRL tasks" in out
+    assert "92 ODRL tasks" in out
     assert "walker2d-kinematic-thighjnt-hard" in out and "ant-morph-halflegs-easy" in out
+    assert "door-shrink-finger-hard" in out
 
 
 def test_envs_list_filters(capsys):
@@ -22,6 +23,14 @@ def test_envs_list_filters(capsys):
     out = capsys.readouterr().out
     assert "4 ODRL tasks" in out and "hopper-friction-0.1" in out and "walker2d" not in out
     assert main(["envs", "list", "--robot", "cheetah"]) == 2
+    assert main(["envs", "list", "--robot", "pen"]) == 0
+    assert "6 ODRL tasks" in capsys.readouterr().out
+
+
+def test_envs_show_an_adroit_task(capsys):
+    assert main(["envs", "show", "pen-broken-joint-hard"]) == 0
+    out = capsys.readouterr().out
+    assert "robot pen (obs 45, act 24)" in out and "FFJ2" in out and "jnt_range" in out
 
 
 def test_envs_show_lists_changed_parameters(capsys):
