@@ -152,9 +152,9 @@ ROBOTS = {
         "adroit_pen.xml",
         45,
         24,
-        adroit.ADROIT_EPISODE_STEPS,
-        adroit.D4RL_EPISODE_STEPS["pen"],
-        adroit.assets_dir,
+        episode_steps=adroit.ADROIT_EPISODE_STEPS,
+        imported_episode_steps=adroit.D4RL_EPISODE_STEPS["pen"],
+        assets=adroit.assets_dir,
     ),
     "door": Robot(
         "door",
@@ -162,9 +162,9 @@ ROBOTS = {
         "adroit_door.xml",
         39,
         28,
-        adroit.ADROIT_EPISODE_STEPS,
-        adroit.D4RL_EPISODE_STEPS["door"],
-        adroit.assets_dir,
+        episode_steps=adroit.ADROIT_EPISODE_STEPS,
+        imported_episode_steps=adroit.D4RL_EPISODE_STEPS["door"],
+        assets=adroit.assets_dir,
     ),
 }
 LOCOMOTION_ROBOTS = ("halfcheetah", "hopper", "walker2d", "ant")
