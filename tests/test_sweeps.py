@@ -393,3 +393,15 @@ def test_every_experiment_grid_runs_in_smoke_and_reports_beside_the_paper(name, 
     if experiment.model_mse:
         assert all(r["model_mse"]["transitions"] == 10_000 for r in records)
         assert f"{task} (model MSE)" in report
+
+
+def test_grid_configs_resolve_the_tasks_defaults_as_the_run_does():
+    from mobody.algos import ALGORITHMS
+
+    cells = expand(["reag"], ["pen-broken-joint-hard", "hopper-gravity-2.0"], [0])
+    config_of = configs_of(cells, GridOptions())
+    lengths = {c.task: config_of(c).returns.episode_len for c in cells}
+    assert lengths == {"pen-broken-joint-hard": 200, "hopper-gravity-2.0": 1000}
+    for cell in cells:  # the cache keys the runner trains under are those the run looks up
+        config = config_of(cell)
+        assert ALGORITHMS["reag"].for_task(config, cell.task) == config

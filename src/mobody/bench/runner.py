@@ -159,7 +159,8 @@ def model_seeded(config, seed: int):
 def configs_of(cells: list[Cell], options: GridOptions):
     """cell -> its resolved Config: the grid's `--set` items and the cell's sweep point parsed on
     the algorithm's Config (every point validated here, before anything runs), then the preset,
-    then the per-seed model seeds. A sweep may not also `--set` the option it sweeps."""
+    the task's defaults (`for_task`) and the per-seed model seeds. A sweep may not also `--set`
+    the option it sweeps."""
     algos = list(dict.fromkeys(c.algo for c in cells))
     check_settings(options.settings, algos)
     preset = PRESETS[options.preset]
@@ -177,7 +178,9 @@ def configs_of(cells: list[Cell], options: GridOptions):
         resolved[key] = preset.algo_config(ALGORITHMS[cell.algo], parse_settings(cell.algo, settings))
 
     def config_of(cell: Cell):
-        config = resolved[(cell.algo, cell.variant)]
+        # the task's defaults too (REAG's episode length), as the run resolves them, so the
+        # artifacts trained before the cells start have the keys the cells look up
+        config = ALGORITHMS[cell.algo].for_task(resolved[(cell.algo, cell.variant)], cell.task)
         return model_seeded(config, cell.seed) if options.per_seed_models else config
 
     return config_of
