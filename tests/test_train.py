@@ -234,3 +234,34 @@ def test_source_domain_evaluation_is_logged_beside_the_target_one(tmp_path):
     ).run()
     assert "source_eval_score" not in metrics_of(plain.run_dir)[-1]
     assert metrics_of(plain.run_dir)[-1]["eval_score"] == lines[-1]["eval_score"]
+
+
+@pytest.fixture(scope="module")
+def adroit_store(tmp_path_factory):
+    return tmp_path_factory.mktemp("adroit-store")
+
+
+@pytest.mark.parametrize("algo", ["td3bc", "mobody", "mopo", "reag"])
+def test_smoke_run_on_an_adroit_task(algo, adroit_store, tmp_path, monkeypatch, capsys):
+    """200-step pen episodes that end when the pen drops: the model-based learners roll out with
+    the pen's termination rule, REAG resolves its episode length to 200 (all 9 were run by hand)."""
+    monkeypatch.setenv("MOBODY_DATA", str(adroit_store))
+    out = tmp_path / algo
+    argv = [
+        "train",
+        "--algo",
+        algo,
+        "--task",
+        "pen-broken-joint-hard",
+        "--preset",
+        "smoke",
+        "--out",
+        str(out),
+    ]
+    assert main(argv) == 0
+    assert "final normalized score" in capsys.readouterr().out
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["task"] == "pen-broken-joint-hard"
+    if algo == "reag":
+        assert saved["algo_config"]["returns"]["episode_len"] == 200
+    assert np.isfinite(json.loads((out / "result.json").read_text())["final_score"])
