@@ -56,11 +56,10 @@ from mobody.algos import cql, dara
 from mobody.algos.base import Spec, concat
 from mobody.checks import Checked, ConfigError
 from mobody.data.dataset import Dataset
+from mobody.envs.robots import EPISODE_STEPS
 from mobody.errors import MobodyError
 
 NAME = "reag"
-
-DEFAULT_EPISODE_LEN = 1000
 
 CORL_RETURN_TARGETS = {"halfcheetah": 12_000.0, "hopper": 3_600.0, "walker2d": 5_000.0}
 """CORL's DT evaluation targets (the first of each pair), per robot."""
@@ -200,7 +199,7 @@ class DecisionTransformer(nn.Module):
 
 def episode_length(returns: ReturnConfig) -> int:
     """The resolved episode length (`for_task`); 1000 where no task resolved it (benchmarks)."""
-    return DEFAULT_EPISODE_LEN if returns.episode_len is None else returns.episode_len
+    return EPISODE_STEPS if returns.episode_len is None else returns.episode_len
 
 
 def for_task(config: Config, task: str) -> Config:

@@ -42,6 +42,7 @@ from mobody.data.validate import (
     unmarked_boundaries,
     validate,
 )
+from mobody.envs.robots import EPISODE_STEPS
 
 if TYPE_CHECKING:
     from mobody.envs import Task
@@ -51,8 +52,6 @@ METADATA_ATTR = "mobody_metadata"
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals")
 ANT_OBS_DIM = 27
 TWO_D_FIELDS = ("observations", "actions", "next_observations")
-DEFAULT_EPISODE_STEPS = 1000
-"""`max_episode_steps` of an import without a task (the locomotion files' episode length)."""
 
 
 def save_hdf5(dataset: Dataset, path: str | os.PathLike) -> Path:
@@ -157,7 +156,7 @@ def _json_value(value: Any) -> Any:
 def _episode_steps(max_episode_steps: int | None, spec: Task | None) -> int:
     """The explicit value, else the episode length of the task robot's D4RL/ODRL files."""
     if max_episode_steps is None:
-        return DEFAULT_EPISODE_STEPS if spec is None else spec.robot_spec.imported_episode_steps
+        return EPISODE_STEPS if spec is None else spec.robot_spec.imported_episode_steps  # no task: 1000
     if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer):
         raise DatasetError(f"max_episode_steps must be a whole number, not {max_episode_steps!r}")
     if max_episode_steps < 1:

@@ -35,7 +35,13 @@ D4RL_EPISODE_STEPS = {"pen": 100, "door": 200}
 PEN_DROP_HEIGHT = 0.075
 """The pen counts as dropped (reward -5, episode over) when its z is below this."""
 PEN_Z_INDEX = 26
-"""Where the pen's z sits in the 45-dim observation (qpos[:-6] (24), then pen position)."""
+"""Where the pen's z sits in the 45-dim observation: qpos[:-6] (24), pen position (3), pen
+velocity (6), pen orientation (3), target orientation (3), pen - goal (3), orientation difference (3)."""
+PEN_ORIENTATION, TARGET_ORIENTATION, PEN_MINUS_GOAL = slice(33, 36), slice(36, 39), slice(39, 42)
+DOOR_HINGE_INDEX = 28
+"""Door's 39-dim observation: qpos[1:-2] (27), latch, hinge, palm (3), handle (3), palm - handle
+(3), open flag."""
+PALM_MINUS_HANDLE = slice(35, 38)
 
 FRAME_SKIP = 5
 _CAMERA = {"distance": 1.0, "azimuth": 90.0}
@@ -113,22 +119,21 @@ class AdroitPen(_AdroitHand):
 
     def step(self, action):
         self._actuate(action)
-        pen_pos = self.data.xpos[self._pen].ravel()
-        pen_orien, target_orien = self._orientations()
-        distance = float(np.linalg.norm(pen_pos - self.data.site_xpos[self._goal]))
-        similarity = float(np.dot(pen_orien, target_orien))
+        obs = self._get_obs()  # the reward reads its terms from the observation (same floats)
+        distance = float(np.linalg.norm(obs[PEN_MINUS_GOAL]))
+        similarity = float(np.dot(obs[PEN_ORIENTATION], obs[TARGET_ORIENTATION]))
         reward = -distance + similarity
         if distance < 0.075 and similarity > 0.9:
             reward += 10.0
         if distance < 0.075 and similarity > 0.95:
             reward += 50.0
-        dropped = bool(pen_pos[2] < PEN_DROP_HEIGHT)
+        dropped = bool(obs[PEN_Z_INDEX] < PEN_DROP_HEIGHT)
         if dropped:
             reward -= 5.0
         if self.render_mode == "human":
             self.render()
         success = distance < 0.075 and similarity > 0.95
-        return self._get_obs(), reward, dropped, False, {"success": success}
+        return obs, reward, dropped, False, {"success": success}
 
     def _get_obs(self):
         qpos = self.data.qpos.ravel()
@@ -171,15 +176,15 @@ class AdroitDoor(_AdroitHand):
 
     def step(self, action):
         self._actuate(action)
-        handle, palm = self.data.site_xpos[self._handle], self.data.site_xpos[self._grasp]
-        hinge = float(self.data.qpos[self._hinge])
-        reward = -0.1 * float(np.linalg.norm(palm - handle))
+        obs = self._get_obs()
+        hinge = float(obs[DOOR_HINGE_INDEX])
+        reward = -0.1 * float(np.linalg.norm(obs[PALM_MINUS_HANDLE]))
         reward += -0.1 * (hinge - 1.57) ** 2
         reward += -1e-5 * float(np.sum(self.data.qvel**2))
         reward += 2.0 * (hinge > 0.2) + 8.0 * (hinge > 1.0) + 10.0 * (hinge > 1.35)
         if self.render_mode == "human":
             self.render()
-        return self._get_obs(), reward, False, False, {"success": hinge >= 1.35}
+        return obs, reward, False, False, {"success": hinge >= 1.35}
 
     def _get_obs(self):
         qpos = self.data.qpos.ravel()

@@ -141,31 +141,26 @@ def _inline_includes(parent: ET.Element, folder: str) -> None:
             _inline_includes(child, folder)
 
 
+def _adroit_robot(name: str, env_class: type, obs_dim: int, act_dim: int) -> Robot:
+    return Robot(
+        name,
+        env_class,
+        f"adroit_{name}.xml",
+        obs_dim,
+        act_dim,
+        episode_steps=adroit.ADROIT_EPISODE_STEPS,
+        imported_episode_steps=adroit.D4RL_EPISODE_STEPS[name],
+        assets=adroit.assets_dir,
+    )
+
+
 ROBOTS = {
     "halfcheetah": Robot("halfcheetah", HalfCheetah, "half_cheetah.xml", 17, 6),
     "hopper": Robot("hopper", Hopper, "hopper.xml", 11, 3),
     "walker2d": Robot("walker2d", Walker2d, "walker2d.xml", 17, 6),
     "ant": Robot("ant", Ant, "ant.xml", ANT_OBS_DIM, 8),
-    "pen": Robot(
-        "pen",
-        adroit.AdroitPen,
-        "adroit_pen.xml",
-        45,
-        24,
-        episode_steps=adroit.ADROIT_EPISODE_STEPS,
-        imported_episode_steps=adroit.D4RL_EPISODE_STEPS["pen"],
-        assets=adroit.assets_dir,
-    ),
-    "door": Robot(
-        "door",
-        adroit.AdroitDoor,
-        "adroit_door.xml",
-        39,
-        28,
-        episode_steps=adroit.ADROIT_EPISODE_STEPS,
-        imported_episode_steps=adroit.D4RL_EPISODE_STEPS["door"],
-        assets=adroit.assets_dir,
-    ),
+    "pen": _adroit_robot("pen", adroit.AdroitPen, 45, 24),
+    "door": _adroit_robot("door", adroit.AdroitDoor, 39, 28),
 }
 LOCOMOTION_ROBOTS = ("halfcheetah", "hopper", "walker2d", "ant")
 ADROIT_ROBOTS = ("pen", "door")
