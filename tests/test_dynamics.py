@@ -720,3 +720,65 @@ def test_concurrent_users_of_one_model_train_it_once(tmp_path):
     with concurrent.futures.ThreadPoolExecutor(4) as pool:  # flock is per open file: threads count
         results = list(pool.map(lambda _: cached(path, load, train, save), range(4)))
     assert results == [("model",)] * 4 and len(calls) == 1
+
+
+class CutOff(Exception):
+    """Stands for a killed process: raised from the progress callback after an epoch."""
+
+
+def cut_after(epochs: int, phase: str | None = None):
+    def progress(m):
+        if (phase is None or m.get("phase") == phase) and m["epoch"] >= epochs:
+            raise CutOff
+
+    return progress
+
+
+def assert_same_training(a, b):
+    (params_a, info_a), (params_b, info_b) = a, b
+    for x, y in zip(jax.tree.leaves(params_a), jax.tree.leaves(params_b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    timing = ("train_seconds", "steps_per_second")
+    assert dataclasses.replace(info_a, **{k: 0.0 for k in timing}) == dataclasses.replace(
+        info_b, **{k: 0.0 for k in timing}
+    )
+
+
+@pytest.mark.parametrize("train_domains", ["both", "pretrain_finetune"])
+def test_a_cut_off_training_resumes_and_ends_as_an_uninterrupted_one(tmp_path, monkeypatch, train_domains):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path))
+    config = dataclasses.replace(TINY, max_epochs=4, train_domains=train_domains)
+    uninterrupted = train_latent(config, SOURCE, TARGET, seed=5)
+    path = cache.cache_path(config, SOURCE, TARGET, 5)
+    partial = path.with_name(path.name + ".partial")
+    # pretrain_finetune is cut in each phase: after pretraining epoch 2, then after finetuning epoch 1
+    cuts = [cut_after(2)] if train_domains == "both" else [cut_after(2, "pretrain"), cut_after(1, "finetune")]
+    for cut in cuts:
+        with pytest.raises(CutOff):
+            load_or_train(config, SOURCE, TARGET, seed=5, progress=cut)
+        assert partial.exists() and not path.exists()
+    epochs = []
+    resumed = load_or_train(config, SOURCE, TARGET, seed=5, progress=lambda m: epochs.append(m["epoch"]))
+    assert epochs == ([3, 4] if train_domains == "both" else [2, 3, 4])  # only the epochs left ran
+    assert_same_training(resumed, uninterrupted)
+    assert path.exists() and not partial.exists()  # the finished model replaces its checkpoint
+    assert_same_training(load_or_train(config, SOURCE, TARGET, seed=5), uninterrupted)
+
+
+def test_a_damaged_checkpoint_or_a_retrain_starts_over(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path))
+    config = dataclasses.replace(TINY, max_epochs=2)
+    uninterrupted = train_latent(config, SOURCE, TARGET, seed=6)
+    path = cache.cache_path(config, SOURCE, TARGET, 6)
+    partial = path.with_name(path.name + ".partial")
+    partial.parent.mkdir(parents=True)
+    partial.write_bytes(b"not a checkpoint")
+    epochs = []
+    trained_model = load_or_train(config, SOURCE, TARGET, seed=6, progress=lambda m: epochs.append(m["epoch"]))
+    assert epochs == [1, 2] and "starting over" in caplog.text
+    assert_same_training(trained_model, uninterrupted)
+    with pytest.raises(CutOff):
+        load_or_train(config, SOURCE, TARGET, seed=6, progress=cut_after(1), retrain=True)
+    epochs.clear()  # a retrain does not resume: it trains every epoch, then replaces the checkpoint
+    load_or_train(config, SOURCE, TARGET, seed=6, progress=lambda m: epochs.append(m["epoch"]), retrain=True)
+    assert epochs == [1, 2] and not partial.exists()

@@ -14,14 +14,18 @@ the model the algorithm uses. Its `train` is pure computation; all file I/O is `
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+import flax.serialization
 import jax
+import numpy as np
 
 from mobody.data.dataset import Dataset
+from mobody.data.store import atomic_path
 from mobody.locks import waiting_lock
 
 log = logging.getLogger(__name__)
@@ -42,7 +46,11 @@ class Artifact(Protocol):
         ...
 
     def train(self, datasets: Mapping[str, Dataset], progress: Progress | None = None) -> Any:
-        """Train from the run's datasets (`source`, `target`); pure computation, no file I/O."""
+        """Train from the run's datasets (`source`, `target`); pure computation, no file I/O.
+
+        An artifact with a class attribute `resumable = True` also takes `checkpoint=` (a
+        `Checkpoint`): it saves each finished epoch there and resumes from the saved one.
+        """
         ...
 
     def save(self, path: Path, trained: Any) -> None:
@@ -63,14 +71,78 @@ class Artifact(Protocol):
         ...
 
 
+CHECKPOINT_FORMAT = 1
+"""Format number of the `.partial` files; a file of another number is not resumed from."""
+
+
+class Checkpoint:
+    """The last finished epoch of a training that may be cut off, in `<cache file>.partial`.
+
+    A long training (a dynamics ensemble on 1M rows takes hours on a CPU) writes its whole state
+    here after every epoch, atomically: parameters, optimiser state, snapshots, row orders, the
+    random key and its bookkeeping. Started again with the same inputs (the same cache path: the
+    same config, datasets and seed), it resumes at the next epoch and ends with the model an
+    uninterrupted training gives. `cached` removes the file once the model file is saved; nothing
+    else is ever written or removed. `fresh=True` (a retrain) ignores an existing file.
+    """
+
+    def __init__(self, path: Path, fresh: bool = False, label: str = "") -> None:
+        self.path, self.fresh, self.label = Path(path), fresh, label
+
+    @staticmethod
+    def beside(cache_file: Path) -> Path:
+        return cache_file.with_name(cache_file.name + ".partial")
+
+    def save(self, state: Any, info: dict) -> None:
+        """Write `state` (a pytree of arrays, optax states included) and a JSON-able `info`."""
+        record = {
+            "format": CHECKPOINT_FORMAT,
+            "info": json.dumps(info),
+            "state": flax.serialization.to_state_dict(jax.tree.map(np.asarray, state)),
+        }
+        with atomic_path(self.path) as tmp:
+            tmp.write_bytes(flax.serialization.msgpack_serialize(record))
+
+    def read(self) -> tuple[dict, Any] | None:
+        """(info, raw state) of the saved epoch, or None (no file, a retrain, or an unreadable file:
+        that one is overwritten by the next epoch's save)."""
+        if self.fresh or not self.path.exists():
+            return None
+        try:
+            record = flax.serialization.msgpack_restore(self.path.read_bytes())
+            if record.get("format") != CHECKPOINT_FORMAT:
+                raise ValueError(f"format {record.get('format')}, expected {CHECKPOINT_FORMAT}")
+            info = json.loads(record["info"])
+        except Exception as error:  # a damaged file must not stop a training that can start over
+            log.warning("%s: not resuming from %s (%s); starting over", self.label, self.path, error)
+            return None
+        return info, record["state"]
+
+    @staticmethod
+    def restore(template: Any, raw: Any) -> Any:
+        """The saved state in the structure (and dtypes) of `template`, as device arrays."""
+        state = flax.serialization.from_state_dict(template, raw)
+        return jax.tree.map(lambda t, v: jax.numpy.asarray(v, dtype=np.asarray(t).dtype), template, state)
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
 def cached(
-    path: Path, load: Callable, train: Callable, save: Callable, retrain: bool = False, label: str = ""
+    path: Path,
+    load: Callable,
+    train: Callable,
+    save: Callable,
+    retrain: bool = False,
+    label: str = "",
+    checkpoint: Checkpoint | None = None,
 ):
     """`load(path)` if the file exists (and not `retrain`), else `train()` then `save(path, result)`.
 
     An exclusive lock on `<path>.lock` around the check and the training makes concurrent
     processes that need the same result (grid cells, Ray workers on a shared store) train it
-    once: the others wait, then load it.
+    once: the others wait, then load it. `checkpoint`, the one `train` writes its epochs to, is
+    removed once the result is saved.
     """
     with waiting_lock(path.with_suffix(".lock"), label or str(path)):
         if path.exists() and not retrain:
@@ -79,6 +151,8 @@ def cached(
         result = train()
         save(path, result)
         log.info("%s: saved %s", label, path)
+        if checkpoint is not None:
+            checkpoint.remove()
         return result
 
 
@@ -95,11 +169,16 @@ def obtain(
     the key hashes the datasets, which costs a second on a 1M-row source dataset.
     """
     path = artifact.cache_path(datasets) if path is None else path
+    checkpoint = None
+    if getattr(artifact, "resumable", False):
+        checkpoint = Checkpoint(Checkpoint.beside(path), fresh=retrain, label=artifact.label)
 
     def train():
-        return artifact.train(datasets, progress)
+        if checkpoint is None:
+            return artifact.train(datasets, progress)
+        return artifact.train(datasets, progress, checkpoint=checkpoint)
 
-    return cached(path, artifact.load, train, artifact.save, retrain, artifact.label)
+    return cached(path, artifact.load, train, artifact.save, retrain, artifact.label, checkpoint)
 
 
 def obtain_models(

@@ -129,6 +129,14 @@ class StepClock:
         self.seen.add(signature)
         return out
 
+    def state(self) -> dict:
+        """The counts a resumed training carries on (`Checkpoint`); compiled signatures are not."""
+        return {k: getattr(self, k) for k in ("steps", "seconds", "timed_steps", "timed_seconds")}
+
+    def restore(self, state: dict) -> None:
+        for k, v in state.items():
+            setattr(self, k, v)
+
     @property
     def rate(self) -> float:
         if self.timed_steps:
@@ -166,6 +174,14 @@ class EarlyStopping:
         self.best = np.where(improved, metric, self.best)
         self.since_update = 0 if improved.any() else self.since_update + 1
         return improved
+
+    def state(self) -> dict:
+        """Its bookkeeping as JSON-able values (`Checkpoint`); the deadline is the new process's."""
+        return {"best": self.best.tolist(), "since_update": self.since_update, "epochs": self.epochs}
+
+    def restore(self, state: dict) -> None:
+        self.best = np.asarray(state["best"], dtype=np.float64)
+        self.since_update, self.epochs = int(state["since_update"]), int(state["epochs"])
 
     def stop_reason(self) -> str | None:
         """early_stop, max_epochs, time_limit, or None to go on."""

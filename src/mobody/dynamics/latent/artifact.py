@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from mobody.artifacts import Progress, obtain
+from mobody.artifacts import Checkpoint, Progress, obtain
 from mobody.data.dataset import Dataset
 from mobody.dynamics.latent.cache import cache_path, load, save
 from mobody.dynamics.latent.config import Config, LatentInfo
@@ -34,6 +34,7 @@ class LatentArtifact:
     config: Config
     seed: int = 0
     label: str = "latent dynamics"
+    resumable = True  # `obtain` hands `train` a Checkpoint: a cut-off training resumes
 
     def _source(self, datasets: Mapping[str, Dataset]) -> Dataset | None:
         return None if self.config.train_domains == "target_only" else datasets.get("source")
@@ -42,10 +43,14 @@ class LatentArtifact:
         return cache_path(self.config, self._source(datasets), datasets["target"], self.seed)
 
     def train(
-        self, datasets: Mapping[str, Dataset], progress: Progress | None = None
+        self,
+        datasets: Mapping[str, Dataset],
+        progress: Progress | None = None,
+        checkpoint: Checkpoint | None = None,
     ) -> tuple[Params, LatentInfo]:
         source = datasets.get("source")  # target_only ignores it (but checks its dims, as train_latent)
-        return train_latent(self.config, source, datasets["target"], self.seed, progress)
+        target = datasets["target"]
+        return train_latent(self.config, source, target, self.seed, progress, checkpoint=checkpoint)
 
     def save(self, path: Path, trained: tuple[Params, LatentInfo]) -> None:
         save(path, *trained)

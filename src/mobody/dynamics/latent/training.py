@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import time
 from typing import Any
 
@@ -48,6 +49,7 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
+from mobody.artifacts import Checkpoint
 from mobody.data.dataset import Dataset
 from mobody.dynamics.fitting import (
     EarlyStopping,
@@ -65,6 +67,8 @@ from mobody.dynamics.fitting import (
 from mobody.dynamics.latent.config import DOMAINS, Config, LatentInfo
 from mobody.dynamics.latent.losses import batch_loss, draw_noise
 from mobody.dynamics.latent.model import LatentModel, Params
+
+log = logging.getLogger(__name__)
 
 DATA_FIELDS = ("observations", "actions", "next_observations", "rewards")
 
@@ -205,6 +209,20 @@ class _PhaseResult:
     source_history: list[tuple[float, ...]]
 
 
+@dataclasses.dataclass
+class _Resume:
+    """A training's checkpoint: where its epochs go, the saved one (if any), and what else its
+    record holds (the wall time so far, the finished pretraining's epochs)."""
+
+    checkpoint: Checkpoint
+    saved: tuple[dict, Any] | None
+    started: float
+    extra: dict
+
+    def saved_phase(self) -> str | None:
+        return None if self.saved is None else self.saved[0]["phase"]
+
+
 def _fit(
     model: LatentModel,
     params: Params,
@@ -217,9 +235,11 @@ def _fit(
     progress: Progress | None,
     phase: str,
     deadline: float | None = None,
+    resume: _Resume | None = None,
 ) -> _PhaseResult:
     """Epochs of `blocks` until early stopping on `val_data` (or `deadline`); returns the restored
-    snapshots."""
+    snapshots. With `resume`, every epoch is checkpointed and a saved epoch of this phase is the
+    starting point."""
     config = model.config
     opt_state = init_optimiser(config, params)
     stopping = EarlyStopping(
@@ -231,7 +251,26 @@ def _fit(
     )
     best_params = params
     val_history, source_history = [], []
-    while True:
+    stop_reason = None
+
+    def state():
+        return {"params": params, "opt_state": opt_state, "best": best_params, "key": key,
+                "orders": [block.order for block in blocks]}  # fmt: skip
+
+    if resume is not None and resume.saved_phase() == phase:
+        info, raw = resume.saved
+        restored = Checkpoint.restore(state(), raw)
+        params, opt_state, best_params, key = (restored[k] for k in ("params", "opt_state", "best", "key"))
+        for block, order in zip(blocks, restored["orders"], strict=True):
+            block.order = order
+        stopping.restore(info["stopping"])
+        clock.restore(info["clock"])
+        val_history = [tuple(v) for v in info["val_history"]]
+        source_history = [tuple(v) for v in info["source_history"]]
+        where = resume.checkpoint.path
+        log.warning("latent dynamics: resuming %s after epoch %d (%s)", phase, stopping.epochs, where)
+        stop_reason = stopping.stop_reason()  # cut off after its last epoch's checkpoint
+    while stop_reason is None:
         epoch = stopping.epochs + 1
         metrics: dict[str, Any] = {}
         for i, block in enumerate(blocks):
@@ -248,6 +287,12 @@ def _fit(
         improved = stopping.update(val)
         if improved.any():
             best_params = take_improved(best_params, params, jnp.asarray(improved))
+        stop_reason = stopping.stop_reason()
+        if resume is not None:
+            record = {"phase": phase, "stopping": stopping.state(), "clock": clock.state(),
+                      "val_history": val_history, "source_history": source_history,
+                      "train_seconds": time.perf_counter() - resume.started, **resume.extra}  # fmt: skip
+            resume.checkpoint.save(state(), record)
         if progress is not None:
             progress(
                 {
@@ -261,10 +306,7 @@ def _fit(
                     **metrics,
                 }
             )
-        stop_reason = stopping.stop_reason()
-        if stop_reason is not None:
-            break
-    return _PhaseResult(best_params, stopping.best, epoch, stop_reason, val_history, source_history)
+    return _PhaseResult(best_params, stopping.best, stopping.epochs, stop_reason, val_history, source_history)
 
 
 def finetune_start(config: Config, params: Params) -> Params:
@@ -282,12 +324,15 @@ def train_latent(
     seed: int,
     progress: Progress | None = None,
     deadline: float | None = None,
+    checkpoint: Checkpoint | None = None,
 ) -> tuple[Params, LatentInfo]:
     """Train the ensemble; returns the restored snapshot parameters and a `LatentInfo`.
 
     `source` may be None only for `train_domains="target_only"`. `progress`, if given, is called
     after every epoch with a dict of that epoch's numbers. `deadline` (a `time.perf_counter()`
     value) ends training after the epoch that passes it (`stop_reason` "time_limit").
+    `checkpoint` gets every finished epoch; a training started again with the same arguments
+    resumes from its saved epoch and returns what an uninterrupted one returns (timings aside).
     """
     needs_source = config.train_domains != "target_only"
     if needs_source and source is None:
@@ -321,6 +366,11 @@ def train_latent(
     params = pass_model(model).init(init_key)
     clock = _Clock()
     start = time.perf_counter()
+    resume = None
+    if checkpoint is not None:
+        saved = checkpoint.read()
+        start -= 0.0 if saved is None else saved[0]["train_seconds"]
+        resume = _Resume(checkpoint, saved, start, {})
     pretrain_epochs = 0
     mode = config.train_domains
     if mode == "both":
@@ -337,23 +387,22 @@ def train_latent(
         if src_val is None:
             raise ValueError("pretrain_finetune needs a source holdout for its source phase")
         key, phase_key = jax.random.split(key)
-        pre = _fit(
-            model,
-            params,
-            [_Block(src_data, bootstrap_indices(rng, e, len(src_train)), "source", 1)],
-            src_val,
-            "source",
-            None,
-            phase_key,
-            clock,
-            progress,
-            "pretrain",
-            deadline,
-        )
-        params, pretrain_epochs = finetune_start(config, pre.params), pre.epochs
+        pre_block = _Block(src_data, bootstrap_indices(rng, e, len(src_train)), "source", 1)
+        if resume is not None and resume.saved_phase() == "finetune":  # the pretraining had finished
+            pretrain_epochs = resume.saved[0]["pretrain_epochs"]
+        else:
+            pre = _fit(
+                model, params, [pre_block], src_val, "source", None, phase_key, clock, progress,
+                "pretrain", deadline, resume,
+            )  # fmt: skip
+            params, pretrain_epochs = finetune_start(config, pre.params), pre.epochs
+        if resume is not None:
+            resume.extra = {"pretrain_epochs": pretrain_epochs}
         blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
     phase = {"pretrain_finetune": "finetune"}.get(mode, mode)
-    result = _fit(model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase, deadline)
+    result = _fit(
+        model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase, deadline, resume
+    )
     elites = tuple(int(i) for i in np.argsort(result.best, kind="stable")[: config.num_elites])
     info = LatentInfo(
         config=config,
