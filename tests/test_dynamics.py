@@ -774,7 +774,9 @@ def test_a_damaged_checkpoint_or_a_retrain_starts_over(tmp_path, monkeypatch, ca
     partial.parent.mkdir(parents=True)
     partial.write_bytes(b"not a checkpoint")
     epochs = []
-    trained_model = load_or_train(config, SOURCE, TARGET, seed=6, progress=lambda m: epochs.append(m["epoch"]))
+    trained_model = load_or_train(
+        config, SOURCE, TARGET, seed=6, progress=lambda m: epochs.append(m["epoch"])
+    )
     assert epochs == [1, 2] and "starting over" in caplog.text
     assert_same_training(trained_model, uninterrupted)
     with pytest.raises(CutOff):

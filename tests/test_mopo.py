@@ -260,6 +260,35 @@ def test_training_is_deterministic_and_cached(tmp_path, monkeypatch):
     assert other != path and gaussian.cache_path(config, None, DATA["target"], 4) != path
 
 
+def test_a_cut_off_training_resumes_and_ends_as_an_uninterrupted_one(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path))
+    config = dataclasses.replace(SMOKE.dynamics, max_epochs=4, max_epochs_since_update=10)
+    source, target = DATA["source"], DATA["target"]
+    whole, whole_info = gaussian.train_gaussian(config, source, target, seed=2)
+
+    class CutOff(Exception):
+        pass
+
+    def cut(m):
+        if m["epoch"] == 2:
+            raise CutOff
+
+    with pytest.raises(CutOff):
+        gaussian.load_or_train(config, source, target, seed=2, progress=cut)
+    path = gaussian.cache_path(config, source, target, seed=2)
+    partial = path.with_name(path.name + ".partial")
+    assert partial.exists() and not path.exists()
+    epochs = []
+    resumed, info = gaussian.load_or_train(
+        config, source, target, seed=2, progress=lambda m: epochs.append(m["epoch"])
+    )
+    assert epochs == [3, 4] and path.exists() and not partial.exists()
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(resumed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    timing = {"train_seconds": 0.0, "steps_per_second": 0.0}
+    assert dataclasses.replace(info, **timing) == dataclasses.replace(whole_info, **timing)
+
+
 # --- SAC as MOPO uses it ---
 
 

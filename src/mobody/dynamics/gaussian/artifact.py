@@ -13,7 +13,7 @@ from pathlib import Path
 
 import jax
 
-from mobody.artifacts import Progress, obtain
+from mobody.artifacts import Checkpoint, Progress, obtain
 from mobody.data.dataset import Dataset
 from mobody.dynamics.gaussian.cache import cache_path, load, save
 from mobody.dynamics.gaussian.config import Config, GaussianInfo
@@ -30,6 +30,7 @@ class GaussianArtifact:
     seed: int = 0
     label: str = "gaussian dynamics"
     target_only: bool = False
+    resumable = True  # `obtain` hands `train` a Checkpoint: a cut-off training resumes
 
     def _source(self, datasets: Mapping[str, Dataset]) -> Dataset | None:
         return None if self.target_only else datasets.get("source")
@@ -38,9 +39,13 @@ class GaussianArtifact:
         return cache_path(self.config, self._source(datasets), datasets["target"], self.seed)
 
     def train(
-        self, datasets: Mapping[str, Dataset], progress: Progress | None = None
+        self,
+        datasets: Mapping[str, Dataset],
+        progress: Progress | None = None,
+        checkpoint: Checkpoint | None = None,
     ) -> tuple[GaussianDynamics, GaussianInfo]:
-        return train_gaussian(self.config, self._source(datasets), datasets["target"], self.seed, progress)
+        source, target = self._source(datasets), datasets["target"]
+        return train_gaussian(self.config, source, target, self.seed, progress, checkpoint)
 
     def save(self, path: Path, trained: tuple[GaussianDynamics, GaussianInfo]) -> None:
         save(path, *trained)

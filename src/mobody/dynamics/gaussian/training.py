@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import time
 
 import jax
@@ -11,6 +12,7 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
+from mobody.artifacts import Checkpoint
 from mobody.data.dataset import Dataset
 from mobody.dynamics.fitting import (
     EarlyStopping,
@@ -28,6 +30,8 @@ from mobody.dynamics.gaussian.config import Config, GaussianInfo
 from mobody.dynamics.gaussian.inference import GaussianDynamics, make_dynamics
 from mobody.dynamics.gaussian.losses import batch_loss
 from mobody.dynamics.gaussian.model import GaussianModel, Params, fit_scaler, standardise
+
+log = logging.getLogger(__name__)
 
 
 @functools.partial(jax.jit, static_argnames="model")
@@ -96,10 +100,13 @@ def train_gaussian(
     target: Dataset,
     seed: int,
     progress: Progress | None = None,
+    checkpoint: Checkpoint | None = None,
 ) -> tuple[GaussianDynamics, GaussianInfo]:
     """Train the ensemble on D_src ∪ D_trg (`source=None`: the target alone).
 
     `progress`, if given, is called after every epoch with a dict of that epoch's numbers.
+    `checkpoint` gets every finished epoch; a training started again with the same arguments
+    resumes from its saved epoch and returns what an uninterrupted one returns (timings aside).
     """
     if source is not None and (source.obs_dim, source.act_dim) != (target.obs_dim, target.act_dim):
         raise ValueError("source and target datasets have different observation or action dims")
@@ -131,7 +138,25 @@ def train_gaussian(
     steps = num_batches(len(train_rows), config.batch_size)
     history: list[tuple[float, ...]] = []
     start = time.perf_counter()
-    while True:
+    stop_reason = None
+
+    def state():
+        return {"params": params, "opt_state": opt_state, "best": best_members, "order": order, "key": key}
+
+    saved = None if checkpoint is None else checkpoint.read()
+    if saved is not None:
+        record, raw = saved
+        restored = Checkpoint.restore(state(), raw)
+        params, opt_state, best_members, order, key = (
+            restored[k] for k in ("params", "opt_state", "best", "order", "key")
+        )
+        stopping.restore(record["stopping"])
+        clock.restore(record["clock"])
+        history = [tuple(v) for v in record["val_history"]]
+        start -= record["train_seconds"]
+        log.warning("gaussian dynamics: resuming after epoch %d (%s)", stopping.epochs, checkpoint.path)
+        stop_reason = stopping.stop_reason()  # cut off after its last epoch's checkpoint
+    while stop_reason is None:
         key, shuffle_key = jax.random.split(key)
         order = shuffle_rows(shuffle_key, order)
         params, opt_state, metrics = clock.time(
@@ -144,6 +169,11 @@ def train_gaussian(
         improved = stopping.update(val)
         if improved.any():
             best_members = take_improved(best_members, params["members"], jnp.asarray(improved))
+        stop_reason = stopping.stop_reason()
+        if checkpoint is not None:
+            record = {"stopping": stopping.state(), "clock": clock.state(), "val_history": history,
+                      "train_seconds": time.perf_counter() - start}  # fmt: skip
+            checkpoint.save(state(), record)
         if progress is not None:
             progress(
                 {
@@ -156,9 +186,6 @@ def train_gaussian(
                     **{k: float(v) for k, v in metrics.items()},
                 }
             )
-        stop_reason = stopping.stop_reason()
-        if stop_reason is not None:
-            break
     params = dict(params, members=best_members)
     elites = stopping.elites(config.num_elites)
     info = GaussianInfo(
