@@ -118,11 +118,22 @@ class Checkpoint:
             return None
         return info, record["state"]
 
-    @staticmethod
-    def restore(template: Any, raw: Any) -> Any:
-        """The saved state in the structure (and dtypes) of `template`, as device arrays."""
-        state = flax.serialization.from_state_dict(template, raw)
-        return jax.tree.map(lambda t, v: jax.numpy.asarray(v, dtype=np.asarray(t).dtype), template, state)
+    def restore(self, template: Any, raw: Any) -> Any | None:
+        """The saved state in the structure of `template`, as device arrays; None (with a warning:
+        the training starts over) when it does not fit, e.g. a file of an older layout."""
+        try:
+            state = flax.serialization.from_state_dict(template, raw)
+
+            def fit(t, v):
+                t, v = np.asarray(t), np.asarray(v)
+                if t.shape != v.shape or t.dtype != v.dtype:
+                    raise ValueError(f"an array of {v.shape} {v.dtype} where {t.shape} {t.dtype} goes")
+                return jax.numpy.asarray(v)
+
+            return jax.tree.map(fit, template, state)
+        except Exception as error:
+            log.warning("%s: not resuming from %s (%s); starting over", self.label, self.path, error)
+            return None
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)

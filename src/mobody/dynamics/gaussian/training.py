@@ -10,7 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.flatten_util import ravel_pytree
 
 from mobody.artifacts import Checkpoint
 from mobody.data.dataset import Dataset
@@ -45,31 +44,30 @@ def train_epoch(
 ) -> tuple[Params, optax.OptState, dict[str, jax.Array]]:
     """One pass over each member's rows in its order (E, N): a scan of Adam steps.
 
-    Adam runs on all parameters raveled into one vector (elementwise, so the same update as
-    per-leaf Adam in fewer ops). Returns the new parameters, optimiser state and mean metrics.
+    Adam runs on each parameter array as it is (not raveled into one vector: XLA then
+    concatenates every gradient, which is slow on CPU; see `latent.training.train_passes`).
+    Returns the new parameters, optimiser state and mean metrics.
     """
     idx, mask = batch_indices(order, model.config.batch_size)
-    flat, unravel = ravel_pytree(params)
     tx = optax.adam(model.config.lr)
 
     def body(carry, xs):
-        flat, opt_state = carry
+        params, opt_state = carry
         rows, row_mask = xs
-        loss_fn = functools.partial(_flat_loss, model, unravel, inputs[rows], targets[rows], row_mask)
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(flat)
-        updates, opt_state = tx.update(grads, opt_state, flat)
-        return (flat + updates, opt_state), metrics
 
-    (flat, opt_state), metrics = jax.lax.scan(body, (flat, opt_state), (idx, mask))
-    return unravel(flat), opt_state, jax.tree.map(jnp.mean, metrics)
+        def loss_fn(p):
+            return batch_loss(model, p, inputs[rows], targets[rows], row_mask)
 
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), metrics
 
-def _flat_loss(model, unravel, inputs, targets, mask, flat):
-    return batch_loss(model, unravel(flat), inputs, targets, mask)
+    (params, opt_state), metrics = jax.lax.scan(body, (params, opt_state), (idx, mask))
+    return params, opt_state, jax.tree.map(jnp.mean, metrics)
 
 
 def init_optimiser(config: Config, params: Params) -> optax.OptState:
-    return optax.adam(config.lr).init(ravel_pytree(params)[0])
+    return optax.adam(config.lr).init(params)
 
 
 @functools.partial(jax.jit, static_argnames="model")
@@ -144,9 +142,9 @@ def train_gaussian(
         return {"params": params, "opt_state": opt_state, "best": best_members, "order": order, "key": key}
 
     saved = None if checkpoint is None else checkpoint.read()
-    if saved is not None:
-        record, raw = saved
-        restored = Checkpoint.restore(state(), raw)
+    restored = None if saved is None else checkpoint.restore(state(), saved[1])
+    if restored is not None:
+        record = saved[0]
         params, opt_state, best_members, order, key = (
             restored[k] for k in ("params", "opt_state", "best", "order", "key")
         )

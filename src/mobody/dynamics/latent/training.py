@@ -47,7 +47,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.flatten_util import ravel_pytree
 
 from mobody.artifacts import Checkpoint
 from mobody.data.dataset import Dataset
@@ -85,13 +84,13 @@ def holdout_mse(model: LatentModel, params: Params, data: dict[str, jax.Array], 
 
 
 OptState = dict[str, optax.OptState]
-"""Adam state per block, over that block's raveled parameters."""
+"""Adam state per block."""
 
 
 def init_optimiser(config: Config, params: Params) -> OptState:
     """One Adam state per block (each with its own step count, as torch's per-parameter state)."""
     tx = optax.adam(config.lr)
-    return {name: tx.init(ravel_pytree(block)[0]) for name, block in params.items()}
+    return {name: tx.init(block) for name, block in params.items()}
 
 
 def trained_blocks(model: LatentModel, domain: str) -> tuple[str, ...]:
@@ -117,39 +116,36 @@ def train_passes(
 ) -> tuple[Params, OptState, dict[str, jax.Array]]:
     """`passes` passes over one domain's rows in each member's order (E, N): one scan of Adam steps.
 
-    Adam runs on each block's parameters raveled into one vector: elementwise, so the same update
-    as per-leaf Adam, in a few fused ops instead of several per leaf. Returns the new parameters,
-    optimiser state and the per-step metrics averaged.
+    Adam runs on each parameter array as it is. (Raveling a block into one vector, for fewer
+    fused ops, made XLA concatenate every gradient into that vector: about 40 ms of a 130 ms step
+    on an AMD EPYC, docs/benchmarks.md.) Returns the new parameters, optimiser state and the
+    per-step metrics averaged.
     """
     bs = model.config.batch_size
     idx, mask = batch_indices(order, bs, passes)
     keys = jax.random.split(key, idx.shape[0])
     tx = optax.adam(model.config.lr)
     names = trained_blocks(model, domain)
-    raveled = {name: ravel_pytree(params[name]) for name in names}
-    unravel = {name: r[1] for name, r in raveled.items()}
 
-    def loss_fn(flats, batch, noise):
-        full = dict(params, **{name: unravel[name](f) for name, f in flats.items()})
-        return batch_loss(model, full, batch, noise, domain)
+    def loss_fn(trained, batch, noise):
+        return batch_loss(model, dict(params, **trained), batch, noise, domain)
 
     def body(carry, xs):
-        flats, opts = carry
+        trained, opts = carry
         rows, row_mask, k = xs
         batch = {name: data[name][rows] for name in DATA_FIELDS}
         batch["mask"] = row_mask
         noise = draw_noise(k, model, bs)
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(flats, batch, noise)
-        new_flats, new_opts = {}, {}
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trained, batch, noise)
+        new_trained, new_opts = {}, {}
         for name in names:
-            updates, new_opts[name] = tx.update(grads[name], opts[name], flats[name])
-            new_flats[name] = flats[name] + updates
-        return (new_flats, new_opts), metrics
+            updates, new_opts[name] = tx.update(grads[name], opts[name], trained[name])
+            new_trained[name] = optax.apply_updates(trained[name], updates)
+        return (new_trained, new_opts), metrics
 
-    carry = ({name: r[0] for name, r in raveled.items()}, {name: opt_state[name] for name in names})
-    (flats, opts), metrics = jax.lax.scan(body, carry, (idx, mask, keys))
-    params = dict(params, **{name: unravel[name](f) for name, f in flats.items()})
-    return params, dict(opt_state, **opts), jax.tree.map(jnp.mean, metrics)
+    carry = ({name: params[name] for name in names}, {name: opt_state[name] for name in names})
+    (trained, opts), metrics = jax.lax.scan(body, carry, (idx, mask, keys))
+    return dict(params, **trained), dict(opt_state, **opts), jax.tree.map(jnp.mean, metrics)
 
 
 @dataclasses.dataclass
@@ -223,6 +219,12 @@ class _Resume:
         return None if self.saved is None else self.saved[0]["phase"]
 
 
+def _training_state(params, opt_state, best_params, key, blocks: list[_Block]) -> dict:
+    """What a checkpoint holds of a phase's arrays (the rest of its record is JSON)."""
+    orders = [block.order for block in blocks]
+    return {"params": params, "opt_state": opt_state, "best": best_params, "key": key, "orders": orders}
+
+
 def _fit(
     model: LatentModel,
     params: Params,
@@ -254,12 +256,13 @@ def _fit(
     stop_reason = None
 
     def state():
-        return {"params": params, "opt_state": opt_state, "best": best_params, "key": key,
-                "orders": [block.order for block in blocks]}  # fmt: skip
+        return _training_state(params, opt_state, best_params, key, blocks)
 
+    restored = None
     if resume is not None and resume.saved_phase() == phase:
         info, raw = resume.saved
-        restored = Checkpoint.restore(state(), raw)
+        restored = resume.checkpoint.restore(state(), raw)
+    if restored is not None:
         params, opt_state, best_params, key = (restored[k] for k in ("params", "opt_state", "best", "key"))
         for block, order in zip(blocks, restored["orders"], strict=True):
             block.order = order
@@ -388,6 +391,11 @@ def train_latent(
             raise ValueError("pretrain_finetune needs a source holdout for its source phase")
         key, phase_key = jax.random.split(key)
         pre_block = _Block(src_data, bootstrap_indices(rng, e, len(src_train)), "source", 1)
+        blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
+        if resume is not None and resume.saved_phase() == "finetune":
+            template = _training_state(params, init_optimiser(config, params), params, key, blocks)
+            if resume.checkpoint.restore(template, resume.saved[1]) is None:
+                resume.saved = None
         if resume is not None and resume.saved_phase() == "finetune":  # the pretraining had finished
             pretrain_epochs = resume.saved[0]["pretrain_epochs"]
         else:
@@ -398,7 +406,6 @@ def train_latent(
             params, pretrain_epochs = finetune_start(config, pre.params), pre.epochs
         if resume is not None:
             resume.extra = {"pretrain_epochs": pretrain_epochs}
-        blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
     phase = {"pretrain_finetune": "finetune"}.get(mode, mode)
     result = _fit(
         model, params, blocks, trg_val, "target", src_val, key, clock, progress, phase, deadline, resume
