@@ -11,9 +11,13 @@ Scenarios (all on smoke data in a private store under --work, so a user's store 
 - grid:       a 2-cell `mobody bench run` driver killed with SIGKILL at a random moment; its cells
               must die with it (no orphan `mobody train`), then the same command is rerun.
 - two-drivers: two `bench run` on one results directory at once: one refused, one finishes.
+- dynamics:   `mobody dynamics train` (smoke, 40 epochs) killed with SIGKILL at a random moment
+              after its first epoch checkpoint (`<model>.partial`), then the same command again:
+              the model file must hold the parameters and info of an uninterrupted training.
 
 "Identical" means the whole metrics.jsonl (every loss and evaluation) and the final evaluation's
-returns equal the uninterrupted reference's. Prints a Markdown table.
+returns equal the uninterrupted reference's (for a dynamics model: every parameter array and
+every field of its info but the timings). Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -32,6 +36,8 @@ TASK = "hopper-gravity-2.0"
 TRAIN = ["--task", TASK, "--preset", "smoke", "--steps", "300", "--eval-every", "50"]
 GRID = ["--algos", "td3bc,iql", "--tasks", TASK, "--seeds", "0", "--preset", "smoke"]
 GRID += ["--steps", "300", "--eval-every", "50"]
+DYNAMICS = ["dynamics", "train", "--task", TASK, "--preset", "smoke", "--max-epochs", "40"]
+TIMINGS = ("train_seconds", "steps_per_second")
 
 
 def mobody(*args: str) -> list[str]:
@@ -117,6 +123,46 @@ def killed_run(index: int, work: Path, env: dict, rng: random.Random, reference_
     return kills, outcome(run_dir)
 
 
+def dynamics_outcome(store: Path) -> tuple | None:
+    """(info without timings, parameter arrays) of the one finished model in `store`, or None."""
+    import flax.serialization
+    import jax
+
+    models = list((store / "dynamics").glob("*.msgpack"))
+    if len(models) != 1:
+        return None
+    state = flax.serialization.msgpack_restore(models[0].read_bytes())
+    info = {k: v for k, v in json.loads(state["info"]).items() if k not in TIMINGS}
+    return info, [leaf.tobytes() for leaf in jax.tree.leaves(state["params"])]
+
+
+def set_model_aside(store: Path, name: str) -> None:
+    """Move the finished model (mobody's own file in the scenario's private store) out of the
+    cache, so that the next training of the same model trains again."""
+    for model in (store / "dynamics").glob("*.msgpack"):
+        model.rename(store / f"{name}-{model.name}")
+
+
+def killed_dynamics(index: int, work: Path, env: dict, rng: random.Random) -> tuple[int, bool, tuple | None]:
+    """(kills, whether the kill left a checkpoint and no model, the finished model)."""
+    store = Path(env["MOBODY_DATA"])
+    log = work / "logs" / f"dynamics-{index}.log"
+    process = start(mobody(*DYNAMICS), env, log)
+    deadline = time.time() + 300
+    while not list((store / "dynamics").glob("*.partial")) and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(rng.uniform(0.0, 2.0))
+    killed = process.poll() is None
+    if killed:
+        process.send_signal(signal.SIGKILL)
+    process.wait()
+    cut = bool(list((store / "dynamics").glob("*.partial"))) and dynamics_outcome(store) is None
+    run(mobody(*DYNAMICS), env, log)
+    result = dynamics_outcome(store)
+    set_model_aside(store, f"killed-{index}")
+    return int(killed), cut, result
+
+
 def killed_grid(index: int, work: Path, env: dict, rng: random.Random, reference_wall: float):
     root = work / "grids" / f"grid-{index}"
     log = work / "logs" / f"grid-{index}.log"
@@ -157,7 +203,9 @@ def main() -> int:
     parser.add_argument("--work", default="/tmp/mobody-faults", help="scratch directory (made fresh)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--scenarios", default="run,truncate,grid,two-drivers", help="comma-separated subset to run"
+        "--scenarios",
+        default="run,truncate,dynamics,grid,two-drivers",
+        help="comma-separated subset to run",
     )
     args = parser.parse_args()
     scenarios = set(args.scenarios.split(","))
@@ -203,6 +251,22 @@ def main() -> int:
         rows.append(
             (name, count, kills, same, f"fell back past a damaged checkpoint {fallbacks}x" if damage else "-")
         )
+
+    if "dynamics" in scenarios:
+        store = Path(env["MOBODY_DATA"])
+        run(mobody(*DYNAMICS), env, work / "logs" / "dynamics-ref.log")
+        dynamics_reference = dynamics_outcome(store)
+        assert dynamics_reference is not None, "the reference training failed; see logs/dynamics-ref.log"
+        set_model_aside(store, "reference")
+        count = max(1, args.kills // 4)
+        same = kills = cuts = 0
+        for i in range(count):
+            k, cut, result = killed_dynamics(i, work, env, rng)
+            kills, cuts = kills + k, cuts + cut
+            same += result == dynamics_reference
+            print(f"dynamics {i}: {k} kills, {'identical' if result == dynamics_reference else 'DIFFERENT'}")
+        notes = f"cut mid-training (checkpoint, no model) {cuts}x"
+        rows.append(("dynamics training", count, kills, same, notes))
 
     if not scenarios & {"grid", "two-drivers"}:
         return _table(rows, run_wall, None)
