@@ -265,3 +265,28 @@ def test_smoke_run_on_an_adroit_task(algo, adroit_store, tmp_path, monkeypatch, 
     if algo == "reag":
         assert saved["algo_config"]["returns"]["episode_len"] == 200
     assert np.isfinite(json.loads((out / "result.json").read_text())["final_score"])
+
+
+def test_options_given_keep_their_values_under_the_smoke_preset():
+    from mobody.train import PRESETS
+
+    smoke = PRESETS["smoke"]
+    for name, algo in ALGORITHMS.items():  # nothing given: the algorithm's smoke config
+        assert smoke.algo_config(algo, algo.Config()) == algo.smoke(algo.Config()), name
+    mobody = ALGORITHMS["mobody"]
+    default = mobody.Config()
+    given = dataclasses.replace(
+        default, penalty=7.0, dynamics=dataclasses.replace(default.dynamics, max_epochs=3, batch_size=64)
+    )
+    shrunk = mobody.smoke(default)
+    config = smoke.algo_config(mobody, given)
+    assert (config.penalty, config.dynamics.max_epochs, config.dynamics.batch_size) == (7.0, 3, 64)
+    assert shrunk.dynamics.max_epochs != 3 and shrunk.dynamics.batch_size != 64  # the smoke values lost
+    # everything not given is the smoke config's: tiny networks, the smoke schedule
+    expected = dataclasses.replace(
+        shrunk, penalty=7.0, dynamics=dataclasses.replace(shrunk.dynamics, max_epochs=3, batch_size=64)
+    )
+    assert config == expected and config.dynamics.encoder_hidden != default.dynamics.encoder_hidden
+    algo = ALGORITHMS["td3bc"]  # the protocol's default smoke hook
+    hidden = smoke.algo_config(algo, dataclasses.replace(td3bc.Config(), hidden_dims=(64, 64)))
+    assert hidden.hidden_dims == (64, 64) and algo.smoke(td3bc.Config()).hidden_dims != (64, 64)

@@ -102,7 +102,13 @@ class Preset:
     """Dataset preset built when the task has none (`mobody data make --preset`)."""
 
     def algo_config(self, algo, config):
-        return algo.smoke(config) if self.smoke else config
+        """The algorithm config a run of this preset trains: with `smoke`, the algorithm's smoke
+        config, except that every option given (a field that differs from the default config,
+        nested configs field by field) keeps its given value."""
+        if not self.smoke:
+            return config
+        default = algo.Config()
+        return given_over(algo.smoke(default), default, config)
 
     def train_config(self, seed: int, **counts: int | None) -> TrainConfig:
         """The preset's training settings with this seed and the counts that are given (steps,
@@ -111,6 +117,23 @@ class Preset:
         if any(value < 1 for value in given.values()):
             raise MobodyError("steps, eval_every and episode counts must be at least 1")
         return dataclasses.replace(self.train, seed=seed, **given)
+
+
+def given_over(base, default, given):
+    """`base` with each field in which `given` differs from `default` taken from `given`
+    (nested dataclass configs compared field by field)."""
+    changes = {}
+    for field in dataclasses.fields(given):
+        if not field.init:
+            continue
+        value, unchanged, into = (getattr(c, field.name) for c in (given, default, base))
+        configs = (value, unchanged, into)
+        nested = all(dataclasses.is_dataclass(c) and not isinstance(c, type) for c in configs)
+        if nested and type(value) is type(unchanged) is type(into):
+            changes[field.name] = given_over(into, unchanged, value)
+        elif value != unchanged:
+            changes[field.name] = value
+    return dataclasses.replace(base, **changes)
 
 
 PRESETS: dict[str, Preset] = {
