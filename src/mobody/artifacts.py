@@ -14,7 +14,6 @@ the model the algorithm uses. Its `train` is pure computation; all file I/O is `
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -25,7 +24,6 @@ import jax
 import numpy as np
 
 from mobody.data.dataset import Dataset
-from mobody.data.store import atomic_path
 from mobody.locks import waiting_lock
 
 log = logging.getLogger(__name__)
@@ -94,29 +92,24 @@ class Checkpoint:
         return cache_file.with_name(cache_file.name + ".partial")
 
     def save(self, state: Any, info: dict) -> None:
-        """Write `state` (a pytree of arrays, optax states included) and a JSON-able `info`."""
-        record = {
-            "format": CHECKPOINT_FORMAT,
-            "info": json.dumps(info),
-            "state": flax.serialization.to_state_dict(jax.tree.map(np.asarray, state)),
-        }
-        with atomic_path(self.path) as tmp:
-            tmp.write_bytes(flax.serialization.msgpack_serialize(record))
+        """Write `state` (a pytree of arrays, optax states included) and a JSON-able `info`
+        (atomically, in the format of the model files: `dynamics.cache.write_model`)."""
+        from mobody.dynamics.cache import write_model
+
+        write_model(self.path, CHECKPOINT_FORMAT, info, flax.serialization.to_state_dict(state))
 
     def read(self) -> tuple[dict, Any] | None:
         """(info, raw state) of the saved epoch, or None (no file, a retrain, or an unreadable file:
         that one is overwritten by the next epoch's save)."""
+        from mobody.dynamics.cache import read_model
+
         if self.fresh or not self.path.exists():
             return None
         try:
-            record = flax.serialization.msgpack_restore(self.path.read_bytes())
-            if record.get("format") != CHECKPOINT_FORMAT:
-                raise ValueError(f"format {record.get('format')}, expected {CHECKPOINT_FORMAT}")
-            info = json.loads(record["info"])
+            return read_model(self.path, CHECKPOINT_FORMAT)
         except Exception as error:  # a damaged file must not stop a training that can start over
             log.warning("%s: not resuming from %s (%s); starting over", self.label, self.path, error)
             return None
-        return info, record["state"]
 
     def restore(self, template: Any, raw: Any) -> Any | None:
         """The saved state in the structure of `template`, as device arrays; None (with a warning:

@@ -392,11 +392,12 @@ def train_latent(
         key, phase_key = jax.random.split(key)
         pre_block = _Block(src_data, bootstrap_indices(rng, e, len(src_train)), "source", 1)
         blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
-        if resume is not None and resume.saved_phase() == "finetune":
+        finished = resume is not None and resume.saved_phase() == "finetune"  # the pretraining had
+        if finished:  # unless the saved finetuning epoch does not fit: then both phases start over
             template = _training_state(params, init_optimiser(config, params), params, key, blocks)
-            if resume.checkpoint.restore(template, resume.saved[1]) is None:
-                resume.saved = None
-        if resume is not None and resume.saved_phase() == "finetune":  # the pretraining had finished
+            finished = resume.checkpoint.restore(template, resume.saved[1]) is not None
+            resume.saved = resume.saved if finished else None
+        if finished:
             pretrain_epochs = resume.saved[0]["pretrain_epochs"]
         else:
             pre = _fit(
