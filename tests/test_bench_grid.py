@@ -1,5 +1,6 @@
 """Benchmark grid runner, report and statistics."""
 
+import importlib.util
 import json
 import shutil
 
@@ -178,10 +179,55 @@ def test_grid_runs_resumes_and_reports(store):
     page = written["html"].read_text()
     assert "data:image/png;base64," in page and 'class="best"' in page
     assert all(p.exists() for p in written["figures"])
+    mine = store / "mine"  # a directory of the user's: never written into
+    mine.mkdir()
+    (mine / "report.md").write_text("my notes")
+    with pytest.raises(MobodyError, match="no mobody report wrote"):
+        write_report(root, mine, reps=50)
+    assert [p.name for p in mine.iterdir()] == ["report.md"]
+    assert (mine / "report.md").read_text() == "my notes"
+    with pytest.raises(MobodyError, match="is a file"):
+        write_report(root, mine / "report.md", reps=50)
+    own = write_report(root, store / "own", reps=50)["markdown"]
+    assert write_report(root, store / "own", reps=50)["markdown"].read_text() == own.read_text()
 
     # a rerun with other options is refused rather than mixing results
     with pytest.raises(MobodyError, match="other options"):
         run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke", steps=300))
+
+
+def test_grouped_seeds_train_as_one_program_each_with_its_own_record(store):
+    from mobody.bench.runner import seed_groups
+
+    root = store / "grouped"
+    cells = [Cell("td3bc", TASK, 0), Cell("iql", TASK, 0), Cell("td3bc", TASK, 1), Cell("iql", TASK, 1)]
+    assert seed_groups(cells, True) == [(cells[0], cells[2]), (cells[1], cells[3])]
+    assert seed_groups(cells, False) == [(c,) for c in cells]
+    options = GridOptions(preset="smoke", data_preset="smoke")
+    outcomes = run_grid(root, cells[::2], options, workers=1, group_seeds=True)
+    assert [o.status for o in outcomes] == ["ran", "ran"], [o.log_tail for o in outcomes]
+    results = ResultsDir(root)
+    records = [json.loads(results.record_path(c).read_text()) for c in cells[::2]]
+    assert [r["config"]["train"]["seed"] for r in records] == [0, 1]
+    assert [r["timings"]["vmapped_seeds"] for r in records] == [2, 2]
+    assert records[0]["final_returns"] != records[1]["final_returns"]  # two seeds, not one twice
+    assert [p[0] for p in records[1]["curve"]] == [0, 100, 200]
+    log = results.log_path(cells[0]).read_text()
+    assert f"--resume {results.run_dir(cells[0])} {results.run_dir(cells[2])}" in log
+    assert str(results.log_path(cells[0])) in results.log_path(cells[2]).read_text()
+
+    # seed 1 interrupted after its first checkpoint: a rerun resumes it (a group of one)
+    run_dir = results.run_dir(cells[2])
+    results.record_path(cells[2]).unlink()
+    (run_dir / "result.json").unlink()
+    shutil.rmtree(run_dir / "checkpoints" / "200")
+    metrics = (run_dir / "metrics.jsonl").read_text().splitlines()
+    (run_dir / "metrics.jsonl").write_text("\n".join(metrics[:2]) + "\n")
+    outcomes = run_grid(root, cells[::2], options, workers=1, group_seeds=True)
+    assert [o.status for o in outcomes] == ["done", "resumed"], [o.log_tail for o in outcomes]
+    resumed = json.loads(results.record_path(cells[2]).read_text())
+    assert [p[0] for p in resumed["curve"]] == [0, 100, 200]
+    assert np.allclose(resumed["final_returns"], records[1]["final_returns"], rtol=1e-3)
 
 
 def test_bench_run_cli_errors(store, capsys):
@@ -221,7 +267,10 @@ def test_refused_grid_writes_nothing(store):
         )
     with pytest.raises(MobodyError, match="backend"):
         run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke"), backend="slurm")
-    assert not root.exists()
+    if importlib.util.find_spec("ray") is None:  # refused before any dataset is built
+        with pytest.raises(MobodyError, match="needs Ray"):
+            run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke"), backend="ray")
+    assert not root.exists() and not (store / "store").exists()
 
 
 def test_settings_are_parsed_once_on_the_algorithms_own_config():

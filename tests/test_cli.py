@@ -73,3 +73,13 @@ def test_console_script_runs():
     assert result.returncode == 2
     assert "did you mean hopper-gravity-0.5" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_brackets_the_user_typed_print_as_typed(capsys, tmp_path):
+    # rich markup is off for messages: "[/b]" is part of a name, not a tag (it was a MarkupError)
+    assert main(["envs", "show", "x[/nope]"]) == 2
+    assert main(["data", "inspect", str(tmp_path / "[/b]missing.hdf5")]) == 2
+    assert main(["envs", "show", "foo[red]bar"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown task 'x[/nope]'" in err and "[/b]missing.hdf5: no such file" in err
+    assert "'foo[red]bar'" in err and "Traceback" not in err

@@ -71,6 +71,10 @@ def test_a_store_dataset_exports_to_minari_and_back(tmp_path, monkeypatch, capsy
     export = ["data", "export", "smoke-s0", "--task", task, "--domain", "source"]
     assert main(export + ["--minari", "mobody/hopper-smoke-v0"]) == 0
     assert main(export + ["--minari", "mobody/hopper-smoke-v0"]) == 2  # never over an existing one
+    for bad in ("bad id-v0", "../../outside-v0", "mobody/a.b-v0", "mobody/no-version"):
+        assert main(export + ["--minari", bad]) == 2
+    assert sorted(p.name for p in (tmp_path / "minari").iterdir()) == ["mobody"]  # nothing made for them
+    assert not (tmp_path / "outside-v0").exists()
     back = ["data", "import", "--minari", "mobody/hopper-smoke-v0", "--task", task, "--domain", "source"]
     assert main(back + ["--name", "round-trip"]) == 0
     assert main(back + ["--name", "round-trip"]) == 2  # an existing entry needs --force

@@ -411,15 +411,15 @@ def test_a_finished_cell_is_recorded_before_the_grid_ends(tmp_path, data_dir, mo
     )
     real = runner.execute
 
-    def dies_on_the_second(cell, *args):
-        if cell.algo == "iql":  # dies once the first cell has ended
+    def dies_on_the_second(group, *args):
+        if group[0].algo == "iql":  # dies once the first cell has ended
             first = ResultsDir(root).run_dir(cells[0]) / "result.json"
             deadline = time.time() + 300
             while not first.exists() and time.time() < deadline:
                 time.sleep(0.2)
             time.sleep(3.0)
             raise RuntimeError("the driver was killed")
-        return real(cell, *args)
+        return real(group, *args)
 
     monkeypatch.setattr(runner, "execute", dies_on_the_second)
     with pytest.raises(RuntimeError):

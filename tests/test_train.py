@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -218,6 +219,17 @@ def test_overwrite_replaces_a_run_but_never_a_foreign_directory(tmp_path):
     (run / "config.json").write_text(json.dumps(saved))
     with pytest.raises(MobodyError, match="--resume"):
         fresh_run_dir(run, overwrite=False)
+    (run / "checkpoints" / "mine").mkdir()  # a user's files inside a run's own subdirectory
+    (run / "checkpoints" / "mine" / "keep.txt").write_text("mine")
+    (run / "tensorboard").mkdir()
+    (run / "tensorboard" / "notes.md").write_text("mine")
+    with pytest.raises(MobodyError, match="checkpoints/mine, tensorboard/notes.md"):
+        fresh_run_dir(run, overwrite=True)
+    assert (run / "checkpoints" / "mine" / "keep.txt").exists()
+    assert (run / "tensorboard" / "notes.md").exists()
+    shutil.rmtree(run / "checkpoints" / "mine")
+    (run / "tensorboard" / "notes.md").rename(run / "tensorboard" / "events.out.tfevents.1.host")
+    (run / "checkpoints" / "200.orbax-checkpoint-tmp-17").mkdir()
     assert fresh_run_dir(run, overwrite=True) == run and run.is_dir()
     assert [entry.name for entry in run.iterdir()] == [".lock"]  # only the (free) lock file stays
 

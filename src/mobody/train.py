@@ -19,6 +19,7 @@ import functools
 import json
 import logging
 import os
+import re
 import resource
 import shutil
 import signal
@@ -1010,6 +1011,26 @@ RUN_ENTRIES = frozenset(
 )
 """What a run directory holds: `fresh_run_dir(..., overwrite=True)` removes these and nothing else."""
 
+RUN_SUBDIR_ENTRIES = {
+    "checkpoints": re.compile(r"\d+(\.orbax-checkpoint-tmp.*)?"),  # a step, or orbax's unfinished one
+    "corrupt-checkpoints": re.compile(r"\d+-\d+"),  # <step>-<time> (`Run._set_aside`)
+    "tensorboard": re.compile(r"events\.out\.tfevents\..*"),
+}
+"""The names a run writes inside its subdirectories: anything else there is the user's, and an
+--overwrite that would remove it is refused."""
+
+
+def _foreign_entries(path: Path) -> list[str]:
+    """What in run directory `path` a run does not write (relative names)."""
+    foreign = [entry.name for entry in path.iterdir() if entry.name not in RUN_ENTRIES]
+    for name, pattern in RUN_SUBDIR_ENTRIES.items():
+        inside = path / name
+        if inside.is_symlink() or (inside.exists() and not inside.is_dir()):
+            foreign.append(name)
+        elif inside.is_dir():
+            foreign += [f"{name}/{e.name}" for e in inside.iterdir() if not pattern.fullmatch(e.name)]
+    return sorted(foreign)
+
 
 def _is_run_config(path: Path) -> bool:
     """A config.json that mobody wrote (`Run.resolved_config`), not any file of that name."""
@@ -1029,7 +1050,7 @@ def check_run_dir(path: Path, overwrite: bool) -> bool:
     if path.exists() and any(entry.name != RUN_LOCK for entry in path.iterdir()):
         if not overwrite:
             raise MobodyError(f"{path} already holds a run; use --resume {path} to continue or --overwrite")
-        foreign = sorted(entry.name for entry in path.iterdir() if entry.name not in RUN_ENTRIES)
+        foreign = _foreign_entries(path)
         if foreign or not _is_run_config(path / "config.json"):
             shown = ", ".join(foreign[:5]) or "no mobody config.json"
             raise MobodyError(

@@ -21,6 +21,7 @@ import numpy as np
 
 from mobody.bench import stats
 from mobody.bench.grid import GRIDS, Cell
+from mobody.data.store import atomic_path
 from mobody.errors import MobodyError
 
 ALGO_ORDER = ("bosa", "iql", "td3bc", "mopo", "dara", "reag", "srpo", "mobody")
@@ -592,6 +593,25 @@ td.best{background:#00bcd4;font-weight:bold}td.second{background:#b2ebf2;font-we
 .note{color:#555;font-size:12px}img{max-width:100%}"""
 
 
+REPORT_MARK = ".mobody-report"
+"""The file that marks a directory as one `write_report` made (so it may write there again)."""
+
+
+def report_dir(out: Path, default: bool) -> Path:
+    """`out`, made if absent and marked as a report directory. A directory that already holds
+    files and is not one (nor the results directory's own `report/`, `default`) is refused: its
+    report.md or figures may be the user's."""
+    if out.exists() and not out.is_dir():
+        raise MobodyError(f"{out} is a file, not a report directory: choose another --out")
+    if out.is_dir() and not default and not (out / REPORT_MARK).exists() and any(out.iterdir()):
+        raise MobodyError(
+            f"{out} holds files that no mobody report wrote; choose an empty or new --out directory"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / REPORT_MARK).touch()
+    return out
+
+
 def write_report(
     results_dir: str | Path, out: str | Path | None = None, metric: str = "final", reps: int = 2000
 ) -> dict:
@@ -607,8 +627,7 @@ def write_report(
             f"{root}: no finished runs (records/*.json); run `mobody bench run --out {root}` first"
         )
     results = collect(records, metric)
-    out = Path(out) if out is not None else root / "report"
-    out.mkdir(parents=True, exist_ok=True)
+    out = report_dir(Path(out) if out is not None else root / "report", default=out is None)
     tables = [score_table(results), paper_comparison_table(results), level_table(results)]
     intervals = iqm_intervals(results, reps)
     tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
@@ -624,7 +643,8 @@ def write_report(
     markdown = [f"# {title}", "", f"{len(records)} runs; score: {metric} evaluation.", ""]
     markdown += [to_markdown(t) for t in tables]
     markdown += [f"![{caption}]({paths[0].name})\n" for caption, paths in figures.items()]
-    (out / "report.md").write_text("\n".join(markdown))
+    with atomic_path(out / "report.md") as tmp:
+        tmp.write_text("\n".join(markdown))
     images = "".join(
         f"<h3>{html.escape(caption)}</h3><img alt='{html.escape(caption)}' src='data:image/png;base64,"
         f"{base64.b64encode(paths[0].read_bytes()).decode()}'>"
@@ -638,7 +658,8 @@ def write_report(
         + images
         + "</body></html>"
     )
-    (out / "report.html").write_text(page)
+    with atomic_path(out / "report.html") as tmp:
+        tmp.write_text(page)
     return {
         "markdown": out / "report.md",
         "html": out / "report.html",

@@ -9,11 +9,13 @@ artifacts the algorithms declare (dynamics models), are built once per task by t
 before any cell starts (they are cached in the data store, keyed by content), so cells only
 load them.
 
-Each cell is one `mobody train` subprocess. The local backend runs `workers` of them at once;
-the Ray backend submits each as a task that needs `cpus_per_cell` CPUs, so the same grid
-spreads over a cluster. Ray workers return the record to the driver, which writes it; with a
-shared file system (or `$MOBODY_DATA` on one) workers also reuse the driver's datasets and
-models, otherwise they rebuild them (deterministically, so with the same checksums).
+Each cell is one `mobody train` subprocess, or with `group_seeds` each seed group (the pending
+seeds of one algorithm, variant and task: `mobody train --resume D1 D2 D3`, the chunk vmapped
+over the seeds). The local backend runs `workers` of these jobs at once; the Ray backend submits
+each as a task that needs `cpus_per_cell` CPUs, so the same grid spreads over a cluster. Ray
+workers return the records to the driver, which writes them; with a shared file system (or
+`$MOBODY_DATA` on one) workers also reuse the driver's datasets and models, otherwise they
+rebuild them (deterministically, so with the same checksums).
 """
 
 from __future__ import annotations
@@ -198,18 +200,37 @@ def train_config(cell: Cell, options: GridOptions, config):
     return dataclasses.replace(train, **{name: value for name, value in extra.items() if value})
 
 
-def train_command(run_dir: Path, data_name: str) -> list[str]:
-    """A cell's process: `mobody train --resume` of the run directory the runner wrote."""
-    return [sys.executable, "-m", "mobody.cli", "train", "--resume", str(run_dir), "--data", data_name]
+def seed_groups(cells: list[Cell], group_seeds: bool) -> list[tuple[Cell, ...]]:
+    """The cells of each `mobody train` process, in grid order: one cell each, or with
+    `group_seeds` every seed of one algorithm, variant, task and target cut together (a
+    `SeedGroup`: the chunk vmapped over the seeds, one compilation for all of them)."""
+    if not group_seeds:
+        return [(cell,) for cell in cells]
+    groups: dict[tuple, list[Cell]] = {}
+    for cell in cells:
+        groups.setdefault((cell.algo, cell.variant, cell.task, cell.target_rows), []).append(cell)
+    return [tuple(group) for group in groups.values()]
 
 
-def execute(cell: Cell, command: list[str], run_dir: str, log_path: str) -> dict:
-    """Run one cell's `mobody train` to the end; its record, or the tail of its log on failure.
+def train_command(run_dirs: list[Path], data_name: str) -> list[str]:
+    """A job's process: `mobody train --resume` of the run directories the runner wrote (several:
+    one seed group)."""
+    return [sys.executable, "-m", "mobody.cli", "train", "--resume", *map(str, run_dirs), "--data", data_name]
+
+
+def execute(cells: tuple[Cell, ...], command: list[str], run_dirs: list[str], logs: list[str]) -> list[dict]:
+    """Run one job's `mobody train` to the end; per cell its record, or the tail of the log on
+    failure. The output goes to the first cell's log; a seed group's other logs point to it.
 
     Runs wherever it is called: a local worker thread or a Ray worker node.
     """
     start = time.perf_counter()
-    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    log_path = logs[0]
+    for path in logs:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+    for pointer in logs[1:]:
+        with open(pointer, "ab") as log:
+            log.write(f"$ {' '.join(command)}\n(one seed group: the output is in {log_path})\n".encode())
     env = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="120")
     with open(log_path, "ab") as log:
         log.write(f"$ {' '.join(command)}\n".encode())
@@ -224,9 +245,13 @@ def execute(cell: Cell, command: list[str], run_dir: str, log_path: str) -> dict
         finally:
             _RUNNING.discard(process)
     wall = time.perf_counter() - start
-    if rc == 0 and (Path(run_dir) / "result.json").exists():
-        return {"rc": 0, "record": build_record(cell, Path(run_dir), wall), "wall": wall}
-    return {"rc": rc, "record": None, "log_tail": _tail(log_path, 1500), "wall": wall}
+    answers = []
+    for cell, run_dir in zip(cells, run_dirs, strict=True):
+        if rc == 0 and (Path(run_dir) / "result.json").exists():
+            answers.append({"rc": 0, "record": build_record(cell, Path(run_dir), wall), "wall": wall})
+        else:
+            answers.append({"rc": rc, "record": None, "log_tail": _tail(log_path, 1500), "wall": wall})
+    return answers
 
 
 def _tail(path: str | os.PathLike, size: int) -> str:
@@ -299,17 +324,23 @@ def run_grid(
     address: str | None = None,
     cpus_per_cell: float = 1.0,
     console=None,
+    group_seeds: bool = False,
 ) -> list[Outcome]:
     """Train every cell not yet done; the outcome of each cell, in grid order.
 
     Everything is validated (algorithms, settings, backend) before anything is written. A fresh
     cell's run directory (its config.json) is written here, from the resolved configs, and every
-    cell then runs as `mobody train --resume` of its directory.
+    cell then runs as `mobody train --resume` of its directory; with `group_seeds`, the pending
+    seeds of one algorithm, variant and task run as one such process (`seed_groups`).
     """
     if not cells:
         raise MobodyError("the grid has no cells")
     if backend not in ("local", "ray"):
         raise MobodyError(f"unknown backend {backend!r} (local or ray)")
+    if backend == "ray":
+        _import_ray()  # missing: refused before anything is built or written
+        if not cpus_per_cell > 0:
+            raise MobodyError(f"--cpus-per-cell must be positive, not {cpus_per_cell}")
     if len(set(cells)) != len(cells):
         raise MobodyError("the grid names a cell twice")
     config_of = configs_of(cells, options)
@@ -338,12 +369,12 @@ def run_grid(
             info = data_info[(cell.task, cell.target_rows)]
             Run(run_dir, cell.algo, cell.task, config, train, rows, info).create()
         jobs = {
-            cell: (
-                train_command(results.run_dir(cell), data_names[cell.task]),
-                str(results.run_dir(cell)),
-                str(results.log_path(cell)),
+            group: (
+                train_command([results.run_dir(c) for c in group], data_names[group[0].task]),
+                [str(results.run_dir(c)) for c in group],
+                [str(results.log_path(c)) for c in group],
             )
-            for cell in pending
+            for group in seed_groups(pending, group_seeds)
         }
 
         def finished(cell: Cell, answer: dict) -> None:
@@ -370,12 +401,12 @@ def default_workers() -> int:
 def _run_local(jobs: dict, workers: int, results: ResultsDir, console, on_finish) -> None:
     finished = {}
     with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(execute, cell, *job): cell for cell, job in jobs.items()}
+        futures = {pool.submit(execute, group, *job): group for group, job in jobs.items()}
         try:
             if console is None:
                 for future in concurrent.futures.as_completed(futures):
                     finished[futures[future]] = future.result()
-                    on_finish(futures[future], finished[futures[future]])
+                    _each_cell(futures[future], finished[futures[future]], on_finish)
             else:
                 _watch(futures, finished, results, console, on_finish)
         except KeyboardInterrupt:
@@ -387,32 +418,45 @@ def _run_local(jobs: dict, workers: int, results: ResultsDir, console, on_finish
             raise
 
 
+def _each_cell(group: tuple[Cell, ...], answers: list[dict], on_finish) -> None:
+    for cell, answer in zip(group, answers, strict=True):
+        on_finish(cell, answer)
+
+
+def _job_name(group: tuple[Cell, ...]) -> str:
+    if len(group) == 1:
+        return group[0].name
+    return f"{group[0].name.removesuffix(f'-s{group[0].seed}')}-s{','.join(str(c.seed) for c in group)}"
+
+
 def _watch(futures: dict, finished: dict, results: ResultsDir, console, on_finish) -> None:
-    """Progress bars (the grid, and each running cell from its log) until every cell is done."""
+    """Progress bars (the grid, and each running job from its log) until every job is done."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.fields[info]}"))
+    cells = sum(len(group) for group in futures.values())
     with Progress(*columns, TimeElapsedColumn(), console=console) as progress:
-        overall = progress.add_task(f"grid ({len(futures)} cells)", total=len(futures), info="")
-        bars: dict[Cell, int] = {}
+        overall = progress.add_task(f"grid ({cells} cells)", total=cells, info="")
+        bars: dict[tuple[Cell, ...], int] = {}
         while len(finished) < len(futures):
-            for future, cell in futures.items():
-                if cell in finished:
+            for future, group in futures.items():
+                if group in finished:
                     continue
                 if future.done():
-                    finished[cell] = future.result()
-                    on_finish(cell, finished[cell])
-                    if cell in bars:
-                        progress.remove_task(bars.pop(cell))
-                    console.print(f"{cell.name}: {_score_text(finished[cell])}", highlight=False)
-                    progress.advance(overall)
+                    finished[group] = future.result()
+                    _each_cell(group, finished[group], on_finish)
+                    if group in bars:
+                        progress.remove_task(bars.pop(group))
+                    for cell, answer in zip(group, finished[group], strict=True):
+                        console.print(f"{cell.name}: {_score_text(answer)}", highlight=False)
+                    progress.advance(overall, len(group))
                 elif future.running():
-                    seen = cell_progress(results.log_path(cell))
-                    if cell not in bars:
-                        bars[cell] = progress.add_task(f"  {cell.name}", total=None, info="starting")
+                    seen = cell_progress(results.log_path(group[0]))
+                    if group not in bars:
+                        bars[group] = progress.add_task(f"  {_job_name(group)}", total=None, info="starting")
                     if seen is not None:
                         info = f"{seen[0]}/{seen[1]}"
-                        progress.update(bars[cell], completed=seen[0], total=seen[1], info=info)
+                        progress.update(bars[group], completed=seen[0], total=seen[1], info=info)
             time.sleep(0.5)
 
 
@@ -421,21 +465,27 @@ def _score_text(answer: dict) -> str:
     return f"score {record['final_score']:.1f}" if record is not None else "FAILED"
 
 
-def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console, on_finish) -> None:
+def _import_ray():
     try:
         import ray
     except ImportError:
         raise MobodyError("the ray backend needs Ray: pip install 'mobody[ray]'") from None
+    return ray
+
+
+def _run_ray(jobs: dict, address: str | None, cpus_per_cell: float, console, on_finish) -> None:
+    ray = _import_ray()
     if not ray.is_initialized():
         ray.init(address=address, log_to_driver=False)
     remote = ray.remote(num_cpus=cpus_per_cell)(execute)
-    futures = {remote.remote(cell, *job): cell for cell, job in jobs.items()}
-    finished = {}
+    futures = {remote.remote(group, *job): group for group, job in jobs.items()}
+    cells, done = sum(len(group) for group in jobs), 0
     while futures:
         ready, _ = ray.wait(list(futures), num_returns=1)
-        cell = futures.pop(ready[0])
-        finished[cell] = ray.get(ready[0])
-        on_finish(cell, finished[cell])
-        if console is not None:
-            text = f"[{len(finished)}/{len(jobs)}] {cell.name}: {_score_text(finished[cell])}"
-            console.print(text, highlight=False)
+        group = futures.pop(ready[0])
+        answers = ray.get(ready[0])
+        _each_cell(group, answers, on_finish)
+        for cell, answer in zip(group, answers, strict=True):
+            done += 1
+            if console is not None:
+                console.print(f"[{done}/{cells}] {cell.name}: {_score_text(answer)}", highlight=False)

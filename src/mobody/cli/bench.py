@@ -7,6 +7,7 @@ from typing import Annotated, Literal, Union
 
 import tyro
 from rich.table import Table
+from rich.text import Text
 
 from mobody.bench.experiments import EXPERIMENTS, MODEL_MSE_TRANSITIONS
 from mobody.bench.grid import GRIDS
@@ -45,7 +46,8 @@ def print_outcomes(outcomes) -> int:
             continue
         if record is None:
             failed.append(outcome)
-            table.add_row(outcome.cell.name, "[red]failed[/]", "", "", f"{outcome.wall_seconds:.0f} s")
+            failed_text = Text("failed", style="red")
+            table.add_row(outcome.cell.name, failed_text, "", "", f"{outcome.wall_seconds:.0f} s")
             continue
         table.add_row(
             outcome.cell.name,
@@ -57,8 +59,9 @@ def print_outcomes(outcomes) -> int:
     console.print(table)
     for outcome in failed:
         err_console.print(
-            f"[red]{outcome.cell.name} failed[/]; end of its log:\n{outcome.log_tail}", highlight=False
-        )
+            Text(f"{outcome.cell.name} failed", style="red"), f"; end of its log:\n{outcome.log_tail}",
+            sep="", highlight=False,
+        )  # fmt: skip
     return 1 if failed else 0
 
 
@@ -122,6 +125,11 @@ class BenchRun:
     """Ray cluster address (default: start or join a local Ray instance)."""
     cpus_per_cell: float = 1.0
     """CPUs each Ray task reserves."""
+    group_seeds: bool = False
+    """Train the seeds of each algorithm, variant and task as one process, the chunk vmapped over
+    them (`mobody train --seeds`: one compilation for all, what fills a GPU); scores equal
+    separate runs' to float rounding. A cell's record says how many seeds it shared its program
+    with (timings.vmapped_seeds)."""
     report: bool = True
     """Write the report (`mobody bench report`) when the grid is done."""
 
@@ -178,6 +186,7 @@ class BenchRun:
             self.address,
             self.cpus_per_cell,
             err_console,
+            self.group_seeds,
         )
         status = print_outcomes(outcomes)
         if self.report and any(o.record is not None or o.status == "done" for o in outcomes):

@@ -8,8 +8,10 @@ import numpy as np
 import tyro
 from rich.console import Console
 
-console = Console()
-err_console = Console(stderr=True)
+# markup off: paths, task names and messages the user typed print as they are ("run[1]" stays
+# "run[1]"); the few styled lines pass markup=True and escape what they quote
+console = Console(markup=False)
+err_console = Console(stderr=True, markup=False)
 
 
 def fmt(values: np.ndarray) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 import tyro
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from mobody.cli.common import console, err_console, fmt, subcommand
 from mobody.errors import MobodyError
@@ -113,6 +114,7 @@ class DataMake:
                     f" --{domain}-continue-steps N trains this policy on toward the band (resumable;"
                     " the data gets a name of its own).",
                     highlight=False,
+                    markup=True,
                 )
         console.print(f"built: {', '.join(made.built) or 'nothing (all in the store; --force rebuilds)'}")
         name = pair_name(made.target_path)
@@ -317,7 +319,7 @@ class DataInspect:
             print(json.dumps({"summary": summary, "metadata": dataset.metadata}, default=str))
             return 0
         r, n = summary["episode_return"], summary["episode_length"]
-        console.print(f"[bold]{self.file}[/]", highlight=False)
+        console.print(Text(self.file, style="bold"), highlight=False)
         console.print(
             f"{summary['size']} transitions, obs {summary['obs_dim']}, act {summary['act_dim']};"
             f" {summary['episodes']} episodes (length mean {n['mean']:.0f}, min {n['min']}, max {n['max']})\n"

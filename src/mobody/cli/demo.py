@@ -76,6 +76,7 @@ class Demo:
                 " SAC policies first (about an hour on 2 cores; --data-preset quick takes minutes,"
                 " at a lower level)",
                 highlight=False,
+                markup=True,
             )
         with phase_bars(err_console) as reporter:
             made = make_datasets(task, self.data_preset, 0, reporter=reporter)

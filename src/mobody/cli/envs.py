@@ -8,6 +8,7 @@ from typing import Union
 import numpy as np
 import tyro
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from mobody.cli.common import console, err_console, fmt, subcommand
@@ -91,9 +92,9 @@ class EnvsShow:
         if self.xml:
             print(envs.model_xml(task.name, "target"))
             return 0
-        console.print(f"[bold]{task.name}[/]: {task.description}")
+        console.print(f"[bold]{task.name}[/]: {escape(task.description)}", markup=True)
         if task.note:
-            console.print(f"[yellow]note:[/] {task.note}")
+            console.print(f"[yellow]note:[/] {escape(task.note)}", markup=True)
         console.print(
             f"robot {task.robot} (obs {task.robot_spec.obs_dim}, act {task.robot_spec.act_dim});"
             f" reference returns: random {task.ref_random:g}, expert {task.ref_expert:g}"
@@ -139,11 +140,12 @@ class EnvsCheck:
             f" ({report.seconds:.1f} s)"
         )
         for failure in report.failures:
-            console.print(f"[red]FAIL[/] {failure.task}: {'; '.join(failure.problems)}")
+            console.print(f"[red]FAIL[/] {failure.task}: {escape('; '.join(failure.problems))}", markup=True)
         for group in report.identical_dynamics:
             console.print(
                 f"[yellow]warning:[/] {' and '.join(group)} have the same dynamics"
-                " (bit-identical rollouts); treat them as one task"
+                " (bit-identical rollouts); treat them as one task",
+                markup=True,
             )
         return 1 if report.failures else 0
 

@@ -5,6 +5,7 @@ Minari stores the final observation of every episode, so no row loses its next o
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -94,6 +95,20 @@ def _minari():
     return minari
 
 
+EXPORT_ID = re.compile(r"(?:[A-Za-z0-9_-]+/)*[A-Za-z0-9_-]+-v[0-9]+")
+"""An id `save_minari` writes: `(namespace/)name-vN`, letters, digits, _ and - only (no `.`, so no
+`..` that would leave Minari's dataset folder)."""
+
+
+def _local_ids(minari) -> list[str]:
+    """Minari's local dataset ids; a damaged local folder is a one-line error, not a traceback."""
+    try:
+        return list(minari.list_local_datasets())
+    except Exception as error:  # noqa: BLE001 - Minari reads every local folder's metadata
+        message = f"Minari's local datasets cannot be listed ({error}); remove the damaged one"
+        raise MobodyError(message) from None
+
+
 def load_minari(dataset_id: str, task: str | None = None, domain: str | None = None) -> Dataset:
     """A Minari dataset (local, else downloaded where Minari can) as a validated `Dataset`; needs
     the optional `minari` package."""
@@ -101,7 +116,7 @@ def load_minari(dataset_id: str, task: str | None = None, domain: str | None = N
     check_domain(domain)
     minari = _minari()
     try:
-        source = minari.load_dataset(dataset_id, download=dataset_id not in minari.list_local_datasets())
+        source = minari.load_dataset(dataset_id, download=dataset_id not in _local_ids(minari))
     except Exception as error:  # noqa: BLE001 - Minari raises many kinds (id, network, file)
         raise MobodyError(f"Minari dataset {dataset_id!r}: {error}") from None
     dataset = episodes_to_dataset(source.iterate_episodes(), task, domain)
@@ -116,6 +131,11 @@ def save_minari(dataset: Dataset, dataset_id: str, task: str, domain: str, descr
 
     spec = resolve_task(task)
     check_domain(domain)
+    if not EXPORT_ID.fullmatch(dataset_id):
+        raise MobodyError(
+            f"Minari id {dataset_id!r}: expected (namespace/)name-vN of letters, digits, _ and -,"
+            " e.g. mobody/hopper-friction-0_5-source-v0"
+        )
     minari = _minari()
     from minari.data_collector import EpisodeBuffer
 
@@ -124,7 +144,7 @@ def save_minari(dataset: Dataset, dataset_id: str, task: str, domain: str, descr
             f"{int(dataset.next_observation_missing.sum())} terminal rows have no next observation"
             " (an ODRL target file): a Minari episode needs every one"
         )
-    if dataset_id in minari.list_local_datasets():
+    if dataset_id in _local_ids(minari):
         raise MobodyError(f"a local Minari dataset {dataset_id!r} exists: choose another id")
     ends = np.flatnonzero(dataset.terminals | dataset.timeouts)
     if len(dataset) and (len(ends) == 0 or ends[-1] != len(dataset) - 1):
