@@ -83,3 +83,15 @@ def test_brackets_the_user_typed_print_as_typed(capsys, tmp_path):
     err = capsys.readouterr().err
     assert "unknown task 'x[/nope]'" in err and "[/b]missing.hdf5: no such file" in err
     assert "'foo[red]bar'" in err and "Traceback" not in err
+
+
+def test_seeds_out_of_range_are_refused_before_anything_is_written(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    task, big, out = "hopper-friction-0.5", "99999999999999999999999", str(tmp_path / "r")
+    assert main(["data", "make", task, "--preset", "smoke", "--seed", "-3"]) == 2
+    assert main(["dynamics", "train", "--task", task, "--preset", "smoke", "--seed", "-1"]) == 2
+    assert main(["train", "--algo", "td3bc", "--task", task, "--seed", big, "--out", out]) == 2
+    assert main(["train", "--algo", "td3bc", "--task", task, "--seeds", f"0,{big}", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert err.count("mobody: error:") == 4 and "Traceback" not in err and "1,000,000,000" in err
+    assert not (tmp_path / "store").exists() and not (tmp_path / "r").exists()

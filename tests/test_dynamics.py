@@ -697,6 +697,16 @@ def test_cache_round_trip(tmp_path, monkeypatch, trained):
     changed = TARGET.select(np.arange(len(TARGET) - 1))
     assert cache.cache_path(config, SOURCE, changed, 0) != path
 
+    # a torn cache file (a crash mid-copy, a full disk) is trained again, not a traceback
+    path.write_bytes(path.read_bytes()[:1000])
+    monkeypatch.undo()
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path))
+    again, again_info = load_or_train(config, SOURCE, TARGET, seed=0)
+    assert again_info.best_holdout_mse == info.best_holdout_mse
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert load_or_train(config, SOURCE, TARGET, seed=0)[1] == again_info  # the file is whole again
+
 
 def test_concurrent_users_of_one_model_train_it_once(tmp_path):
     import concurrent.futures

@@ -455,6 +455,14 @@ def test_damaged_grid_files_are_one_line_errors(tmp_path, data_dir, capsys):
     (root / "records" / "td3bc-x-s0.json").write_text('{"cell": {"algo": "td3bc"}}')
     assert main(["bench", "report", str(root)]) == 2
     assert "td3bc-x-s0.json: damaged record" in one_line_error(capsys)
+    (root / "grid.json").write_text('{"format": 1, "options": []}')
+    assert main([*argv, "--out", str(root)]) == 2
+    assert "damaged grid.json" in one_line_error(capsys)
+    record = {"cell": {"algo": "td3bc", "task": RUN_TASK, "seed": 0}, "final_score": "abc"}
+    record |= {"last5_score": 1.0, "final_returns": [1.0], "steps": 10, "curve": [[0, 1.0]], "config": {}}
+    (root / "records" / "td3bc-x-s0.json").write_text(json.dumps(record))
+    assert main(["bench", "report", str(root)]) == 2
+    assert "damaged record (bad final_score)" in one_line_error(capsys)
 
 
 def _child_of_a_driver(queue) -> None:

@@ -151,7 +151,12 @@ def cached(
     with waiting_lock(path.with_suffix(".lock"), label or str(path)):
         if path.exists() and not retrain:
             log.info("%s: loading %s", label, path)
-            return load(path)
+            try:
+                return load(path)
+            except Exception as error:  # noqa: BLE001 - a torn or damaged file fails in many ways
+                # mobody's own content-keyed file: training again rebuilds it (replaced atomically)
+                log.warning("%s: %s does not load (%s: %s); training it again", label, path,
+                            type(error).__name__, str(error)[:200])  # fmt: skip
         result = train()
         save(path, result)
         log.info("%s: saved %s", label, path)

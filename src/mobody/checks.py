@@ -49,7 +49,26 @@ def _float_problem(name: str, value: float) -> str | None:
     return None
 
 
+MAX_SEED = 10**9
+"""The largest seed: runs derive further seeds from it by adding offsets (evaluation episodes,
+model MSE rollouts), and JAX keys take 32-bit seeds, so larger ones would alias."""
+
+
+def seed_problem(value: int) -> str | None:
+    return None if 0 <= value <= MAX_SEED else f"must be in [0, {MAX_SEED:_}]".replace("_", ",")
+
+
+def check_seed(value: int, option: str = "--seed") -> int:
+    """`value` if it is a usable seed, else a one-line error naming `option`."""
+    problem = seed_problem(value)
+    if problem:
+        raise ConfigError(f"{option} {problem}, not {value}")
+    return value
+
+
 def _int_problem(name: str, value: int) -> str | None:
+    if name.endswith("seed"):
+        return seed_problem(value)
     if name.endswith(ZERO_ALLOWED_INTS):
         return "must not be negative" if value < 0 else None
     return "must be at least 1" if value < 1 else None

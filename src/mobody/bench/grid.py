@@ -6,6 +6,7 @@ import dataclasses
 import itertools
 import re
 
+from mobody.checks import check_seed
 from mobody.envs import get_task, tasks
 from mobody.errors import MobodyError
 
@@ -118,8 +119,8 @@ def parse_seeds(text: str) -> list[int]:
             seeds.append(int(part))
         except ValueError:
             raise MobodyError(f"--seeds takes integers separated by commas, not {part!r}") from None
-    if any(s < 0 for s in seeds):
-        raise MobodyError("seeds must be non-negative")
+    for seed in seeds:
+        check_seed(seed, "--seeds")
     return seeds
 
 

@@ -79,6 +79,10 @@ class ResultsDir:
         wanted = self._options_entry(options)
         if path.exists():
             saved = read_json_object(path, "grid.json")
+            if not isinstance(saved.get("options"), dict):
+                raise MobodyError(
+                    f"{path}: damaged grid.json (no options object); restore it or use another --out"
+                )
             if saved != wanted:
                 differ = [
                     k for k in wanted["options"] if saved.get("options", {}).get(k) != wanted["options"][k]
@@ -115,7 +119,28 @@ def read_record(path: Path) -> dict:
     cell = record.get("cell")
     if missing or not isinstance(cell, dict) or not {"algo", "task", "seed"} <= set(cell) <= CELL_FIELDS:
         raise MobodyError(f"{path}: damaged record (missing {', '.join(missing) or 'cell fields'})")
+    wrong = [key for key, ok in RECORD_TYPES.items() if not ok(record[key])]
+    if wrong:
+        raise MobodyError(f"{path}: damaged record (bad {', '.join(wrong)})")
     return record
+
+
+def _number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+RECORD_TYPES = {
+    "final_score": _number,
+    "last5_score": _number,
+    "steps": _number,
+    "final_returns": lambda v: isinstance(v, list) and all(_number(x) for x in v),
+    "curve": lambda v: (
+        isinstance(v, list)
+        and all(isinstance(p, list) and len(p) == 2 and all(_number(x) for x in p) for p in v)
+    ),
+    "config": lambda v: isinstance(v, dict),
+}
+"""What the report computes with, by type: a record that fails one is damaged."""
 
 
 def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:

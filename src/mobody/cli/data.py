@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
+from mobody.checks import check_seed
 from mobody.cli.common import console, err_console, fmt, subcommand
 from mobody.errors import MobodyError
 
@@ -87,6 +88,7 @@ class DataMake:
         from mobody.data.summary import behaviour_level
         from mobody.progress import phase_bars
 
+        check_seed(self.seed)
         task = envs.get_task(self.task)
         config = self.make_config()
         with phase_bars(err_console) as reporter:

@@ -10,6 +10,7 @@ from typing import Literal, Union
 import numpy as np
 import tyro
 
+from mobody.checks import check_seed
 from mobody.cli.common import console, err_console, subcommand
 from mobody.dynamics.latent import VARIANTS
 from mobody.errors import MobodyError
@@ -61,6 +62,7 @@ class DynamicsTrain:
         from mobody.dynamics import latent
         from mobody.progress import epoch_lines
 
+        check_seed(self.seed)
         if self.max_epochs is not None and self.max_epochs < 1:
             raise MobodyError("--max-epochs must be at least 1")
         if self.max_source_rows is not None and self.max_source_rows < 1:
@@ -119,6 +121,9 @@ class DynamicsEval:
 
         path = Path(self.model)
         task, datasets = self.task, None
+        check_seed(self.seed)
+        if self.horizon < 1:
+            raise MobodyError("--horizon must be at least 1")
         if self.policy_transitions < 0:
             raise MobodyError("--policy-transitions must not be negative")
         if self.policy_transitions and not path.is_dir():

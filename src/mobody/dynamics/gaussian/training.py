@@ -29,6 +29,7 @@ from mobody.dynamics.gaussian.config import Config, GaussianInfo
 from mobody.dynamics.gaussian.inference import GaussianDynamics, make_dynamics
 from mobody.dynamics.gaussian.losses import batch_loss
 from mobody.dynamics.gaussian.model import GaussianModel, Params, fit_scaler, standardise
+from mobody.errors import MobodyError
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +118,10 @@ def train_gaussian(
         np.arange(len(inputs)), config.holdout_ratio, config.max_holdout, rng
     )
     if len(train_rows) == 0 or len(hold_rows) == 0:
-        raise ValueError(f"too few transitions for a holdout split ({len(inputs)} rows)")
+        raise MobodyError(
+            f"{len(inputs)} transitions are too few for the dynamics model's train/holdout split"
+            f" ({config.holdout_ratio:g} held out): use more data"
+        )
     scaler = fit_scaler(inputs[train_rows])
     train_in = standardise(scaler, jnp.asarray(inputs[train_rows]))
     train_out = jnp.asarray(targets[train_rows])

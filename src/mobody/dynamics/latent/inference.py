@@ -33,6 +33,7 @@ import numpy as np
 from mobody.data.dataset import Dataset
 from mobody.dynamics.latent.config import LatentInfo
 from mobody.dynamics.latent.model import LatentModel, Params
+from mobody.errors import MobodyError
 
 
 class LatentDynamics(flax.struct.PyTreeNode):
@@ -288,7 +289,10 @@ def rollout_mse(
         raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")
     starts = rollout_starts(dataset, horizon)
     if len(starts) == 0:
-        raise ValueError(f"no window of {horizon} transitions inside one episode")
+        raise MobodyError(
+            f"no {horizon} consecutive transitions lie inside one episode of the data:"
+            " use a shorter --horizon"
+        )
     key, pick_key = jax.random.split(key)
     if max_starts is not None and len(starts) > max_starts:
         picked = np.asarray(jax.random.choice(pick_key, len(starts), (max_starts,), replace=False))

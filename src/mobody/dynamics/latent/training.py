@@ -66,6 +66,7 @@ from mobody.dynamics.fitting import (
 from mobody.dynamics.latent.config import DOMAINS, Config, LatentInfo
 from mobody.dynamics.latent.losses import batch_loss, draw_noise
 from mobody.dynamics.latent.model import LatentModel, Params
+from mobody.errors import MobodyError
 
 log = logging.getLogger(__name__)
 
@@ -352,7 +353,11 @@ def train_latent(
         usable_rows(target), config.holdout_ratio, config.max_target_holdout, rng
     )
     if len(trg_hold) == 0 or len(trg_train) == 0:
-        raise ValueError(f"target data too small for a holdout split ({len(target)} rows)")
+        raise MobodyError(
+            f"{len(target)} target rows ({len(usable_rows(target))} with a next observation) are too few"
+            f" for the dynamics model's train/holdout split ({config.holdout_ratio:g} held out): use more"
+            " target data"
+        )
     trg_data, trg_val = device_arrays(target, trg_train), device_arrays(target, trg_hold)
     src_hold = np.zeros(0, dtype=np.int64)
     src_val = src_data = None
