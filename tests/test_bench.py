@@ -37,6 +37,7 @@ def test_bench_cost_reports_memory_and_eval_share(capsys):
 
 def test_bench_rejects_unknown_algo(capsys):
     assert main(["bench", "speed", "--algo", "sac2"]) == 2
+    assert main(["bench", "speed", "--algo", "td3bc", "--all"]) == 2  # --all measures every one
     assert "mobody: error:" in capsys.readouterr().err
 
 

@@ -282,6 +282,8 @@ def test_settings_are_parsed_once_on_the_algorithms_own_config():
     assert configs["iql"].expectile == 0.9
     with pytest.raises(MobodyError, match="ALGO.OPTION"):
         cell_configs(["td3bc"], options)  # items for algorithms outside the grid are refused
+    with pytest.raises(MobodyError, match="twice"):
+        cell_configs(["td3bc"], GridOptions(settings=("td3bc.discount=0.9", "td3bc.discount=0.8")))
 
 
 def test_boolean_settings_take_a_value_or_none():

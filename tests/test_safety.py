@@ -575,6 +575,22 @@ def test_resume_takes_preset_and_data_from_the_run_itself(tmp_path, data_dir, ca
     assert (out / "result.json").exists()
     assert sorted(p.name for p in data_dir.rglob("*.hdf5")) == made  # nothing else was built
     assert all("smoke-s0" in name for name in made)
+    # options that --resume would ignore (the run's config.json decides) are refused, not dropped
+    capsys.readouterr()
+    assert main(["train", "--resume", str(out), "--steps", "50", "--td3bc.discount", "0.5"]) == 2
+    assert "no --steps, --td3bc with it" in one_line_error(capsys)
+
+
+def test_a_logger_without_its_package_is_refused_before_the_run_directory(tmp_path, data_dir, capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("wandb") is not None:
+        pytest.skip("wandb is installed")
+    out = tmp_path / "run"
+    argv = ["train", "--algo", "td3bc", "--task", RUN_TASK, "--preset", "smoke", "--steps", "20"]
+    assert main([*argv, "--logger", "wandb", "--out", str(out)]) == 2
+    assert "pip install 'mobody[wandb]'" in one_line_error(capsys)  # the extra, not eaten as markup
+    assert not out.exists()
 
 
 def _make_into_store(store_dir: str, queue) -> None:

@@ -954,12 +954,26 @@ def _stack_shared(trees: list) -> tuple[typing.Any, typing.Any]:
     return jax.tree.unflatten(treedef, merged), jax.tree.unflatten(treedef, axes)
 
 
+LOGGER_PACKAGES = {
+    "tensorboard": ("tensorboardX", "TensorBoard logging needs tensorboardX: pip install 'mobody[wandb]'"),
+    "wandb": ("wandb", "W&B logging needs wandb: pip install 'mobody[wandb]'"),
+}
+"""The package each `--logger` needs, and the error when it is missing."""
+
+
+def check_logger(kind: str) -> None:
+    """Refuse a `--logger` whose package is missing (before any run directory is written)."""
+    import importlib.util
+
+    if kind in LOGGER_PACKAGES and importlib.util.find_spec(LOGGER_PACKAGES[kind][0]) is None:
+        raise MobodyError(LOGGER_PACKAGES[kind][1])
+
+
 class _TensorBoard:
     def __init__(self, run_dir: Path):
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:
-            raise MobodyError("TensorBoard logging needs tensorboardX: pip install 'mobody[wandb]'") from None
+        check_logger("tensorboard")
+        from tensorboardX import SummaryWriter
+
         self.writer = SummaryWriter(str(run_dir / "tensorboard"))
 
     def log(self, step: int, values: dict) -> None:
@@ -973,10 +987,9 @@ class _TensorBoard:
 
 class _WandB:
     def __init__(self, run_dir: Path, config: dict):
-        try:
-            import wandb
-        except ImportError:
-            raise MobodyError("W&B logging needs wandb: pip install 'mobody[wandb]'") from None
+        check_logger("wandb")
+        import wandb
+
         self.run = wandb.init(project="mobody", config=config, dir=str(run_dir), name=run_dir.name)
 
     def log(self, step: int, values: dict) -> None:

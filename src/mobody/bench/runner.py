@@ -69,8 +69,13 @@ class GridOptions:
 
 
 def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
+    seen: dict[str, str] = {}
     for item in settings:
         key = item.partition("=")[0]
+        option = key.replace("_", "-")
+        if option in seen:
+            raise MobodyError(f"--set gives {key} twice ({seen[option]!r} and {item!r}): keep one")
+        seen[option] = item
         head = key.split(".", 1)[0]
         if "." not in key or head not in algos:
             raise MobodyError(

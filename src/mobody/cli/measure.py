@@ -42,6 +42,8 @@ class BenchSpeed:
         if self.steps < 1:
             raise MobodyError("--steps must be at least 1")
         choices = [*ALGORITHMS, "sac"]
+        if self.all and self.algo is not None:
+            raise MobodyError("--all measures every algorithm: no --algo with it")
         if self.all:
             names = choices
         else:

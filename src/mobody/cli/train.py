@@ -74,8 +74,20 @@ class TrainOptions:
             raise MobodyError("--model-mse-transitions must not be negative")
         if self.seeds is not None and (self.resume or self.seed != 0):
             raise MobodyError("--seeds names every seed: no --seed or --resume with it")
+        from mobody.train import check_logger
+
+        check_logger(self.logger)
         if self.resume:
+            ignored = self.options_given(besides=("resume", "data"))
+            if ignored:
+                shown = ", ".join(f"--{name.replace('_', '-')}" for name in ignored)
+                raise MobodyError(
+                    f"--resume continues the run as its config.json says: no {shown} with it"
+                    " (a new run with other options needs another --out)"
+                )
             runs = [self.resumed_run(directory) for directory in self.resume]
+            for run in runs:
+                check_logger(run.train_config.logger)
         elif self.seeds is not None:
             runs = self.fresh_runs(_parse_seeds(self.seeds))
         else:
@@ -137,6 +149,14 @@ class TrainOptions:
                 highlight=False,
             )
         return 0
+
+    def options_given(self, besides: tuple[str, ...]) -> list[str]:
+        """The options that differ from their defaults, other than `besides` (dataclass fields)."""
+        return [
+            field.name
+            for field in dataclasses.fields(self)
+            if field.name not in besides and getattr(self, field.name) != field.default
+        ]
 
     def resumed_run(self, directory: str):
         from mobody.data.make import datasets_named
