@@ -137,6 +137,12 @@ def test_dynamics_cli_train_then_eval(tmp_path, monkeypatch, capsys):
         == 2
     )
     assert "no such dynamics model" in capsys.readouterr().err
+    walker = ["dynamics", "eval", str(model), "--task", "walker2d-gravity-2.0", "--preset", "smoke"]
+    assert main(walker) == 2  # another robot's model: refused before any walker2d data is built
+    assert "not its model" in capsys.readouterr().err
+    assert not list((tmp_path / "store").rglob("*walker2d*"))
+    assert main([*walker[:3], "--task", TASK, "--preset", "smoke", "--horizon", "5000"]) == 2
+    assert "shorter --horizon" in capsys.readouterr().err
 
 
 def test_dynamics_eval_along_the_trajectories_of_a_runs_own_policy(tmp_path, monkeypatch, capsys):

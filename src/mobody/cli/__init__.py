@@ -36,7 +36,7 @@ class Version:
         return 0
 
 
-Command = Union[  # noqa: UP007
+Command = Union[
     subcommand(Envs, "envs"),
     subcommand(Data, "data"),
     subcommand(Train, "train"),

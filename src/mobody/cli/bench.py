@@ -225,7 +225,7 @@ class BenchReport:
 class Bench:
     """Benchmarks: grids of runs and their report, throughput, cost."""
 
-    command: Union[  # noqa: UP007
+    command: Union[
         subcommand(BenchRun, "run"),
         subcommand(BenchReport, "report"),
         subcommand(BenchSpeed, "speed"),

@@ -384,7 +384,7 @@ class DataValidate:
 class Data:
     """Offline datasets: build locally, import D4RL/ODRL files, inspect, validate."""
 
-    command: Union[  # noqa: UP007
+    command: Union[
         subcommand(DataMake, "make"),
         subcommand(DataImport, "import"),
         subcommand(DataExport, "export"),

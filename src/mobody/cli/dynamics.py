@@ -153,9 +153,19 @@ class DynamicsEval:
             params, info = latent.load(path)
         except Exception as error:
             raise MobodyError(f"{path}: not a dynamics model ({error})") from None
+        from mobody import envs
+
+        robot = envs.get_task(task).robot_spec
+        if (info.obs_dim, info.act_dim) != (robot.obs_dim, robot.act_dim):
+            raise MobodyError(
+                f"{path} models a robot with obs {info.obs_dim} and act {info.act_dim};"
+                f" {task}'s robot has obs {robot.obs_dim} and act {robot.act_dim}: not its model"
+            )  # checked before any data is built for the task
         if datasets is None:
             datasets = _dynamics_datasets(task, self.preset, self.data)
         target = datasets["target"]
+        if len(info.target_holdout) and max(info.target_holdout) >= len(target):
+            raise MobodyError(f"{path} was trained on other target data than {task}'s {self.preset} data")
         dynamics = latent.make_dynamics(params, info)
         key = jax.random.PRNGKey(self.seed)
         holdout = target.select(np.asarray(info.target_holdout, dtype=np.int64))
@@ -215,7 +225,7 @@ class DynamicsEval:
 class Dynamics:
     """MOBODY's dynamics model on its own: train, evaluate."""
 
-    command: Union[subcommand(DynamicsTrain, "train"), subcommand(DynamicsEval, "eval")]  # noqa: UP007
+    command: Union[subcommand(DynamicsTrain, "train"), subcommand(DynamicsEval, "eval")]
 
     def run(self) -> int:
         return self.command.run()

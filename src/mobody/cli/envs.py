@@ -154,7 +154,7 @@ class EnvsCheck:
 class Envs:
     """The ODRL off-dynamics tasks."""
 
-    command: Union[subcommand(EnvsList, "list"), subcommand(EnvsShow, "show"), subcommand(EnvsCheck, "check")]  # noqa: UP007
+    command: Union[subcommand(EnvsList, "list"), subcommand(EnvsShow, "show"), subcommand(EnvsCheck, "check")]
 
     def run(self) -> int:
         return self.command.run()
