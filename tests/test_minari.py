@@ -80,8 +80,15 @@ def test_a_store_dataset_exports_to_minari_and_back(tmp_path, monkeypatch, capsy
     assert main(back + ["--name", "round-trip"]) == 2  # an existing entry needs --force
     assert main(back + ["--name", "round-trip", "--force"]) == 0
     assert main(["data", "import", "--task", task, "--domain", "source"]) == 2  # no file, no id
+    wrong = ["data", "import", "--minari", "mobody/hopper-smoke-v0", "--name", "wrong"]
+    assert main([*wrong, "--task", task, "--domain", "target"]) == 2  # its env spec says source
+    assert main([*wrong, "--task", "walker2d-gravity-2.0", "--domain", "source"]) == 2  # another robot
+    assert (
+        main([*wrong, "--task", "hopper-friction-0.5", "--domain", "source"]) == 0
+    )  # source data: any hopper task
     err = capsys.readouterr().err
     assert "exists: choose another id" in err and "pass --force" in err and "one of them" in err
+    assert err.count("(its env spec), not") == 2  # the target, and the walker2d task
     from mobody.data import store
 
     spec = envs.get_task(task)

@@ -109,6 +109,24 @@ def _local_ids(minari) -> list[str]:
         raise MobodyError(message) from None
 
 
+def _check_env_spec(dataset_id: str, saved: dict, task: str | None, domain: str | None) -> None:
+    """A dataset mobody exported names its task and domain in its env spec: refuse another
+    domain, and another task's target data (source data fits every task of its robot)."""
+    from mobody.envs import get_task
+
+    if domain is not None and saved.get("domain", domain) != domain:
+        raise MobodyError(
+            f"Minari dataset {dataset_id!r} holds {saved['domain']} data (its env spec), not {domain}"
+        )
+    if task is None or "task" not in saved:
+        return
+    wanted, held = resolve_task(task), get_task(saved["task"])
+    if (held.robot != wanted.robot) if saved.get("domain") == "source" else (held.name != wanted.name):
+        raise MobodyError(
+            f"Minari dataset {dataset_id!r} holds {held.name} data (its env spec), not {wanted.name}"
+        )
+
+
 def load_minari(dataset_id: str, task: str | None = None, domain: str | None = None) -> Dataset:
     """A Minari dataset (local, else downloaded where Minari can) as a validated `Dataset`; needs
     the optional `minari` package."""
@@ -119,6 +137,9 @@ def load_minari(dataset_id: str, task: str | None = None, domain: str | None = N
         source = minari.load_dataset(dataset_id, download=dataset_id not in _local_ids(minari))
     except Exception as error:  # noqa: BLE001 - Minari raises many kinds (id, network, file)
         raise MobodyError(f"Minari dataset {dataset_id!r}: {error}") from None
+    _check_env_spec(
+        dataset_id, getattr(getattr(source, "env_spec", None), "kwargs", None) or {}, task, domain
+    )
     dataset = episodes_to_dataset(source.iterate_episodes(), task, domain)
     dataset.metadata["minari_id"] = dataset_id
     return dataset
