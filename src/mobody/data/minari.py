@@ -137,9 +137,9 @@ def load_minari(dataset_id: str, task: str | None = None, domain: str | None = N
         source = minari.load_dataset(dataset_id, download=dataset_id not in _local_ids(minari))
     except Exception as error:  # noqa: BLE001 - Minari raises many kinds (id, network, file)
         raise MobodyError(f"Minari dataset {dataset_id!r}: {error}") from None
-    _check_env_spec(
-        dataset_id, getattr(getattr(source, "env_spec", None), "kwargs", None) or {}, task, domain
-    )
+    env_spec = getattr(source, "env_spec", None)
+    if str(getattr(env_spec, "id", "")).startswith("mobody/"):  # one of ours: kwargs task, domain
+        _check_env_spec(dataset_id, dict(getattr(env_spec, "kwargs", None) or {}), task, domain)
     dataset = episodes_to_dataset(source.iterate_episodes(), task, domain)
     dataset.metadata["minari_id"] = dataset_id
     return dataset
