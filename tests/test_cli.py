@@ -83,6 +83,8 @@ def test_brackets_the_user_typed_print_as_typed(capsys, tmp_path):
     err = capsys.readouterr().err
     assert "unknown task 'x[/nope]'" in err and "[/b]missing.hdf5: no such file" in err
     assert "'foo[red]bar'" in err and "Traceback" not in err
+    assert main(["data", "inspect", str(tmp_path)]) == 2
+    assert "a directory, not an HDF5 file" in capsys.readouterr().err
 
 
 def test_seeds_out_of_range_are_refused_before_anything_is_written(capsys, tmp_path, monkeypatch):

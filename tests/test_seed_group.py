@@ -74,7 +74,7 @@ def test_bad_seed_groups_are_refused_before_anything_is_written(tmp_path, monkey
     (tmp_path / "c" / "s1" / "notes.txt").write_text("mine")
     assert main(base + ["--seeds", "0,1", "--out", str(tmp_path / "c")]) == 2
     err = capsys.readouterr().err
-    assert "twice" in err and "no --seed or --resume" in err and "already holds a run" in err
+    assert "twice" in err and "no --seed or --resume" in err and "is not a mobody run directory" in err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["s1"]
     assert main(base + ["--out", str(tmp_path / "d")]) == 0
@@ -84,6 +84,8 @@ def test_bad_seed_groups_are_refused_before_anything_is_written(tmp_path, monkey
     )
     assert main(["train", "--resume", str(tmp_path / "d"), str(tmp_path / "e")]) == 2
     assert "differ in more than their seed" in capsys.readouterr().err
+    assert main(base + ["--seeds", "0,1", "--out", str(tmp_path / "d")]) == 2  # not nested in a run
+    assert "is a run directory" in capsys.readouterr().err and not (tmp_path / "d" / "s0").exists()
 
 
 def test_a_periodic_phase_stays_a_branch_when_seeds_are_vmapped(tmp_path, monkeypatch):

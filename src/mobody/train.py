@@ -1061,15 +1061,15 @@ def check_run_dir(path: Path, overwrite: bool) -> bool:
     if path.exists() and not path.is_dir():
         raise MobodyError(f"{path} is a file, not a run directory")
     if path.exists() and any(entry.name != RUN_LOCK for entry in path.iterdir()):
-        if not overwrite:
-            raise MobodyError(f"{path} already holds a run; use --resume {path} to continue or --overwrite")
         foreign = _foreign_entries(path)
         if foreign or not _is_run_config(path / "config.json"):
             shown = ", ".join(foreign[:5]) or "no mobody config.json"
             raise MobodyError(
-                f"{path} is not a mobody run directory ({shown}); --overwrite only replaces runs:"
-                " choose another --out"
+                f"{path} is not a mobody run directory ({shown}); mobody writes runs only into an empty"
+                " or new directory, or replaces a run (--overwrite): choose another --out"
             )
+        if not overwrite:
+            raise MobodyError(f"{path} already holds a run; use --resume {path} to continue or --overwrite")
         return True
     return False
 

@@ -348,6 +348,8 @@ def run_grid(
             raise MobodyError(f"--cpus-per-cell must be positive, not {cpus_per_cell}")
     if len(set(cells)) != len(cells):
         raise MobodyError("the grid names a cell twice")
+    if Path(root).exists() and not Path(root).is_dir():
+        raise MobodyError(f"{root} is a file, not a results directory: choose another --out")
     config_of = configs_of(cells, options)
     results = ResultsDir(root)
     results.check_options(options)

@@ -128,7 +128,7 @@ class EnvsCheck:
         from mobody import envs
         from mobody.envs.inspect import check_tasks
 
-        names = [envs.get_task(t).name for t in self.tasks] or envs.tasks()
+        names = list(dict.fromkeys(envs.get_task(t).name for t in self.tasks)) or envs.tasks()
         if self.steps < 1:
             raise MobodyError("--steps must be at least 1")
         with Progress(console=err_console, transient=True) as progress:

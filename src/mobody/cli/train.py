@@ -170,6 +170,10 @@ class TrainOptions:
     def fresh_runs(self, seeds: list[int]) -> list:
         """One fresh run per seed (`--seeds`), every directory checked before any data is built."""
         base = None if self.out is None else Path(self.out)
+        if base is not None and (base / "config.json").exists():
+            raise MobodyError(
+                f"{base} is a run directory: --seeds puts its runs in OUT/s<seed>, choose another --out"
+            )
         outs = [
             str(base / f"s{seed}") if base is not None else None
             for seed in seeds

@@ -104,7 +104,7 @@ def load_hdf5(
     slice_ant = _wants_ant_slice(spec, ant_obs_dim)
     source = os.fspath(path)
     if not Path(path).is_file():
-        raise DatasetError("no such file", source)
+        raise DatasetError("a directory, not an HDF5 file" if Path(path).is_dir() else "no such file", source)
     try:
         with h5py.File(path, "r") as f:
             layout = _pick_layout(f, layout, source)
