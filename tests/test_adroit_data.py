@@ -240,9 +240,10 @@ def test_a_minari_recording_of_a_pen_task_imports_back_exactly(data_dir, tmp_pat
         collector.create_dataset("mobody/pen-broken-joint-random-v0", algorithm_name="random")
     collector.close()
     argv = ["data", "import", "--minari", "mobody/pen-broken-joint-random-v0", "--task", task]
-    assert main([*argv, "--domain", "source", "--name", "recorded"]) == 0
+    assert main([*argv, "--domain", "source", "--name", "recorded"]) == 2  # recorded on the target hand
+    assert main([*argv, "--domain", "target", "--name", "recorded"]) == 0
 
-    data = load_hdf5(store.dataset_path(task, "pen", "source", "recorded"), task=task, domain="source")
+    data = load_hdf5(store.dataset_path(task, "pen", "target", "recorded"), task=task, domain="target")
     assert len(data) == len(recorded)
     np.testing.assert_array_equal(data.observations, np.array([r[0] for r in recorded], np.float32))
     np.testing.assert_array_equal(data.actions, np.array([r[1] for r in recorded]))
