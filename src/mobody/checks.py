@@ -55,7 +55,7 @@ model MSE rollouts), and JAX keys take 32-bit seeds, so larger ones would alias.
 
 
 def seed_problem(value: int) -> str | None:
-    return None if 0 <= value <= MAX_SEED else f"must be in [0, {MAX_SEED:_}]".replace("_", ",")
+    return None if 0 <= value <= MAX_SEED else f"must be in [0, {MAX_SEED:,}]"
 
 
 def check_seed(value: int, option: str = "--seed") -> int:
