@@ -56,7 +56,9 @@ def test_a_group_resumes_with_a_seed_a_chunk_behind(tmp_path, monkeypatch, capsy
     import shutil
 
     shutil.rmtree(group / "s1" / "checkpoints" / "200")
+    capsys.readouterr()
     assert main(["train", "--resume", str(group / "s0"), str(group / "s1")]) == 0
+    assert "step 200/200" in capsys.readouterr().err  # the bar shows where the resumed seeds are
     for seed in (0, 1):
         again = metrics(group / f"s{seed}")
         assert [m["step"] for m in again] == [0, 100, 200]

@@ -94,9 +94,14 @@ def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     with pytest.raises(Interrupt):
         interrupted.run(progress=stop_after_20)
     assert not (tmp_path / "cut" / "result.json").exists()
-    resumed = Run.resume(tmp_path / "cut", DATA).run()
+    seen = []
+    resumed = Run.resume(tmp_path / "cut", DATA).run(progress=lambda step, total, e: seen.append(step))
+    assert seen == [20, 30]  # the bar starts at the resumed step
     assert metrics_of(resumed.run_dir) == metrics_of(whole.run_dir)
     assert resumed.final_returns == whole.final_returns
+    seen.clear()
+    Run.resume(tmp_path / "cut", DATA).run(progress=lambda step, total, e: seen.append(step))
+    assert seen == [30]  # a finished run shows as finished, not as 0 of 30
     config = json.loads((tmp_path / "cut" / "config.json").read_text())
     assert config["data"]["source"]["checksum"] == DATA["source"].checksum()
     assert {"versions", "git_revision", "seed", "algo_config", "train"} <= set(config)
@@ -190,6 +195,25 @@ def test_periodic_phase_runs_before_every_period_start(period):
     expected = list(range(0, 20, period))
     assert np.asarray(state["runs"][: len(expected)]).tolist() == expected
     assert int(state["n"]) == len(expected) and int(state["step"]) == 20
+
+
+@pytest.mark.parametrize("algo", ["mobody", "mopo", "bosa"])
+def test_data_a_pretrained_model_cannot_train_on_is_refused_before_the_run_writes(tmp_path, algo):
+    # 3 target rows leave no holdout for MOBODY's model; 3 pooled rows none for MOPO's; BOSA's
+    # dynamics CVAE needs target rows with a next observation
+    target = synthetic(3, 1)
+    if algo == "bosa":
+        target = dataclasses.replace(target, next_observation_missing=np.ones(3, bool))
+    config = ALGORITHMS[algo].smoke(ALGORITHMS[algo].Config())
+    datasets = {"source": synthetic(400, 0) if algo != "mopo" else synthetic(1, 0), "target": target}
+    with pytest.raises(MobodyError, match="too few|no rows with a real next observation"):
+        Run(tmp_path / "run", algo, TASK, config, FAST, datasets)
+    assert not (tmp_path / "run").exists()
+    # enough rows: constructing the run checks the same way and passes
+    Run(
+        tmp_path / "run", algo, TASK, config, FAST, {"source": synthetic(400, 0), "target": synthetic(100, 1)}
+    )
+    assert not (tmp_path / "run").exists()  # nothing is written before `run`
 
 
 def test_overwrite_replaces_a_run_but_never_a_foreign_directory(tmp_path):

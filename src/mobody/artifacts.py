@@ -34,7 +34,12 @@ Progress = Callable[[dict], None]
 
 @runtime_checkable
 class Artifact(Protocol):
-    """A pretrained model: what determines it, where it is cached, how it is trained and used."""
+    """A pretrained model: what determines it, where it is cached, how it is trained and used.
+
+    An artifact whose `train` refuses some datasets (too few rows for a holdout, other dims) also
+    has `check(datasets)`, raising the same MobodyError: `check_trainable` calls it before a run
+    writes anything. One that trains on any rows has none.
+    """
 
     label: str
     """Short name for messages and progress lines, e.g. "latent dynamics"."""
@@ -188,6 +193,14 @@ def obtain(
         return artifact.train(datasets, progress, checkpoint=checkpoint)
 
     return cached(path, artifact.load, train, artifact.save, retrain, artifact.label, checkpoint)
+
+
+def check_trainable(artifacts: Mapping[str, Artifact], datasets: Mapping[str, Dataset]) -> None:
+    """Refuse (MobodyError), before anything is written, datasets an artifact cannot train on."""
+    for artifact in artifacts.values():
+        check = getattr(artifact, "check", None)
+        if check is not None:
+            check(datasets)
 
 
 def obtain_models(

@@ -300,17 +300,25 @@ def _pretrain_chunk(config: CVAEConfig, state: PretrainState, data: dict, keys: 
     return state, jax.tree.map(jnp.mean, metrics)
 
 
-def pretrain_data(config: CVAEConfig, source: Dataset, target: Dataset) -> dict:
-    """Device arrays the pretraining samples from (dynamics rows: real next observations only)."""
+def check_data(config: CVAEConfig, source: Dataset, target: Dataset) -> None:
+    """Refuse (MobodyError) datasets the CVAEs cannot pretrain on, before anything is written."""
     if source.obs_dim != target.obs_dim or source.act_dim != target.act_dim:
         raise MobodyError(
             f"source and target dims differ: {source.obs_dim}/{source.act_dim} vs"
             f" {target.obs_dim}/{target.act_dim}"
         )
+    if len(source) == 0 or len(target) == 0:
+        raise MobodyError("BOSA's CVAEs need source and target rows; a dataset is empty")
+    mixed = config.dynamics_data == "mixed"
+    if np.all(target.next_observation_missing) or (mixed and np.all(source.next_observation_missing)):
+        raise MobodyError("no rows with a real next observation to fit BOSA's dynamics CVAE on")
+
+
+def pretrain_data(config: CVAEConfig, source: Dataset, target: Dataset) -> dict:
+    """Device arrays the pretraining samples from (dynamics rows: real next observations only)."""
+    check_data(config, source, target)
     target_usable = np.flatnonzero(~target.next_observation_missing)
     source_usable = np.flatnonzero(~source.next_observation_missing)
-    if len(target_usable) == 0 or (config.dynamics_data == "mixed" and len(source_usable) == 0):
-        raise MobodyError("no rows with a real next observation to fit BOSA's dynamics CVAE on")
     data = {
         "source": _device_rows(source, np.arange(len(source))),
         "target": _device_rows(target, np.arange(len(target))),
@@ -366,6 +374,9 @@ class CVAEArtifact:
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
         config = dataclasses.asdict(self.config)
         return pair_model_path("bosa-cvae", CACHE_FORMAT, config, datasets, int(self.seed))
+
+    def check(self, datasets: Mapping[str, Dataset]) -> None:
+        check_data(self.config, datasets["source"], datasets["target"])
 
     def train(self, datasets: Mapping[str, Dataset], progress: Progress | None = None):
         return pretrain(self.config, datasets["source"], datasets["target"], self.seed, progress)

@@ -40,7 +40,7 @@ import orbax.checkpoint as ocp
 from mobody.algos import ALGORITHMS
 from mobody.algos.base import Spec
 from mobody.algos.protocol import from_module
-from mobody.artifacts import Progress, obtain_models
+from mobody.artifacts import Progress, check_trainable, obtain_models
 from mobody.checks import Checked
 from mobody.data.dataset import Dataset
 from mobody.data.store import atomic_path, read_json_object
@@ -487,6 +487,7 @@ class Run:
         first = next(iter(datasets.values()))
         self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps, self.task)
         self.datasets = datasets
+        check_trainable(self.algo.artifacts(algo_config), datasets)  # e.g. too few rows for a holdout
         if train_config.model_mse_transitions and not has_latent_model(self.algo, algo_config):
             raise MobodyError(
                 f"--model-mse-transitions: {algo_name} with this config has no latent dynamics model"
@@ -578,6 +579,9 @@ class Run:
     def _run(self, progress: Callable[[int, int, dict], None] | None) -> RunResult:
         session = self._open()
         try:
+            # a resumed run's bar starts where the run is (a finished one shows as finished)
+            if progress is not None and session.step > 0 and session.evaluations:
+                progress(session.step, self.train_config.steps, session.evaluations[-1])
             chunks: dict[int, Callable] = {}
             while session.step < self.train_config.steps:
                 length = self._next_length(session)
@@ -897,6 +901,13 @@ class SeedGroup:
             session.buffers = None
         chunks: dict[int, Callable] = {}
         n = len(sessions)
+
+        def report():
+            scores = [session.evaluations[-1]["eval_score"] for session in sessions]
+            progress(sessions[0].step, train.steps, {"eval_score": float(np.mean(scores))})
+
+        if progress is not None and sessions[0].step > 0 and all(s.evaluations for s in sessions):
+            report()  # resumed: the bar starts where the seeds are
         while sessions[0].step < train.steps:
             length = first._next_length(sessions[0])
             states = _stack([session.state for session in sessions])
@@ -915,8 +926,7 @@ class SeedGroup:
                 state = jax.tree.map(lambda x, i=i: x[i], new_states)
                 run._advance(session, state, {k: float(v[i]) for k, v in metrics.items()}, length)
             if progress is not None:
-                scores = [session.evaluations[-1]["eval_score"] for session in sessions]
-                progress(sessions[0].step, train.steps, {"eval_score": float(np.mean(scores))})
+                report()
         return [
             run._finish(session.policy, session.state, session.models, session.evaluations, session.timings)
             for run, session in zip(self.runs, sessions, strict=True)

@@ -40,11 +40,16 @@ __all__ = [
 ]
 
 
+def holdout_size(rows: int, ratio: float, cap: int) -> int:
+    """How many of `rows` rows `split_holdout` holds out: min(int(ratio N), cap)."""
+    return min(int(rows * ratio), cap)
+
+
 def split_holdout(
     rows: np.ndarray, ratio: float, cap: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(training rows, holdout rows): a random holdout of min(int(ratio N), cap) rows."""
-    size = min(int(len(rows) * ratio), cap)
+    """(training rows, holdout rows): a random holdout of `holdout_size` rows."""
+    size = holdout_size(len(rows), ratio, cap)
     perm = rng.permutation(len(rows))
     return rows[perm[size:]], rows[perm[:size]]
 

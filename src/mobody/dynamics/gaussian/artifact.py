@@ -18,7 +18,7 @@ from mobody.data.dataset import Dataset
 from mobody.dynamics.gaussian.cache import cache_path, load, save
 from mobody.dynamics.gaussian.config import Config, GaussianInfo
 from mobody.dynamics.gaussian.inference import GaussianDynamics, untrained_dynamics
-from mobody.dynamics.gaussian.training import train_gaussian
+from mobody.dynamics.gaussian.training import check_data, train_gaussian
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +37,9 @@ class GaussianArtifact:
 
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
         return cache_path(self.config, self._source(datasets), datasets["target"], self.seed)
+
+    def check(self, datasets: Mapping[str, Dataset]) -> None:
+        check_data(self.config, self._source(datasets), datasets["target"])
 
     def train(
         self,

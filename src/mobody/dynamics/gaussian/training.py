@@ -19,6 +19,7 @@ from mobody.dynamics.fitting import (
     StepClock,
     batch_indices,
     bootstrap_indices,
+    holdout_size,
     num_batches,
     shuffle_rows,
     split_holdout,
@@ -93,6 +94,20 @@ def pooled_arrays(source: Dataset | None, target: Dataset) -> tuple[np.ndarray, 
     return inputs, targets, n_source, len(rows[-1])
 
 
+def check_data(config: Config, source: Dataset | None, target: Dataset) -> None:
+    """Refuse (MobodyError) datasets the ensemble cannot train on, before anything is written:
+    other dims, or too few pooled rows for the train/holdout split."""
+    if source is not None and (source.obs_dim, source.act_dim) != (target.obs_dim, target.act_dim):
+        raise MobodyError("source and target datasets have different observation or action dims")
+    rows = sum(len(usable_rows(d)) for d in (source, target) if d is not None)
+    held = holdout_size(rows, config.holdout_ratio, config.max_holdout)
+    if held == 0 or rows - held == 0:
+        raise MobodyError(
+            f"{rows} transitions are too few for the dynamics model's train/holdout split"
+            f" ({config.holdout_ratio:g} held out): use more data"
+        )
+
+
 def train_gaussian(
     config: Config,
     source: Dataset | None,
@@ -107,8 +122,7 @@ def train_gaussian(
     `checkpoint` gets every finished epoch; a training started again with the same arguments
     resumes from its saved epoch and returns what an uninterrupted one returns (timings aside).
     """
-    if source is not None and (source.obs_dim, source.act_dim) != (target.obs_dim, target.act_dim):
-        raise ValueError("source and target datasets have different observation or action dims")
+    check_data(config, source, target)
     model = GaussianModel(config, target.obs_dim, target.act_dim)
     rng = np.random.default_rng(seed)
     key = jax.random.PRNGKey(seed)
@@ -117,11 +131,6 @@ def train_gaussian(
     train_rows, hold_rows = split_holdout(
         np.arange(len(inputs)), config.holdout_ratio, config.max_holdout, rng
     )
-    if len(train_rows) == 0 or len(hold_rows) == 0:
-        raise MobodyError(
-            f"{len(inputs)} transitions are too few for the dynamics model's train/holdout split"
-            f" ({config.holdout_ratio:g} held out): use more data"
-        )
     scaler = fit_scaler(inputs[train_rows])
     train_in = standardise(scaler, jnp.asarray(inputs[train_rows]))
     train_out = jnp.asarray(targets[train_rows])

@@ -20,7 +20,7 @@ from mobody.dynamics.latent.cache import cache_path, load, save
 from mobody.dynamics.latent.config import Config, LatentInfo
 from mobody.dynamics.latent.inference import LatentDynamics, make_dynamics
 from mobody.dynamics.latent.model import LatentModel, Params
-from mobody.dynamics.latent.training import train_latent
+from mobody.dynamics.latent.training import check_data, train_latent
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +41,9 @@ class LatentArtifact:
 
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
         return cache_path(self.config, self._source(datasets), datasets["target"], self.seed)
+
+    def check(self, datasets: Mapping[str, Dataset]) -> None:
+        check_data(self.config, datasets.get("source"), datasets["target"])
 
     def train(
         self,

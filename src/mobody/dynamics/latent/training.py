@@ -56,6 +56,7 @@ from mobody.dynamics.fitting import (
     StepClock,
     batch_indices,
     bootstrap_indices,
+    holdout_size,
     num_batches,
     shuffle_rows,
     split_holdout,
@@ -321,6 +322,29 @@ def finetune_start(config: Config, params: Params) -> Params:
     return params
 
 
+def check_data(config: Config, source: Dataset | None, target: Dataset) -> None:
+    """Refuse (MobodyError) datasets this config cannot train on, before anything is written:
+    a missing source, other dims, or too few rows for a domain's train/holdout split."""
+    needs_source = config.train_domains != "target_only"
+    if needs_source and source is None:
+        raise MobodyError(f"train_domains={config.train_domains!r} needs source data")
+    if source is not None and (source.obs_dim, source.act_dim) != (target.obs_dim, target.act_dim):
+        raise MobodyError("source and target datasets have different observation or action dims")
+    domains = [("target", target, config.max_target_holdout, True)]
+    if needs_source:  # the source holdout is only logged, except pretrain_finetune's source phase
+        domains.append(
+            ("source", source, config.max_source_holdout, config.train_domains == "pretrain_finetune")
+        )
+    for name, data, cap, needs_holdout in domains:
+        usable = len(usable_rows(data))
+        held = holdout_size(usable, config.holdout_ratio, cap)
+        if usable - held == 0 or (needs_holdout and held == 0):
+            raise MobodyError(
+                f"{len(data)} {name} rows ({usable} with a next observation) are too few for the dynamics"
+                f" model's train/holdout split ({config.holdout_ratio:g} held out): use more {name} data"
+            )
+
+
 def train_latent(
     config: Config,
     source: Dataset | None,
@@ -338,11 +362,8 @@ def train_latent(
     `checkpoint` gets every finished epoch; a training started again with the same arguments
     resumes from its saved epoch and returns what an uninterrupted one returns (timings aside).
     """
+    check_data(config, source, target)
     needs_source = config.train_domains != "target_only"
-    if needs_source and source is None:
-        raise ValueError(f"train_domains={config.train_domains!r} needs source data")
-    if source is not None and (source.obs_dim, source.act_dim) != (target.obs_dim, target.act_dim):
-        raise ValueError("source and target datasets have different observation or action dims")
     model = LatentModel(config, target.obs_dim, target.act_dim)
     e = config.num_members
     rng = np.random.default_rng(seed)
@@ -352,12 +373,6 @@ def train_latent(
     trg_train, trg_hold = split_holdout(
         usable_rows(target), config.holdout_ratio, config.max_target_holdout, rng
     )
-    if len(trg_hold) == 0 or len(trg_train) == 0:
-        raise MobodyError(
-            f"{len(target)} target rows ({len(usable_rows(target))} with a next observation) are too few"
-            f" for the dynamics model's train/holdout split ({config.holdout_ratio:g} held out): use more"
-            " target data"
-        )
     trg_data, trg_val = device_arrays(target, trg_train), device_arrays(target, trg_hold)
     src_hold = np.zeros(0, dtype=np.int64)
     src_val = src_data = None
@@ -365,8 +380,6 @@ def train_latent(
         src_train, src_hold = split_holdout(
             usable_rows(source), config.holdout_ratio, config.max_source_holdout, rng
         )
-        if len(src_train) == 0:
-            raise ValueError(f"source data too small ({len(source)} rows)")
         src_train = subsample_rows(src_train, config.max_source_rows, rng)
         src_data = device_arrays(source, src_train)
         src_val = device_arrays(source, src_hold) if len(src_hold) else None
@@ -392,8 +405,6 @@ def train_latent(
         union = {k: jnp.concatenate([src_data[k], trg_data[k]]) for k in DATA_FIELDS}
         blocks = [_Block(union, bootstrap_indices(rng, e, len(src_train) + len(trg_train)), "target", 1)]
     else:  # pretrain_finetune
-        if src_val is None:
-            raise ValueError("pretrain_finetune needs a source holdout for its source phase")
         key, phase_key = jax.random.split(key)
         pre_block = _Block(src_data, bootstrap_indices(rng, e, len(src_train)), "source", 1)
         blocks = [_Block(trg_data, bootstrap_indices(rng, e, len(trg_train)), "target", config.target_passes)]
