@@ -141,6 +141,9 @@ def test_dynamics_cli_train_then_eval(tmp_path, monkeypatch, capsys):
     assert main(walker) == 2  # another robot's model: refused before any walker2d data is built
     assert "not its model" in capsys.readouterr().err
     assert not list((tmp_path / "store").rglob("*walker2d*"))
+    friction = [*walker[:3], "--task", "hopper-friction-0.5", "--preset", "smoke"]
+    assert main(friction) == 2  # the same robot, another task's target data: refused by its checksum
+    assert "was trained on other target data than hopper-friction-0.5's smoke data" in capsys.readouterr().err
     assert main([*walker[:3], "--task", TASK, "--preset", "smoke", "--horizon", "5000"]) == 2
     assert "shorter --horizon" in capsys.readouterr().err
 

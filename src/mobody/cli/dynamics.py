@@ -164,7 +164,7 @@ class DynamicsEval:
         if datasets is None:
             datasets = _dynamics_datasets(task, self.preset, self.data)
         target = datasets["target"]
-        if len(info.target_holdout) and max(info.target_holdout) >= len(target):
+        if not info.fits_target(target):
             raise MobodyError(f"{path} was trained on other target data than {task}'s {self.preset} data")
         dynamics = latent.make_dynamics(params, info)
         key = jax.random.PRNGKey(self.seed)

@@ -184,6 +184,20 @@ class LatentInfo:
     """Dataset rows of the target holdout."""
     pretrain_epochs: int = 0
     """Epochs of the source phase of pretrain_finetune."""
+    target_rows: int = 0
+    """Rows of the target dataset it was trained on (0: a file from before this was recorded)."""
+    target_checksum: str = ""
+    """`Dataset.checksum` of that target dataset: `mobody dynamics eval` refuses other target data."""
+
+    def fits_target(self, target) -> bool:
+        """Whether `target` (a `Dataset`) is the target data the model was trained on, or the data
+        a `--target-rows` cut of it came from. A file without a checksum: its holdout rows lie inside."""
+        if not self.target_checksum:
+            return not self.target_holdout or max(self.target_holdout) < len(target)
+        if self.target_rows > len(target):
+            return False
+        trained_on = target if self.target_rows == len(target) else target.first(self.target_rows)
+        return trained_on.checksum() == self.target_checksum
 
     def to_dict(self) -> dict[str, Any]:
         values = dataclasses.asdict(self)

@@ -445,6 +445,8 @@ def train_latent(
         source_holdout=tuple(int(i) for i in src_hold),
         target_holdout=tuple(int(i) for i in trg_hold),
         pretrain_epochs=pretrain_epochs,
+        target_rows=len(target),
+        target_checksum=target.checksum(),
     )
     return result.params, info
 
