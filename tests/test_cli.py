@@ -97,3 +97,24 @@ def test_seeds_out_of_range_are_refused_before_anything_is_written(capsys, tmp_p
     err = capsys.readouterr().err
     assert err.count("mobody: error:") == 4 and "Traceback" not in err and "1,000,000,000" in err
     assert not (tmp_path / "store").exists() and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(
+    ("command", "metavar"),
+    [
+        (["data", "make"], "TASK"),
+        (["data", "import"], "FILE"),
+        (["data", "inspect"], "FILE"),
+        (["data", "validate"], "FILE"),
+        (["envs", "show"], "TASK"),
+        (["bench", "report"], "RESULTS"),
+        (["dynamics", "eval"], "MODEL_OR_RUN"),
+    ],
+)
+def test_positional_arguments_are_named_and_explained_in_help(capsys, command, metavar):
+    with pytest.raises(SystemExit):
+        main([*command, "--help"])
+    text = capsys.readouterr().out
+    usage = text.splitlines()[0].split()
+    assert metavar in usage and "STR" not in usage  # named for what it is, not its type
+    assert "command." not in text  # tyro's field path, shown when a positional has no help text

@@ -201,7 +201,7 @@ class BenchRun:
 class BenchReport:
     """Tables, figures and aggregate statistics of a results directory, as Markdown and HTML."""
 
-    results: tyro.conf.Positional[str]
+    results: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="RESULTS")]
     """Results directory of `mobody bench run`."""
     out: str | None = None
     """Where to write the report (default RESULTS/report)."""

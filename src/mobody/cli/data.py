@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Union
+from typing import Annotated, Union
 
 import numpy as np
 import tyro
@@ -21,7 +21,8 @@ from mobody.errors import MobodyError
 class DataMake:
     """Build a task's source and target datasets locally: train SAC behaviour policies, collect."""
 
-    task: tyro.conf.Positional[str]
+    task: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="TASK")]
+    """The task, e.g. hopper-friction-0.5 (`mobody envs list`)."""
     preset: str = "medium"
     """medium (1M source / 5k target, policies at D4RL/ODRL medium level), demo (medium policies,
     50k source rows), quick (small, minutes) or smoke (random behaviour, for tests)."""
@@ -133,7 +134,7 @@ class DataImport:
     """Import a D4RL or ODRL HDF5 file, or a Minari dataset, into the store (validated, boundaries
     repaired, report shown)."""
 
-    file: tyro.conf.Positional[str | None] = None
+    file: Annotated[tyro.conf.Positional[str | None], tyro.conf.arg(metavar="FILE")] = None
     """The HDF5 file (or give --minari)."""
     task: str = ""
     """Task the data is for (checks dims; names the store entry)."""
@@ -211,7 +212,7 @@ class DataImport:
 class DataExport:
     """Export a dataset of the store (or a mobody HDF5 file) as a local Minari dataset."""
 
-    dataset: tyro.conf.Positional[str]
+    dataset: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="DATASET")]
     """A store name (`mobody data list`: medium-s0, imported, ...) or a mobody HDF5 file."""
     task: str
     """Task of the dataset."""
@@ -302,7 +303,8 @@ class DataList:
 class DataInspect:
     """Sizes, episode returns, observation/action ranges and boundary counts of a dataset file."""
 
-    file: tyro.conf.Positional[str]
+    file: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="FILE")]
+    """The HDF5 file (D4RL, ODRL or mobody layout)."""
     layout: str = "auto"
     """auto, d4rl, odrl or mobody."""
     json: bool = False
@@ -351,7 +353,8 @@ class DataInspect:
 class DataValidate:
     """Check a dataset file against a task: keys, shapes, dims, finiteness, bounds, boundaries."""
 
-    file: tyro.conf.Positional[str]
+    file: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="FILE")]
+    """The HDF5 file to check."""
     task: str
     """Task whose dims and bounds the data must match (and, in a mobody file, its robot)."""
     domain: str | None = None

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Literal, Union
+from typing import Annotated, Literal, Union
 
 import numpy as np
 import tyro
@@ -95,7 +95,7 @@ class DynamicsTrain:
 class DynamicsEval:
     """One-step MSE on the held-out target rows and open-loop rollout MSE along target episodes."""
 
-    model: tyro.conf.Positional[str]
+    model: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="MODEL_OR_RUN")]
     """A cached model file (`mobody dynamics train` prints it) or a MOBODY run directory."""
     task: str | None = None
     """Task of the model (read from the run directory when given one)."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Union
+from typing import Annotated, Union
 
 import numpy as np
 import tyro
@@ -80,7 +80,8 @@ class EnvsList:
 class EnvsShow:
     """Show the compiled model parameters of a task's target robot that differ from its source."""
 
-    task: tyro.conf.Positional[str]
+    task: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="TASK")]
+    """The task, e.g. hopper-friction-0.5 (`mobody envs list`)."""
     xml: bool = False
     """Print the target robot's MJCF instead."""
 
