@@ -202,6 +202,23 @@ def test_import_records_task_and_domain(tmp_path):
     assert dataset.metadata["task"] == HOPPER and dataset.metadata["domain"] == "target"
 
 
+@pytest.mark.parametrize("layout", ["d4rl", "odrl"])
+def test_clip_actions_clips_what_is_otherwise_refused_and_counts_the_rows(tmp_path, layout):
+    arrays = (d4rl_arrays if layout == "d4rl" else odrl_arrays)([(6, True, False)], dim=11, act_dim=3)
+    arrays["actions"][1, 0], arrays["actions"][4] = 1.25, -3.0  # as D4RL's unclipped Adroit files
+    path = write_h5(tmp_path / "a.hdf5", **arrays)
+    with pytest.raises(DatasetError, match="outside \\[-1, 1\\] at row 1 .* 2 such rows; .*--clip-actions"):
+        load_hdf5(path, layout, task=HOPPER)
+    dataset = load_hdf5(path, layout, task=HOPPER, clip_actions=True)
+    assert dataset.metadata["import"]["clipped_action_rows"] == 2
+    expected = np.clip(arrays["actions"], -1, 1)
+    np.testing.assert_array_equal(dataset.actions, expected[: len(dataset)])
+    saved = tmp_path / "m.hdf5"
+    save_hdf5(dataset, saved)
+    with pytest.raises(DatasetError, match="a mobody file is never clipped"):
+        load_hdf5(saved, clip_actions=True)
+
+
 # --- ant observations ---
 
 
@@ -539,6 +556,11 @@ def test_episodes_to_dataset():
         "domain": "source",
         "import": {"episodes": 3, "unfinished_episodes": 1},
     }
+    episodes[1].actions = np.array([[0.5], [1.5]])  # outside: refused, or clipped when asked
+    with pytest.raises(DatasetError, match="outside"):
+        episodes_to_dataset(episodes)
+    clipped = episodes_to_dataset(episodes, clip_actions=True)
+    assert clipped.actions[4, 0] == 1.0 and clipped.metadata["import"]["clipped_action_rows"] == 1
 
 
 def test_episodes_need_one_more_observation_than_actions():

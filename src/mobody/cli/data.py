@@ -152,6 +152,9 @@ class DataImport:
     minari: str | None = None
     """A Minari dataset id to import instead of a file (local, or downloaded where Minari can;
     needs the minari extra)."""
+    clip_actions: bool = False
+    """Clip actions into [-1, 1] instead of refusing rows outside (D4RL's unclipped Adroit files,
+    e.g. pen-cloned, go beyond them); the report says how many rows changed."""
 
     def run(self) -> int:
         import json
@@ -180,7 +183,7 @@ class DataImport:
         path = store.dataset_path(task.name, task.robot, self.domain, self.name)
         self._check_replaceable(path)  # before the (long) load: a refused import reads nothing
         if self.minari is not None:
-            dataset = load_minari(self.minari, task.name, self.domain)
+            dataset = load_minari(self.minari, task.name, self.domain, self.clip_actions)
         else:
             dataset = load_hdf5(
                 self.file,
@@ -188,6 +191,7 @@ class DataImport:
                 task=task.name,
                 domain=self.domain,
                 max_episode_steps=self.max_episode_steps,
+                clip_actions=self.clip_actions,
             )
         dataset.metadata["dataset_name"] = self.name
         with store.entry_lock(path):

@@ -38,6 +38,7 @@ from mobody.data.validate import (
     DatasetError,
     check_domain,
     check_flag_values,
+    clip_action_rows,
     resolve_task,
     unmarked_boundaries,
     validate,
@@ -83,6 +84,7 @@ def load_hdf5(
     ant_obs_dim: int | None = None,
     task: str | None = None,
     domain: str | None = None,
+    clip_actions: bool = False,
 ) -> Dataset:
     """Read a mobody, D4RL or ODRL file into a validated `Dataset` (see the module docstring).
 
@@ -95,6 +97,9 @@ def load_hdf5(
     gets its time-limit ends; `None` takes the task robot's `imported_episode_steps` (pen 100,
     door 200, locomotion 1000), or 1000 without a task; an explicit value wins. The import report
     records the value used (`max_episode_steps`, None when the file has `timeouts`).
+
+    `clip_actions` clips a D4RL/ODRL file's actions into [-1, 1] (else rows outside are refused);
+    the report records how many rows it changed (`clipped_action_rows`).
     """
     if layout not in LAYOUTS:
         raise DatasetError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}")
@@ -109,6 +114,8 @@ def load_hdf5(
         with h5py.File(path, "r") as f:
             layout = _pick_layout(f, layout, source)
             if layout == "mobody":
+                if clip_actions:
+                    raise DatasetError("a mobody file is never clipped: its actions are its own", source)
                 dataset = _load_mobody(f, source)
                 validate(dataset, spec, source, domain)
                 return dataset
@@ -136,6 +143,8 @@ def load_hdf5(
             "obs_sliced": sliced,
         },
     }
+    if clip_actions:
+        dataset.metadata["import"]["clipped_action_rows"] = clip_action_rows(dataset)
     if spec is not None:
         dataset.metadata["task"] = spec.name
     if domain is not None:

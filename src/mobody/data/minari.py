@@ -12,18 +12,26 @@ from typing import Any
 import numpy as np
 
 from mobody.data.dataset import Dataset
-from mobody.data.validate import DatasetError, check_domain, check_flag_values, resolve_task, validate
+from mobody.data.validate import (
+    DatasetError,
+    check_domain,
+    check_flag_values,
+    clip_action_rows,
+    resolve_task,
+    validate,
+)
 from mobody.errors import MobodyError
 
 EPISODE_FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
 
 
 def episodes_to_dataset(
-    episodes: Iterable[Any], task: str | None = None, domain: str | None = None
+    episodes: Iterable[Any], task: str | None = None, domain: str | None = None, clip_actions: bool = False
 ) -> Dataset:
     """A validated `Dataset` from Minari `EpisodeData` objects or dicts with the same fields.
 
     An episode that ends neither terminated nor truncated (collection stopped) ends as a timeout.
+    `clip_actions` clips the actions into [-1, 1] (the report's `clipped_action_rows`).
     """
     spec = resolve_task(task)
     check_domain(domain)
@@ -54,6 +62,8 @@ def episodes_to_dataset(
         dataset.metadata["task"] = spec.name
     if domain is not None:
         dataset.metadata["domain"] = domain
+    if clip_actions:
+        dataset.metadata["import"]["clipped_action_rows"] = clip_action_rows(dataset)
     validate(dataset, spec)
     return dataset
 
@@ -127,9 +137,11 @@ def _check_env_spec(dataset_id: str, saved: dict, task: str | None, domain: str 
         )
 
 
-def load_minari(dataset_id: str, task: str | None = None, domain: str | None = None) -> Dataset:
+def load_minari(
+    dataset_id: str, task: str | None = None, domain: str | None = None, clip_actions: bool = False
+) -> Dataset:
     """A Minari dataset (local, else downloaded where Minari can) as a validated `Dataset`; needs
-    the optional `minari` package."""
+    the optional `minari` package. `clip_actions` as in `episodes_to_dataset`."""
     resolve_task(task)  # fail on a bad task or domain before a download
     check_domain(domain)
     minari = _minari()
@@ -140,7 +152,7 @@ def load_minari(dataset_id: str, task: str | None = None, domain: str | None = N
     env_spec = getattr(source, "env_spec", None)
     if str(getattr(env_spec, "id", "")).startswith("mobody/"):  # one of ours: kwargs task, domain
         _check_env_spec(dataset_id, dict(getattr(env_spec, "kwargs", None) or {}), task, domain)
-    dataset = episodes_to_dataset(source.iterate_episodes(), task, domain)
+    dataset = episodes_to_dataset(source.iterate_episodes(), task, domain, clip_actions)
     dataset.metadata["minari_id"] = dataset_id
     return dataset
 

@@ -159,13 +159,21 @@ def _check_finite(name: str, array: np.ndarray, source: str | os.PathLike | None
         raise DatasetError(f"{name!r} has NaN or inf at row {bad[0]} ({len(bad)} such rows)", source)
 
 
+def clip_action_rows(dataset: Dataset) -> int:
+    """Clip the actions into [-1, 1] in place (D4RL's unclipped Adroit files, e.g. pen-cloned, go
+    beyond them); the number of rows that had an action outside."""
+    outside = int((np.abs(dataset.actions).max(axis=1) > ACTION_BOUND).sum())
+    np.clip(dataset.actions, -ACTION_BOUND, ACTION_BOUND, out=dataset.actions)
+    return outside
+
+
 def _check_action_bounds(actions: np.ndarray, source: str | os.PathLike | None) -> None:
     outside = np.abs(actions).max(axis=1) > ACTION_BOUND + ACTION_TOLERANCE
     if outside.any():
         bad = np.flatnonzero(outside)
         raise DatasetError(
             f"'actions' outside [-1, 1] at row {bad[0]} (max |a| {np.abs(actions[bad[0]]).max():.6g};"
-            f" {len(bad)} such rows)",
+            f" {len(bad)} such rows; `mobody data import --clip-actions` clips them)",
             source,
         )
 
