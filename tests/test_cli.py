@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -118,3 +119,26 @@ def test_positional_arguments_are_named_and_explained_in_help(capsys, command, m
     usage = text.splitlines()[0].split()
     assert metavar in usage and "STR" not in usage  # named for what it is, not its type
     assert "command." not in text  # tyro's field path, shown when a positional has no help text
+
+
+def test_overwrite_keeps_the_old_run_when_the_new_one_is_refused(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    run = tmp_path / "run"
+    run.mkdir()
+    old = json.dumps({"algo": "td3bc", "task": "hopper-friction-0.5", "algo_config": {}, "train": {}})
+    (run / "config.json").write_text(old)
+    (run / "metrics.jsonl").write_text("")
+    base = ["train", "--algo", "mobody", "--task", "hopper-friction-0.5", "--preset", "smoke", "--overwrite"]
+    # 3 target rows leave MOBODY's dynamics model no holdout: refused after the data is built,
+    # before the previous run is removed
+    assert main([*base, "--target-rows", "3", "--out", str(run)]) == 2
+    assert "too few for the dynamics model's train/holdout split" in capsys.readouterr().err
+    assert (run / "config.json").read_text() == old and (run / "metrics.jsonl").exists()
+    assert main([*base, "--target-rows", "3", "--seeds", "0,1", "--out", str(tmp_path / "group")]) == 2
+    assert not (tmp_path / "group").exists()  # no seed's directory is made
+    blocked = tmp_path / "file"
+    blocked.write_text("mine")
+    assert (
+        main(["train", "--algo", "td3bc", "--task", "hopper-friction-0.5", "--out", str(blocked / "r")]) == 2
+    )
+    assert "cannot be made" in capsys.readouterr().err and blocked.read_text() == "mine"

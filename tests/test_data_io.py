@@ -217,6 +217,9 @@ def test_clip_actions_clips_what_is_otherwise_refused_and_counts_the_rows(tmp_pa
     save_hdf5(dataset, saved)
     with pytest.raises(DatasetError, match="a mobody file is never clipped"):
         load_hdf5(saved, clip_actions=True)
+    arrays["actions"][2, 1] = np.inf  # never made a bound: refused as without the option
+    with pytest.raises(DatasetError, match="'actions' has NaN or inf at row 2"):
+        load_hdf5(write_h5(tmp_path / "inf.hdf5", **arrays), layout, task=HOPPER, clip_actions=True)
 
 
 # --- ant observations ---
@@ -561,6 +564,9 @@ def test_episodes_to_dataset():
         episodes_to_dataset(episodes)
     clipped = episodes_to_dataset(episodes, clip_actions=True)
     assert clipped.actions[4, 0] == 1.0 and clipped.metadata["import"]["clipped_action_rows"] == 1
+    misshapen = [{**episodes[0], "actions": np.zeros(3)}]  # 1-D: the one-line error, clipping or not
+    with pytest.raises(DatasetError, match="expected 2-D"):
+        episodes_to_dataset(misshapen, clip_actions=True)
 
 
 def test_episodes_need_one_more_observation_than_actions():

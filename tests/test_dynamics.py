@@ -550,13 +550,15 @@ def replay_early_stopping(history, threshold, patience, max_epochs):
 
 def test_a_model_knows_the_target_data_it_was_trained_on(trained):
     _, info = trained
-    assert info.target_rows == len(TARGET) and info.fits_target(TARGET)
-    assert not info.fits_target(TARGET.first(150))  # fewer rows
-    assert not info.fits_target(linear_system(200, seed=2, action_gain=1.5))  # other rows, same size
+    assert info.target_rows == len(TARGET) and info.trained_target(TARGET) is TARGET
+    assert info.trained_target(TARGET.first(150)) is None  # fewer rows
+    assert info.trained_target(linear_system(200, seed=2, action_gain=1.5)) is None  # other rows
     cut = dataclasses.replace(info, target_rows=150, target_checksum=TARGET.first(150).checksum())
-    assert cut.fits_target(TARGET)  # trained with --target-rows 150 on this data
+    rows = cut.trained_target(TARGET)  # trained with --target-rows 150 on this data: those rows
+    assert len(rows) == 150 and rows.checksum() == TARGET.first(150).checksum()
     older = dataclasses.replace(info, target_rows=0, target_checksum="")  # a file without a checksum
-    assert older.fits_target(TARGET) and not older.fits_target(TARGET.first(max(info.target_holdout)))
+    assert older.trained_target(TARGET) is TARGET
+    assert older.trained_target(TARGET.first(max(info.target_holdout))) is None
 
 
 def test_training_restores_snapshots_and_picks_elites(trained):

@@ -95,8 +95,10 @@ def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
         interrupted.run(progress=stop_after_20)
     assert not (tmp_path / "cut" / "result.json").exists()
     seen = []
-    resumed = Run.resume(tmp_path / "cut", DATA).run(progress=lambda step, total, e: seen.append(step))
-    assert seen == [20, 30]  # the bar starts at the resumed step
+    resumed = Run.resume(tmp_path / "cut", DATA).run(
+        progress=lambda step, total, e: seen.append((step, e.get("resumed", False)))
+    )
+    assert seen == [(20, True), (30, False)]  # the bar starts at the resumed step
     assert metrics_of(resumed.run_dir) == metrics_of(whole.run_dir)
     assert resumed.final_returns == whole.final_returns
     seen.clear()

@@ -571,7 +571,10 @@ class Run:
         return self.algo.attach(self.config, self.spec, state, models), step
 
     def run(self, progress: Callable[[int, int, dict], None] | None = None) -> RunResult:
-        """Train to the end (from the last checkpoint that restores); one process per run directory."""
+        """Train to the end (from the last checkpoint that restores); one process per run directory.
+
+        `progress(step, total, evaluation)` after every chunk, and once before the first chunk of
+        a resumed run, its evaluation marked `"resumed": True` (no training time has passed)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with exclusive_lock(self.run_dir / RUN_LOCK, f"run directory {self.run_dir}"):
             return self._run(progress)
@@ -581,7 +584,7 @@ class Run:
         try:
             # a resumed run's bar starts where the run is (a finished one shows as finished)
             if progress is not None and session.step > 0 and session.evaluations:
-                progress(session.step, self.train_config.steps, session.evaluations[-1])
+                progress(session.step, self.train_config.steps, session.evaluations[-1] | {"resumed": True})
             chunks: dict[int, Callable] = {}
             while session.step < self.train_config.steps:
                 length = self._next_length(session)
@@ -902,12 +905,12 @@ class SeedGroup:
         chunks: dict[int, Callable] = {}
         n = len(sessions)
 
-        def report():
+        def report(**marks):
             scores = [session.evaluations[-1]["eval_score"] for session in sessions]
-            progress(sessions[0].step, train.steps, {"eval_score": float(np.mean(scores))})
+            progress(sessions[0].step, train.steps, {"eval_score": float(np.mean(scores)), **marks})
 
         if progress is not None and sessions[0].step > 0 and all(s.evaluations for s in sessions):
-            report()  # resumed: the bar starts where the seeds are
+            report(resumed=True)  # the bar starts where the seeds are
         while sessions[0].step < train.steps:
             length = first._next_length(sessions[0])
             states = _stack([session.state for session in sessions])
@@ -1070,6 +1073,10 @@ def check_run_dir(path: Path, overwrite: bool) -> bool:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise MobodyError(f"{path} is a file, not a run directory")
+    if not path.exists():  # made only after the data is built: refuse now what could not be made
+        parent = next(p for p in path.absolute().parents if p.exists())
+        if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+            raise MobodyError(f"{path} cannot be made: {parent} is not a writable directory")
     if path.exists() and any(entry.name != RUN_LOCK for entry in path.iterdir()):
         foreign = _foreign_entries(path)
         if foreign or not _is_run_config(path / "config.json"):

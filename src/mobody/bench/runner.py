@@ -288,7 +288,7 @@ def prepare(
     cell trains on), once; the dataset pair names and the datasets of each task."""
     import contextlib
 
-    from mobody.artifacts import obtain
+    from mobody.artifacts import check_trainable, obtain
     from mobody.data.make import training_datasets
     from mobody.data.store import pair_name
     from mobody.progress import epoch_lines, phase_bars
@@ -303,10 +303,17 @@ def prepare(
             datasets = training_datasets(task, options.data_preset, 0, options.data, reporter=reporter)
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
-        for cell in (c for c in cells if c.task == task):
-            rows = run_datasets(
+        task_cells = [c for c in cells if c.task == task]
+        rows_of = {
+            cell: run_datasets(
                 datasets, train_config(cell, options, config_of(cell))
-            )  # refused here if too few rows
+            )  # too few rows: refused
+            for cell in task_cells
+        }
+        for cell in task_cells:  # data a model cannot train on: refused before any (long) training
+            check_trainable(ALGORITHMS[cell.algo].artifacts(config_of(cell)), rows_of[cell])
+        for cell in task_cells:
+            rows = rows_of[cell]
             for artifact in ALGORITHMS[cell.algo].artifacts(config_of(cell)).values():
                 path = artifact.cache_path(rows)
                 if path in done:

@@ -163,8 +163,8 @@ class DynamicsEval:
             )  # checked before any data is built for the task
         if datasets is None:
             datasets = _dynamics_datasets(task, self.preset, self.data)
-        target = datasets["target"]
-        if not info.fits_target(target):
+        target = info.trained_target(datasets["target"])  # a --target-rows model: its rows only
+        if target is None:
             raise MobodyError(f"{path} was trained on other target data than {task}'s {self.preset} data")
         dynamics = latent.make_dynamics(params, info)
         key = jax.random.PRNGKey(self.seed)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from pathlib import Path
 from typing import Annotated, Literal
@@ -119,7 +118,9 @@ class TrainOptions:
                 import time
 
                 now = time.perf_counter()
-                if started["time"] is None:
+                if evaluation.get("resumed"):  # where a resumed run starts; as for a fresh run, the
+                    speed = ""  # clock starts after the first chunk, so compiling is not counted
+                elif started["time"] is None:
                     started["time"], started["step"] = now, step
                     speed = ""
                 else:
@@ -185,13 +186,26 @@ class TrainOptions:
         for option in options:  # refused before anything is built or written
             option._out_dir(check_only=True)
         loaded: dict = {}  # seeds that train on the same dataset pair share one copy of it
-        return [option.fresh_run(loaded) for option in options]
+        runs = [option.new_run(loaded) for option in options]  # all checked before any is written
+        return [option.claim(run) for option, run in zip(options, runs, strict=True)]
 
     def fresh_run(self, loaded: dict | None = None):
-        """A fresh run of these options (`loaded`: datasets already loaded, by what names them)."""
+        """A fresh run of these options, its directory made (or a previous run there removed, with
+        --overwrite) only once the run and its data have passed every check."""
+        return self.claim(self.new_run(loaded))
+
+    def claim(self, run):
+        from mobody.train import fresh_run_dir
+
+        fresh_run_dir(run.run_dir, self.overwrite)
+        return run
+
+    def new_run(self, loaded: dict | None = None):
+        """The `Run` of these options (`loaded`: datasets already loaded, by what names them);
+        writes nothing but the datasets a run builds in the store."""
         from mobody.data.make import training_datasets
         from mobody.envs import get_task
-        from mobody.train import PRESETS, Run, fresh_run_dir
+        from mobody.train import PRESETS, Run
 
         if self.algo is None or self.task is None:
             raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
@@ -209,24 +223,17 @@ class TrainOptions:
             model_mse_transitions=self.model_mse_transitions,
         )
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
-        out = self._out_dir()
-        existed = out.exists()
-        fresh_run_dir(out, self.overwrite)  # refused before any dataset is built
-        try:
-            data_seed = self.seed if self.preset == "smoke" else 0
-            which = (task.name, preset.data, data_seed, self.data)
-            loaded = {} if loaded is None else loaded
-            if which not in loaded:
-                loaded[which] = training_datasets(*which)
-            datasets = loaded[which]
-            return Run(
-                out, self.algo, task.name, algo_config, train_config, datasets, None, self.artifact_progress
-            )
-        except BaseException:
-            if not existed:  # refused (or interrupted) before the run began: no empty directory left
-                with contextlib.suppress(OSError):
-                    out.rmdir()  # only an empty one: nothing else was written there yet
-            raise
+        out = self._out_dir(check_only=True)  # refused before any dataset is built
+        data_seed = self.seed if self.preset == "smoke" else 0
+        which = (task.name, preset.data, data_seed, self.data)
+        loaded = {} if loaded is None else loaded
+        if which not in loaded:
+            loaded[which] = training_datasets(*which)
+        datasets = loaded[which]
+        # refuses data a pretrained model cannot train on; writes nothing
+        return Run(
+            out, self.algo, task.name, algo_config, train_config, datasets, None, self.artifact_progress
+        )
 
     def _out_dir(self, check_only: bool = False) -> Path:
         """The run directory; `check_only`: refuse one that holds something else, write nothing."""

@@ -144,7 +144,7 @@ def load_hdf5(
         },
     }
     if clip_actions:
-        dataset.metadata["import"]["clipped_action_rows"] = clip_action_rows(dataset)
+        dataset.metadata["import"]["clipped_action_rows"] = clip_action_rows(dataset, source)
     if spec is not None:
         dataset.metadata["task"] = spec.name
     if domain is not None:

@@ -159,9 +159,12 @@ def _check_finite(name: str, array: np.ndarray, source: str | os.PathLike | None
         raise DatasetError(f"{name!r} has NaN or inf at row {bad[0]} ({len(bad)} such rows)", source)
 
 
-def clip_action_rows(dataset: Dataset) -> int:
+def clip_action_rows(dataset: Dataset, source: str | os.PathLike | None = None) -> int:
     """Clip the actions into [-1, 1] in place (D4RL's unclipped Adroit files, e.g. pen-cloned, go
-    beyond them); the number of rows that had an action outside."""
+    beyond them); the number of rows that had an action outside. Misshapen or non-finite data is
+    refused first, as `validate` would (a NaN or inf action is never made a bound)."""
+    _check_structure(dataset, source)
+    _check_finite("actions", dataset.actions, source)
     outside = int((np.abs(dataset.actions).max(axis=1) > ACTION_BOUND).sum())
     np.clip(dataset.actions, -ACTION_BOUND, ACTION_BOUND, out=dataset.actions)
     return outside

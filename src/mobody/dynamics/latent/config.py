@@ -189,15 +189,18 @@ class LatentInfo:
     target_checksum: str = ""
     """`Dataset.checksum` of that target dataset: `mobody dynamics eval` refuses other target data."""
 
-    def fits_target(self, target) -> bool:
-        """Whether `target` (a `Dataset`) is the target data the model was trained on, or the data
-        a `--target-rows` cut of it came from. A file without a checksum: its holdout rows lie inside."""
+    def trained_target(self, target):
+        """The target data the model was trained on, from `target` (a `Dataset`): `target` itself,
+        or its first `target_rows` when it was trained on a `--target-rows` cut of it; None if it
+        was trained on other data. A file without a checksum (written before it was recorded):
+        `target`, when its holdout rows lie inside."""
         if not self.target_checksum:
-            return not self.target_holdout or max(self.target_holdout) < len(target)
+            inside = not self.target_holdout or max(self.target_holdout) < len(target)
+            return target if inside else None
         if self.target_rows > len(target):
-            return False
+            return None
         trained_on = target if self.target_rows == len(target) else target.first(self.target_rows)
-        return trained_on.checksum() == self.target_checksum
+        return trained_on if trained_on.checksum() == self.target_checksum else None
 
     def to_dict(self) -> dict[str, Any]:
         values = dataclasses.asdict(self)
