@@ -194,6 +194,8 @@ def policy_phase(args, report: dict, datasets: dict, runs_root: Path, deadline: 
     began = time.perf_counter()
 
     def on_chunk(step: int, total: int, evaluation: dict) -> None:
+        if evaluation.get("resumed"):  # where a continued run starts, before any chunk: no rate
+            return
         chunks.append((step, time.perf_counter()))
         print(f"policy step {step}/{total}: mean score {evaluation['eval_score']:.1f}", flush=True)
         if time.perf_counter() >= deadline and step < total:
