@@ -25,6 +25,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import typing
@@ -1068,15 +1069,20 @@ def _is_run_config(path: Path) -> bool:
 
 
 def check_run_dir(path: Path, overwrite: bool) -> bool:
-    """Refuse `path` as a new run's directory unless it is absent, empty, or (with `overwrite`) a
-    previous run; whether there is a previous run to remove. Reads only."""
+    """Refuse `path` as a new run's directory unless it is absent (and can be made), empty, or
+    (with `overwrite`) a previous run; whether there is a previous run to remove. Leaves nothing
+    behind (an absent path's parent is probed with a directory made and removed at once)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise MobodyError(f"{path} is a file, not a run directory")
     if not path.exists():  # made only after the data is built: refuse now what could not be made
         parent = next(p for p in path.absolute().parents if p.exists())
-        if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-            raise MobodyError(f"{path} cannot be made: {parent} is not a writable directory")
+        try:  # a directory made and removed at once: permissions, read-only and special file systems
+            os.rmdir(tempfile.mkdtemp(prefix=".mobody-probe-", dir=parent))
+        except OSError as error:
+            raise MobodyError(
+                f"{path} cannot be made: {parent} is not a writable directory ({error.strerror})"
+            ) from None
     if path.exists() and any(entry.name != RUN_LOCK for entry in path.iterdir()):
         foreign = _foreign_entries(path)
         if foreign or not _is_run_config(path / "config.json"):
