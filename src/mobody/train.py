@@ -1103,8 +1103,9 @@ def fresh_run_dir(path: Path, overwrite: bool) -> Path:
     path = Path(path)
     if check_run_dir(path, overwrite):
         with exclusive_lock(path / RUN_LOCK, f"run directory {path}"):  # never under a live run
+            check_run_dir(path, overwrite)  # again under the lock: nothing was added since
             for entry in path.iterdir():
                 if entry.name != RUN_LOCK:
                     shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
-    path.mkdir(parents=True, exist_ok=True)  # an --out that cannot be made fails here, before any data
+    path.mkdir(parents=True, exist_ok=True)  # `check_run_dir` probed that it can be made
     return path

@@ -304,13 +304,9 @@ def prepare(
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
         task_cells = [c for c in cells if c.task == task]
-        rows_of = {
-            cell: run_datasets(
-                datasets, train_config(cell, options, config_of(cell))
-            )  # too few rows: refused
-            for cell in task_cells
-        }
-        for cell in task_cells:  # data a model cannot train on: refused before any (long) training
+        rows_of = {}
+        for cell in task_cells:  # every cell's data checked before any (long) model training
+            rows_of[cell] = run_datasets(datasets, train_config(cell, options, config_of(cell)))
             check_trainable(ALGORITHMS[cell.algo].artifacts(config_of(cell)), rows_of[cell])
         for cell in task_cells:
             rows = rows_of[cell]
