@@ -211,6 +211,22 @@ def test_iql_actor_weights_are_clipped_exponential_advantages():
     _, metrics = iql.actor_step(config, SPEC, state, rows, advantage)
     expected = np.minimum(np.exp(3.0 * np.asarray(advantage)), 100.0).mean()
     assert float(metrics["weight"]) == pytest.approx(expected, rel=1e-5)
+    adroit = iql.for_task(config, "pen-broken-joint-easy")  # ODRL's config/adroit/iql: beta 0.5
+    _, metrics = iql.actor_step(adroit, SPEC, state, rows, advantage)
+    expected = np.minimum(np.exp(0.5 * np.asarray(advantage)), 100.0).mean()
+    assert float(metrics["weight"]) == pytest.approx(expected, rel=1e-5)
+
+
+def test_iql_temperature_is_the_tasks_unless_given():
+    assert iql.Config().temperature is None
+    assert iql.for_task(iql.Config(), "halfcheetah-gravity-5.0").temperature == 3.0
+    assert iql.for_task(iql.Config(), "door-shrink-finger-hard").temperature == 0.5
+    given = iql.Config(temperature=1.5)
+    assert iql.for_task(given, "pen-broken-joint-easy") is given
+    resolved = iql.for_task(iql.Config(), "pen-broken-joint-easy")
+    assert iql.for_task(resolved, "halfcheetah-gravity-5.0") is resolved  # a resolved config stays
+    # ODRL's DARA runs its IQL at 3.0 on Adroit too; SRPO shares DARA's backbone
+    assert dara.Config().iql.temperature == srpo.Config().iql.temperature == 3.0
 
 
 def with_model_rows(state, rows: int = 16):

@@ -289,12 +289,12 @@ def test_loss_terms_match_numpy(domain):
     )
     assert float(loss) == pytest.approx(expected_a3, rel=1e-4)
 
-    # the code published with the paper (D24): the encoder loss is 0.01 x 5e-5 x sum ||W||^2
+    # the code published with the paper (D24): the encoder loss is 0.01 x 5e-5 x sum ||W||^2 / 2
     published = LatentModel(variant_config("encoder_2025", TINY), OBS, ACT)
     loss, metrics = BATCH_LOSS(published, params, batch, noise, domain)
     kernels = [np.asarray(leaf, np.float64) for path, leaf in jax.tree_util.tree_leaves_with_path(params)
                if path[-1].key == "kernel"]  # fmt: skip
-    decay = 0.01 * 5e-5 * sum(float((k**2).sum()) for k in kernels)  # summed over members too
+    decay = 0.01 * 5e-5 * 0.5 * sum(float((k**2).sum()) for k in kernels)  # summed over members too
     expected_2025 = expected["transition"].sum() + w_r * expected["reward"].sum() + w_e * decay
     assert float(loss) == pytest.approx(expected_2025, rel=1e-4)
     assert float(metrics["encoder"]) == pytest.approx(decay, rel=1e-4)
@@ -309,6 +309,8 @@ def test_encoder_forms_are_named_variants_and_keep_old_cache_keys():
     assert variant_config("encoder_2025").encoder_loss == "decay_2025"
     assert "encoder_form" not in key_config(Config())  # models cached before the option keep their key
     assert key_config(variant_config("encoder_2025"))["encoder_form"] == "decay_2025"
+    assert key_config(variant_config("encoder_2025"))["decay_2025_form"] == 2  # the authors' 1/2 form
+    assert "decay_2025_form" not in key_config(variant_config("no_cycle_paper"))
     with pytest.raises(MobodyError, match="encoder_form"):
         Config(encoder_form="sideways")
     with pytest.raises(MobodyError, match="cycle_loss"):
@@ -673,6 +675,15 @@ def test_a_source_pass_leaves_the_target_encoder_and_its_adam_state_alone(traine
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert int(new_opt["action_source"][0].count) == int(new_opt["encoder"][0].count) == 15
     assert np.isfinite(float(metrics["loss"]))
+
+    # the 2025 code's decay covers every layer: there the target encoder moves on a source pass
+    published = pass_model(LatentModel(variant_config("encoder_2025", TINY), OBS, ACT))
+    decayed, decayed_opt, _ = train_passes(
+        published, params, opt_state, data, order, jax.random.PRNGKey(1), "source", 1
+    )
+    moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
+                         params["action_target"], decayed["action_target"])  # fmt: skip
+    assert max(jax.tree.leaves(moved)) > 0 and int(decayed_opt["action_target"][0].count) == 15
 
 
 def test_finetune_starts_the_target_action_encoder_from_the_source_one():

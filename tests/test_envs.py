@@ -408,3 +408,29 @@ def test_check_finds_the_hopper_friction_no_op():
     assert not report.failures
     assert report.identical_dynamics == [["hopper-friction-0.1", "hopper-friction-0.5"]]
     assert "same dynamics" in envs.get_task("hopper-friction-0.1").note
+
+
+@pytest.mark.parametrize(
+    "task,domain,kwargs",
+    [
+        ("hopper-gravity-2.0", "target", {}),
+        ("halfcheetah-morph-thigh-hard", "target", {}),
+        ("walker2d-friction-0.5", "source", {}),
+        ("ant-gravity-0.5", "target", {"ant_obs_dim": 111}),
+    ],
+)
+def test_a_shifted_env_pickles_into_the_same_robot(task, domain, kwargs):
+    """Gymnasium's EzPickle would pass v5's arguments by position, which our classes do not take:
+    they record theirs by name, so a pickled env (a worker process, a saved object) is the same."""
+    import pickle
+
+    env = envs.make(task, domain, **kwargs).unwrapped
+    copy = pickle.loads(pickle.dumps(env))
+    assert type(copy) is type(env) and copy.observation_space == env.observation_space
+    np.testing.assert_array_equal(copy.model.opt.gravity, env.model.opt.gravity)
+    np.testing.assert_array_equal(copy.model.geom_friction, env.model.geom_friction)
+    np.testing.assert_array_equal(copy.model.geom_size, env.model.geom_size)
+    first, second = env.reset(seed=3)[0], copy.reset(seed=3)[0]
+    np.testing.assert_array_equal(first, second)
+    action = np.full(env.action_space.shape, 0.3)
+    np.testing.assert_array_equal(env.step(action)[0], copy.step(action)[0])

@@ -218,6 +218,31 @@ def test_scanned_chunk_with_rollouts_equals_step_by_step():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
+def test_a_chunk_off_the_period_grid_refreshes_on_the_grid():
+    """A chunk whose length is a multiple of the period but which starts between refreshes (the
+    last chunk of `--steps 12000 --eval-every 7000` starts at 7000) refreshes at the period's
+    multiples, not at its own start."""
+    from mobody.train import make_chunk, make_step, periodic_in_blocks
+
+    config = dataclasses.replace(SMOKE, rollout_period=2)
+    assert periodic_in_blocks(mobody, config, 4, 0) and not periodic_in_blocks(mobody, config, 4, 1)
+    buffers = buffers_from(DATA)
+    models = untrained_models(from_module(mobody), config, SPEC, jax.random.PRNGKey(3))
+    step = jax.jit(make_step(mobody, config, SPEC))
+    state, _ = step(mobody.init(config, SPEC, jax.random.PRNGKey(0)), buffers, jax.random.PRNGKey(1))
+    assert int(state.step) == 1 and int(state.buffer.size) == 0
+    key = jax.random.PRNGKey(5)
+    chunked, _ = make_chunk(mobody, config, SPEC, 2, start=1)(state, buffers, models, key)
+    looped = state
+    for i, step_key in enumerate(jax.random.split(key, 2)):  # steps 1 and 2: a refresh before step 2
+        if i == 1:
+            looped = mobody.periodic(config, SPEC, looped, buffers, models, jax.random.fold_in(step_key, 1))
+        looped, _ = step(looped, buffers, step_key)
+    assert int(chunked.buffer.size) == int(looped.buffer.size) > 0
+    for a, b in zip(jax.tree.leaves(chunked), jax.tree.leaves(looped), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
 def test_ant_uncertainty_uses_every_real_observation_dim():
     """The authors' `[..., :-1]` slice dropped a zero contact column of their 111-dim Ant; on our
     27-dim Ant it would drop a real joint velocity, so Ant keeps every dim (other robots the slice)."""

@@ -78,3 +78,12 @@ def test_termination_fn_keeps_batch_shape_and_rejects_bad_backend():
     assert fn(np.ones(17) * 1.0).shape == ()
     with pytest.raises(ValueError, match="backend"):
         envs.termination_fn("walker2d", "torch")
+
+
+def test_hopper_height_outside_the_envs_open_range_terminates():
+    """The env's healthy_z_range is (0.7, inf), open at both ends: an infinite height (a diverged
+    model row) terminates, as NaN does."""
+    obs = np.zeros((4, 11))
+    obs[:, 0] = [1.2, np.inf, np.nan, 0.7]
+    for fn in (envs.termination_fn("hopper"), jax.jit(envs.termination_fn("hopper", "jax"))):
+        np.testing.assert_array_equal(np.asarray(fn(obs)), [False, True, True, True])

@@ -211,8 +211,22 @@ def windows_at(arrays: dict, starts: jax.Array, length: int) -> dict:
     return {field: array[index] for field, array in arrays.items()} | {"mask": mask.astype(jnp.float32)}
 
 
+def periodic_in_blocks(algo, config, length: int, start: int) -> bool:
+    """Whether a chunk of `length` steps from step `start` runs its periodic phase structurally,
+    once per block of `period` steps: only when the period divides both (else the chunk would
+    refresh at its start, off the period's grid). Chunks of one length compile to two programs."""
+    period = from_module(algo, required=("draws", "update")).period(config)
+    return period is not None and length % period == 0 and start % period == 0
+
+
 def make_chunk(
-    algo, config, spec: Spec, length: int, jit: bool = True, seed_axis: str | None = None
+    algo,
+    config,
+    spec: Spec,
+    length: int,
+    jit: bool = True,
+    seed_axis: str | None = None,
+    start: int = 0,
 ) -> Callable:
     """jit(state, buffers, models, key) -> (state, mean metrics): `length` scanned steps, the i-th
     with key `split(key, length)[i]` (so a chunk equals the same steps done one by one);
@@ -224,8 +238,8 @@ def make_chunk(
     An algorithm with a periodic phase (`period(config)` steps apart, e.g. MOBODY's model
     rollouts) gets `periodic(config, spec, state, buffers, models, key)` before every step whose
     index is a multiple of the period: structurally (a scan of [periodic; inner scan]) when the
-    period divides the chunk, else by a per-step `lax.cond`. Chunks start at multiples of their
-    length.
+    period divides the chunk's length and its first step `start` (`periodic_in_blocks`), else by a
+    per-step `lax.cond`.
     """
     algo = from_module(algo, required=("draws", "update"))
     step = make_step(algo, config, spec)
@@ -241,7 +255,7 @@ def make_chunk(
         keys = jax.random.split(key, length)
         if period is None:
             state, metrics = plain(state, buffers, keys)
-        elif length % period == 0:
+        elif periodic_in_blocks(algo, config, length, start):
 
             def block(state, block_keys):
                 periodic_key = jax.random.fold_in(block_keys[0], 1)
@@ -586,16 +600,17 @@ class Run:
             # a resumed run's bar starts where the run is (a finished one shows as finished)
             if progress is not None and session.step > 0 and session.evaluations:
                 progress(session.step, self.train_config.steps, session.evaluations[-1] | {"resumed": True})
-            chunks: dict[int, Callable] = {}
+            chunks: dict[tuple[int, bool], Callable] = {}
             while session.step < self.train_config.steps:
                 length = self._next_length(session)
-                if length not in chunks:
-                    chunk = make_chunk(self.algo, self.config, self.spec, length)
-                    chunks[length] = session.compiled(
+                form = (length, periodic_in_blocks(self.algo, self.config, length, session.step))
+                if form not in chunks:
+                    chunk = make_chunk(self.algo, self.config, self.spec, length, start=session.step)
+                    chunks[form] = session.compiled(
                         chunk, session.state, session.buffers, session.models, session.chunk_key
                     )
                 start = time.perf_counter()
-                new_state, metrics = chunks[length](
+                new_state, metrics = chunks[form](
                     session.state, session.buffers, session.models, session.key_at(session.step)
                 )
                 metrics = {k: float(v) for k, v in metrics.items()}
@@ -892,7 +907,7 @@ class SeedGroup:
             while session.step < ahead:  # a seed left a chunk behind: it catches up alone
                 length = min(run._next_length(session), ahead - session.step)
                 chunk = session.compiled(
-                    make_chunk(run.algo, run.config, run.spec, length),
+                    make_chunk(run.algo, run.config, run.spec, length, start=session.step),
                     session.state, session.buffers, session.models, session.chunk_key,
                 )  # fmt: skip
                 new_state, metrics = chunk(
@@ -903,7 +918,7 @@ class SeedGroup:
         models = _stack([session.models for session in sessions])
         for session in sessions:  # one copy of the rows, not one per seed
             session.buffers = None
-        chunks: dict[int, Callable] = {}
+        chunks: dict[tuple[int, bool], Callable] = {}
         n = len(sessions)
 
         def report(**marks):
@@ -916,12 +931,16 @@ class SeedGroup:
             length = first._next_length(sessions[0])
             states = _stack([session.state for session in sessions])
             keys = jnp.stack([session.key_at(session.step) for session in sessions])
-            if length not in chunks:
-                chunk = make_chunk(first.algo, first.config, first.spec, length, jit=False, seed_axis="seeds")
+            step = sessions[0].step
+            form = (length, periodic_in_blocks(first.algo, first.config, length, step))
+            if form not in chunks:
+                chunk = make_chunk(
+                    first.algo, first.config, first.spec, length, jit=False, seed_axis="seeds", start=step
+                )
                 vmapped = jax.jit(jax.vmap(chunk, in_axes=(0, buffer_axes, 0, 0), axis_name="seeds"))
-                chunks[length] = sessions[0].compiled(vmapped, states, buffers, models, keys)
+                chunks[form] = sessions[0].compiled(vmapped, states, buffers, models, keys)
             start = time.perf_counter()
-            new_states, metrics = chunks[length](states, buffers, models, keys)
+            new_states, metrics = chunks[form](states, buffers, models, keys)
             metrics = jax.tree.map(np.asarray, metrics)
             elapsed = time.perf_counter() - start
             for i, (run, session) in enumerate(zip(self.runs, sessions, strict=True)):

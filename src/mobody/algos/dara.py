@@ -36,7 +36,7 @@ NAME = "dara"
 
 @dataclasses.dataclass(frozen=True)
 class Config(Checked):
-    iql: iql.Config = iql.Config()
+    iql: iql.Config = iql.Config(temperature=iql.LOCOMOTION_TEMPERATURE)  # ODRL: 3.0 on Adroit too
     """The IQL learner."""
     eta: float = 0.1
     """Weight of delta_r on source rewards."""

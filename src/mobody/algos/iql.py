@@ -56,8 +56,9 @@ class Config(Checked):
     """Polyak rate of the target critics."""
     expectile: float = 0.7
     """Expectile tau of the value loss."""
-    temperature: float = 3.0
-    """Inverse temperature beta of the advantage weights (ODRL Adroit uses 0.5)."""
+    temperature: float | None = None
+    """Inverse temperature beta of the advantage weights (default: the task's, as in ODRL's
+    configs: 3.0 on the locomotion tasks, 0.5 on Adroit)."""
     max_weight: float = 100.0
     """Clip of exp(beta A)."""
     actor_loss: Literal["mse", "log_likelihood"] = "mse"
@@ -157,10 +158,31 @@ def value_step(config: Config, spec: Spec, state: State, batch: Batch) -> tuple[
     return state, jax.lax.stop_gradient(advantage), metrics
 
 
+LOCOMOTION_TEMPERATURE, ADROIT_TEMPERATURE = 3.0, 0.5
+"""beta in ODRL's config/mujoco/iql and config/adroit/iql files."""
+
+
+def for_task(config: Config, task: str) -> Config:
+    """The task's temperature where none was given."""
+    if config.temperature is not None:
+        return config
+    from mobody.envs import get_task
+    from mobody.envs.robots import ADROIT_ROBOTS
+
+    adroit = get_task(task).robot in ADROIT_ROBOTS
+    return dataclasses.replace(config, temperature=ADROIT_TEMPERATURE if adroit else LOCOMOTION_TEMPERATURE)
+
+
+def temperature(config: Config) -> float:
+    """The resolved temperature (`for_task`); the locomotion one where no task resolved it
+    (benchmarks, and the IQL inside DARA and SRPO, which ODRL runs at 3.0 on every task)."""
+    return LOCOMOTION_TEMPERATURE if config.temperature is None else config.temperature
+
+
 def actor_step(config: Config, spec: Spec, state: State, batch: Batch, advantage: jax.Array):
     """Step 4: advantage-weighted regression of the actor onto the data actions."""
     actor, _, _, actor_tx, _, _ = _nets(config, spec)
-    weights = jnp.minimum(jnp.exp(config.temperature * advantage), config.max_weight)
+    weights = jnp.minimum(jnp.exp(temperature(config) * advantage), config.max_weight)
 
     def actor_loss_fn(params):
         mean, log_std = actor.apply(params, batch["observations"])

@@ -25,7 +25,8 @@ artifact records it with sigma_S, sigma_T and the mean shift of the labels.
 
 **DT** (CORL's settings): embed 128, 3 layers, 1 head, context 20, dropout 0.1 (embeddings,
 attention, residuals), tokens (R_t, s_t, a_t) with an absolute-timestep embedding, pre-LN blocks,
-tanh action head on the state tokens, MSE on actions over the real (unpadded) rows; AdamW lr 1e-4,
+tanh action head on the state tokens, squared action error with padding zeroed and averaged over
+every position, padded ones included (CORL's form); AdamW lr 1e-4,
 weight decay 1e-4, linear warm-up 10k steps, grad clip 0.25; return-to-go scaled by 0.001,
 states normalised by the mean and std of both datasets. Windows never cross an episode's end
 (`terminals` / `timeouts`, and the file's last row): a window starting near the end is padded and

@@ -44,7 +44,7 @@ BACKBONES = {"iql": iql, "td3bc": td3bc}
 class Config(Checked):
     backbone: Literal["iql", "td3bc"] = "iql"
     """The offline learner trained on the augmented rewards."""
-    iql: iql.Config = iql.Config()
+    iql: iql.Config = iql.Config(temperature=iql.LOCOMOTION_TEMPERATURE)  # ODRL: 3.0 on Adroit too
     """The IQL backbone (backbone=iql)."""
     td3bc: td3bc.Config = td3bc.Config()
     """The TD3-BC backbone (backbone=td3bc)."""

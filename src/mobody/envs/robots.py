@@ -26,6 +26,7 @@ from gymnasium.envs.mujoco.ant_v5 import AntEnv
 from gymnasium.envs.mujoco.half_cheetah_v5 import HalfCheetahEnv
 from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
+from gymnasium.utils import EzPickle
 
 from mobody.envs import adroit
 from mobody.errors import MobodyError
@@ -59,18 +60,21 @@ class HalfCheetah(HalfCheetahEnv):
                 f"healthy_reward must be one of {HEALTHY_REWARD_SEMANTICS}, not {healthy_reward!r}"
             )
         super().__init__(xml_file=xml_file, **kwargs)
+        EzPickle.__init__(self, xml_file=xml_file, healthy_reward=healthy_reward, **kwargs)
 
 
 class Hopper(_ODRLParity, HopperEnv):
     def __init__(self, xml_file: str, healthy_reward: str = "v3", **kwargs):
         self._set_healthy_reward_semantics(healthy_reward)
         super().__init__(xml_file=xml_file, **kwargs)
+        EzPickle.__init__(self, xml_file=xml_file, healthy_reward=healthy_reward, **kwargs)
 
 
 class Walker2d(_ODRLParity, Walker2dEnv):
     def __init__(self, xml_file: str, healthy_reward: str = "v3", **kwargs):
         self._set_healthy_reward_semantics(healthy_reward)
         super().__init__(xml_file=xml_file, **kwargs)
+        EzPickle.__init__(self, xml_file=xml_file, healthy_reward=healthy_reward, **kwargs)
 
 
 class Ant(_ODRLParity, AntEnv):
@@ -82,6 +86,9 @@ class Ant(_ODRLParity, AntEnv):
         kwargs.setdefault("include_cfrc_ext_in_observation", False)
         kwargs.setdefault("contact_cost_weight", 0.0)
         super().__init__(xml_file=xml_file, **kwargs)
+        EzPickle.__init__(
+            self, xml_file=xml_file, healthy_reward=healthy_reward, ant_obs_dim=ant_obs_dim, **kwargs
+        )
         if self._obs_padding:
             size = self.observation_space.shape[0] + self._obs_padding
             self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float64)

@@ -5,7 +5,7 @@ rollouts (JAX, inside jit) and the tests (NumPy) use the same definition. They r
 v5 environments' `terminated` (= not healthy) from the observation alone:
 
 - HalfCheetah never terminates.
-- Hopper: healthy iff all(-100 < obs[1:] < 100) and obs[0] > 0.7 and -0.2 < obs[1] < 0.2.
+- Hopper: healthy iff all(-100 < obs[1:] < 100) and 0.7 < obs[0] < inf and -0.2 < obs[1] < 0.2.
 - Walker2d: healthy iff 0.8 < obs[0] < 2.0 and -1 < obs[1] < 1.
 - Ant: healthy iff obs is finite and 0.2 <= obs[0] <= 1.0.
 - Pen: terminates when the pen is dropped, pen z = obs[26] < 0.075 (ODRL/D4RL).
@@ -40,7 +40,7 @@ def halfcheetah_terminated(next_obs: Array, xp=np) -> Array:
 def hopper_terminated(next_obs: Array, xp=np) -> Array:
     z, angle = next_obs[..., 0], next_obs[..., 1]
     healthy_state = xp.all(_inside(next_obs[..., 1:], -100.0, 100.0, xp), axis=-1)
-    healthy = healthy_state & (z > 0.7) & _inside(angle, -0.2, 0.2, xp)
+    healthy = healthy_state & _inside(z, 0.7, np.inf, xp) & _inside(angle, -0.2, 0.2, xp)  # env: z < inf
     return xp.logical_not(healthy)
 
 

@@ -23,10 +23,18 @@ OPTIONAL_FIELDS = ("max_source_rows", "encoder_form")
 so models cached before they existed keep their keys."""
 
 
+DECAY_2025_FORM = 2
+"""Part of an `encoder_2025` model's key: 2 since the decay has the authors' 1/2 and trains the
+other domain's action encoder too (models of the first form keep their old keys, unused)."""
+
+
 def key_config(config: Config) -> dict:
     """The config as it enters a cache key."""
     values = config.to_dict()
-    return {k: v for k, v in values.items() if not (k in OPTIONAL_FIELDS and v is None)}
+    values = {k: v for k, v in values.items() if not (k in OPTIONAL_FIELDS and v is None)}
+    if config.encoder_loss == "decay_2025":
+        values["decay_2025_form"] = DECAY_2025_FORM
+    return values
 
 
 def cache_key(config: Config, source: Dataset | None, target: Dataset, seed: int) -> str:

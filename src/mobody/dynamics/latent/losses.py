@@ -141,13 +141,14 @@ DECAY_2025_WEIGHT = 0.01
 
 
 def decay_loss(params: Params) -> jax.Array:
-    """sum over every kernel of LAYER_DECAY * ||W||^2, per member (E,) (spec D24, literally)."""
+    """sum over every kernel of LAYER_DECAY * ||W||^2 / 2, per member (E,): the authors'
+    `get_decay_loss` (`weight_decay * 0.5 * (W**2).sum()`, MOD:415; spec D24 omits the 1/2)."""
     kernels = [
         leaf
         for path, leaf in jax.tree_util.tree_leaves_with_path(params)
         if getattr(path[-1], "key", None) == "kernel"
     ]
-    return LAYER_DECAY * sum(jnp.sum(k**2, axis=tuple(range(1, k.ndim))) for k in kernels)
+    return LAYER_DECAY * 0.5 * sum(jnp.sum(k**2, axis=tuple(range(1, k.ndim))) for k in kernels)
 
 
 def batch_loss(

@@ -100,8 +100,10 @@ def trained_blocks(model: LatentModel, domain: str) -> tuple[str, ...]:
 
     In the authors' code the other encoder's gradient is None on such a batch, and torch's Adam
     skips it: no update and no moment decay. `train_passes` leaves it and its Adam state alone.
+    The 2025 code's decay term (`encoder_2025`) covers every layer, so there it is trained too.
     """
-    unused = set() if model.config.single_action_encoder else {f"action_{d}" for d in DOMAINS if d != domain}
+    every_layer = model.config.single_action_encoder or model.config.encoder_loss == "decay_2025"
+    unused = set() if every_layer else {f"action_{d}" for d in DOMAINS if d != domain}
     return tuple(name for name in model.blocks() if name not in unused)
 
 
