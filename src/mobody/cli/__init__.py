@@ -65,6 +65,9 @@ def follow_parent() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     follow_parent()
+    from mobody.compile_cache import enable
+
+    enable()  # before anything compiles: every later process reuses what this one compiles
     try:
         args = tyro.cli(
             Command,

@@ -1,0 +1,27 @@
+"""One JAX compilation cache for the whole test session, in a directory of its own: the many tests
+that compile the same small programs (and the `mobody` subprocesses they start, which inherit
+`$MOBODY_COMPILE_CACHE`) compile each once. A cached program is the same executable, so no test
+result depends on it; `tests/test_compile_cache.py` tests the cache itself."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+
+import jax
+import pytest
+
+from mobody import compile_cache
+
+_SESSION_CACHE = tempfile.mkdtemp(prefix="mobody-test-compile-")
+os.environ[compile_cache.ENV] = _SESSION_CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"  # tiny networks compile fast; keep all
+compile_cache.enable()
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # this process read its flags already
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _remove_the_session_cache():
+    yield
+    shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
