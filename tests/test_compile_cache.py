@@ -41,6 +41,9 @@ def test_a_second_process_loads_what_the_first_compiled(tmp_path):
     assert any(p.name.endswith("-cache") for p in directory.iterdir())
     assert first["hits"] == 0 and second["hits"] >= 1
     assert first["value"] == second["value"]
+    for entry in directory.glob("*-cache"):  # as a kill mid-write leaves them: compiled again
+        entry.write_bytes(entry.read_bytes()[: entry.stat().st_size // 2])
+    assert _run(env)["value"] == first["value"]
 
 
 def test_off_leaves_jax_without_a_cache(tmp_path):

@@ -65,6 +65,10 @@ def test_a_group_resumes_with_a_seed_a_chunk_behind(tmp_path, monkeypatch, capsy
         for x, y in zip(again, reference[seed], strict=True):
             assert x["eval_score"] == pytest.approx(y["eval_score"], rel=1e-4)
         assert (group / f"s{seed}" / "result.json").exists()
+    # a finished group resumed again reports its results without evaluating or writing them again
+    results = {seed: (group / f"s{seed}" / "result.json").read_text() for seed in (0, 1)}
+    assert main(["train", "--resume", str(group / "s0"), str(group / "s1")]) == 0
+    assert {seed: (group / f"s{seed}" / "result.json").read_text() for seed in (0, 1)} == results
 
 
 def test_bad_seed_groups_are_refused_before_anything_is_written(tmp_path, monkeypatch, capsys):

@@ -94,6 +94,8 @@ def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     with pytest.raises(Interrupt):
         interrupted.run(progress=stop_after_20)
     assert not (tmp_path / "cut" / "result.json").exists()
+    before = json.loads((tmp_path / "cut" / "timings.json").read_text())  # written with each checkpoint
+    assert before["train_seconds"] > 0 and before["eval_seconds"] > 0
     seen = []
     resumed = Run.resume(tmp_path / "cut", DATA).run(
         progress=lambda step, total, e: seen.append((step, e.get("resumed", False)))
@@ -101,9 +103,15 @@ def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     assert seen == [(20, True), (30, False)]  # the bar starts at the resumed step
     assert metrics_of(resumed.run_dir) == metrics_of(whole.run_dir)
     assert resumed.final_returns == whole.final_returns
+    result = (tmp_path / "cut" / "result.json").read_text()
+    timings = json.loads(result)["timings"]
+    for name in ("train_seconds", "eval_seconds", "compile_seconds"):  # both sessions' seconds
+        assert timings[name] > before[name], name
     seen.clear()
-    Run.resume(tmp_path / "cut", DATA).run(progress=lambda step, total, e: seen.append(step))
+    again = Run.resume(tmp_path / "cut", DATA).run(progress=lambda step, total, e: seen.append(step))
     assert seen == [30]  # a finished run shows as finished, not as 0 of 30
+    assert (tmp_path / "cut" / "result.json").read_text() == result  # not evaluated and written again
+    assert again.final_returns == resumed.final_returns and again.evaluations == resumed.evaluations
     config = json.loads((tmp_path / "cut" / "config.json").read_text())
     assert config["data"]["source"]["checksum"] == DATA["source"].checksum()
     assert {"versions", "git_revision", "seed", "algo_config", "train"} <= set(config)

@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import json
 import logging
+import math
 import os
 import re
 import resource
@@ -600,6 +601,8 @@ class Run:
             # a resumed run's bar starts where the run is (a finished one shows as finished)
             if progress is not None and session.step > 0 and session.evaluations:
                 progress(session.step, self.train_config.steps, session.evaluations[-1] | {"resumed": True})
+            if session.step >= self.train_config.steps and (finished := self.saved_result()) is not None:
+                return finished  # resuming a finished run: its result, not a second final evaluation
             chunks: dict[tuple[int, bool], Callable] = {}
             while session.step < self.train_config.steps:
                 length = self._next_length(session)
@@ -654,7 +657,7 @@ class Run:
             if train.source_eval:
                 evaluator["source_"] = VectorRollout(self.task, "source", train.eval_episodes)
             logger = _external_logger(train.logger, self.run_dir, self.resolved_config())
-            timings = {"train_seconds": 0.0, "eval_seconds": 0.0, "compile_seconds": 0.0}
+            timings = self._saved_timings() if step > 0 else dict(FRESH_TIMINGS)
             session = _Session(
                 self, state, step, evaluations, buffers, models, chunk_key, policy, evaluator, logger, timings
             )
@@ -695,6 +698,38 @@ class Run:
         session.evaluations.append(self._log(session.step, metrics, evaluation, session.logger))
         with deferred_interrupt():  # a Ctrl-C waits for the checkpoint to be whole
             self.checkpoints.save(session.step, args=ocp.args.StandardSave(session.state))
+            with atomic_path(self.run_dir / TIMINGS_FILE) as tmp:
+                tmp.write_text(json.dumps(session.timings))
+
+    def _saved_timings(self) -> dict:
+        """The time spent so far (`timings.json`, written with every checkpoint), so that a
+        resumed run's result counts every session's seconds; zeros where it does not read."""
+        try:
+            saved = json.loads((self.run_dir / TIMINGS_FILE).read_text())
+        except (OSError, ValueError):
+            return dict(FRESH_TIMINGS)
+        if not isinstance(saved, dict):
+            return dict(FRESH_TIMINGS)
+        kept = {k: float(v) for k, v in saved.items() if isinstance(v, int | float) and math.isfinite(v)}
+        return dict(FRESH_TIMINGS) | kept
+
+    def saved_result(self) -> RunResult | None:
+        """The result a finished run wrote (`result.json` of this run's seed and steps), or None."""
+        try:
+            saved = json.loads((self.run_dir / "result.json").read_text())
+            evaluations = read_metrics(self.run_dir / "metrics.jsonl")
+        except (OSError, ValueError, MobodyError):
+            return None
+        ours = (self.train_config.seed, self.train_config.steps)
+        if not isinstance(saved, dict) or (saved.get("seed"), saved.get("steps")) != ours:
+            return None
+        try:
+            returns = [float(r) for r in saved["final_returns"]]
+            return RunResult(
+                self.run_dir, float(saved["final_score"]), float(saved["last5_score"]), returns, evaluations
+            )
+        except (KeyError, TypeError, ValueError):
+            return None
 
     def _restore(self, state):
         """(state, step) of the newest checkpoint that restores. One that does not is either
@@ -902,6 +937,10 @@ class SeedGroup:
 
     def _train(self, sessions: list[_Session], progress) -> list[RunResult]:
         first, train = self.runs[0], self.runs[0].train_config
+        if all(session.step >= train.steps for session in sessions):
+            finished = [run.saved_result() for run in self.runs]
+            if all(result is not None for result in finished):
+                return finished  # a finished group resumed: its results, not second final evaluations
         ahead = max(session.step for session in sessions)
         for run, session in zip(self.runs, sessions, strict=True):
             while session.step < ahead:  # a seed left a chunk behind: it catches up alone
@@ -1043,11 +1082,17 @@ def _external_logger(kind: str, run_dir: Path, config: dict):
 RUN_LOCK = ".lock"
 """A run directory's lock file: one process trains in a run directory at a time."""
 
+TIMINGS_FILE = "timings.json"
+"""A run's seconds so far, written with every checkpoint (a resumed run adds to them)."""
+
+FRESH_TIMINGS = {"train_seconds": 0.0, "eval_seconds": 0.0, "compile_seconds": 0.0}
+
 RUN_ENTRIES = frozenset(
     {
         "config.json",
         "metrics.jsonl",
         "result.json",
+        TIMINGS_FILE,
         "checkpoints",
         "corrupt-checkpoints",
         "tensorboard",
