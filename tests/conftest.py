@@ -15,10 +15,13 @@ import pytest
 from mobody import compile_cache
 
 _SESSION_CACHE = tempfile.mkdtemp(prefix="mobody-test-compile-")
-os.environ[compile_cache.ENV] = _SESSION_CACHE
-os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"  # tiny networks compile fast; keep all
+# every program (tiny networks compile fast, and there are thousands of them), and no size cap:
+# JAX's eviction reads every entry on each write (0.15 s at 1,000 entries, 0.46 s at 5,000)
+SETTINGS = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}
+os.environ.update({compile_cache.ENV: _SESSION_CACHE, **SETTINGS})  # the `mobody` subprocesses
 compile_cache.enable()
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # this process read its flags already
+jax.config.update("jax_compilation_cache_max_size", -1)
 
 
 @pytest.fixture(scope="session", autouse=True)

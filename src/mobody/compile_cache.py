@@ -25,10 +25,13 @@ from pathlib import Path
 ENV = "MOBODY_COMPILE_CACHE"
 OFF = ("off", "0", "false", "no", "none")
 MAX_BYTES = 1 << 30
-"""The cache's size limit (1 GiB; an entry is tens of kB)."""
-MIN_COMPILE_SECONDS = 0.05
-"""Programs that compile faster are not worth a file (JAX's default, 1 s, would leave out most of
-a short run's programs, whose compilations add up to most of its time)."""
+"""The cache's size limit (1 GiB), kept by JAX's least-recently-used eviction. That reads every
+entry's access time on each write (0.15 s at 1,000 entries, 0.46 s at 5,000 on a 2-core CPU), so
+the cache keeps only programs worth it (`MIN_COMPILE_SECONDS`); reads cost under a millisecond."""
+MIN_COMPILE_SECONDS = 0.5
+"""Programs that compile faster are compiled again: a run's training chunks, rollouts, dynamics
+passes and evaluation policy take seconds each; the many small array operations take
+milliseconds, and as files they would make every write slower."""
 
 _log = logging.getLogger(__name__)
 
