@@ -95,7 +95,7 @@ def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
         interrupted.run(progress=stop_after_20)
     assert not (tmp_path / "cut" / "result.json").exists()
     before = json.loads((tmp_path / "cut" / "timings.json").read_text())  # written with each checkpoint
-    assert before["train_seconds"] > 0 and before["eval_seconds"] > 0
+    assert before["step"] == 20 and before["train_seconds"] > 0 and before["eval_seconds"] > 0
     seen = []
     resumed = Run.resume(tmp_path / "cut", DATA).run(
         progress=lambda step, total, e: seen.append((step, e.get("resumed", False)))
@@ -112,6 +112,16 @@ def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     assert seen == [30]  # a finished run shows as finished, not as 0 of 30
     assert (tmp_path / "cut" / "result.json").read_text() == result  # not evaluated and written again
     assert again.final_returns == resumed.final_returns and again.evaluations == resumed.evaluations
+    other = dataclasses.replace(FAST, eval_every=15)  # another run's config: its result is not this one's
+    assert Run(tmp_path / "cut", algo, TASK, config, other, DATA).saved_result() is None
+    # a temporary file a kill left behind (`atomic_path`) is the run's own: --overwrite may replace it
+    from mobody.train import check_run_dir
+
+    (tmp_path / "cut" / ".timings.json.k3x9.tmp").write_text("{")
+    assert check_run_dir(tmp_path / "cut", overwrite=True)
+    (tmp_path / "cut" / ".notes.txt.k3x9.tmp").write_text("mine")
+    with pytest.raises(MobodyError, match="not a mobody run directory"):
+        check_run_dir(tmp_path / "cut", overwrite=True)
     config = json.loads((tmp_path / "cut" / "config.json").read_text())
     assert config["data"]["source"]["checksum"] == DATA["source"].checksum()
     assert {"versions", "git_revision", "seed", "algo_config", "train"} <= set(config)

@@ -6,9 +6,11 @@ same program, such as the other cells and seeds of a grid, a resumed run, or the
 `$XDG_CACHE_HOME/mobody-compile` (`~/.cache/mobody-compile`), outside the data store. Programs
 are kept under a subdirectory named for this machine's CPU and jaxlib version, so machines that
 share a home directory never load each other's code. JAX keys every entry by the program, the
-XLA flags and the backend; it locks the directory for concurrent processes and evicts the least
-recently used entries beyond `MAX_BYTES`. The cache never changes a result: an entry is the
-executable the same compilation would produce.
+XLA flags and the backend; under the size cap (`MAX_BYTES`) it locks the directory for
+concurrent processes and evicts the least recently used entries. It writes an entry in place: one
+a kill cut short is read, refused with a warning and compiled again by every later process until
+the directory is deleted. The cache never changes a result: an entry is the executable the same
+compilation would produce.
 
 `mobody.cli.main` calls `enable()`; library users keep JAX's own settings unless they call it.
 """

@@ -657,7 +657,7 @@ class Run:
             if train.source_eval:
                 evaluator["source_"] = VectorRollout(self.task, "source", train.eval_episodes)
             logger = _external_logger(train.logger, self.run_dir, self.resolved_config())
-            timings = self._saved_timings() if step > 0 else dict(FRESH_TIMINGS)
+            timings = self._saved_timings(step) if step > 0 else dict(FRESH_TIMINGS)
             session = _Session(
                 self, state, step, evaluations, buffers, models, chunk_key, policy, evaluator, logger, timings
             )
@@ -699,19 +699,21 @@ class Run:
         with deferred_interrupt():  # a Ctrl-C waits for the checkpoint to be whole
             self.checkpoints.save(session.step, args=ocp.args.StandardSave(session.state))
             with atomic_path(self.run_dir / TIMINGS_FILE) as tmp:
-                tmp.write_text(json.dumps(session.timings))
+                kept = {k: v for k, v in session.timings.items() if k in FRESH_TIMINGS}
+                tmp.write_text(json.dumps({"step": session.step, **kept}))
 
-    def _saved_timings(self) -> dict:
-        """The time spent so far (`timings.json`, written with every checkpoint), so that a
-        resumed run's result counts every session's seconds; zeros where it does not read."""
+    def _saved_timings(self, step: int) -> dict:
+        """The time spent up to checkpoint `step` (`timings.json`, written with every checkpoint),
+        so that a resumed run's result counts every session's seconds; zeros where it does not
+        read or belongs to another step (a checkpoint set aside, a kill between the two writes)."""
         try:
             saved = json.loads((self.run_dir / TIMINGS_FILE).read_text())
         except (OSError, ValueError):
             return dict(FRESH_TIMINGS)
-        if not isinstance(saved, dict):
+        if not isinstance(saved, dict) or saved.get("step") != step:
             return dict(FRESH_TIMINGS)
-        kept = {k: float(v) for k, v in saved.items() if isinstance(v, int | float) and math.isfinite(v)}
-        return dict(FRESH_TIMINGS) | kept
+        kept = {k: float(saved[k]) for k in FRESH_TIMINGS if isinstance(saved.get(k), int | float)}
+        return dict(FRESH_TIMINGS) | {k: v for k, v in kept.items() if math.isfinite(v)}
 
     def saved_result(self) -> RunResult | None:
         """The result a finished run wrote (`result.json` of this run's seed and steps), or None."""
@@ -720,8 +722,16 @@ class Run:
             evaluations = read_metrics(self.run_dir / "metrics.jsonl")
         except (OSError, ValueError, MobodyError):
             return None
-        ours = (self.train_config.seed, self.train_config.steps)
-        if not isinstance(saved, dict) or (saved.get("seed"), saved.get("steps")) != ours:
+        ours = (self.algo_name, self.task, self.train_config.seed, self.train_config.steps)
+        fields = ("algo", "task", "seed", "steps")
+        if not isinstance(saved, dict) or tuple(saved.get(k) for k in fields) != ours:
+            return None
+        try:  # and only this run's: the config.json beside it has this run's configs
+            config = read_run_config(self.run_dir)
+        except MobodyError:
+            return None
+        resolved = json.loads(json.dumps(self.resolved_config()))
+        if any(config.get(k) != resolved[k] for k in ("algo", "task", "algo_config", "train")):
             return None
         try:
             returns = [float(r) for r in saved["final_returns"]]
@@ -1111,9 +1121,19 @@ RUN_SUBDIR_ENTRIES = {
 --overwrite that would remove it is refused."""
 
 
+_RUN_TEMPORARY = re.compile(
+    r"\.(" + "|".join(re.escape(name) for name in sorted(RUN_ENTRIES)) + r")\.[^/]*\.tmp"
+)
+"""`atomic_path`'s temporary file of a run entry, left by a kill before its rename."""
+
+
 def _foreign_entries(path: Path) -> list[str]:
     """What in run directory `path` a run does not write (relative names)."""
-    foreign = [entry.name for entry in path.iterdir() if entry.name not in RUN_ENTRIES]
+    foreign = [
+        entry.name
+        for entry in path.iterdir()
+        if entry.name not in RUN_ENTRIES and not (_RUN_TEMPORARY.fullmatch(entry.name) and entry.is_file())
+    ]
     for name, pattern in RUN_SUBDIR_ENTRIES.items():
         inside = path / name
         if inside.is_symlink() or (inside.exists() and not inside.is_dir()):
