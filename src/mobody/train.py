@@ -716,22 +716,17 @@ class Run:
         return dict(FRESH_TIMINGS) | {k: v for k, v in kept.items() if math.isfinite(v)}
 
     def saved_result(self) -> RunResult | None:
-        """The result a finished run wrote (`result.json` of this run's seed and steps), or None."""
+        """The result a finished run wrote (`result.json`), or None: only where the config.json
+        beside it holds this run's algorithm, task and configs (seed and steps among them)."""
         try:
             saved = json.loads((self.run_dir / "result.json").read_text())
             evaluations = read_metrics(self.run_dir / "metrics.jsonl")
+            config = read_run_config(self.run_dir)
         except (OSError, ValueError, MobodyError):
             return None
-        ours = (self.algo_name, self.task, self.train_config.seed, self.train_config.steps)
-        fields = ("algo", "task", "seed", "steps")
-        if not isinstance(saved, dict) or tuple(saved.get(k) for k in fields) != ours:
-            return None
-        try:  # and only this run's: the config.json beside it has this run's configs
-            config = read_run_config(self.run_dir)
-        except MobodyError:
-            return None
-        resolved = json.loads(json.dumps(self.resolved_config()))
-        if any(config.get(k) != resolved[k] for k in ("algo", "task", "algo_config", "train")):
+        ours = {"algo": self.algo_name, "task": self.task, "algo_config": to_jsonable(self.config)}
+        ours = json.loads(json.dumps(ours | {"train": to_jsonable(self.train_config)}))  # as JSON reads
+        if not isinstance(saved, dict) or any(config.get(k) != v for k, v in ours.items()):
             return None
         try:
             returns = [float(r) for r in saved["final_returns"]]
@@ -1121,10 +1116,8 @@ RUN_SUBDIR_ENTRIES = {
 --overwrite that would remove it is refused."""
 
 
-_RUN_TEMPORARY = re.compile(
-    r"\.(" + "|".join(re.escape(name) for name in sorted(RUN_ENTRIES)) + r")\.[^/]*\.tmp"
-)
-"""`atomic_path`'s temporary file of a run entry, left by a kill before its rename."""
+_RUN_TEMPORARY = re.compile(r"\.(config\.json|metrics\.jsonl|result\.json|timings\.json)\.[^/]*\.tmp")
+"""`atomic_path`'s temporary file of a run file it writes, left by a kill before its rename."""
 
 
 def _foreign_entries(path: Path) -> list[str]:
