@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, bosa, cql, dara, iql, mobody, mopo, reag, srpo, td3bc
+from mobody.algos import bosa, cql, dara, iql, mobody, mopo, reag, srpo, td3bc
 from mobody.algos.base import Spec, concat
+from mobody.algos.registry import ALGORITHMS
 from mobody.train import buffers_from
 
 SPEC = Spec(obs_dim=5, act_dim=2, total_steps=1000)

@@ -338,7 +338,7 @@ def test_scanned_chunk_equals_step_by_step(name):
     datasets = {"source": dataset(300, 1), "target": dataset(60, 0)}
     buffers = buffers_from(datasets)
     models = untrained_models(algo, config, SPEC, jax.random.PRNGKey(9))
-    from mobody.algos import ALGORITHMS
+    from mobody.algos.registry import ALGORITHMS
 
     registered = ALGORITHMS[name]
     state = registered.attach(config, SPEC, algo.init(config, SPEC, jax.random.PRNGKey(0)), models)

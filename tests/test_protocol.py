@@ -10,8 +10,16 @@ import types
 import flax.struct
 import pytest
 
-from mobody.algos import ALGORITHMS, Algorithm, from_module
-from mobody.algos.protocol import DEFAULTS, MODULE_DEFAULTS, OPTIONAL, REQUIRED, hook_parameters
+from mobody.algos.protocol import (
+    DEFAULTS,
+    MODULE_DEFAULTS,
+    OPTIONAL,
+    REQUIRED,
+    Algorithm,
+    from_module,
+    hook_parameters,
+)
+from mobody.algos.registry import ALGORITHMS
 from mobody.artifacts import Artifact
 from mobody.checks import Checked
 from mobody.cli import main

@@ -11,8 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, reag
+from mobody.algos import reag
 from mobody.algos.base import Spec
+from mobody.algos.registry import ALGORITHMS
 from mobody.cli import main
 from mobody.train import episode_policy, windows_at
 
@@ -272,7 +273,8 @@ def test_episode_policy_of_a_stateless_algorithm_is_its_act():
 def test_episode_length_is_the_tasks_unless_given():
     import dataclasses
 
-    from mobody.algos import ALGORITHMS, reag
+    from mobody.algos import reag
+    from mobody.algos.registry import ALGORITHMS
 
     config = reag.Config()
     assert config.returns.episode_len is None and reag.episode_length(config.returns) == 1000

@@ -245,7 +245,7 @@ def test_nonsense_config_values_are_refused_before_anything_is_written(option, t
 
 
 def test_nested_config_values_are_checked():
-    from mobody.algos import ALGORITHMS
+    from mobody.algos.registry import ALGORITHMS
     from mobody.dynamics import gaussian
 
     with pytest.raises(MobodyError, match="hidden-dims"):

@@ -396,7 +396,7 @@ def test_every_experiment_grid_runs_in_smoke_and_reports_beside_the_paper(name, 
 
 
 def test_grid_configs_resolve_the_tasks_defaults_as_the_run_does():
-    from mobody.algos import ALGORITHMS
+    from mobody.algos.registry import ALGORITHMS
 
     cells = expand(["reag"], ["pen-broken-joint-hard", "hopper-gravity-2.0"], [0])
     config_of = configs_of(cells, GridOptions())

@@ -10,8 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from mobody.algos import ALGORITHMS, bosa, iql, td3bc
+from mobody.algos import bosa, iql, td3bc
 from mobody.algos.base import Spec
+from mobody.algos.registry import ALGORITHMS
 from mobody.cli import main
 from mobody.data.dataset import Dataset
 from mobody.errors import MobodyError

@@ -25,6 +25,7 @@ import numpy as np
 
 from mobody.data.dataset import Dataset
 from mobody.locks import waiting_lock
+from mobody.model_files import read_model, write_model
 
 log = logging.getLogger(__name__)
 
@@ -98,16 +99,12 @@ class Checkpoint:
 
     def save(self, state: Any, info: dict) -> None:
         """Write `state` (a pytree of arrays, optax states included) and a JSON-able `info`
-        (atomically, in the format of the model files: `dynamics.cache.write_model`)."""
-        from mobody.dynamics.cache import write_model
-
+        (atomically, in the format of the model files: `model_files.write_model`)."""
         write_model(self.path, CHECKPOINT_FORMAT, info, flax.serialization.to_state_dict(state))
 
     def read(self) -> tuple[dict, Any] | None:
         """(info, raw state) of the saved epoch, or None (no file, a retrain, or an unreadable file:
         that one is overwritten by the next epoch's save)."""
-        from mobody.dynamics.cache import read_model
-
         if self.fresh or not self.path.exists():
             return None
         try:

@@ -42,8 +42,8 @@ import optax
 from mobody.artifacts import Progress
 from mobody.checks import Checked
 from mobody.data.dataset import Dataset
-from mobody.dynamics.cache import pair_model_path, read_model, write_model
 from mobody.errors import MobodyError
+from mobody.model_files import pair_model_path, read_model, write_model
 from mobody.nets import MLP, adam_step
 
 LOG_STD_MIN, LOG_STD_MAX = -4.0, 15.0

@@ -1,16 +1,6 @@
 """Offline RL algorithms, one file each, all of the shape `mobody.algos.protocol.Algorithm`.
 
-`ALGORITHMS` is the one registry: the CLI's `--algo` choices and per-algorithm options, the grid
-runner and the benchmarks are generated from it. Adding an algorithm is one new file and one
-entry in the tuple below (docs/architecture.md).
+The registry `ALGORITHMS` lives in `mobody.algos.registry`. This package file imports nothing, so
+the protocol (`protocol`, `base`) can be imported by the layers below the algorithms (the
+compiled chunk, `mobody.chunks`) without importing every algorithm (docs/architecture.md).
 """
-
-from mobody.algos import bosa, cql, dara, iql, mobody, mopo, reag, srpo, td3bc
-from mobody.algos.protocol import Algorithm, AlgorithmModule, from_module
-
-ALGORITHMS: dict[str, AlgorithmModule] = {
-    module.NAME: from_module(module) for module in (td3bc, iql, dara, mopo, mobody, bosa, srpo, cql, reag)
-}
-"""name -> the algorithm (its module, with the protocol's defaults for the hooks it leaves out)."""
-
-__all__ = ["ALGORITHMS", "Algorithm", "AlgorithmModule", "from_module"]

@@ -1,7 +1,7 @@
 """The shape of every algorithm: the hooks an algorithm module defines, stated once.
 
 An algorithm is one module of `mobody.algos` (td3bc.py is the model to copy) registered in
-`mobody.algos.ALGORITHMS`. The engine (`mobody.train`) owns sampling, scanning, evaluation,
+`mobody.algos.registry.ALGORITHMS`. The engine (`mobody.train`) owns sampling, scanning, evaluation,
 logging, checkpoints and pretrained artifacts; the module owns the objective, as pure functions
 of its frozen `Config`, the run's `Spec` and its `State` (a pytree of arrays).
 

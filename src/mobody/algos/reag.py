@@ -56,9 +56,11 @@ import optax
 from mobody.algos import cql, dara
 from mobody.algos.base import Spec, concat
 from mobody.checks import Checked, ConfigError
+from mobody.chunks import buffers_from, make_chunk
 from mobody.data.dataset import Dataset
 from mobody.envs.robots import EPISODE_STEPS
 from mobody.errors import MobodyError
+from mobody.model_files import pair_model_path, read_model, write_model
 
 NAME = "reag"
 
@@ -284,7 +286,6 @@ class ReturnLabels:
     label: str = "REAG return labels"
 
     def cache_path(self, datasets: Mapping[str, Dataset]) -> Path:
-        from mobody.dynamics.cache import pair_model_path
 
         uses_seed = self.config.transport not in ("global_mv", "none")
         config = _label_identity(self.config)
@@ -296,13 +297,11 @@ class ReturnLabels:
         return make_labels(self.config, datasets["source"], datasets["target"], self.seed, progress)
 
     def save(self, path: Path, trained: tuple[dict, dict]) -> None:
-        from mobody.dynamics.cache import write_model
 
         labels, summary = trained
         write_model(path, CACHE_FORMAT, summary, labels)
 
     def load(self, path: Path) -> tuple[dict, dict]:
-        from mobody.dynamics.cache import read_model
 
         summary, labels = read_model(path, CACHE_FORMAT)
         return labels, summary
@@ -386,7 +385,6 @@ def make_labels(
 
 
 def _one_domain_buffers(data: Dataset) -> dict:
-    from mobody.train import buffers_from
 
     return buffers_from({"only": data})["only"]
 
@@ -394,7 +392,6 @@ def _one_domain_buffers(data: Dataset) -> dict:
 def _train_cql(config: ReturnConfig, data: dict, holdout, steps: int, label: str, seed: int, progress):
     """CQL on one buffer for `steps` steps (early stopping on `holdout`'s Bellman error when given):
     (critic params, steps done, best holdout error or None)."""
-    from mobody.train import make_chunk
 
     cfg = dataclasses.replace(config.cql, domain="source")
     spec = Spec(data["observations"].shape[1], data["actions"].shape[1], steps)
@@ -492,8 +489,6 @@ def _dara_delta(
 ) -> np.ndarray:
     """delta_r on every source row from DARA's classifiers, pretrained on both datasets."""
     import types
-
-    from mobody.train import buffers_from, make_chunk
 
     cfg = config.dara
     spec = Spec(source.obs_dim, source.act_dim, config.dara_steps)

@@ -148,7 +148,7 @@ def expand(
 ) -> list[Cell]:
     """Every cell (each algorithm at each point of its sweep, on the first `target_rows` target
     transitions if given), task-major so the cells sharing a dataset run close together."""
-    from mobody.algos import ALGORITHMS
+    from mobody.algos.registry import ALGORITHMS
 
     unknown = [a for a in algos if a not in ALGORITHMS]
     if unknown:

@@ -29,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from mobody.algos import ALGORITHMS
+from mobody.algos.registry import ALGORITHMS
 from mobody.bench.grid import Cell
 from mobody.bench.results import ResultsDir, build_record
 from mobody.errors import MobodyError

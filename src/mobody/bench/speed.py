@@ -14,11 +14,11 @@ import time
 import jax
 import numpy as np
 
-from mobody.algos import ALGORITHMS
 from mobody.algos.base import Spec
 from mobody.algos.protocol import untrained_models
+from mobody.algos.registry import ALGORITHMS
+from mobody.chunks import make_chunk, make_step
 from mobody.envs import get_task
-from mobody.train import make_chunk, make_step
 
 SOURCE_ROWS, TARGET_ROWS = 200_000, 5_000
 

@@ -1,7 +1,7 @@
 """The `mobody` command: one module per command group, each thin (parses, calls the library).
 
 Nothing outside this package imports it. Per-algorithm options and every list of algorithm
-names are generated from `mobody.algos.ALGORITHMS`.
+names are generated from `mobody.algos.registry.ALGORITHMS`.
 """
 
 from __future__ import annotations

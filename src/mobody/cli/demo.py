@@ -8,7 +8,7 @@ from typing import Literal
 
 from rich.table import Table
 
-from mobody.algos import ALGORITHMS
+from mobody.algos.registry import ALGORITHMS
 from mobody.cli.bench import grid_options, print_outcomes
 from mobody.cli.common import console, err_console
 from mobody.data.make import PRESETS as DATA_PRESETS

@@ -36,7 +36,7 @@ class BenchSpeed:
     """Python interpreter that has torch, for the comparator (default: this one)."""
 
     def run(self) -> int:
-        from mobody.algos import ALGORITHMS
+        from mobody.algos.registry import ALGORITHMS
         from mobody.bench.speed import TORCH_ALGOS, matmul_rate, measure, measure_sac, torch_comparator
 
         if self.steps < 1:

@@ -9,13 +9,13 @@ from typing import Annotated, Literal
 import tyro
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from mobody.algos import ALGORITHMS
+from mobody.algos.registry import ALGORITHMS
 from mobody.cli.common import console, err_console
 from mobody.errors import MobodyError
 from mobody.train import PRESETS
 
 AlgoName = Literal[tuple(ALGORITHMS)]
-"""The registered algorithms (`mobody.algos.ALGORITHMS`)."""
+"""The registered algorithms (`mobody.algos.registry.ALGORITHMS`)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,8 +7,8 @@ Layout:
 - `gaussian/`: MOPO's Gaussian ensemble, in the same modules; docs/mopo.md.
 - shared by both: `ensemble` (per-member Swish MLPs, their initialisation, member means),
   `fitting` (holdout split, bootstraps, batches, snapshots, early stopping, step clock),
-  `cache` (content keys, model files under `data_dir()/dynamics/`), `termination` (the env rule
-  with the divergence guard, for rollouts of either model).
+  `termination` (the env rule with the divergence guard, for rollouts of either model). The
+  model files (content keys, `data_dir()/dynamics/`) are `mobody.model_files`, a layer below.
 
 Each wing's `LatentArtifact` / `GaussianArtifact` is a `mobody.artifacts.Artifact`: trained once
 per config, data and seed, and cached (`mobody.artifacts.obtain`). Typical use:

@@ -6,9 +6,9 @@ import os
 from pathlib import Path
 
 from mobody.data.dataset import Dataset
-from mobody.dynamics.cache import content_key, model_path, read_model, write_model
 from mobody.dynamics.gaussian.config import Config, GaussianInfo
 from mobody.dynamics.gaussian.inference import GaussianDynamics, make_dynamics
+from mobody.model_files import content_key, model_path, read_model, write_model
 
 CACHE_FORMAT = 1
 """Part of the cache key: bump when a code change alters what training produces."""

@@ -2,7 +2,7 @@
 
 The key hashes the model config, both datasets' checksums (`Dataset.checksum()`, arrays only) and
 the seed, plus a format number bumped when training code changes results (see
-`mobody.dynamics.cache`). The source is left out of the key for `train_domains="target_only"`.
+`mobody.model_files`). The source is left out of the key for `train_domains="target_only"`.
 """
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import os
 from pathlib import Path
 
 from mobody.data.dataset import Dataset
-from mobody.dynamics.cache import content_key, model_path, read_model, write_model
 from mobody.dynamics.latent.config import Config, LatentInfo
 from mobody.dynamics.latent.model import Params
+from mobody.model_files import content_key, model_path, read_model, write_model
 
 CACHE_FORMAT = 1
 """Part of the key: bump when a code change alters what training produces."""

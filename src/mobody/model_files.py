@@ -1,4 +1,5 @@
-"""Trained dynamics models on disk: `data_dir()/dynamics/<name>.msgpack`, keyed by what determines them.
+"""The file format of every trained model (dynamics ensembles, BOSA's CVAEs, REAG's return labels) on
+disk: `data_dir()/dynamics/<name>.msgpack`, keyed by what determines them.
 
 Each wing's key (`latent.cache`, `gaussian.cache`) hashes its model config, the datasets'
 checksums (`Dataset.checksum()`, arrays only) and the seed, plus a format number bumped when
