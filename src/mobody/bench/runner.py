@@ -195,10 +195,9 @@ def configs_of(cells: list[Cell], options: GridOptions):
 
 def train_config(cell: Cell, options: GridOptions, config):
     """A cell's TrainConfig (`config`: its algorithm's resolved Config)."""
-    counts = {name: getattr(options, name) for name in ("steps", "eval_every", "eval_episodes")}
-    train = PRESETS[options.preset].train_config(
-        cell.seed, final_eval_episodes=options.final_eval_episodes, **counts
-    )
+    names = ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
+    counts = {name: getattr(options, name) for name in names if getattr(options, name) is not None}
+    train = PRESETS[options.preset].train_config(seed=cell.seed, **counts)
     extra = {"fqe_steps": options.fqe_steps, "target_rows": cell.target_rows}
     if has_latent_model(ALGORITHMS[cell.algo], config):  # the MSE is of that model
         extra["model_mse_transitions"] = options.model_mse_transitions

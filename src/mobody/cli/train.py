@@ -10,7 +10,7 @@ import tyro
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from mobody.algos.registry import ALGORITHMS
-from mobody.cli.common import console, err_console
+from mobody.cli.common import console, err_console, given_settings, settings_options
 from mobody.errors import MobodyError
 from mobody.train import PRESETS
 
@@ -26,20 +26,10 @@ class TrainOptions:
     """Algorithm."""
     task: str | None = None
     """Task (see `mobody envs list`)."""
-    steps: int | None = None
-    """Gradient steps (default: the preset's; 1M for default)."""
-    seed: int = 0
-    """Seed of initialisation, sampling and evaluation."""
     out: str | None = None
     """Run directory (default runs/<algo>-<task>-s<seed>)."""
     preset: Literal[tuple(PRESETS)] = "default"
     """default: the paper's configuration; smoke: tiny networks, data and budget (tests)."""
-    eval_every: int | None = None
-    """Evaluate and checkpoint every this many steps (default 5,000)."""
-    eval_episodes: int | None = None
-    """Episodes per evaluation (default 10)."""
-    final_eval_episodes: int | None = None
-    """Episodes of the final evaluation (default 50)."""
     data: str | None = None
     """Dataset pair in the store (default: imported if present, else the preset's, built if missing)."""
     seeds: str | None = None
@@ -52,30 +42,19 @@ class TrainOptions:
     `--seeds` run continue as one group."""
     overwrite: bool = False
     """Replace an existing run directory."""
-    source_eval: bool = False
-    """Also evaluate in the source domain at every evaluation (logged beside the target score)."""
-    logger: Literal["none", "tensorboard", "wandb"] = "none"
-    """Also log to TensorBoard or W&B."""
-    fqe_steps: int = 0
-    """Fitted-Q evaluation of the final policy on the target data (`offline_value` in result.json;
-    0: none)."""
-    target_rows: int | None = None
-    """Train on the first this many target transitions only (default: all; the paper's
-    target-data-size experiment uses 2000, 1000 and 500)."""
-    model_mse_transitions: int = 0
-    """MOBODY: at the end, the dynamics model's MSE along this many target transitions of the final
-    policy (`model_mse` in result.json; the paper's Table 3 measure; 0: none)."""
+
+    # the training settings (`--steps`, `--seed`, ...) are TrainConfig's fields, added below
+
+    @property
+    def run_seed(self) -> int:
+        return getattr(self, "seed", None) or 0
 
     def run(self) -> int:
-        if self.fqe_steps < 0:
-            raise MobodyError("--fqe-steps must not be negative")
-        if self.model_mse_transitions < 0:
-            raise MobodyError("--model-mse-transitions must not be negative")
-        if self.seeds is not None and (self.resume or self.seed != 0):
+        if self.seeds is not None and (self.resume or getattr(self, "seed", None) is not None):
             raise MobodyError("--seeds names every seed: no --seed or --resume with it")
         from mobody.train import check_logger
 
-        check_logger(self.logger)
+        check_logger(self.settings().get("logger", "none"))
         if self.resume:
             ignored = self.options_given(besides=("resume", "data"))
             if ignored:
@@ -151,6 +130,12 @@ class TrainOptions:
             )
         return 0
 
+    def settings(self) -> dict:
+        """The TrainConfig fields these options give (the rest are the preset's)."""
+        from mobody.train import TrainConfig
+
+        return given_settings(self, TrainConfig)
+
     def options_given(self, besides: tuple[str, ...]) -> list[str]:
         """The options that differ from their defaults, other than `besides` (dataclass fields)."""
         return [
@@ -211,20 +196,10 @@ class TrainOptions:
             raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
         preset = PRESETS[self.preset]
         task = get_task(self.task)
-        counts = {
-            k: getattr(self, k) for k in ("steps", "eval_every", "eval_episodes", "final_eval_episodes")
-        }
-        train_config = dataclasses.replace(
-            preset.train_config(self.seed, **counts),
-            logger=self.logger,
-            source_eval=self.source_eval,
-            fqe_steps=self.fqe_steps,
-            target_rows=self.target_rows,
-            model_mse_transitions=self.model_mse_transitions,
-        )
+        train_config = preset.train_config(**self.settings())
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
         out = self._out_dir(check_only=True)  # refused before any dataset is built
-        data_seed = self.seed if self.preset == "smoke" else 0
+        data_seed = self.run_seed if self.preset == "smoke" else 0
         which = (task.name, preset.data, data_seed, self.data)
         loaded = {} if loaded is None else loaded
         if which not in loaded:
@@ -242,7 +217,7 @@ class TrainOptions:
 
         if self.task is None or self.algo is None:
             raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
-        out = Path(self.out or f"runs/{self.algo}-{get_task(self.task).name}-s{self.seed}")
+        out = Path(self.out or f"runs/{self.algo}-{get_task(self.task).name}-s{self.run_seed}")
         if check_only:
             check_run_dir(out, self.overwrite)
         return out
@@ -287,6 +262,14 @@ def _summary(algo) -> str:
     return doc[0] if doc else "options"
 
 
-Train = dataclasses.make_dataclass("Train", _algorithm_options(), bases=(TrainOptions,), frozen=True)
+def _train_settings() -> list[tuple]:
+    from mobody.train import TrainConfig
+
+    return settings_options(TrainConfig, PRESETS)
+
+
+Train = dataclasses.make_dataclass(
+    "Train", _train_settings() + _algorithm_options(), bases=(TrainOptions,), frozen=True
+)
 Train.__doc__ = TrainOptions.__doc__
 Train.__module__ = __name__

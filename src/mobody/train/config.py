@@ -7,7 +7,6 @@ import dataclasses
 import typing
 
 from mobody.checks import Checked
-from mobody.errors import MobodyError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,13 +61,10 @@ class Preset:
         default = algo.Config()
         return given_over(algo.smoke(default), default, config)
 
-    def train_config(self, seed: int, **counts: int | None) -> TrainConfig:
-        """The preset's training settings with this seed and the counts that are given (steps,
-        eval_every, eval_episodes, final_eval_episodes; None keeps the preset's)."""
-        given = {name: value for name, value in counts.items() if value is not None}
-        if any(value < 1 for value in given.values()):
-            raise MobodyError("steps, eval_every and episode counts must be at least 1")
-        return dataclasses.replace(self.train, seed=seed, **given)
+    def train_config(self, **given) -> TrainConfig:
+        """The preset's training settings with the given ones (TrainConfig's fields, checked by
+        its own rules)."""
+        return dataclasses.replace(self.train, **given)
 
 
 def given_over(base, default, given):
