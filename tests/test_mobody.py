@@ -79,6 +79,35 @@ def test_rollouts_fill_the_buffer_with_terminals_from_the_termination_rule():
 def test_uncertainty_filter_drops_rows():
     _, state = periodic_once(dataclasses.replace(SMOKE, uncertainty_filter=0.0))  # u <= 0: none
     assert int(state.buffer.size) == 0
+    assert float(state.refresh["kept"]) == 0.0 and float(state.refresh["uncertainty_all"]) > 0.0
+
+
+def test_a_refresh_records_its_uncertainty_penalty_and_kept_share():
+    """The refresh's means (logged as rollout_*): over the kept rows, and the filter's share, which
+    a filter between the rows' uncertainties splits."""
+    config = dataclasses.replace(SMOKE, uncertainty_filter=1e9, penalty=2.0)
+    _, everything = periodic_once(config)
+    stats = {k: float(v) for k, v in everything.refresh.items()}
+    assert stats["kept"] == 1.0 and stats["uncertainty"] == pytest.approx(stats["uncertainty_all"])
+    assert stats["penalty"] == pytest.approx(2.0 * stats["uncertainty"])
+    # a filter at the mean keeps some rows, whose mean uncertainty is below the mean of all
+    _, some = periodic_once(dataclasses.replace(config, uncertainty_filter=stats["uncertainty_all"]))
+    kept = {k: float(v) for k, v in some.refresh.items()}
+    offered = 2 * SMOKE.source_starts + SMOKE.target_starts
+    assert 0.0 < kept["kept"] < 1.0 and int(some.buffer.size) == pytest.approx(kept["kept"] * offered, abs=1)
+    assert kept["uncertainty"] < stats["uncertainty_all"] == pytest.approx(kept["uncertainty_all"])
+    tally = {
+        "offered": jnp.array(4.0),
+        "kept": jnp.array(0.0),
+        "u_kept": jnp.array(0.0),
+        "u_offered": jnp.array(8.0),
+    }
+    assert {k: float(v) for k, v in mobody.refresh_stats(5.0, tally).items()} == {
+        "uncertainty": 0.0,
+        "penalty": 0.0,
+        "kept": 0.0,
+        "uncertainty_all": 2.0,
+    }
 
 
 def test_rollouts_of_longer_horizon_stop_terminated_branches():

@@ -148,6 +148,26 @@ class State(flax.struct.PyTreeNode):
     step: jax.Array
     cql: cql_algo.State | None = None
     """The CQL learner's state (`learner=cql`, ablation A2); None for MOBODY's own learner."""
+    refresh: dict | None = None
+    """What the last model-data refresh made (`refresh_stats`), logged every step as
+    `rollout_uncertainty`, `rollout_penalty`, `rollout_kept` and `rollout_uncertainty_all`."""
+
+
+REFRESH_STATS = ("uncertainty", "penalty", "kept", "uncertainty_all")
+"""A refresh's means: u over the model rows it kept, beta * that u (the mean reward penalty of
+those rows), the share of the rows it offered that the uncertainty filter kept, and u over every
+row it offered (the filter's input)."""
+
+
+def refresh_stats(penalty: float, tally: dict) -> dict:
+    """`REFRESH_STATS` from a refresh's sums (`offered`, `kept` rows; `u_kept`, `u_offered`)."""
+    kept_u = tally["u_kept"] / jnp.maximum(tally["kept"], 1.0)
+    return {
+        "uncertainty": kept_u,
+        "penalty": penalty * kept_u,
+        "kept": tally["kept"] / jnp.maximum(tally["offered"], 1.0),
+        "uncertainty_all": tally["u_offered"] / jnp.maximum(tally["offered"], 1.0),
+    }
 
 
 def _nets(config: Config, spec: Spec):
@@ -194,6 +214,7 @@ def init(config: Config, spec: Spec, key: jax.Array) -> State:
         buffer=model_buffer.empty(capacity, spec.obs_dim, spec.act_dim),
         step=jnp.zeros((), jnp.int32),
         cql=cql_algo.init(config.cql, spec, jax.random.fold_in(key, 3)) if config.learner == "cql" else None,
+        refresh={name: jnp.zeros(()) for name in REFRESH_STATS},
     )
 
 
@@ -300,12 +321,20 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
             )
         return [(next_obs, reward, u, done_fn(next_obs)) for next_obs, reward, u in results]
 
-    def insert(buffer, obs, act, outcome, keep):
-        next_obs, reward, _, done = outcome
+    def insert(buffer, tally, obs, act, outcome, offered, keep):
+        """The rows `keep` of those `offered` into the buffer, and their sums into `tally`."""
+        next_obs, reward, uncertainty, done = outcome
         rows = {"observations": obs, "actions": act, "rewards": reward, "next_observations": next_obs}
-        return model_buffer.insert(buffer, rows | {"terminals": done.astype(jnp.float32)}, keep)
+        buffer = model_buffer.insert(buffer, rows | {"terminals": done.astype(jnp.float32)}, keep)
+        tally = {
+            "offered": tally["offered"] + offered.sum(),
+            "kept": tally["kept"] + keep.sum(),
+            "u_kept": tally["u_kept"] + jnp.where(keep, uncertainty, 0.0).sum(),
+            "u_offered": tally["u_offered"] + jnp.where(offered, uncertainty, 0.0).sum(),
+        }
+        return buffer, tally
 
-    def rollout(buffer, obs, length, k, first=None):
+    def rollout(buffer, tally, obs, length, k, first=None):
         """`first`: the (actions, outcome) of step 0 when already computed."""
         alive = jnp.ones(obs.shape[0], bool)
         for t in range(length):  # lengths are small static ints (1-3)
@@ -315,9 +344,10 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
                 act = policy(config, spec, state, obs)
                 (outcome,) = model_steps(obs, (act,), jax.random.fold_in(k, t))
             next_obs, _, uncertainty, done = outcome
-            buffer = insert(buffer, obs, act, outcome, alive & (uncertainty <= config.uncertainty_filter))
+            keep = alive & (uncertainty <= config.uncertainty_filter)
+            buffer, tally = insert(buffer, tally, obs, act, outcome, alive, keep)
             alive, obs = alive & ~done, next_obs
-        return buffer
+        return buffer, tally
 
     k_source, k_target, k_first = jax.random.split(rollout_key, 3)
     # the source rollouts' first step and the relabelled source pairs start from the same states:
@@ -330,12 +360,16 @@ def periodic(config: Config, spec: Spec, state: State, buffers: dict, models: di
         first_actions.append(source["actions"][source_rows])
     outcomes = model_steps(source_obs, tuple(first_actions), k_first) if first_actions else []
     first = (first_actions[0], outcomes[0]) if config.source_rollout_length > 0 else None
-    buffer = rollout(buffer, source_obs, config.source_rollout_length, k_source, first)
-    buffer = rollout(buffer, target["observations"][target_rows], config.target_rollout_length, k_target)
+    tally = {name: jnp.zeros(()) for name in ("offered", "kept", "u_kept", "u_offered")}
+    buffer, tally = rollout(buffer, tally, source_obs, config.source_rollout_length, k_source, first)
+    target_obs = target["observations"][target_rows]
+    buffer, tally = rollout(buffer, tally, target_obs, config.target_rollout_length, k_target)
     if config.relabel_source_pairs:
         pairs = outcomes[-1]
-        buffer = insert(buffer, source_obs, first_actions[-1], pairs, pairs[2] < config.uncertainty_filter)
-    return state.replace(buffer=buffer)
+        everyone = jnp.ones(config.source_starts, bool)
+        keep = pairs[2] < config.uncertainty_filter
+        buffer, tally = insert(buffer, tally, source_obs, first_actions[-1], pairs, everyone, keep)
+    return state.replace(buffer=buffer, refresh=refresh_stats(config.penalty, tally))
 
 
 # --- the per-step update ---
@@ -368,6 +402,8 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
         "empty_model_buffer": float(config.use_rollouts and config.model_batch > 0)
         * model_buffer.is_empty(state.buffer).astype(jnp.float32),
     }
+    if config.use_rollouts:
+        model_metrics |= {f"rollout_{name}": state.refresh[name] for name in REFRESH_STATS}
     if config.learner == "cql":  # ablation A2: CQL on MOBODY's rows
         learned, metrics = cql_algo.learn(config.cql, spec, state.cql, everything, jax.random.fold_in(key, 1))
         return state.replace(cql=learned, step=state.step + 1), metrics | model_metrics
