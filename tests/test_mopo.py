@@ -244,6 +244,24 @@ def test_training_restores_the_best_snapshots_and_picks_elites():
     np.testing.assert_allclose(np.asarray(dynamics.scaler["mean"]), inputs[train_rows].mean(0), atol=1e-5)
 
 
+def test_a_source_cap_trains_on_a_random_subset_and_keeps_uncapped_keys():
+    """`max_source_rows`: MOBODY's CPU budget for MOPO too (a random source subset; the target
+    whole); unset, the config's dict and so every cached model's key are as before it existed."""
+    source, target = linear_task(900, 0), linear_task(100, 1)
+    rng = np.random.default_rng(0)
+    inputs, _, n_source, n_target = gaussian.pooled_arrays(source, target, 300, rng)
+    assert (n_source, n_target, len(inputs)) == (300, 100, 400)
+    source_pairs = {tuple(r) for r in np.concatenate([source.observations, source.actions], 1).round(5)}
+    assert all(tuple(r) in source_pairs for r in inputs[:300].round(5))
+    assert len({tuple(r) for r in inputs[:300].round(5)}) == 300  # without replacement
+    config = dataclasses.replace(TINY, weight_decays=(2.5e-5, 5e-5, 1e-4), max_epochs=1, max_source_rows=300)
+    _, info = gaussian.train_gaussian(config, source, target, seed=0)
+    assert (info.source_rows, info.target_rows) == (300, 100)
+    assert "max_source_rows" not in gaussian.Config().to_dict()
+    assert config.to_dict()["max_source_rows"] == 300
+    assert gaussian.Config.from_dict(config.to_dict()) == config
+
+
 def test_training_is_deterministic_and_cached(tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path))
     config = SMOKE.dynamics

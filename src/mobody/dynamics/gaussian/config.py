@@ -40,6 +40,10 @@ class Config(Checked):
     """Initial value of the learnable upper log-variance bound."""
     init_min_logvar: float = -10.0
     """Initial value of the learnable lower log-variance bound."""
+    max_source_rows: int | None = None
+    """Optional cap on the source rows the ensemble trains on: a random subset of this size, drawn
+    once before the pooled holdout split (None: all rows, as OfflineRL-Kit). The compute budget of
+    MOBODY's `dynamics.max_source_rows` for MOPO; the policy phase still uses every source row."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -56,7 +60,10 @@ class Config(Checked):
             raise ConfigError("batch_size must be >= 1")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        values = dataclasses.asdict(self)
+        if values["max_source_rows"] is None:  # added later: absent while unset, so old keys hold
+            del values["max_source_rows"]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Config:

@@ -23,6 +23,7 @@ from mobody.dynamics.fitting import (
     num_batches,
     shuffle_rows,
     split_holdout,
+    subsample_rows,
     take_improved,
     usable_rows,
 )
@@ -79,11 +80,19 @@ def holdout_mse(model: GaussianModel, params: Params, inputs: jax.Array, targets
     return jnp.mean((mean - targets) ** 2, axis=(1, 2))
 
 
-def pooled_arrays(source: Dataset | None, target: Dataset) -> tuple[np.ndarray, np.ndarray, int, int]:
+def pooled_arrays(
+    source: Dataset | None,
+    target: Dataset,
+    max_source_rows: int | None = None,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray, int, int]:
     """(inputs [s, a], targets [s' - s, r], source rows, target rows) of D_src ∪ D_trg, rows
-    with a next observation only, source first."""
+    with a next observation only, source first; at most `max_source_rows` source rows, a random
+    subset drawn with `rng` (`Config.max_source_rows`; no draw when every row fits)."""
     parts = [d for d in (source, target) if d is not None]
     rows = [usable_rows(d) for d in parts]
+    if source is not None and max_source_rows is not None:
+        rows[0] = subsample_rows(rows[0], max_source_rows, rng)
     obs = np.concatenate([d.observations[r] for d, r in zip(parts, rows, strict=True)])
     act = np.concatenate([d.actions[r] for d, r in zip(parts, rows, strict=True)])
     nxt = np.concatenate([d.next_observations[r] for d, r in zip(parts, rows, strict=True)])
@@ -127,7 +136,7 @@ def train_gaussian(
     rng = np.random.default_rng(seed)
     key = jax.random.PRNGKey(seed)
     init_key, key = jax.random.split(key)
-    inputs, targets, n_source, n_target = pooled_arrays(source, target)
+    inputs, targets, n_source, n_target = pooled_arrays(source, target, config.max_source_rows, rng)
     train_rows, hold_rows = split_holdout(
         np.arange(len(inputs)), config.holdout_ratio, config.max_holdout, rng
     )
