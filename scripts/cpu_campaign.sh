@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The CPU results campaign (docs/results-cpu/): does MOBODY's margin over the baselines appear at
+# a CPU budget? Three of Table 1's widest-margin tasks x 3 seeds x {IQL, TD3-BC, DARA, MOPO,
+# MOBODY, MOBODY with the 2025 code's encoder loss}, 100k gradient steps, one dynamics model per
+# seed trained to the authors' early stopping on a 100k-row source subset (MOBODY's and MOPO's).
+#
+#   bash scripts/cpu_campaign.sh            # resumable: rerun after any stop, it goes on
+#
+# It runs the grid one (task, seed) block at a time, so whole blocks finish first (a block's
+# three dynamics models are trained just before its six cells), all into one results directory
+# (`bench run` skips finished cells and resumes interrupted ones), and rewrites the report after
+# each block. Settings: CAMPAIGN_OUT (results, default campaign-results), MOBODY_DATA (the store),
+# CAMPAIGN_NICE (default 19: the campaign yields the CPU to anything else).
+set -euo pipefail
+
+OUT=${CAMPAIGN_OUT:-campaign-results}
+NICE=${CAMPAIGN_NICE:-19}
+TASKS=(hopper-friction-0.1 walker2d-gravity-0.1 ant-gravity-5.0)
+SEEDS=(0 1 2)
+SUBSET=100000
+
+for task in "${TASKS[@]}"; do
+  echo "=== data for $task ($(date -u +%FT%TZ))"
+  nice -n "$NICE" mobody data make "$task" --preset medium
+done
+
+for task in "${TASKS[@]}"; do
+  for seed in "${SEEDS[@]}"; do
+    echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
+    nice -n "$NICE" mobody bench run \
+      --algos iql,td3bc,dara,mopo,mobody \
+      --sweep mobody.dynamics-variant=mobody,encoder_2025 \
+      --tasks "$task" --seeds "$seed" --steps 100000 \
+      --per-seed-models True \
+      --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET \
+      --out "$OUT" --no-report
+    nice -n "$NICE" mobody bench report "$OUT"
+  done
+done
+echo "=== campaign done ($(date -u +%FT%TZ))"
