@@ -1,0 +1,187 @@
+"""The report's tables of variants, built from the records themselves: each sweep's score per
+setting and its choice per task (oracle and offline, with the regret), and each paper experiment's
+cells beside the paper's numbers (`mobody.bench.experiments`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mobody.bench.grid import Cell
+from mobody.bench.tables import Table, display_name, score_text
+
+
+def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
+    """For each swept algorithm: the score (mean over seeds) of every point of its sweep per task,
+    the FQE value where the runs have one, and a table of each task's choice, by target score
+    (oracle: what the paper did) and by FQE value (offline: from data alone), with the oracle
+    score the offline choice gives up (its regret)."""
+    field = "final_score" if metric == "final" else "last5_score"
+    runs: dict[str, dict[tuple[str, tuple], list[dict]]] = {}
+    for record in records:
+        cell = Cell(**record["cell"])
+        if cell.variant:
+            runs.setdefault(cell.algo, {}).setdefault((cell.task, cell.variant), []).append(record)
+    tables = []
+    for algo, groups in sorted(runs.items()):
+        tasks = sorted({task for task, _ in groups})
+        variants = sorted({v for _, v in groups}, key=lambda v: [_sort_key(item) for item in v])
+        score = {k: float(np.mean([r[field] for r in g])) for k, g in groups.items()}
+        value = {}
+        for k, g in groups.items():
+            found = [r.get("offline_value") for r in g if r.get("offline_value") is not None]
+            if len(found) == len(g):
+                value[k] = float(np.mean(found))
+        oracle = {
+            task: max((v for v in variants if (task, v) in score), key=lambda v: score[(task, v)])
+            for task in tasks
+        }
+        rows, marks, choices = [], [], []
+        for variant in variants:
+            row, mark = [",".join(variant)], [""]
+            for task in tasks:
+                if (task, variant) not in score:
+                    row.append("–")
+                    mark.append("")
+                    continue
+                text = f"{score[(task, variant)]:.2f}"
+                if (task, variant) in value:
+                    text += f" (FQE {value[(task, variant)]:.1f})"
+                row.append(text)
+                mark.append("best" if variant == oracle[task] else "")
+            rows.append(row)
+            marks.append(mark)
+        for task in tasks:
+            points = [v for v in variants if (task, v) in score]
+            best = oracle[task]
+            line = [task, ",".join(best), f"{score[(task, best)]:.2f}"]
+            offline_points = [v for v in points if (task, v) in value]
+            if len(offline_points) == len(points):
+                offline = max(points, key=lambda v: value[(task, v)])
+                regret = score[(task, best)] - score[(task, offline)]
+                line += [",".join(offline), f"{score[(task, offline)]:.2f}", f"{regret:.2f}"]
+            else:
+                line += ["– (no FQE values: --fqe-steps)", "", ""]
+            choices.append(line)
+        n_seeds = sorted({len(g) for g in groups.values()})
+        seeds = "/".join(map(str, n_seeds))
+        tables.append(
+            Table(
+                f"Sweep of {display_name(algo)}: normalized score per setting ({seeds} seed(s) each)",
+                ["setting", *tasks],
+                rows,
+                marks,
+                "best per task marked; FQE: fitted-Q value of the final policy on the target data",
+            )
+        )
+        tables.append(
+            Table(
+                f"{display_name(algo)}: the setting chosen per task",
+                ["task", "oracle choice (best target score)", "its score", "offline choice (best FQE)",
+                 "its score", "regret"],
+                choices,
+                [[""] * len(line) for line in choices],
+                "oracle: the paper's protocol (it looks at target-environment scores); offline: chosen"
+                " from the target data alone; regret = oracle score - offline choice's score",
+            )
+        )  # fmt: skip
+    return tables
+
+
+def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:
+    """For each paper experiment (`mobody.bench.experiments`) of which the records hold cells of at
+    least two columns: ours (mean ± std over seeds) beside the paper's, per task and column; for
+    an experiment with model MSE rows (Table 3), also each cell's one-step model MSE along its
+    final policy's target trajectories."""
+    from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, paper_tables
+
+    field = "final_score" if metric == "final" else "last5_score"
+    scores: dict[tuple[str, str], list[float]] = {}
+    mses: dict[tuple[str, str], list[float]] = {}
+    walls: dict[tuple[str, str], list[float]] = {}
+    for record in records:
+        cell = Cell(**record["cell"])
+        scores.setdefault((cell.task, cell.label), []).append(record[field])
+        if record.get("model_mse"):
+            mses.setdefault((cell.task, cell.label), []).append(record["model_mse"]["one_step"])
+        wall = record.get("timings", {}).get("cell_wall_seconds")
+        if wall is not None:
+            walls.setdefault((cell.task, cell.label), []).append(wall)
+    tables = []
+    for name, experiment in EXPERIMENTS.items():
+        if experiment.runtime:
+            table = _runtime_table(name, experiment, records, walls)
+            if table is not None:
+                tables.append(table)
+            continue
+        tasks = experiment.task_names()
+        labels = {column.cell("", 0).label: column.id for column in experiment.columns}
+        present = {label for label in labels for task in tasks if (task, label) in scores}
+        if len(present) < 2:
+            continue
+        table = paper_tables()[experiment.table]
+        names = table["column_names"]
+        header = ["task"] + [names.get(column, column) for column in labels.values()]
+        if experiment.transposed:  # the paper's row ids are our columns
+            header = ["task"] + [f"{column} target transitions" for column in labels.values()]
+        blocks = [("", scores, None, 2)] + (
+            [(" (model MSE)", mses, MSE_ROW, 3)] if experiment.model_mse else []
+        )
+        rows, marks = [], []
+        for suffix, values, paper_suffix, digits in blocks:
+            for task in tasks:
+                if not any((task, label) in values for label in labels):
+                    continue
+                row = [task + suffix]
+                for label, column in labels.items():
+                    ours = values.get((task, label))
+                    paper = experiment.paper_value(task, column, paper_suffix)
+                    text = "–" if ours is None else score_text(np.array(ours), len(ours), digits)
+                    if isinstance(paper, list):
+                        text += f" (paper {paper[0]:.2f})"
+                    row.append(text)
+                rows.append(row)
+                marks.append([""] * len(row))
+        columns_note = "; ".join(f"{names.get(column, column)} = {label}" for label, column in labels.items())
+        note = f"`mobody bench run --grid {name}`; {experiment.description}. Columns: {columns_note}"
+        if experiment.model_mse:
+            note += (
+                "; model MSE: one-step next-state MSE (mean over rows and dims) of the cell's dynamics"
+                " model along target transitions of its final policy (`model_mse` in its record)"
+            )
+        tables.append(Table(f"{table['caption'][:90]} (ours, paper in brackets)", header, rows, marks, note))
+    return tables
+
+
+def _runtime_table(name, experiment, records, walls) -> Table | None:
+    """Our mean wall time per run (and its steps) beside the paper's, algorithms as rows."""
+    from mobody.bench.experiments import paper_tables
+
+    tasks = experiment.task_names()
+    algos = [column.algo for column in experiment.columns]
+    if sum((task, algo) in walls for task in tasks for algo in algos) < 2:
+        return None
+    steps = {(r["cell"]["task"], r["cell"]["algo"]): r.get("steps") for r in records}
+    rows = []
+    for algo in algos:
+        row = [display_name(algo)]
+        for task in tasks:
+            paper = experiment.paper_value(task, algo) or "–"
+            wall = walls.get((task, algo))
+            ours = "–" if wall is None else f"{np.mean(wall) / 60:.1f} min for {steps[(task, algo)]:,} steps"
+            row.append(f"{ours} (paper {paper} for 1M)")
+        rows.append(row)
+    table = paper_tables()[experiment.table]
+    header = ["algorithm"] + [table["column_names"].get(t, t) for t in tasks]
+    note = f"`mobody bench run --grid {name}`; {experiment.description}; ours: each cell's wall time here"
+    marks = [[""] * len(row) for row in rows]
+    return Table("Running time per run (ours, paper in brackets)", header, rows, marks, note)
+
+
+def _sort_key(item: str):
+    """`penalty=5` sorts by option, then numerically when the value is a number."""
+    option, _, value = item.partition("=")
+    try:
+        return (option, 0, float(value), "")
+    except ValueError:
+        return (option, 1, 0.0, value)

@@ -1,0 +1,100 @@
+"""The report's figures (matplotlib, written as PNG and SVG): learning curves, the IQM with its
+CIs, and the per-shift-level sums of the paper's Figure 5.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from mobody.bench.tables import Results, display_name, level_sums
+
+
+def plot_curves(results: Results, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = results.tasks
+    cols = min(4, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    for ax, task in zip(axes.ravel(), tasks, strict=False):
+        for algo in results.algos:
+            runs = results.curves[algo].get(task)
+            if not runs:
+                continue
+            length = min(len(r) for r in runs)
+            steps = np.array([p[0] for p in runs[0][:length]])
+            values = np.array([[p[1] for p in r[:length]] for r in runs])
+            mean, std = values.mean(0), values.std(0)
+            (line,) = ax.plot(steps, mean, label=display_name(algo))
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("gradient steps", fontsize=8)
+        ax.set_ylabel("normalized score", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in axes.ravel()[len(tasks) :]:
+        ax.axis("off")
+    handles, labels = axes.ravel()[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / (3 * rows)))  # room for the legend
+    return _save(fig, out / "curves")
+
+
+def plot_aggregate(results: Results, intervals: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    algos = results.algos
+    fig, ax = plt.subplots(figsize=(5, 0.5 * len(algos) + 1))
+    for i, algo in enumerate(algos):
+        value, low, high = intervals[algo]
+        ax.plot([low, high], [i, i], linewidth=6, alpha=0.5)
+        ax.plot([value], [i], "k|", markersize=14)
+    ax.set_yticks(range(len(algos)), [display_name(a) for a in algos])
+    ax.set_xlabel("IQM normalized score (95% CI)")
+    fig.tight_layout()
+    return _save(fig, out / "iqm")
+
+
+def plot_levels(results: Results, out: Path) -> list[Path]:
+    sums = level_sums(results)
+    if not sums:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shifts = sorted({s for s, _ in sums}, key=lambda s: s != "gravity")
+    fig, axes = plt.subplots(1, len(shifts), figsize=(5 * len(shifts), 3.2), squeeze=False)
+    algos = results.algos
+    width = 0.8 / len(algos)
+    for ax, shift in zip(axes[0], shifts, strict=True):
+        levels = [lv for s, lv in sums if s == shift]
+        for j, algo in enumerate(algos):
+            heights = [sums[(shift, lv)].get(algo, 0.0) for lv in levels]
+            ax.bar(np.arange(len(levels)) + j * width, heights, width, label=display_name(algo))
+        ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
+        ax.set_title(f"{shift} shift")
+        ax.set_xlabel("shift level")
+        ax.set_ylabel("sum of normalized scores")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, out / "levels")
+
+
+def _save(fig, stem: Path) -> list[Path]:
+    import matplotlib.pyplot as plt
+
+    paths = [stem.with_suffix(".png"), stem.with_suffix(".svg")]
+    fig.savefig(paths[0], dpi=110)
+    fig.savefig(paths[1])
+    plt.close(fig)
+    return paths

@@ -1,0 +1,115 @@
+"""How a grid trains its cells: the options every cell shares (`GridOptions`), and each cell's
+resolved configs: its algorithm's Config (the grid's `--set` items and the cell's sweep point,
+read by `mobody.bench.settings`, then the preset, the task's defaults and the per-seed model
+seeds) and its TrainConfig.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mobody.algos.registry import ALGORITHMS
+from mobody.bench.grid import Cell
+from mobody.bench.settings import parse_settings
+from mobody.errors import MobodyError
+from mobody.train import PRESETS, has_latent_model
+
+
+@dataclasses.dataclass(frozen=True)
+class GridOptions:
+    """How every cell of a grid is trained (the parts of `mobody train` a grid fixes)."""
+
+    preset: str = "default"
+    """Training preset of `mobody train` (default or smoke)."""
+    data_preset: str = "medium"
+    """Datasets built for a task that has none (medium, quick or smoke)."""
+    data: str | None = None
+    """Dataset pair in the store for every task (default: imported if present, else data_preset's)."""
+    steps: int | None = None
+    eval_every: int | None = None
+    eval_episodes: int | None = None
+    final_eval_episodes: int | None = None
+    settings: tuple[str, ...] = ()
+    """`algo.option=value` items for that algorithm's cells (`parse_settings`)."""
+    per_seed_models: bool = False
+    """Each seed trains its own pretrained models (dynamics, CVAEs, critics): every `*_seed`
+    field of a cell's config is set to its seed (the paper's protocol); else all seeds of a task
+    share one."""
+    fqe_steps: int | None = None
+    """Fitted-Q evaluation steps of each cell's final policy on the target data (`offline_value`
+    in its record: offline model selection); None or 0: none."""
+    model_mse_transitions: int | None = None
+    """Target transitions of each MOBODY cell's final policy along which its dynamics model's MSE
+    is measured (`model_mse` in its record; the paper's Table 3); None or 0: none."""
+
+
+def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
+    seen: dict[str, str] = {}
+    for item in settings:
+        key = item.partition("=")[0]
+        option = key.replace("_", "-")
+        if option in seen:
+            raise MobodyError(f"--set gives {key} twice ({seen[option]!r} and {item!r}): keep one")
+        seen[option] = item
+        head = key.split(".", 1)[0]
+        if "." not in key or head not in algos:
+            raise MobodyError(
+                f"--set {item!r}: expected ALGO.OPTION=VALUE with ALGO one of the grid's algorithms"
+                f" ({', '.join(algos)}), e.g. mobody.dynamics.max-epochs=2"
+            )
+
+
+def cell_configs(algos: list[str], options: GridOptions) -> dict[str, object]:
+    """Each algorithm's resolved Config for this grid (settings applied, then the preset)."""
+    check_settings(options.settings, algos)
+    preset = PRESETS[options.preset]
+    return {a: preset.algo_config(ALGORITHMS[a], parse_settings(a, options.settings)) for a in algos}
+
+
+def model_seeded(config, seed: int):
+    """`config` with every `*_seed` field (the seed of a pretrained artifact: MOBODY's and MOPO's
+    `dynamics_seed`, BOSA's `cvae_seed`, REAG's `returns_seed`) set to `seed`."""
+    changes = {f.name: seed for f in dataclasses.fields(config) if f.name.endswith("_seed")}
+    return dataclasses.replace(config, **changes)
+
+
+def configs_of(cells: list[Cell], options: GridOptions):
+    """cell -> its resolved Config: the grid's `--set` items and the cell's sweep point parsed on
+    the algorithm's Config (every point validated here, before anything runs), then the preset,
+    the task's defaults (`for_task`) and the per-seed model seeds. A sweep may not also `--set`
+    the option it sweeps."""
+    algos = list(dict.fromkeys(c.algo for c in cells))
+    check_settings(options.settings, algos)
+    preset = PRESETS[options.preset]
+    resolved = {}
+    for cell in cells:
+        key = (cell.algo, cell.variant)
+        if key in resolved:
+            continue
+        own = (i for i in options.settings if i.startswith(f"{cell.algo}."))
+        fixed = {i.partition("=")[0].replace("_", "-") for i in own}
+        swept = {i.partition("=")[0] for i in cell.settings()}
+        if fixed & swept:
+            raise MobodyError(f"--set and --sweep both give {', '.join(sorted(fixed & swept))}")
+        settings = options.settings + cell.settings()
+        resolved[key] = preset.algo_config(ALGORITHMS[cell.algo], parse_settings(cell.algo, settings))
+
+    def config_of(cell: Cell):
+        # the task's defaults too (REAG's episode length), as the run resolves them, so the
+        # artifacts trained before the cells start have the keys the cells look up
+        config = ALGORITHMS[cell.algo].for_task(resolved[(cell.algo, cell.variant)], cell.task)
+        return model_seeded(config, cell.seed) if options.per_seed_models else config
+
+    return config_of
+
+
+def train_config(cell: Cell, options: GridOptions, config):
+    """A cell's TrainConfig (`config`: its algorithm's resolved Config)."""
+    counts = {name: getattr(options, name) for name in ("steps", "eval_every", "eval_episodes")}
+    train = PRESETS[options.preset].train_config(
+        cell.seed, final_eval_episodes=options.final_eval_episodes, **counts
+    )
+    extra = {"fqe_steps": options.fqe_steps, "target_rows": cell.target_rows}
+    if has_latent_model(ALGORITHMS[cell.algo], config):  # the MSE is of that model
+        extra["model_mse_transitions"] = options.model_mse_transitions
+    return dataclasses.replace(train, **{name: value for name, value in extra.items() if value})
