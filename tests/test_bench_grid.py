@@ -296,3 +296,70 @@ def test_boolean_settings_take_a_value_or_none():
     assert nested.td3bc.canonical_td3 is True and nested.backbone == "td3bc"
     with pytest.raises(MobodyError, match="bad --set"):
         parse_settings("bosa", ("bosa.odrl-done-bug=maybe",))
+
+
+def test_a_cells_progress_is_read_from_its_run_directory(tmp_path, caplog):
+    from mobody.bench.runner import cell_progress
+    from mobody.bench.watch import group_progress
+
+    run_dir = tmp_path / "run"
+    assert cell_progress(run_dir) is None  # nothing written yet: no numbers, no error
+    run_dir.mkdir()
+    config = {"algo": "td3bc", "task": TASK, "algo_config": {}, "train": {"steps": 300}, "data": {}}
+    (run_dir / "config.json").write_text(json.dumps(config))
+    assert cell_progress(run_dir) == (0, 300)  # no metrics.jsonl yet: step 0
+    metrics = run_dir / "metrics.jsonl"
+    metrics.write_text("")
+    assert cell_progress(run_dir) == (0, 300)
+    metrics.write_text('{"step": 0, "eval_score": 1.0}\n{"step": 100, "eval_score": 2.0}\n{"step": 2')
+    with caplog.at_level("WARNING"):
+        assert cell_progress(run_dir) == (100, 300)  # a line being written is skipped, quietly
+    assert not caplog.records
+    (run_dir / "log.txt").write_text("step 250/300 printed text is not read\n")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps(config))
+    (other / "metrics.jsonl").write_text('{"step": 0}\n{"step": 200}\n')
+    assert group_progress([run_dir, other]) == (100, 300)  # a seed group: its least advanced seed
+    metrics.write_text('{"step": 0}\nnot json\n{"step": 200}\n')  # damaged
+    assert cell_progress(run_dir) is None
+    assert group_progress([run_dir, other]) == (200, 300)
+    (other / "config.json").write_text("{torn")
+    assert cell_progress(other) is None and group_progress([run_dir, other]) is None
+    config["train"] = {"steps": "many"}
+    (run_dir / "config.json").write_text(json.dumps(config))
+    assert cell_progress(run_dir) is None
+
+
+def test_settings_are_read_by_the_fields_types():
+    from mobody.bench.runner import parse_settings
+
+    config = parse_settings(
+        "mobody",
+        ("mobody.dynamics.max-source-rows=50000", "mobody.dynamics.max_epochs=None", "mobody.no-use-dara",
+         "mobody.hidden-dims=64,64", "mobody.dynamics-model=gaussian", "mobody.dynamics.encoder-form=none",
+         "mobody.use-rollouts=FALSE", "mobody.penalty=2"),
+    )  # fmt: skip
+    assert config.dynamics.max_source_rows == 50000 and config.dynamics.max_epochs is None
+    assert config.use_dara is False and config.use_rollouts is False and config.penalty == 2.0
+    assert config.hidden_dims == (64, 64) and config.dynamics_model == "gaussian"
+    assert config.dynamics.encoder_form == "none"  # a str, not None
+    assert parse_settings("srpo", ("srpo.td3bc.no-canonical-td3",)).td3bc.canonical_td3 is False
+    decays = parse_settings("mopo", ("mopo.dynamics.weight-decays=0.1,0.2,0.3,0.4",)).dynamics.weight_decays
+    assert decays == (0.1, 0.2, 0.3, 0.4)
+    for items, message in [
+        (("mobody.dynamcs.max-epochs=3",), "no option dynamcs.max-epochs; closest: dynamics.max-epochs"),
+        (("mobody.penalty=x",), "penalty=x: expected a number"),
+        (("mobody.penalty",), "penalty needs a value"),
+        (("mobody.dynamics.max-epochs=1.5",), "expected an integer or None"),
+        (("mobody.dynamics-model=foo",), "expected one of latent, gaussian"),
+        (("mobody.hidden-dims=64,a",), "each an integer"),
+        (("mobody.use-dara=false", "mobody.no-use-dara"), "use-dara is given twice"),
+        (("mobody.no-use-dara=true",), "takes no value"),
+        (("mobody.dynamics=3",), "a group of options"),
+        (("mobody.penalty.x=3",), "no option penalty.x"),
+        (("mobody.dynamics.max-epochs=0",), "max-epochs must be at least 1"),  # the Config's own check
+    ]:
+        with pytest.raises(MobodyError, match=f"^bad --set for mobody: .*{message}") as error:
+            parse_settings("mobody", items)
+        assert "\n" not in str(error.value)
