@@ -193,7 +193,7 @@ def test_grid_runs_resumes_and_reports(store):
 
     # a rerun with other options is refused rather than mixing results
     with pytest.raises(MobodyError, match="other options"):
-        run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke", steps=300))
+        run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke", train={"steps": 300}))
 
 
 def test_grouped_seeds_train_as_one_program_each_with_its_own_record(store):

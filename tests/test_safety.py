@@ -384,7 +384,9 @@ def smoke_grid(root, cells=None):
     from mobody.bench.runner import GridOptions
 
     cells = cells or [Cell("td3bc", RUN_TASK, 0)]
-    options = GridOptions(preset="smoke", data_preset="smoke", steps=20, eval_every=10, final_eval_episodes=1)
+    options = GridOptions(
+        preset="smoke", data_preset="smoke", train={"steps": 20, "eval_every": 10, "final_eval_episodes": 1}
+    )
     return root, cells, options
 
 

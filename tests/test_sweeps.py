@@ -280,12 +280,14 @@ def test_a_run_on_the_first_target_rows_measures_its_model_along_its_policy(tmp_
     from mobody.algos import td3bc
     from mobody.bench.runner import train_config
 
-    td3 = train_config(Cell("td3bc", TASK, 0), GridOptions(model_mse_transitions=100), td3bc.Config())
+    td3 = train_config(
+        Cell("td3bc", TASK, 0), GridOptions(train={"model_mse_transitions": 100}), td3bc.Config()
+    )
     assert td3.model_mse_transitions == 0
     gaussian = mobody_algo.Config(dynamics_model="gaussian")
     assert (
         train_config(
-            Cell("mobody", TASK, 0), GridOptions(model_mse_transitions=9), gaussian
+            Cell("mobody", TASK, 0), GridOptions(train={"model_mse_transitions": 9}), gaussian
         ).model_mse_transitions
         == 0
     )

@@ -12,7 +12,7 @@ from mobody.algos.registry import ALGORITHMS
 from mobody.bench.grid import Cell
 from mobody.bench.settings import parse_settings
 from mobody.errors import MobodyError
-from mobody.train import PRESETS, has_latent_model
+from mobody.train import PRESETS, TrainConfig, has_latent_model
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,22 +25,33 @@ class GridOptions:
     """Datasets built for a task that has none (medium, quick or smoke)."""
     data: str | None = None
     """Dataset pair in the store for every task (default: imported if present, else data_preset's)."""
-    steps: int | None = None
-    eval_every: int | None = None
-    eval_episodes: int | None = None
-    final_eval_episodes: int | None = None
     settings: tuple[str, ...] = ()
     """`algo.option=value` items for that algorithm's cells (`parse_settings`)."""
     per_seed_models: bool = False
     """Each seed trains its own pretrained models (dynamics, CVAEs, critics): every `*_seed`
     field of a cell's config is set to its seed (the paper's protocol); else all seeds of a task
     share one."""
-    fqe_steps: int | None = None
-    """Fitted-Q evaluation steps of each cell's final policy on the target data (`offline_value`
-    in its record: offline model selection); None or 0: none."""
-    model_mse_transitions: int | None = None
-    """Target transitions of each MOBODY cell's final policy along which its dynamics model's MSE
-    is measured (`model_mse` in its record; the paper's Table 3); None or 0: none."""
+    train: tuple[tuple[str, object], ...] | dict = ()
+    """The TrainConfig fields every cell sets over its preset's (`mobody bench run --steps ...`;
+    a dict is stored as its sorted items), checked by TrainConfig's own rules. A cell's seed and
+    target rows are its own; `model_mse_transitions` applies to the cells with MOBODY's latent
+    model only."""
+
+    def __post_init__(self) -> None:
+        given = dict(self.train)
+        fields = {f.name for f in dataclasses.fields(TrainConfig)} - set(CELL_TRAIN_FIELDS)
+        unknown = sorted(set(given) - fields)
+        if unknown:
+            shown = ", ".join(sorted(fields))
+            raise MobodyError(f"a grid does not set {', '.join(unknown)} for every cell (it sets {shown})")
+        if self.preset not in PRESETS:
+            raise MobodyError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}")
+        PRESETS[self.preset].train_config(**given)  # its checks, once for every cell
+        object.__setattr__(self, "train", tuple(sorted(given.items())))
+
+
+CELL_TRAIN_FIELDS = ("seed", "target_rows")
+"""TrainConfig fields each cell sets itself (`Cell.seed`, `Cell.target_rows`)."""
 
 
 def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
@@ -105,11 +116,9 @@ def configs_of(cells: list[Cell], options: GridOptions):
 
 def train_config(cell: Cell, options: GridOptions, config):
     """A cell's TrainConfig (`config`: its algorithm's resolved Config)."""
-    counts = {name: getattr(options, name) for name in ("steps", "eval_every", "eval_episodes")}
-    train = PRESETS[options.preset].train_config(
-        cell.seed, final_eval_episodes=options.final_eval_episodes, **counts
-    )
-    extra = {"fqe_steps": options.fqe_steps, "target_rows": cell.target_rows}
-    if has_latent_model(ALGORITHMS[cell.algo], config):  # the MSE is of that model
-        extra["model_mse_transitions"] = options.model_mse_transitions
-    return dataclasses.replace(train, **{name: value for name, value in extra.items() if value})
+    given = dict(options.train)
+    if not has_latent_model(ALGORITHMS[cell.algo], config):  # the MSE is of that model
+        given.pop("model_mse_transitions", None)
+    if cell.target_rows:
+        given["target_rows"] = cell.target_rows
+    return PRESETS[options.preset].train_config(seed=cell.seed, **given)

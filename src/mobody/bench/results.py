@@ -68,6 +68,9 @@ class ResultsDir:
     def _options_entry(options) -> dict:
         wanted = {"format": GRID_FORMAT, "options": dataclasses.asdict(options)}
         wanted["options"]["settings"] = list(options.settings)
+        # the training settings as grid.json has always written them: one key each
+        train = dict(wanted["options"].pop("train"))
+        wanted["options"] |= {name: train.pop(name, None) for name in FIRST_TRAIN_OPTIONS} | train
         for name, off in LATER_OPTIONS.items():  # grids written before these existed still match
             if wanted["options"].get(name) in off:
                 del wanted["options"][name]
@@ -102,6 +105,12 @@ class ResultsDir:
             with atomic_path(path) as tmp:
                 tmp.write_text(json.dumps(self._options_entry(options), indent=1))
 
+
+FIRST_TRAIN_OPTIONS = (
+    "steps", "eval_every", "eval_episodes", "final_eval_episodes", "fqe_steps", "model_mse_transitions"
+)  # fmt: skip
+"""The training settings grid.json records even when not given (None); any other one appears only
+when given."""
 
 LATER_OPTIONS = {"per_seed_models": (False,), "fqe_steps": (None, 0), "model_mse_transitions": (None, 0)}
 """Grid options added after GRID_FORMAT 1, and the values that mean "off" (left out of grid.json)."""

@@ -11,26 +11,24 @@ from rich.text import Text
 
 from mobody.bench.experiments import EXPERIMENTS, MODEL_MSE_TRANSITIONS
 from mobody.bench.grid import GRIDS
-from mobody.cli.common import console, err_console, subcommand
+from mobody.bench.options import CELL_TRAIN_FIELDS
+from mobody.cli.common import console, err_console, given_settings, settings_options, subcommand
 from mobody.cli.measure import BenchCollect, BenchCost, BenchDynamics, BenchSpeed
 from mobody.data.make import PRESETS as DATA_PRESETS
 from mobody.errors import MobodyError
-from mobody.train import PRESETS
+from mobody.train import PRESETS, TrainConfig
 
 
-def grid_options(preset, data_preset, data, steps, eval_every, eval_episodes, final_eval_episodes, settings):
+def grid_options(preset, data_preset, data, settings, train: dict | None = None):
+    """The `GridOptions` of a grid command (`train`: the TrainConfig fields it gives every cell)."""
     from mobody.bench.runner import GridOptions
 
-    counts = {"steps": steps, "eval_every": eval_every, "eval_episodes": eval_episodes}
-    counts["final_eval_episodes"] = final_eval_episodes
-    if any(v is not None and v < 1 for v in counts.values()):
-        raise MobodyError("steps, eval_every and episode counts must be at least 1")
     return GridOptions(
         preset=preset,
         data_preset=data_preset or ("smoke" if preset == "smoke" else "medium"),
         data=data,
         settings=tuple(settings),
-        **counts,
+        train=train or {},
     )
 
 
@@ -66,7 +64,7 @@ def print_outcomes(outcomes) -> int:
 
 
 @dataclasses.dataclass(frozen=True)
-class BenchRun:
+class BenchRunOptions:
     """Train a grid of algorithms x tasks x seeds, resumably (finished cells are skipped)."""
 
     algos: str | None = None
@@ -85,14 +83,6 @@ class BenchRun:
     """Seeds, comma-separated."""
     out: str = "results"
     """Results directory (rerun with the same options to resume)."""
-    steps: int | None = None
-    """Gradient steps per cell (default: the preset's; 1M for default)."""
-    eval_every: int | None = None
-    """Evaluate and checkpoint every this many steps (default 5,000)."""
-    eval_episodes: int | None = None
-    """Episodes per evaluation (default 10)."""
-    final_eval_episodes: int | None = None
-    """Episodes of the final evaluation (default 50)."""
     preset: Literal[tuple(PRESETS)] = "default"
     """Training preset of every cell (`mobody train --preset`)."""
     data_preset: Literal[tuple(DATA_PRESETS)] | None = None
@@ -108,15 +98,6 @@ class BenchRun:
     per_seed_models: bool | None = None
     """Each seed trains its own dynamics model (and other pretrained models), as the paper's runs
     do (default: yes for a named --grid, no otherwise: all seeds of a task share one)."""
-    fqe_steps: int | None = None
-    """Fitted-Q evaluation steps of every cell's final policy on the target data (the offline
-    selection of a sweep; e.g. 10000)."""
-    target_rows: int | None = None
-    """Every cell trains on the first this many target transitions (`mobody train --target-rows`;
-    default: all; --grid paper-target-transitions sets its own)."""
-    model_mse_transitions: int | None = None
-    """Each MOBODY cell measures its dynamics model's MSE along this many target transitions of its
-    final policy (the paper's Table 3 measure; default: 10000 for --grid paper-dynamics, else none)."""
     backend: Literal["local", "ray"] = "local"
     """local: subprocesses on this machine; ray: Ray tasks (pip install 'mobody[ray]')."""
     workers: int | None = None
@@ -133,24 +114,28 @@ class BenchRun:
     report: bool = True
     """Write the report (`mobody bench report`) when the grid is done."""
 
+    # the training settings (`--steps`, `--eval-every`, ...) are TrainConfig's fields, added below
+
+    def settings_given(self) -> dict:
+        """The TrainConfig fields these options give every cell (the rest are the preset's)."""
+        return given_settings(self, TrainConfig)
+
     def run(self) -> int:
         from mobody.bench.grid import expand, parse_names, parse_seeds, parse_sweeps, resolve_tasks
         from mobody.bench.runner import run_grid
 
         if self.workers is not None and self.workers < 1:
             raise MobodyError("--workers must be at least 1")
-        for name in ("fqe_steps", "target_rows", "model_mse_transitions"):
-            if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise MobodyError(f"--{name.replace('_', '-')} must be at least 1")
-        model_mse = self.model_mse_transitions
+        train = self.settings_given()
+        target_rows = train.pop("target_rows", None)
         if self.grid in EXPERIMENTS:
             experiment = EXPERIMENTS[self.grid]
             if self.sweep:
                 raise MobodyError(f"--grid {self.grid} fixes its variants: no --sweep")
-            if self.target_rows is not None:
+            if target_rows is not None:
                 raise MobodyError(f"--grid {self.grid} fixes the target data: no --target-rows")
-            if experiment.model_mse and model_mse is None:
-                model_mse = MODEL_MSE_TRANSITIONS
+            if experiment.model_mse:
+                train.setdefault("model_mse_transitions", MODEL_MSE_TRANSITIONS)
             algos = None if self.algos is None else parse_names(self.algos, "algos")
             columns = {column.algo for column in experiment.columns}
             if algos is not None and set(algos) - columns:
@@ -168,15 +153,10 @@ class BenchRun:
             algos = parse_names(self.algos or "mobody,mopo,dara,iql,td3bc", "algos")
             sweeps = parse_sweeps(self.sweep, algos)
             tasks = resolve_tasks(self.tasks, self.grid)
-            cells = expand(algos, tasks, parse_seeds(self.seeds), sweeps, self.target_rows or 0)
-        options = grid_options(
-            self.preset, self.data_preset, self.data, self.steps, self.eval_every,
-            self.eval_episodes, self.final_eval_episodes, self.settings,
-        )  # fmt: skip
+            cells = expand(algos, tasks, parse_seeds(self.seeds), sweeps, target_rows or 0)
+        options = grid_options(self.preset, self.data_preset, self.data, self.settings, train)
         per_seed = self.grid is not None if self.per_seed_models is None else self.per_seed_models
-        options = dataclasses.replace(
-            options, per_seed_models=per_seed, fqe_steps=self.fqe_steps, model_mse_transitions=model_mse
-        )
+        options = dataclasses.replace(options, per_seed_models=per_seed)
         outcomes = run_grid(
             self.out,
             cells,
@@ -195,6 +175,14 @@ class BenchRun:
             written = write_report(self.out)
             console.print(f"report: {written['html']} ({written['markdown']})", highlight=False)
         return status
+
+
+BenchRun = dataclasses.make_dataclass(
+    "BenchRun", settings_options(TrainConfig, PRESETS, skip=CELL_TRAIN_FIELDS[:1]), bases=(BenchRunOptions,),
+    frozen=True,
+)  # fmt: skip
+BenchRun.__doc__ = BenchRunOptions.__doc__
+BenchRun.__module__ = __name__
 
 
 @dataclasses.dataclass(frozen=True)

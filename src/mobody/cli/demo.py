@@ -84,9 +84,10 @@ class Demo:
             domain: behaviour_level(dataset.metadata) or "no behaviour record"
             for domain, dataset in (("source", made.source), ("target", made.target))
         }
+        counts = {"steps": self.steps, "eval_every": max(1_000, self.steps // 4), "eval_episodes": 5}
         options = grid_options(
-            "default", self.data_preset, None, self.steps, max(1_000, self.steps // 4), 5, 10,
-            (f"mobody.dynamics.max-epochs={self.dynamics_epochs}",),
+            "default", self.data_preset, None, (f"mobody.dynamics.max-epochs={self.dynamics_epochs}",),
+            counts | {"final_eval_episodes": 10},
         )  # fmt: skip
         outcomes = run_grid(
             self.out, expand([*baselines, "mobody"], [task], [0]), options, "local", self.workers,

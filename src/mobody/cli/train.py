@@ -54,7 +54,7 @@ class TrainOptions:
             raise MobodyError("--seeds names every seed: no --seed or --resume with it")
         from mobody.train import check_logger
 
-        check_logger(self.settings().get("logger", "none"))
+        check_logger(self.settings_given().get("logger", "none"))
         if self.resume:
             ignored = self.options_given(besides=("resume", "data"))
             if ignored:
@@ -130,7 +130,7 @@ class TrainOptions:
             )
         return 0
 
-    def settings(self) -> dict:
+    def settings_given(self) -> dict:
         """The TrainConfig fields these options give (the rest are the preset's)."""
         from mobody.train import TrainConfig
 
@@ -196,7 +196,7 @@ class TrainOptions:
             raise MobodyError("--algo and --task are required (or --resume RUN_DIR)")
         preset = PRESETS[self.preset]
         task = get_task(self.task)
-        train_config = preset.train_config(**self.settings())
+        train_config = preset.train_config(**self.settings_given())
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
         out = self._out_dir(check_only=True)  # refused before any dataset is built
         data_seed = self.run_seed if self.preset == "smoke" else 0
