@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import reag
+from mobody.algos import reag, reag_labels
 from mobody.algos.base import Spec
 from mobody.algos.registry import ALGORITHMS
 from mobody.cli import main
@@ -83,23 +83,23 @@ REWARDS = np.array([1.0, 2.0, 3.0, 10.0, 20.0, 30.0, 100.0, 200.0, 300.0])
 
 
 def test_episode_index_and_returns_to_go_stop_at_every_episode_end():
-    last, timestep = reag.episode_index(TERMINALS, TIMEOUTS)
+    last, timestep = reag_labels.episode_index(TERMINALS, TIMEOUTS)
     np.testing.assert_array_equal(last, [2, 2, 2, 5, 5, 5, 8, 8, 8])
     np.testing.assert_array_equal(timestep, [0, 1, 2, 0, 1, 2, 0, 1, 2])
-    np.testing.assert_allclose(reag.returns_to_go(REWARDS, last), [6, 5, 3, 60, 50, 30, 600, 500, 300])
+    np.testing.assert_allclose(reag_labels.returns_to_go(REWARDS, last), [6, 5, 3, 60, 50, 30, 600, 500, 300])
     # a one-row episode, and a 1M-row file whose sums stay exact in float64
-    last, timestep = reag.episode_index(np.array([1, 0, 0], bool), np.array([0, 1, 0], bool))
+    last, timestep = reag_labels.episode_index(np.array([1, 0, 0], bool), np.array([0, 1, 0], bool))
     np.testing.assert_array_equal(last, [0, 1, 2])
     big = np.full(1_000_000, 4.1)
     ends = np.zeros(1_000_000, bool)
     ends[999::1000] = True
-    last, _ = reag.episode_index(ends, np.zeros_like(ends))
-    rtg = reag.returns_to_go(big, last)
+    last, _ = reag_labels.episode_index(ends, np.zeros_like(ends))
+    rtg = reag_labels.returns_to_go(big, last)
     assert rtg[0] == pytest.approx(4100.0, rel=1e-9) and rtg[999] == pytest.approx(4.1, rel=1e-9)
 
 
 def test_windows_never_cross_an_episode_end():
-    last, timestep = reag.episode_index(TERMINALS, TIMEOUTS)
+    last, timestep = reag_labels.episode_index(TERMINALS, TIMEOUTS)
     arrays = {
         "rewards": jnp.asarray(REWARDS),
         "timesteps": jnp.asarray(timestep),
@@ -133,16 +133,16 @@ def test_mean_variance_transport_recovers_the_target_mean_and_spread():
     g_target = mu_target + sigma_target * rng.normal(size=n)
     # sigma_d as make_labels estimates it: the residual std over each dataset
     s_s, s_t = np.std(g_source - mu_source), np.std(g_target - mu_target)
-    psi = reag.transport("mv", g_source, mu_source, mu_target, s_s, s_t)
+    psi = reag_labels.transport("mv", g_source, mu_source, mu_target, s_s, s_t)
     residual = psi - mu_target
     assert abs(residual.mean()) < 0.2 and residual.std() == pytest.approx(sigma_target, rel=0.01)
     assert psi.mean() == pytest.approx(g_target.mean(), rel=0.005)
     assert psi.std() == pytest.approx(g_target.std(), rel=0.01)
-    shifted = reag.transport("mean_shift", g_source, mu_source, mu_target, s_s, s_t)
+    shifted = reag_labels.transport("mean_shift", g_source, mu_source, mu_target, s_s, s_t)
     assert shifted.mean() == pytest.approx(g_target.mean(), rel=0.005)
     assert (shifted - mu_target).std() == pytest.approx(sigma_source, rel=0.01)  # spread kept
     # global_mv: the whole return distributions, without critics
-    globally = reag.transport(
+    globally = reag_labels.transport(
         "mv", g_source, g_source.mean(), g_target.mean(), g_source.std(), g_target.std()
     )
     assert globally.mean() == pytest.approx(g_target.mean(), rel=1e-6)
@@ -154,7 +154,7 @@ def test_a_discounted_value_is_read_as_the_return_over_the_steps_left():
     t = np.array([0, 500, 998, 999])
     h = 1000 - t
     q = r * (1 - gamma**h) / (1 - gamma)  # the discounted value of a constant reward r
-    np.testing.assert_allclose(reag.as_return(q, t, gamma, 1000), r * h, rtol=1e-10)
+    np.testing.assert_allclose(reag_labels.as_return(q, t, gamma, 1000), r * h, rtol=1e-10)
 
 
 def test_the_evaluation_context_is_the_last_steps_of_the_episode():
@@ -210,8 +210,8 @@ def test_the_return_target_and_its_choices():
 
 
 def test_labels_only_train_the_models_their_transport_uses():
-    identity = reag._label_identity
-    mv, glob = reag.ReturnConfig(), reag.ReturnConfig(transport="global_mv")
+    identity = reag_labels._label_identity
+    mv, glob = reag_labels.ReturnConfig(), reag_labels.ReturnConfig(transport="global_mv")
     assert identity(glob) == identity(dataclasses.replace(glob, source_critic_steps=5))
     assert identity(mv) != identity(dataclasses.replace(mv, source_critic_steps=5))
     assert identity(mv) == identity(dataclasses.replace(mv, dara_steps=5))
@@ -240,19 +240,19 @@ def test_labels_of_a_smoke_dataset(tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     datasets = training_datasets(TASK, "smoke", 0)
     source, target = datasets["source"], datasets["target"]
-    labels, summary = reag.make_labels(SMALL.returns, source, target)
+    labels, summary = reag_labels.make_labels(SMALL.returns, source, target)
     assert labels["source"]["rtg"].shape == (len(source),) and labels["target"]["rtg"].shape == (len(target),)
     assert {"sigma_source", "sigma_target", "q_units", "target_critic_holdout_bellman"} <= set(summary)
     assert summary["target_critic_steps"] <= SMALL.returns.target_critic_steps
     # the target's own returns are kept, the source's are moved by psi
-    last, _ = reag.episode_index(target.terminals, target.timeouts)
+    last, _ = reag_labels.episode_index(target.terminals, target.timeouts)
     np.testing.assert_allclose(
-        np.asarray(labels["target"]["rtg"]), reag.returns_to_go(target.rewards, last), rtol=1e-5
+        np.asarray(labels["target"]["rtg"]), reag_labels.returns_to_go(target.rewards, last), rtol=1e-5
     )
-    plain, _ = reag.make_labels(dataclasses.replace(SMALL.returns, transport="none"), source, target)
-    last, _ = reag.episode_index(source.terminals, source.timeouts)
+    plain, _ = reag_labels.make_labels(dataclasses.replace(SMALL.returns, transport="none"), source, target)
+    last, _ = reag_labels.episode_index(source.terminals, source.timeouts)
     np.testing.assert_allclose(
-        np.asarray(plain["source"]["rtg"]), reag.returns_to_go(source.rewards, last), rtol=1e-5
+        np.asarray(plain["source"]["rtg"]), reag_labels.returns_to_go(source.rewards, last), rtol=1e-5
     )
     assert not np.allclose(np.asarray(plain["source"]["rtg"]), np.asarray(labels["source"]["rtg"]))
 

@@ -10,6 +10,10 @@ augmented by a dynamics gap estimated with two domain classifiers (spec `baselin
   (= log p_trg(s'|s,a) - log p_src(s'|s,a); the code's sign, the paper's text has a typo),
   clipped to [-10, 10]; source rewards become r + eta * delta_r, eta = 0.1.
 
+DARA trains its classifiers alongside IQL, every step. `pretrain_classifiers` and
+`delta_rewards` are the same classifiers trained on their own beforehand and delta_r of every
+row of a buffer: MOBODY's static relabelling and REAG's dara transport use them.
+
 Classifier forms (`classifier`): "logits" (default, the clean form: cross-entropy on logits,
 delta_r from log-softmax); "odrl_2025" (ODRL: softmax inside the module, so training applies a
 second softmax, and delta_r takes log of the softmax); "mobody" (the authors' copy: as
@@ -19,6 +23,10 @@ odrl_2025, plus one more softmax at reward time, which shrinks |delta_r|).
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
 from typing import Literal
 
 import flax.struct
@@ -179,3 +187,91 @@ def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array
 
 def act(config: Config, spec: Spec, state: State, observations: jax.Array) -> jax.Array:
     return iql.act(config.iql, spec, state.iql, observations)
+
+
+# --- the classifiers trained on their own, before a learner (MOBODY, REAG) ---
+
+
+def _draw(buffer: dict, rows: int, key: jax.Array) -> dict:
+    """`rows` uniformly drawn rows of every field (as `mobody.chunks.make_step` samples a draw)."""
+    index = jax.random.randint(key, (rows,), 0, buffer["rewards"].shape[0])
+    return {field: array[index] for field, array in buffer.items()}
+
+
+def _step_keys(key: jax.Array, chunk: int | None) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(source rows, target rows, input noise) keys of one pretraining step (see the schedules of
+    `pretrain_classifiers`)."""
+    if chunk is None:
+        source_key, target_key, noise_key = jax.random.split(key, 3)
+    else:  # make_step's split: (sample, update), the sample key split per draw
+        sample_key, noise_key = jax.random.split(key)
+        source_key, target_key = jax.random.split(sample_key)
+    return source_key, target_key, noise_key
+
+
+def pretrain_classifiers(
+    config: Config,
+    spec: Spec,
+    buffers: dict,
+    steps: int,
+    init_key: jax.Array,
+    train_key: jax.Array,
+    chunk: int | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> State:
+    """DARA's classifiers (initialised as `init(config, spec, init_key)`) trained alone for `steps`
+    `classifier_step`s, each on `classifier_batch` rows of `buffers["source"]` and as many of
+    `buffers["target"]`. Two key schedules, each its caller's since it was written:
+
+    - `chunk=None` (MOBODY's): one compiled scan; step i's key is `split(train_key, steps)[i]`,
+      split in three (source rows, target rows, input noise);
+    - `chunk=L` (REAG's): compiled chunks of L steps, the one from step `done` keyed
+      `fold_in(train_key, done)` and split over its steps, each step's key split as
+      `mobody.chunks.make_step` splits it (sample, update: the sample key split for the source
+      and target rows, the update key the noise's); `progress` gets a line after each chunk.
+    """
+    classifiers = init(config, spec, init_key)
+    n = config.classifier_batch
+    buffers = {"source": buffers["source"], "target": buffers["target"]}
+
+    @functools.partial(jax.jit, static_argnums=2)
+    def train(classifiers, buffers, length: int, key):
+        def body(classifiers, k):
+            source_key, target_key, noise_key = _step_keys(k, chunk)
+            source, target = _draw(buffers["source"], n, source_key), _draw(buffers["target"], n, target_key)
+            return classifier_step(config, classifiers, source, target, noise_key)
+
+        classifiers, metrics = jax.lax.scan(body, classifiers, jax.random.split(key, length))
+        return classifiers, jax.tree.map(jnp.mean, metrics)
+
+    if chunk is None:
+        return train(classifiers, buffers, steps, train_key)[0]
+    done, started = 0, time.perf_counter()
+    while done < steps:
+        length = min(chunk, steps - done)
+        classifiers, metrics = train(classifiers, buffers, length, jax.random.fold_in(train_key, done))
+        done += length
+        if progress is not None:
+            progress(
+                {
+                    "phase": "DARA classifiers",
+                    "epoch": math.ceil(done / chunk),
+                    "grad_steps": done,
+                    "steps_per_second": done / max(time.perf_counter() - started, 1e-9),
+                    "summary": f"classifier_loss {float(metrics['classifier_loss']):.4g}",
+                }
+            )
+    return classifiers
+
+
+def delta_rewards(config: Config, classifiers: State, rows: dict, block: int = 10_000) -> jax.Array:
+    """delta_r (float32) of every row of a buffer (`observations`, `actions`, `next_observations`),
+    jitted over blocks of `block` rows (a 1M-row dataset in bounded memory)."""
+
+    @jax.jit
+    def delta(observations, actions, next_observations):
+        return delta_reward(config, classifiers, observations, actions, next_observations)
+
+    fields = (rows["observations"], rows["actions"], rows["next_observations"])
+    n = rows["observations"].shape[0]
+    return jnp.concatenate([delta(*(a[i : i + block] for a in fields)) for i in range(0, n, block)])

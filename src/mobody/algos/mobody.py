@@ -227,40 +227,11 @@ def setup(config: Config, spec: Spec, buffers: dict, models: dict, key: jax.Arra
 
 def relabel_source_rewards(config: Config, spec: Spec, buffers: dict, key: jax.Array) -> jax.Array:
     """Train the DARA classifiers for `dara_steps`, then r_src + eta * delta_r for every source row."""
-    classifiers = dara.init(config.dara, spec, key)
-    n = config.dara.classifier_batch
-
-    def draw(buffer, k):
-        rows = jax.random.randint(k, (n,), 0, buffer["rewards"].shape[0])
-        return {field: array[rows] for field, array in buffer.items()}
-
-    @jax.jit
-    def train(classifiers, key):
-        def body(classifiers, k):
-            source_key, target_key, noise_key = jax.random.split(k, 3)
-            source, target = draw(buffers["source"], source_key), draw(buffers["target"], target_key)
-            return dara.classifier_step(config.dara, classifiers, source, target, noise_key)
-
-        classifiers, metrics = jax.lax.scan(body, classifiers, jax.random.split(key, config.dara_steps))
-        return classifiers
-
-    classifiers = train(classifiers, jax.random.fold_in(key, 1))
+    classifiers = dara.pretrain_classifiers(
+        config.dara, spec, buffers, config.dara_steps, key, jax.random.fold_in(key, 1)
+    )
     source = buffers["source"]
-
-    @jax.jit
-    def delta(obs, act, next_obs):
-        return dara.delta_reward(config.dara, classifiers, obs, act, next_obs)
-
-    chunk = 10_000
-    deltas = [
-        delta(
-            source["observations"][i : i + chunk],
-            source["actions"][i : i + chunk],
-            source["next_observations"][i : i + chunk],
-        )
-        for i in range(0, source["rewards"].shape[0], chunk)
-    ]
-    return source["rewards"] + config.dara.eta * jnp.concatenate(deltas)
+    return source["rewards"] + config.dara.eta * dara.delta_rewards(config.dara, classifiers, source)
 
 
 # --- periodic: model rollouts into the FIFO buffer ---
