@@ -15,6 +15,7 @@ from mobody.algos.protocol import (
     MODULE_DEFAULTS,
     OPTIONAL,
     REQUIRED,
+    SEED_SUFFIX,
     Algorithm,
     from_module,
     hook_parameters,
@@ -45,6 +46,10 @@ def test_registered_module_follows_the_protocol(name):
     config = module.Config()
     draws = algo.draws(config)
     assert draws and all(isinstance(b, str) and n > 0 for b, n, *_ in draws.values())
+    assert all(len(draw) == 2 or (len(draw) == 3 and draw[2] > 0) for draw in draws.values())  # Draw
+    seeds = [f.name for f in dataclasses.fields(config) if f.name.endswith(SEED_SUFFIX)]
+    assert all(isinstance(getattr(config, seed), int) for seed in seeds)
+    assert not seeds or algo.artifacts(config), f"{name}'s {seeds} seed no pretrained artifact"
     assert dataclasses.is_dataclass(algo.smoke(config)) and isinstance(algo.smoke(config), module.Config)
     for artifact in algo.artifacts(config).values():
         assert isinstance(artifact, Artifact)

@@ -24,14 +24,49 @@ import jax
 from mobody.algos.base import Batch, Spec
 from mobody.artifacts import Artifact
 
-Draws = dict[str, tuple[str, int]]
-"""batch name -> (buffer name, rows): `{"source": ("source", 128)}` puts 128 rows of the source
-buffer in `batch["source"]` at every step."""
+Draw = tuple[str, int] | tuple[str, int, int]
+"""(buffer name, rows): `rows` uniformly drawn rows of the buffer; or (buffer name, rows, length):
+`rows` windows of `length` consecutive rows from uniformly drawn starts, cut at the end of the
+start's episode (the buffer holds `episode_last`; each field gets a (rows, length) leading shape
+and the batch a `mask`, 0 on the padding: `mobody.chunks.windows_at`, REAG's Decision
+Transformer)."""
+
+Draws = dict[str, Draw]
+"""batch name -> its `Draw`: `{"source": ("source", 128)}` puts 128 rows of the source buffer in
+`batch["source"]` at every step (`mobody.chunks.make_step` samples them)."""
+
+SEED_SUFFIX = "_seed"
+"""A config field named `*_seed` is the seed of a pretrained artifact (MOBODY's and MOPO's
+`dynamics_seed`, BOSA's `cvae_seed`, REAG's `returns_seed`) and nothing else: the grid runner sets
+every one to the cell's run seed (`mobody.bench.runner.model_seeded`), and runs whose configs
+differ only in these fields train as one seed group (`mobody.train.group`). A seed `update` or
+`setup` reads comes from the key the engine passes, never from a config field."""
+
+BATCH_FIELDS = ("source_batch", "target_batch")
+"""The field names of the rows per step of each domain in the ODRL batch: `mobody.algos.base.
+real_draws(config)` reads them (an algorithm that draws real rows otherwise names its own
+fields); `model_batch`, where a config has it, is the model rows per step its `update` adds
+(`mobody.bench.speed` counts them in the rows per step)."""
 
 
 @runtime_checkable
 class Algorithm(Protocol):
-    """Every hook of an algorithm module (written as methods; a module defines them as functions)."""
+    """Every hook of an algorithm module (written as methods; a module defines them as functions).
+
+    What the engine relies on besides the hooks, by name:
+
+    - `Config`'s values are checked by their field names' endings (`mobody.checks`): `*seed` a seed
+      in [0, 1e9]; integers at least 1 unless named `*seed` or ending in one of
+      `checks.ZERO_ALLOWED_INTS` (may be 0: off); floats finite, `discount`/`tau` in (0, 1],
+      `expectile` in (0, 1), `lr`/`*_lr`/`*temperature` positive, `*ratio`/`*fraction` in [0, 1],
+      endings in `checks.NON_NEGATIVE_FLOATS` not negative; tuples non-empty, every int in them
+      at least 1 and every float finite and not negative (None, bools, literals and nested
+      configs pass; a nested config checks itself). A field's name states its range: name it so
+      the rule fits, and refuse the rest in `__post_init__`;
+    - `*_seed` fields are pretrained artifacts' seeds only (`SEED_SUFFIX`);
+    - `source_batch` / `target_batch` are the real rows per step (`BATCH_FIELDS`);
+    - `draws` returns `Draws`: rows, or windows of a buffer that holds `episode_last`.
+    """
 
     NAME: str
     """The registry name: `mobody train --algo NAME`, the CLI's `--NAME.*` options, grid cells."""
@@ -48,7 +83,8 @@ class Algorithm(Protocol):
     # --- required ---
 
     def draws(self, config) -> Draws:
-        """What the engine samples for each step, from the buffers `setup` returns."""
+        """What the engine samples for each step, from the buffers `setup` returns: rows, or
+        windows of consecutive rows (`Draw`)."""
         ...
 
     def init(self, config, spec: Spec, key: jax.Array):

@@ -5,7 +5,8 @@ whose return-to-go labels are moved into the target domain's return distribution
 target data with its own returns (spec `baselines.md` §8). REAG has no public code: this is our
 reconstruction, each assumption a row of `docs/fidelity.md`, each alternative a switch.
 
-**Return transport** (`transport`), computed once before training by the `returns` artifact:
+**Return transport** (`transport`), computed once before training by the `returns` artifact
+(`mobody.algos.reag_labels`):
 
 - `mv` (REAG*_MV, the default): psi(g) = mu_T(x) + (sigma_T / sigma_S) (g - mu_S(x)), x = (s, a),
   with mu_d = min of the twin critics of CQL trained on dataset d alone (OfflineRL-Kit settings;
