@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from mobody.data import make
+from mobody.data import make, policy_files
 from mobody.envs import get_task
 
 
@@ -30,18 +30,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.train:
         make.make_datasets(task, "demo", args.seed, config=config, force=True)
     build = make._Build(task, "demo", args.seed, config, False, None)
-    make.SHIPPED_POLICIES.mkdir(exist_ok=True)
+    policy_files.SHIPPED_POLICIES.mkdir(exist_ok=True)
     for domain in ("source", "target"):
         stored = build._policy_path(domain)
         if not stored.exists():
             print(f"no {domain} policy in the store ({stored}); run with --train", file=sys.stderr)
             return 2
-        _, behavior = make._load_policy(build.agent(domain), stored)
+        _, behavior = policy_files.load_policy(build.agent(domain), stored)
         if not behavior["in_band"]:
             print(f"the {domain} policy missed its band ({behavior['level_definition']})", file=sys.stderr)
             return 2
-        shipped = make.SHIPPED_POLICIES / stored.name
-        shipped.write_bytes(make.actor_only(stored))
+        shipped = policy_files.SHIPPED_POLICIES / stored.name
+        shipped.write_bytes(policy_files.actor_only(stored))
         size = shipped.stat().st_size // 1024
         print(f"{shipped} ({size} KiB, normalized {behavior['normalized_score']:.1f})")
     return 0

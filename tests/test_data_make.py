@@ -194,16 +194,16 @@ def test_a_policy_in_its_band_is_not_continued(data_dir):
 
 
 def test_a_shipped_policy_is_copied_into_the_store_and_collects_the_same(data_dir, tmp_path, monkeypatch):
-    from mobody.data import make
+    from mobody.data import make, policy_files
 
     first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     shipped = tmp_path / "shipped"
     shipped.mkdir()
     for domain in ("source", "target"):
         stored = make._Build(TASK, "tiny", 0, TINY, False, None)._policy_path(domain)
-        (shipped / stored.name).write_bytes(make.actor_only(stored))
+        (shipped / stored.name).write_bytes(policy_files.actor_only(stored))
         assert (shipped / stored.name).stat().st_size < stored.stat().st_size / 3
-    monkeypatch.setattr(make, "SHIPPED_POLICIES", shipped)
+    monkeypatch.setattr(policy_files, "SHIPPED_POLICIES", shipped)
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "fresh-store"))
     copied = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     assert copied.built == [
@@ -223,14 +223,14 @@ def test_a_shipped_policy_is_copied_into_the_store_and_collects_the_same(data_di
 
 def test_the_demo_preset_shares_the_medium_policies_and_ships_them_for_the_demo_task():
     from mobody.cli.demo import DEMO_TASK
-    from mobody.data import make
+    from mobody.data import make, policy_files
 
     for domain in ("source", "target"):
         assert make.policy_name("demo", 0, make.PRESETS["demo"], domain) == "medium-s0"
         build = make._Build(DEMO_TASK, "demo", 0, make.PRESETS["demo"], False, None)
-        shipped = make.shipped_policy(build._policy_path(domain))
+        shipped = policy_files.shipped_policy(build._policy_path(domain))
         assert shipped is not None, f"no shipped {domain} policy for {DEMO_TASK}"
-        _, behavior = make._load_policy(build.agent(domain), shipped)
+        _, behavior = policy_files.load_policy(build.agent(domain), shipped)
         assert behavior["in_band"] is True and behavior["actor_only"] is True
     assert make.dataset_name("demo", 0, make.PRESETS["demo"]) == "demo-s0"
 

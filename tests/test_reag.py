@@ -235,10 +235,10 @@ def test_reag_runs_end_to_end(transport, tmp_path, monkeypatch, capsys):
 
 
 def test_labels_of_a_smoke_dataset(tmp_path, monkeypatch):
-    from mobody.data.make import training_datasets
+    from mobody.data.pairs import training_pair
 
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
-    datasets = training_datasets(TASK, "smoke", 0)
+    datasets = training_pair(TASK, "smoke")
     source, target = datasets["source"], datasets["target"]
     labels, summary = reag.make_labels(SMALL.returns, source, target)
     assert labels["source"]["rtg"].shape == (len(source),) and labels["target"]["rtg"].shape == (len(target),)

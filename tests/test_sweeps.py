@@ -267,11 +267,11 @@ def test_a_run_on_the_first_target_rows_measures_its_model_along_its_policy(tmp_
     assert np.isfinite(mse["one_step"]) and mse["one_step"] > 0 and np.isfinite(mse["rollout"])
     # the model was trained on the 300 rows: its cache key is not the full data's
     from mobody.algos import mobody as mobody_algo
-    from mobody.data.make import training_datasets
+    from mobody.data.pairs import training_pair
     from mobody.dynamics import latent
     from mobody.train import TrainConfig, from_dict, run_datasets
 
-    full = training_datasets(TASK, "smoke", 0)
+    full = training_pair(TASK, "smoke")
     config = from_dict(mobody_algo.Config, entry["config"]["algo_config"])
     artifact = latent.LatentArtifact(mobody_algo.dynamics_config(config), config.dynamics_seed)
     cut = run_datasets(full, from_dict(TrainConfig, entry["config"]["train"]))

@@ -289,7 +289,7 @@ def prepare(
     import contextlib
 
     from mobody.artifacts import check_trainable, obtain
-    from mobody.data.make import training_datasets
+    from mobody.data.pairs import training_pair
     from mobody.data.store import pair_name
     from mobody.progress import epoch_lines, phase_bars
 
@@ -300,7 +300,7 @@ def prepare(
             console.print(f"datasets for {task}", highlight=False)
         bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
         with bars as reporter:
-            datasets = training_datasets(task, options.data_preset, 0, options.data, reporter=reporter)
+            datasets = training_pair(task, options.data_preset, name=options.data, reporter=reporter)
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
         task_cells = [c for c in cells if c.task == task]

@@ -17,9 +17,11 @@ from mobody.errors import MobodyError
 
 
 def _dynamics_datasets(task: str, preset: str, data: str | None):
-    from mobody.data.make import training_datasets
+    """The pair a `mobody train --preset PRESET [--data DATA]` run of `task` trains on."""
+    from mobody.data.pairs import training_pair
+    from mobody.train import PRESETS
 
-    return training_datasets(task, "smoke" if preset == "smoke" else "medium", 0, data)
+    return training_pair(task, PRESETS[preset].data, name=data)
 
 
 def _dynamics_config(variant: str, preset: str):
@@ -42,11 +44,11 @@ class DynamicsTrain:
     variant: Literal[VARIANTS] = "mobody"
     """mobody, no_cycle (A3), target_only (A1), combined or pretrain_finetune (Table 3)."""
     seed: int = 0
-    """Seed of training (part of the cache key)."""
+    """Seed of training (part of the cache key; not of the data, as for `mobody train`)."""
     preset: Literal["default", "smoke"] = "default"
     """default: the authors' model and data; smoke: a tiny model on tiny data (tests)."""
     data: str | None = None
-    """Dataset pair in the store (default: imported if present, else the preset's)."""
+    """Dataset pair in the store (default: imported if present, else the preset's of data seed 0)."""
     retrain: bool = False
     """Train even if the model is cached."""
     max_epochs: int | None = None

@@ -29,7 +29,8 @@ class TrainOptions:
     steps: int | None = None
     """Gradient steps (default: the preset's; 1M for default)."""
     seed: int = 0
-    """Seed of initialisation, sampling and evaluation."""
+    """Seed of initialisation, sampling and evaluation (not of the data: every seed of a task trains on
+    the same pair, `mobody.data.pairs`)."""
     out: str | None = None
     """Run directory (default runs/<algo>-<task>-s<seed>)."""
     preset: Literal[tuple(PRESETS)] = "default"
@@ -41,7 +42,8 @@ class TrainOptions:
     final_eval_episodes: int | None = None
     """Episodes of the final evaluation (default 50)."""
     data: str | None = None
-    """Dataset pair in the store (default: imported if present, else the preset's, built if missing)."""
+    """Dataset pair in the store, e.g. medium-s3 (default: imported if present, else the preset's of data
+    seed 0, built if missing)."""
     seeds: str | None = None
     """Train these seeds (comma-separated, e.g. 0,1,2) as one program, the chunk vmapped over them
     (one compilation; what fills a GPU): one run directory per seed, OUT/s<seed> (default
@@ -160,7 +162,7 @@ class TrainOptions:
         ]
 
     def resumed_run(self, directory: str):
-        from mobody.data.make import datasets_named
+        from mobody.data.pairs import datasets_named
         from mobody.train import Run, read_run_config
 
         saved = read_run_config(directory)
@@ -203,7 +205,7 @@ class TrainOptions:
     def new_run(self, loaded: dict | None = None):
         """The `Run` of these options (`loaded`: datasets already loaded, by what names them);
         writes nothing but the datasets a run builds in the store."""
-        from mobody.data.make import training_datasets
+        from mobody.data.pairs import training_pair
         from mobody.envs import get_task
         from mobody.train import PRESETS, Run
 
@@ -224,11 +226,10 @@ class TrainOptions:
         )
         algo_config = preset.algo_config(ALGORITHMS[self.algo], getattr(self, self.algo))
         out = self._out_dir(check_only=True)  # refused before any dataset is built
-        data_seed = self.seed if self.preset == "smoke" else 0
-        which = (task.name, preset.data, data_seed, self.data)
+        which = (task.name, preset.data, self.data)  # not the seed: seeds of a task share their data
         loaded = {} if loaded is None else loaded
         if which not in loaded:
-            loaded[which] = training_datasets(*which)
+            loaded[which] = training_pair(task.name, preset.data, name=self.data)
         datasets = loaded[which]
         # refuses data a pretrained model cannot train on; writes nothing
         return Run(

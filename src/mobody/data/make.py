@@ -14,11 +14,13 @@ Datasets are collected with sampled actions, exactly `size` transitions. Behavio
 are saved beside the datasets; when one exists, `make` only re-collects (minutes). Same seed,
 same machine -> the same dataset (checksum).
 
-A few behaviour policies ship with mobody (`SHIPPED_POLICIES`, the demo task's medium-level
-pair): a build that finds no policy in the store copies the shipped one in and only collects.
-They are what `mobody data make TASK --force` would train (`scripts/ship_policies.py` rebuilds
-them). A policy that ends its budget outside its band can be trained on toward it with
+A few behaviour policies ship with mobody (`mobody.data.policy_files`, the demo task's
+medium-level pair): a build that finds no policy in the store copies the shipped one in and only
+collects. They are what `mobody data make TASK --force` would train (`scripts/ship_policies.py`
+rebuilds them). A policy that ends its budget outside its band can be trained on toward it with
 `BehaviorConfig.continue_steps` (resumable, see `_Build.policy`).
+
+Which pair a training run reads (and builds when missing) is `mobody.data.pairs`'s rule.
 """
 
 from __future__ import annotations
@@ -28,7 +30,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import flax.serialization
 import jax
 
 from mobody import sac
@@ -38,6 +39,7 @@ from mobody.data.behavior import BehaviorConfig, BehaviorResult, Level, sampling
 from mobody.data.collect import collect
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5, save_hdf5
+from mobody.data.policy_files import load_policy, save_policy, shipped_policy, with_file
 from mobody.envs import get_task
 from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS, DEFAULT_EXPERT_RETURN, RANDOM_RETURN
 from mobody.errors import MobodyError
@@ -198,20 +200,10 @@ def policy_name(preset: str, seed: int, config: MakeConfig, domain: str) -> str:
     return f"{preset}-s{seed}-{_short_hash(identity)}"
 
 
-SHIPPED_POLICIES = Path(__file__).parent / "policies"
-"""Behaviour policies that come with mobody, named like their store files (actor only)."""
-
-
 def has_shipped_policies(task: str, preset: str, seed: int = 0) -> bool:
     """Whether mobody ships both behaviour policies the preset's build of `task` needs."""
     build = _Build(get_task(task).name, preset, seed, PRESETS[preset], False, None)
     return all(shipped_policy(build._policy_path(domain)) is not None for domain in ("source", "target"))
-
-
-def shipped_policy(store_path: Path) -> Path | None:
-    """The shipped copy of the behaviour policy stored at `store_path`, if mobody has one."""
-    path = SHIPPED_POLICIES / store_path.name
-    return path if path.is_file() else None
 
 
 def make_datasets(
@@ -330,7 +322,7 @@ class _Build:
         training = self._training(domain)
         agent = self.agent(domain)
         if path.exists() and not self.force:
-            return _load_policy(agent, path)
+            return load_policy(agent, path)
         level = self._level(domain)
         done = behavior.get("continued_env_steps", 0)
         steps = min(training.continue_segment, training.continue_steps - done)
@@ -354,9 +346,9 @@ class _Build:
             "training_seconds": behavior.get("training_seconds", 0.0) + result.seconds,
             "checkpoint_env_steps": behavior.get("trained_env_steps", 0) + result.chosen.env_steps,
         }
-        written = _save_policy(result.state, continued, path)
+        written = save_policy(result.state, continued, path)
         self.built.append(f"{domain} policy (continued, {done} more env steps)")
-        return result.state, _with_file(continued, path, written)
+        return result.state, with_file(continued, path, written)
 
     def _level(self, domain: str) -> Level:
         spec = get_task(self.task)
@@ -370,13 +362,13 @@ class _Build:
         agent = self.agent(domain)
         path = self._policy_path(domain)
         if self.has_policy(domain):
-            return _load_policy(agent, path)
+            return load_policy(agent, path)
         shipped = None if self.force else shipped_policy(path)
         if shipped is not None:
             with store.atomic_path(path) as tmp:
                 tmp.write_bytes(shipped.read_bytes())
             self.built.append(f"{domain} policy (copied from the shipped one)")
-            return _load_policy(agent, path)
+            return load_policy(agent, path)
         level = self._level(domain)
         progress = self._report(f"{domain} policy")
         result = train_behavior(
@@ -389,9 +381,9 @@ class _Build:
             progress=None if progress is None else _training_progress(progress, training.max_env_steps),
         )
         behavior = _behavior_metadata(result, level, spec.name, domain, warm_start is not None)
-        written = _save_policy(result.state, behavior, path)
+        written = save_policy(result.state, behavior, path)
         self.built.append(f"{domain} policy")
-        return result.state, _with_file(behavior, path, written)
+        return result.state, with_file(behavior, path, written)
 
     def collect(self, domain: str, state: sac.State, behavior: dict, name: str, path: Path) -> Dataset:
         size = self.config.source_size if domain == "source" else self.config.target_size
@@ -448,55 +440,6 @@ def _behavior_metadata(result: BehaviorResult, level: Level, task: str, domain: 
     }
 
 
-def _save_policy(state: sac.State, behavior: dict, path: Path) -> bytes:
-    """Write the policy file atomically; the bytes written."""
-    import json
-
-    payload = {"state": flax.serialization.to_state_dict(state), "behavior": json.dumps(behavior)}
-    data = flax.serialization.msgpack_serialize(payload)
-    with store.atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-    return data
-
-
-def _load_policy(agent: sac.SAC, path: Path) -> tuple[sac.State, dict]:
-    import json
-
-    data = path.read_bytes()
-    try:
-        payload = flax.serialization.msgpack_restore(data)
-        fresh = agent.init(jax.random.PRNGKey(0))
-        if "state" in payload:
-            state = flax.serialization.from_state_dict(fresh, payload["state"])
-        else:  # an actor-only (shipped) policy: what collects data; critics start fresh
-            actor = flax.serialization.from_state_dict(fresh.actor_params, payload["actor_params"])
-            state = fresh.replace(actor_params=actor)
-        behavior = json.loads(payload["behavior"])
-    except Exception as error:  # a file we did not write, or another network size
-        raise MobodyError(f"{path}: not a behaviour policy for this task and config ({error})") from None
-    return state, _with_file(behavior, path, data)
-
-
-def _with_file(behavior: dict, path: Path, data: bytes) -> dict:
-    """The policy's metadata with the file it is stored in and the sha256 of its bytes `data`
-    (what the data's metadata records of the policy that collected it)."""
-    import hashlib
-
-    digest = hashlib.sha256(data).hexdigest()
-    return behavior | {"policy_file": path.name, "policy_sha256": digest}
-
-
-def actor_only(path: Path) -> bytes:
-    """The bytes of an actor-only copy of the behaviour policy saved at `path` (what ships: the
-    actor is what collects; a tenth of the full training state)."""
-    import json
-
-    payload = flax.serialization.msgpack_restore(path.read_bytes())
-    behavior = json.loads(payload["behavior"]) | {"actor_only": True}
-    slim = {"actor_params": payload["state"]["actor_params"], "behavior": json.dumps(behavior)}
-    return flax.serialization.msgpack_serialize(slim)
-
-
 def _collect(task, domain, state, training, size, num_envs, seed, behavior, progress) -> Dataset:
     agent = sac.SAC(training.sac, get_task(task).robot_spec.obs_dim, get_task(task).robot_spec.act_dim)
     policy = sampling_policy(agent, state.actor_params, jax.random.PRNGKey(seed + 7))
@@ -521,52 +464,3 @@ def _collect(task, domain, state, training, size, num_envs, seed, behavior, prog
         }
     )
     return dataset
-
-
-def training_datasets(
-    task: str,
-    data_preset: str = "medium",
-    seed: int = 0,
-    name: str | None = None,
-    reporter: Reporter | None = None,
-) -> dict[str, Dataset]:
-    """The source and target datasets a training run of `task` uses: `name` from the store if
-    given (e.g. "imported"), else an imported pair if present, else the preset's (built when
-    missing)."""
-    spec = get_task(task)
-    candidates = [name] if name is not None else ["imported", f"{data_preset}-s{seed}"]
-    for candidate in candidates:
-        source_path = store.dataset_path(spec.name, spec.robot, "source", candidate)
-        target_path = store.dataset_path(spec.name, spec.robot, "target", candidate)
-        if source_path.exists() and target_path.exists():
-            source = load_hdf5(source_path, task=spec.name, domain="source")
-            target = load_hdf5(target_path, task=spec.name, domain="target")
-            return _with_paths(source, source_path, target, target_path)
-    if name is not None:
-        raise MobodyError(
-            f"no dataset pair named {name!r} for {spec.name} in the store"
-            " (`mobody data list` shows what is there)"
-        )
-    return _build(spec.name, data_preset, seed, reporter)
-
-
-def datasets_named(task: str, name: str, reporter: Reporter | None = None) -> dict[str, Dataset]:
-    """The dataset pair `name` of `task` (what a run recorded): from the store, or, for a local
-    build's name (`<preset>-s<seed>`) missing here (a fresh Ray worker), built again: the build
-    is deterministic, so the checksums a resumed run checks still match."""
-    preset, _, seed = name.rpartition("-s")
-    if preset in PRESETS and seed.isdigit():
-        spec = get_task(task)
-        if not store.dataset_path(spec.name, spec.robot, "target", name).exists():
-            return _build(task, preset, int(seed), reporter)
-    return training_datasets(task, name=name, reporter=reporter)
-
-
-def _build(task: str, preset: str, seed: int, reporter: Reporter | None) -> dict[str, Dataset]:
-    made = make_datasets(get_task(task).name, preset, seed, reporter=reporter)
-    return _with_paths(made.source, made.source_path, made.target, made.target_path)
-
-
-def _with_paths(source: Dataset, source_path: Path, target: Dataset, target_path: Path) -> dict[str, Dataset]:
-    source.metadata["path"], target.metadata["path"] = str(source_path), str(target_path)
-    return {"source": source, "target": target}

@@ -1,0 +1,73 @@
+"""Behaviour-policy files: how `mobody data make` saves and loads the SAC policies that collect its
+data, and the actor-only policies that ship with mobody.
+
+A saved policy is flax msgpack of `{"state": full SAC training state, "behavior": JSON metadata}`;
+a shipped one (`actor_only`) keeps only `actor_params` (the actor is what collects; a tenth of the
+bytes) and says so in its metadata (`actor_only`). Where a policy file is stored, and under which
+name, is the build's business (`mobody.data.make`, `mobody.data.store.policy_path`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import flax.serialization
+import jax
+
+from mobody import sac
+from mobody.data import store
+from mobody.errors import MobodyError
+
+SHIPPED_POLICIES = Path(__file__).parent / "policies"
+"""Behaviour policies that come with mobody, named like their store files (actor only)."""
+
+
+def shipped_policy(store_path: Path) -> Path | None:
+    """The shipped copy of the behaviour policy stored at `store_path`, if mobody has one."""
+    path = SHIPPED_POLICIES / store_path.name
+    return path if path.is_file() else None
+
+
+def save_policy(state: sac.State, behavior: dict, path: Path) -> bytes:
+    """Write the policy file atomically; the bytes written."""
+    payload = {"state": flax.serialization.to_state_dict(state), "behavior": json.dumps(behavior)}
+    data = flax.serialization.msgpack_serialize(payload)
+    with store.atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return data
+
+
+def load_policy(agent: sac.SAC, path: Path) -> tuple[sac.State, dict]:
+    """The SAC state and metadata of the policy file at `path` (an actor-only file: the actor
+    loaded, critics fresh), the metadata with the file it came from (`with_file`)."""
+    data = path.read_bytes()
+    try:
+        payload = flax.serialization.msgpack_restore(data)
+        fresh = agent.init(jax.random.PRNGKey(0))
+        if "state" in payload:
+            state = flax.serialization.from_state_dict(fresh, payload["state"])
+        else:  # an actor-only (shipped) policy: what collects data; critics start fresh
+            actor = flax.serialization.from_state_dict(fresh.actor_params, payload["actor_params"])
+            state = fresh.replace(actor_params=actor)
+        behavior = json.loads(payload["behavior"])
+    except Exception as error:  # a file we did not write, or another network size
+        raise MobodyError(f"{path}: not a behaviour policy for this task and config ({error})") from None
+    return state, with_file(behavior, path, data)
+
+
+def with_file(behavior: dict, path: Path, data: bytes) -> dict:
+    """The policy's metadata with the file it is stored in and the sha256 of its bytes `data`
+    (what the data's metadata records of the policy that collected it)."""
+    digest = hashlib.sha256(data).hexdigest()
+    return behavior | {"policy_file": path.name, "policy_sha256": digest}
+
+
+def actor_only(path: Path) -> bytes:
+    """The bytes of an actor-only copy of the behaviour policy saved at `path` (what ships: the
+    actor is what collects; a tenth of the full training state)."""
+    payload = flax.serialization.msgpack_restore(path.read_bytes())
+    behavior = json.loads(payload["behavior"]) | {"actor_only": True}
+    slim = {"actor_params": payload["state"]["actor_params"], "behavior": json.dumps(behavior)}
+    return flax.serialization.msgpack_serialize(slim)
