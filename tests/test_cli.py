@@ -142,3 +142,26 @@ def test_overwrite_keeps_the_old_run_when_the_new_one_is_refused(capsys, tmp_pat
         main(["train", "--algo", "td3bc", "--task", "hopper-friction-0.5", "--out", str(blocked / "r")]) == 2
     )
     assert "cannot be made" in capsys.readouterr().err and blocked.read_text() == "mine"
+
+
+def test_a_runs_seed_does_not_choose_its_data(capsys, tmp_path, monkeypatch):
+    """Every seed of a task trains on the preset's pair of data seed 0 (`mobody.data.pairs`): a
+    seed changes initialisation and sampling, not the data; other data is trained on by name."""
+    from pathlib import Path
+
+    store = tmp_path / "store"
+    monkeypatch.setenv("MOBODY_DATA", str(store))
+    task = "hopper-friction-0.5"
+    base = ["train", "--algo", "td3bc", "--task", task, "--preset", "smoke", "--steps", "100", "--seed", "3"]
+
+    def trained_on(run: str) -> str:
+        return Path(json.loads((tmp_path / run / "config.json").read_text())["data"]["target"]["path"]).name
+
+    assert main([*base, "--out", str(tmp_path / "s3")]) == 0
+    assert trained_on("s3") == "target-smoke-s0.hdf5"
+    assert not list(store.rglob("*smoke-s3*"))  # no data of the run's own seed is built
+    assert main([*base, "--data", "smoke-s3", "--out", str(tmp_path / "missing")]) == 2
+    assert "no dataset pair named 'smoke-s3'" in capsys.readouterr().err
+    assert main(["data", "make", task, "--preset", "smoke", "--seed", "3"]) == 0
+    assert main([*base, "--data", "smoke-s3", "--out", str(tmp_path / "named")]) == 0
+    assert trained_on("named") == "target-smoke-s3.hdf5"
