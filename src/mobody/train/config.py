@@ -20,7 +20,8 @@ class TrainConfig(Checked):
     final_eval_episodes: int = 50
     """Episodes of the final evaluation (their returns are saved)."""
     seed: int = 0
-    """Seed of initialisation, sampling and evaluation."""
+    """Seed of initialisation, sampling and evaluation (not of the data: every seed of a task trains
+    on the same pair, `mobody.data.pairs`)."""
     keep_checkpoints: int = 2
     """Checkpoints kept in the run directory."""
     source_eval: bool = False
