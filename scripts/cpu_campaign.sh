@@ -27,13 +27,13 @@ done
 for task in "${TASKS[@]}"; do
   for seed in "${SEEDS[@]}"; do
     echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
-    nice -n "$NICE" mobody bench run \
-      --algos iql,td3bc,dara,mopo,mobody \
-      --sweep mobody.dynamics-variant=mobody,encoder_2025 \
-      --tasks "$task" --seeds "$seed" --steps 100000 \
-      --per-seed-models True \
-      --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET \
-      --out "$OUT" --no-report
+    common=(--tasks "$task" --seeds "$seed" --steps 100000 --per-seed-models True
+            --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET
+            --out "$OUT" --no-report)
+    # the five algorithms at their defaults, then MOBODY with the 2025 code's encoder loss (a
+    # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
+    nice -n "$NICE" mobody bench run --algos iql,td3bc,dara,mopo,mobody "${common[@]}"
+    nice -n "$NICE" mobody bench run --algos mobody --sweep mobody.dynamics-variant=encoder_2025 "${common[@]}"
     nice -n "$NICE" mobody bench report "$OUT"
   done
 done
