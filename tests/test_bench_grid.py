@@ -133,6 +133,36 @@ def test_report_marks_best_and_second_and_totals():
     assert improvement["IQL"][3].endswith("(1 seed)")  # IQL vs MOBODY: one seed each
 
 
+def test_a_report_plots_the_model_rollouts_of_the_cells_that_log_them(tmp_path):
+    """MOBODY's refresh means (uncertainty, penalty, kept share) and MOPO's (no kept share) are
+    each cell's `rollout` series: build_record reads them from metrics.jsonl, collect keeps them
+    per seed, and the report draws them beside the learning curves."""
+    from mobody.bench.figures import plot_rollouts
+    from mobody.bench.results import build_record
+
+    run = tmp_path / "run"
+    run.mkdir()
+    lines = [{"step": 0, "eval_score": 1.0}, {"step": 5, "eval_score": 2.0, "rollout_uncertainty": 0.5,
+             "rollout_penalty": 2.5, "rollout_kept": 0.9}]  # fmt: skip
+    (run / "metrics.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    config = {"algo": "mobody", "task": "hopper-gravity-0.5", "algo_config": {}, "train": {}, "data": {}}
+    (run / "config.json").write_text(json.dumps(config))
+    result = {"final_score": 3.0, "last5_score": 2.0, "final_returns": [1.0], "steps": 5, "timings": {}}
+    (run / "result.json").write_text(json.dumps(result))
+    record = build_record(Cell("mobody", "hopper-gravity-0.5", 0), run, 1.0)
+    assert record["rollout"] == [[5, 0.5, 2.5, 0.9]] and record["curve"] == [[0, 1.0], [5, 2.0]]
+    mopo = dict(
+        record, cell={"algo": "mopo", "task": "hopper-gravity-0.5", "seed": 0}, rollout=[[5, 0.4, 0.4, None]]
+    )
+    plain = dict(record, cell={"algo": "td3bc", "task": "hopper-gravity-0.5", "seed": 0})
+    del plain["rollout"]
+    results = collect([record, mopo, plain])
+    assert set(results.rollouts) == {"mobody", "mopo"}
+    paths = plot_rollouts(results, tmp_path)
+    assert [p.name for p in paths] == ["rollouts.png", "rollouts.svg"] and paths[0].stat().st_size > 0
+    assert plot_rollouts(collect([plain]), tmp_path / "none") == []
+
+
 # the runner end to end (smoke preset: tiny networks, data and budget)
 
 

@@ -45,6 +45,42 @@ def plot_curves(results: Results, out: Path) -> list[Path]:
     return _save(fig, out / "curves")
 
 
+def plot_rollouts(results: Results, out: Path) -> list[Path]:
+    """Per task, the model rollouts' mean uncertainty, reward penalty and kept share at each
+    evaluation (mean over seeds) of the cells that log them: beside the learning curves, what
+    the policy trained on."""
+    algos = [a for a in results.algos if a in results.rollouts]
+    if not algos:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in results.tasks if any(t in results.rollouts[a] for a in algos)]
+    names = ("mean uncertainty u (kept rows)", "mean penalty beta*u", "share of rows kept")
+    fig, axes = plt.subplots(len(tasks), 3, figsize=(12, 2.8 * len(tasks)), squeeze=False)
+    for row, task in zip(axes, tasks, strict=True):
+        for algo in algos:
+            runs = results.rollouts[algo].get(task)
+            if not runs:
+                continue
+            length = min(len(r) for r in runs)
+            points = [[p[: 1 + len(names)] for p in r[:length]] for r in runs]
+            values = np.array([[[np.nan if v is None else v for v in p] for p in r] for r in points], float)
+            for i, ax in enumerate(row):
+                if np.isfinite(values[:, :, i + 1]).all():
+                    ax.plot(values[0, :, 0], values[:, :, i + 1].mean(0), label=display_name(algo))
+        for ax, name in zip(row, names, strict=True):
+            ax.set_title(f"{task}: {name}", fontsize=8)
+            ax.set_xlabel("gradient steps", fontsize=8)
+            ax.tick_params(labelsize=7)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=max(len(labels), 1), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / (2.8 * len(tasks))))
+    return _save(fig, out / "rollouts")
+
+
 def plot_aggregate(results: Results, intervals: dict, out: Path) -> list[Path]:
     import matplotlib
 

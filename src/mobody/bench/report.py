@@ -16,7 +16,7 @@ import html
 from pathlib import Path
 
 from mobody.bench.experiment_tables import experiment_tables, sweep_tables
-from mobody.bench.figures import plot_aggregate, plot_curves, plot_levels
+from mobody.bench.figures import plot_aggregate, plot_curves, plot_levels, plot_rollouts
 from mobody.bench.tables import (
     ALGO_ORDER,
     Results,
@@ -57,6 +57,7 @@ __all__ = [
     "plot_aggregate",
     "plot_curves",
     "plot_levels",
+    "plot_rollouts",
     "report_dir",
     "score_table",
     "score_text",
@@ -116,6 +117,9 @@ def write_report(
     tables = [t for t in tables if t is not None]
     figures = {
         "Learning curves (target-domain evaluations, mean ± std over seeds)": plot_curves(results, out),
+        "Model rollouts of each refresh (mean over seeds): uncertainty, penalty, kept share": plot_rollouts(
+            results, out
+        ),
         "IQM with 95% stratified-bootstrap CIs": plot_aggregate(results, intervals, out),
         "Sum over robots per shift level": plot_levels(results, out),
     }

@@ -115,6 +115,10 @@ when given."""
 LATER_OPTIONS = {"per_seed_models": (False,), "fqe_steps": (None, 0), "model_mse_transitions": (None, 0)}
 """Grid options added after GRID_FORMAT 1, and the values that mean "off" (left out of grid.json)."""
 
+ROLLOUT_SERIES = ("uncertainty", "penalty", "kept")
+"""The model-rollout means a record keeps per evaluation (`rollout`: [step, *these]) where the
+run logs them (`rollout_uncertainty`, ...: MOBODY's refreshes; MOPO's have no `kept`)."""
+
 RECORD_KEYS = ("cell", "final_score", "last5_score", "final_returns", "steps", "curve", "config")
 
 
@@ -157,11 +161,13 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
 
     config = read_run_config(run_dir)
     result = read_json_object(run_dir / "result.json", "result.json")
-    curve = []
+    curve, rollout = [], []
     metrics = run_dir / "metrics.jsonl"
     if metrics.exists():
         for entry in read_metrics(metrics):
             curve.append([entry["step"], entry["eval_score"]])
+            if "rollout_uncertainty" in entry:  # MOPO logs no kept share: None
+                rollout.append([entry["step"], *(entry.get(f"rollout_{name}") for name in ROLLOUT_SERIES)])
     return {
         "cell": dataclasses.asdict(cell),
         "final_score": result["final_score"],
@@ -171,6 +177,7 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
         "model_mse": result.get("model_mse"),
         "steps": result["steps"],
         "curve": curve,
+        **({"rollout": rollout} if rollout else {}),
         "timings": result["timings"] | {"cell_wall_seconds": wall_seconds},
         "host": socket.gethostname(),
         "config": config,

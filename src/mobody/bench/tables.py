@@ -34,6 +34,9 @@ class Results:
     seeds: dict[str, dict[str, list[int]]]
     steps: dict[str, set[int]]
     wall: dict[str, list[float]]
+    rollouts: dict[str, dict[str, list[list[list[float]]]]] = dataclasses.field(default_factory=dict)
+    """rollouts[algo][task]: each seed's [step, uncertainty, penalty, kept] per evaluation (the
+    cells that log their model rollouts' means)."""
 
     @property
     def algos(self) -> list[str]:
@@ -56,15 +59,17 @@ def collect(records: list[dict], metric: str = "final") -> Results:
     for record in records:
         cell = Cell(**record["cell"])  # a sweep's point is an algorithm of its own here
         grouped.setdefault((cell.label, cell.task), []).append(record)
-    scores, curves, seeds, steps, wall = {}, {}, {}, {}, {}
+    scores, curves, seeds, steps, wall, rollouts = {}, {}, {}, {}, {}, {}
     for (algo, task), group in sorted(grouped.items()):
+        if all(r.get("rollout") for r in group):
+            rollouts.setdefault(algo, {})[task] = [r["rollout"] for r in group]
         group.sort(key=lambda r: r["cell"]["seed"])
         scores.setdefault(algo, {})[task] = np.array([r[field] for r in group], dtype=np.float64)
         curves.setdefault(algo, {})[task] = [r["curve"] for r in group]
         seeds.setdefault(algo, {})[task] = [r["cell"]["seed"] for r in group]
         steps.setdefault(algo, set()).update(r["steps"] for r in group)
         wall.setdefault(algo, []).extend(r["timings"].get("cell_wall_seconds", math.nan) for r in group)
-    return Results(scores, curves, seeds, steps, wall)
+    return Results(scores, curves, seeds, steps, wall, rollouts)
 
 
 def _rank_marks(values: dict[str, float]) -> dict[str, str]:
