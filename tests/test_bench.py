@@ -20,6 +20,7 @@ def test_bench_speed_json_line(capsys):
     assert result["steps"] == 20 and result["steps_per_sec"] > 0
 
 
+@pytest.mark.slow  # REAG's windows in bench speed; bench speed stays tested on td3bc
 def test_bench_speed_of_reag_windows_on_untrained_labels(capsys):
     argv = ["bench", "speed", "--algo", "reag", "--task", "hopper-gravity-0.5", "--steps", "10", "--json"]
     assert main(argv) == 0

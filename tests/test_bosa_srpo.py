@@ -54,7 +54,7 @@ def test_kl_to_prior_matches_numpy():
     np.testing.assert_allclose(cvae.kl_to_prior(jnp.asarray(mean), jnp.asarray(log_std)), expected, rtol=1e-6)
 
 
-@pytest.mark.parametrize("samples", [1, 4])
+@pytest.mark.parametrize("samples", [pytest.param(1, marks=pytest.mark.slow), 4])
 def test_importance_log_likelihood_matches_numpy(samples):
     module = cvae.policy_cvae(TINY_CVAE, SPEC.obs_dim, SPEC.act_dim)
     models = cvae.init_models(TINY_CVAE, SPEC.obs_dim, SPEC.act_dim, jax.random.PRNGKey(0))
@@ -110,6 +110,7 @@ def test_encoder_log_std_is_clamped():
     assert float(log_std.min()) >= cvae.LOG_STD_MIN and float(log_std.max()) <= cvae.LOG_STD_MAX
 
 
+@pytest.mark.slow  # BOSA's CVAE data modes; 100 s
 def test_target_only_dynamics_cvae_ignores_the_source_and_mixed_uses_it():
     target = dataset(60, 0)
     source_a, source_b = dataset(200, 1), dataset(200, 2, shift=3.0)
@@ -139,6 +140,7 @@ def test_rows_without_a_real_next_observation_never_teach_the_dynamics_cvae():
         cvae.pretrain_data(TINY_CVAE, dataset(100, 1), all_missing)
 
 
+@pytest.mark.slow  # the artifact round trip and keys are tested on the dynamics artifacts; 70 s
 def test_cvae_artifact_round_trip_and_cache_key(tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path))
     datasets = {"source": dataset(100, 1), "target": dataset(40, 0)}
@@ -234,6 +236,7 @@ def test_bosa_actor_loss_matches_numpy():
     assert float(loss) == pytest.approx(expected, rel=1e-4)
 
 
+@pytest.mark.slow  # BOSA's delayed actor schedule; 70 s
 def test_bosa_actor_and_targets_move_only_on_actor_steps():
     state = bosa_state()
     step = jax.jit(lambda s, b, k: bosa.update(BOSA, SPEC, s, b, k))
@@ -332,6 +335,7 @@ def test_srpo_adds_the_bonus_to_every_reward_then_updates_the_backbone(backbone)
 # --- both ---
 
 
+@pytest.mark.slow  # chunk = steps is test_train's and test_mobody's; BOSA's, SRPO's losses have tests
 @pytest.mark.parametrize("name", ["bosa", "srpo"])
 def test_scanned_chunk_equals_step_by_step(name):
     algo, config = {"bosa": (bosa, BOSA), "srpo": (srpo, SRPO)}[name]

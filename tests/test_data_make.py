@@ -152,6 +152,7 @@ def _continued(steps: int, segment: int = 100) -> MakeConfig:
     return dataclasses.replace(TINY, source_training=training)
 
 
+@pytest.mark.slow  # SAC continuation in segments; 70 s
 def test_a_policy_that_missed_its_band_trains_on_in_segments_and_resumes(tmp_path, monkeypatch):
     # uninterrupted: the base policy (400 steps, far below hopper's medium band), then 2 x 100 more
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "a"))

@@ -6,6 +6,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "gpu_check.py"
 
 
@@ -16,6 +18,7 @@ def load_script():
     return module
 
 
+@pytest.mark.slow  # the GPU script's CPU rehearsal: 100 s, run before a GPU session
 def test_the_gpu_check_stops_on_time_then_continues_to_the_end(tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "user-store"))  # never written by the check
     gpu_check = load_script()

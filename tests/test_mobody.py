@@ -284,6 +284,7 @@ def test_ant_uncertainty_uses_every_real_observation_dim():
     assert [uncertainty_drops_last_dim(r) for r in ("halfcheetah", "hopper", "walker2d")] == [True] * 3
 
 
+@pytest.mark.slow  # ablation A1 with MOPO's model; the Gaussian ensemble's own tests stay
 def test_a1_with_a_gaussian_ensemble_on_target_data_feeds_the_rollouts(tmp_path, monkeypatch):
     """A1 with a black-box model: MOPO's Gaussian ensemble, trained on the target data only,
     plugged into MOBODY's rollouts."""
@@ -310,6 +311,7 @@ def test_a1_with_a_gaussian_ensemble_on_target_data_feeds_the_rollouts(tmp_path,
     assert np.isfinite(result.final_score)
 
 
+@pytest.mark.slow  # ablation A2; CQL's own tests and MOBODY's rollouts stay
 def test_a2_cql_learns_on_mobody_rows_and_drives_the_rollouts(tmp_path, monkeypatch):
     """Ablation A2: MOBODY's data (relabelled source, target, model rows) with CQL as the learner."""
     from mobody.algos import cql

@@ -198,6 +198,7 @@ def test_an_experiment_grid_refuses_other_tasks_and_sweeps(tmp_path, monkeypatch
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow  # a whole experiment grid: grids run in test_bench_grid, its tables are tested on records
 def test_a_smoke_experiment_grid_on_one_task_reports_beside_the_paper(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     out = tmp_path / "iql-weights"

@@ -78,7 +78,7 @@ RESUMED = {
 }
 
 
-@pytest.mark.parametrize("algo", list(RESUMED))
+@pytest.mark.parametrize("algo", ["iql", pytest.param("bosa", marks=pytest.mark.slow)])
 def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     config = RESUMED[algo]
@@ -298,7 +298,11 @@ def adroit_store(tmp_path_factory):
     return tmp_path_factory.mktemp("adroit-store")
 
 
-@pytest.mark.parametrize("algo", ["td3bc", "mobody", "mopo", "reag"])
+# every algorithm runs end to end above; on Adroit, td3bc in CI and the model-based ones by hand
+ADROIT_ALGOS = ["td3bc", *(pytest.param(a, marks=pytest.mark.slow) for a in ("mobody", "mopo", "reag"))]
+
+
+@pytest.mark.parametrize("algo", ADROIT_ALGOS)
 def test_smoke_run_on_an_adroit_task(algo, adroit_store, tmp_path, monkeypatch, capsys):
     """200-step pen episodes that end when the pen drops: the model-based learners roll out with
     the pen's termination rule, REAG resolves its episode length to 200 (all 9 were run by hand)."""
