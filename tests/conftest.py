@@ -10,11 +10,17 @@ import shutil
 import tempfile
 
 import jax
-import pytest
 
 from mobody import compile_cache
 
-_SESSION_CACHE = tempfile.mkdtemp(prefix="mobody-test-compile-")
+_PREFIX = "mobody-test-compile-"
+_INHERITED = os.environ.get(compile_cache.ENV, "")
+# pytest-xdist's workers share the cache of the process that started them (they inherit its
+# environment): a program one worker compiled, the other loads
+if os.environ.get("PYTEST_XDIST_WORKER") and os.path.basename(_INHERITED).startswith(_PREFIX):
+    _SESSION_CACHE = _INHERITED
+else:
+    _SESSION_CACHE = tempfile.mkdtemp(prefix=_PREFIX)
 # every program (tiny networks compile fast, and there are thousands of them), and no size cap:
 # JAX's eviction reads every entry on each write (0.15 s at 1,000 entries, 0.46 s at 5,000)
 SETTINGS = {"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_COMPILATION_CACHE_MAX_SIZE": "-1"}
@@ -24,7 +30,8 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # this pro
 jax.config.update("jax_compilation_cache_max_size", -1)
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _remove_the_session_cache():
-    yield
-    shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
+def pytest_sessionfinish(session):
+    """The cache is removed by the process that made it (not by a worker, whose sibling may
+    still be compiling into it)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)

@@ -85,11 +85,11 @@ def test_uncertainty_filter_drops_rows():
 def test_a_refresh_records_its_uncertainty_penalty_and_kept_share():
     """The refresh's means (logged as rollout_*): over the kept rows, and the filter's share, which
     a filter between the rows' uncertainties splits."""
-    config = dataclasses.replace(SMOKE, uncertainty_filter=1e9, penalty=2.0)
+    config = dataclasses.replace(SMOKE, uncertainty_filter=1e9)  # the program of the test above
     _, everything = periodic_once(config)
     stats = {k: float(v) for k, v in everything.refresh.items()}
     assert stats["kept"] == 1.0 and stats["uncertainty"] == pytest.approx(stats["uncertainty_all"])
-    assert stats["penalty"] == pytest.approx(2.0 * stats["uncertainty"])
+    assert stats["penalty"] == pytest.approx(SMOKE.penalty * stats["uncertainty"])
     # a filter at the mean keeps some rows, whose mean uncertainty is below the mean of all
     _, some = periodic_once(dataclasses.replace(config, uncertainty_filter=stats["uncertainty_all"]))
     kept = {k: float(v) for k, v in some.refresh.items()}
