@@ -226,6 +226,7 @@ def test_grid_runs_resumes_and_reports(store):
         run_grid(root, cells, GridOptions(preset="smoke", data_preset="smoke", train={"steps": 300}))
 
 
+@pytest.mark.slow  # --group-seeds in a grid; SeedGroup itself is test_seed_group's
 def test_grouped_seeds_train_as_one_program_each_with_its_own_record(store):
     from mobody.bench.runner import seed_groups
 

@@ -34,7 +34,7 @@ def assert_close_runs(grouped: Path, alone: Path, rtol: float = 1e-4) -> None:
     assert final_a["timings"]["vmapped_seeds"] >= 2 and "vmapped_seeds" not in final_b["timings"]
 
 
-@pytest.mark.parametrize("algo", ["td3bc", "mobody"])
+@pytest.mark.parametrize("algo", ["td3bc", pytest.param("mobody", marks=pytest.mark.slow)])
 def test_seeds_trained_as_one_program_equal_separate_runs(algo, tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     base = ["train", "--algo", algo, "--task", TASK, "--preset", "smoke"]

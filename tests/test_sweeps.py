@@ -123,6 +123,7 @@ def test_records_without_a_variant_still_read(tmp_path):
         read_record(path)
 
 
+@pytest.mark.slow  # a sweep grid twice; grids resume in test_bench_grid, sweeps expand in unit tests
 def test_a_smoke_sweep_end_to_end_then_a_wider_one_runs_only_the_new_points(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     out = tmp_path / "sweep"
@@ -251,6 +252,7 @@ def test_the_first_rows_of_a_collection_are_the_smaller_collection():
         large.first(701)
 
 
+@pytest.mark.slow  # --target-rows through a grid, with Table 3's MSE; 66 s
 def test_a_run_on_the_first_target_rows_measures_its_model_along_its_policy(tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     out = tmp_path / "results"

@@ -156,7 +156,11 @@ def test_result_json(tmp_path):
     assert {"train_seconds", "eval_seconds", "max_rss_mb"} <= set(saved["timings"])
 
 
-@pytest.mark.parametrize("algo", list(ALGORITHMS))
+# MOBODY end to end is also the grid test's cell and test_mobody's resume; REAG's, test_reag's
+END_TO_END = [pytest.param(a, marks=pytest.mark.slow) if a in ("mobody", "reag") else a for a in ALGORITHMS]
+
+
+@pytest.mark.parametrize("algo", END_TO_END)
 def test_smoke_run_end_to_end(algo, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     out = tmp_path / algo
