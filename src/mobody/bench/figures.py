@@ -70,7 +70,8 @@ def plot_rollouts(results: Results, out: Path) -> list[Path]:
             values = np.array([[[np.nan if v is None else v for v in p] for p in r] for r in points], float)
             for i, ax in enumerate(row):
                 if np.isfinite(values[:, :, i + 1]).all():
-                    ax.plot(values[0, :, 0], values[:, :, i + 1].mean(0), label=display_name(algo))
+                    mean = values[:, :, i + 1].mean(0)  # a marker per evaluation: one is a point
+                    ax.plot(values[0, :, 0], mean, marker="o", markersize=3, label=display_name(algo))
         for ax, name in zip(row, names, strict=True):
             ax.set_title(f"{task}: {name}", fontsize=8)
             ax.set_xlabel("gradient steps", fontsize=8)
