@@ -6,8 +6,8 @@
 #
 #   bash scripts/cpu_campaign.sh            # resumable: rerun after any stop, it goes on
 #
-# It runs the grid one (task, seed) block at a time, so whole blocks finish first (a block's
-# three dynamics models are trained just before its six cells), all into one results directory
+# It runs the grid one (task, seed) block at a time, so whole blocks finish first (a task's data
+# before its blocks, a block's three dynamics models just before its six cells), all into one results directory
 # (`bench run` skips finished cells and resumes interrupted ones), and rewrites the report after
 # each block. Settings: CAMPAIGN_OUT (results, default campaign-results), MOBODY_DATA (the store),
 # CAMPAIGN_NICE (default 19: the campaign yields the CPU to anything else).
@@ -20,11 +20,10 @@ SEEDS=(0 1 2)
 SUBSET=100000
 
 for task in "${TASKS[@]}"; do
+  # a task's data just before its blocks: a behaviour policy's SAC training does not resume, the
+  # dynamics models and cells do (per epoch, per evaluation), so a stop loses least this way
   echo "=== data for $task ($(date -u +%FT%TZ))"
   nice -n "$NICE" mobody data make "$task" --preset medium
-done
-
-for task in "${TASKS[@]}"; do
   for seed in "${SEEDS[@]}"; do
     echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
     common=(--tasks "$task" --seeds "$seed" --steps 100000 --per-seed-models True
