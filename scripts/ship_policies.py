@@ -24,6 +24,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("task")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--train", action="store_true", help="train the policies anew first")
+    parser.add_argument(
+        "--domain", choices=("source", "target", "both"), default="both",
+        help="ship only this domain's policy (a robot's source policy while a target one missed its band)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     task = get_task(args.task).name
     config = make.PRESETS["demo"]
@@ -31,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
         make.make_datasets(task, "demo", args.seed, config=config, force=True)
     build = make._Build(task, "demo", args.seed, config, False, None)
     policy_files.SHIPPED_POLICIES.mkdir(exist_ok=True)
-    for domain in ("source", "target"):
+    for domain in ("source", "target") if args.domain == "both" else (args.domain,):
         stored = build._policy_path(domain)
         if not stored.exists():
             print(f"no {domain} policy in the store ({stored}); run with --train", file=sys.stderr)
