@@ -63,23 +63,27 @@ def settings_options(cls, presets: dict, skip: tuple[str, ...] = ()) -> list[tup
             each = ", ".join(f"{name} {_shown(value)}" for name, value in values.items())
             default = f"(default: the preset's: {each})"
         if kind in (int, float):
-            kind, value = kind | None, None
-        else:
-            value = field.default
+            kind = kind | None
         arg = tyro.conf.arg(help=docs.get(field.name, ""), help_behavior_hint=default)
-        options.append((field.name, Annotated[kind, arg], dataclasses.field(default=value)))
+        not_given = _not_given(field, hints[field.name])
+        options.append((field.name, Annotated[kind, arg], dataclasses.field(default=not_given)))
     return options
+
+
+def _not_given(field: dataclasses.Field, kind) -> object:
+    """A generated option's default, the value that means "not given": None for a number (the
+    preset's value stands), the dataclass's own default for a flag or a choice."""
+    return None if kind in (int, float) else field.default
 
 
 def given_settings(options, cls) -> dict:
     """The fields of `cls` that `options` (made with `settings_options`) gives: a number that is
     not None, a flag or choice that differs from `cls`'s default."""
-    given = {}
-    for field in dataclasses.fields(cls):
-        if not hasattr(options, field.name):
-            continue
-        value = getattr(options, field.name)
-        number = typing.get_type_hints(cls)[field.name] in (int, float)
-        if (value is not None) if number else (value != field.default):
-            given[field.name] = value
-    return given
+    hints = typing.get_type_hints(cls)
+    unset = object()
+    values = {field: getattr(options, field.name, unset) for field in dataclasses.fields(cls)}
+    return {
+        field.name: value
+        for field, value in values.items()
+        if value is not unset and value != _not_given(field, hints[field.name])
+    }
