@@ -9,6 +9,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from mobody import cvae
@@ -304,32 +305,55 @@ def test_state_values_use_the_policy_action_of_the_same_states(backbone):
     np.testing.assert_allclose(srpo.state_values(config, SPEC, state.backbone, obs), expected, rtol=1e-6)
 
 
+@pytest.mark.parametrize("states", ["batch", "separate_draw"])
 @pytest.mark.parametrize("backbone", ["iql", "td3bc"])
-def test_srpo_adds_the_bonus_to_every_reward_then_updates_the_backbone(backbone):
-    config = dataclasses.replace(SRPO, backbone=backbone)
+def test_srpo_step_in_the_official_order(backbone, states):
+    """The bonus from D before its update, then the backbone, then D on labels from the updated
+    critics at the actions of the policy before its step (the official code's order)."""
+    config = dataclasses.replace(SRPO, backbone=backbone, discriminator_states=states)
     state = srpo.init(config, SPEC, jax.random.PRNGKey(0))
     batch, key = batch_for(srpo, config), jax.random.PRNGKey(1)
+    assert ("discriminator_source" in batch) == (states == "separate_draw")
     new_state, metrics = srpo.update(config, SPEC, state, batch, key)
-    # the reference: the discriminator step, then the backbone on hand-augmented rewards
-    after_d, _ = srpo.discriminator_step(
-        config, SPEC, state, batch["discriminator_source"], batch["discriminator_target"]
-    )
+
+    def bonus(name):  # lambda clip(logit, -2.3, 2.3) of D as it was before the step
+        return 0.1 * jnp.clip(
+            srpo.logits(config, state.discriminator_params, batch[name]["observations"]), -2.3, 2.3
+        )
+
     augmented = {
-        name: batch[name]
-        | {
-            "rewards": batch[name]["rewards"]
-            + 0.1
-            * jnp.clip(
-                srpo.logits(config, after_d.discriminator_params, batch[name]["observations"]), -2.3, 2.3
-            )
-        }
-        for name in ("source", "target")
+        name: batch[name] | {"rewards": batch[name]["rewards"] + bonus(name)} for name in ("source", "target")
     }
-    module = srpo.BACKBONES[backbone]
-    expected, _ = module.update(getattr(config, backbone), SPEC, state.backbone, augmented, key)
+    module, sub = srpo.BACKBONES[backbone], getattr(config, backbone)
+    expected, _ = module.update(sub, SPEC, state.backbone, augmented, key)
     for a, b in zip(jax.tree.leaves(new_state.backbone), jax.tree.leaves(expected), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-    assert float(metrics["bonus_source"]) != 0.0 and float(metrics["bonus_target"]) != 0.0
+    assert float(metrics["bonus_source"]) == pytest.approx(float(bonus("source").mean()), rel=1e-5)
+    # D's step, by hand: its states, labels from the new critics and the old policy's actions
+    prefix = "" if states == "batch" else "discriminator_"
+    obs = jnp.concatenate(
+        [batch[prefix + "source"]["observations"], batch[prefix + "target"]["observations"]]
+    )
+    actions = module.act(sub, SPEC, state.backbone, obs)
+    values = CriticEnsemble(sub.hidden_dims, 2).apply(expected.critic_params, obs, actions).min(0)
+    labels = srpo.value_labels(config, values)
+    loss, grads = jax.value_and_grad(lambda p: srpo.discriminator_loss(config, p, obs, labels))(
+        state.discriminator_params
+    )
+    assert float(metrics["discriminator_loss"]) == pytest.approx(float(loss), rel=1e-5)
+    tx = optax.adam(config.discriminator_lr)
+    updates, _ = tx.update(grads, state.discriminator_opt, state.discriminator_params)
+    wanted = optax.apply_updates(state.discriminator_params, updates)
+    for a, b in zip(jax.tree.leaves(new_state.discriminator_params), jax.tree.leaves(wanted), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    moved = jax.tree.leaves(
+        jax.tree.map(
+            lambda a, b: float(jnp.abs(a - b).max()),
+            new_state.discriminator_params,
+            state.discriminator_params,
+        )
+    )
+    assert max(moved) > 0.0
 
 
 # --- both ---
