@@ -282,6 +282,46 @@ def test_cql_conservative_term_matches_numpy():
         np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5)
 
 
+def test_cql_over_kinds_is_offlinerl_kits_reduction():
+    """OfflineRL-Kit: per (state, repeat) row, logsumexp over [pi(s), pi(s'), random], then the mean
+    over all rows; our samples lie as [uniform R, pi(s) R, pi(s') R] per state."""
+    rng = np.random.default_rng(1)
+    batch, repeats, weight, temperature = 4, 5, 5.0, 0.7
+    q_data = rng.normal(size=(2, batch))
+    random, pi, pi_next = (rng.normal(size=(2, batch * repeats)) * 3 for _ in range(3))
+    # theirs: (B * R, 3) per critic, rows b * R + r
+    cat = np.stack([pi, pi_next, random], -1) / temperature
+    lse = np.log(np.exp(cat).sum(-1)).mean(-1)
+    expected = weight * temperature * lse - weight * q_data.mean(-1)
+    ours = np.concatenate(
+        [a.reshape(2, batch, repeats) for a in (random, pi, pi_next)], axis=-1
+    )  # (C, B, 3R): uniform, pi(s), pi(s')
+    got = cql.conservative_term(
+        jnp.asarray(q_data),
+        jnp.asarray(ours),
+        jnp.zeros((1, batch, 3 * repeats)),
+        weight,
+        temperature,
+        kinds=3,
+    )
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5)
+    over_samples = cql.conservative_term(
+        jnp.asarray(q_data), jnp.asarray(ours), jnp.zeros((1, batch, 3 * repeats)), weight, temperature
+    )
+    assert np.all(np.asarray(over_samples) > np.asarray(got))  # 15 terms per logsumexp against 3
+    # the option reaches the critic step
+    state, rows = cql.init(SMALL["cql"], SPEC, jax.random.PRNGKey(0)), batch_for(cql, SMALL["cql"])
+    losses = {
+        form: float(
+            cql.update(
+                dataclasses.replace(SMALL["cql"], logsumexp=form), SPEC, state, rows, jax.random.PRNGKey(2)
+            )[1]["conservative_loss"]
+        )
+        for form in ("over_samples", "over_kinds")
+    }
+    assert losses["over_samples"] > losses["over_kinds"]
+
+
 def test_cql_samples_uniform_and_policy_actions_with_their_log_densities():
     config = SMALL["cql"]
     agent = cql._agent(config, SPEC)

@@ -151,10 +151,32 @@ def test_mean_variance_transport_recovers_the_target_mean_and_spread():
 
 def test_a_discounted_value_is_read_as_the_return_over_the_steps_left():
     gamma, r = 0.99, 3.0
-    t = np.array([0, 500, 998, 999])
-    h = 1000 - t
-    q = r * (1 - gamma**h) / (1 - gamma)  # the discounted value of a constant reward r
-    np.testing.assert_allclose(reag_labels.as_return(q, t, gamma, 1000), r * h, rtol=1e-10)
+    h = np.array([1000.0, 500, 2, 1])
+    truncated = r * (1 - gamma**h) / (1 - gamma)  # the value of r that stops at a terminal h steps on
+    ends = np.ones(4, bool)
+    np.testing.assert_allclose(reag_labels.as_return(truncated, h, ends, gamma), r * h, rtol=1e-10)
+    bootstrapped = np.full(4, r / (1 - gamma))  # a time limit the critics never see
+    np.testing.assert_allclose(reag_labels.as_return(bootstrapped, h, ~ends, gamma), r * h, rtol=1e-10)
+
+
+def test_an_episode_that_ends_early_is_read_over_its_own_length():
+    """A fall at step 300 is 300 steps of return from the start, not 1,000; a time-limited episode
+    and the data's cut last one are read over the rows they have."""
+    gamma, r = 0.99, 1.0
+    terminals = np.zeros(1_450, bool)
+    timeouts = np.zeros(1_450, bool)
+    terminals[299] = True  # a fall: rows 0-299
+    timeouts[1_299] = True  # a time limit: rows 300-1299
+    last, _ = reag_labels.episode_index(terminals, timeouts)  # rows 1300-1449: cut by the data's end
+    steps, ends = reag_labels.horizons(terminals, last)
+    assert (steps[0], steps[299], steps[300], steps[1_300], steps[-1]) == (300, 1, 1_000, 150, 1)
+    assert ends[:300].all() and not ends[300:].any()
+    # critics that value each row exactly (a fall ends the value; a time limit does not)
+    q = np.where(ends, r * (1 - gamma**steps) / (1 - gamma), r / (1 - gamma))
+    labels = reag_labels.as_return(q, steps, ends, gamma)
+    rtg = reag_labels.returns_to_go(np.full(1_450, r), last)
+    np.testing.assert_allclose(labels, rtg, rtol=1e-9)
+    assert labels[0] == pytest.approx(300.0)
 
 
 def test_the_evaluation_context_is_the_last_steps_of_the_episode():

@@ -13,7 +13,11 @@ ODRL batch of 128 source + 128 target rows:
 
   over 3 x 10 sampled actions a_j per state: uniform in [-1, 1]^|A| (minus their log density
   |A| log 0.5), the current policy's at s and the policy's at s' (both minus their detached
-  log-probabilities, both valued at s). All 30 are evaluated in one batched critic call.
+  log-probabilities, both valued at s). All 30 are evaluated in one batched critic call. The
+  logsumexp runs over all 30 per state (`logsumexp="over_samples"`: standard CQL, as CORL and
+  ODRL do). OfflineRL-Kit's code discards the result of its `reshape`, so its logsumexp runs over
+  the 3 kinds for each (state, repeat) and then averages: `logsumexp="over_kinds"` (the same
+  Q-values, another gradient). REAG's critics and MOBODY's A2 inherit the choice.
 - no Lagrange version, no max-Q backup (OfflineRL-Kit's defaults).
 
 `domain` trains on one dataset only (REAG's separate source and target critics). Evaluation is
@@ -49,6 +53,10 @@ class Config(Checked):
     """Weight of the conservative term (OfflineRL-Kit's `cql_weight`)."""
     temperature: float = 1.0
     """Temperature of the logsumexp over sampled actions."""
+    logsumexp: Literal["over_samples", "over_kinds"] = "over_samples"
+    """over_samples: over all 3 x num_repeat_actions sampled actions of a state (standard CQL);
+    over_kinds: over the 3 kinds (random, pi(s), pi(s')) of each repeat, then the mean over the
+    repeats (what OfflineRL-Kit's code computes)."""
     num_repeat_actions: int = 10
     """Sampled actions per kind (random, pi(s), pi(s')) and state."""
     deterministic_backup: bool = True
@@ -81,12 +89,23 @@ def conservative_term(
     log_density: jax.Array,
     weight: float,
     temperature: float,
+    kinds: int | None = None,
 ) -> jax.Array:
-    """weight * [temperature * mean_rows logsumexp_j((Q_j - log mu_j) / temperature) - mean Q_data]
-    per critic: `q_data` (C, B), `q_sampled` and `log_density` (C or 1, B, J) -> (C,)."""
+    """weight * [temperature * mean logsumexp((Q_j - log mu_j) / temperature) - mean Q_data] per
+    critic: `q_data` (C, B), `q_sampled` and `log_density` (C or 1, B, J) -> (C,). The logsumexp
+    runs over all J samples of a row, or, with `kinds` K (the J samples laid out as K kinds of
+    J / K repeats each), over the K kinds of each repeat, the mean then over rows and repeats."""
     values = (q_sampled - log_density) / temperature
-    soft_max = temperature * jax.scipy.special.logsumexp(values, axis=-1).mean(-1)
+    if kinds is not None:
+        values = values.reshape(*values.shape[:-1], kinds, values.shape[-1] // kinds)
+        soft_max = temperature * jax.scipy.special.logsumexp(values, axis=-2).mean((-2, -1))
+    else:
+        soft_max = temperature * jax.scipy.special.logsumexp(values, axis=-1).mean(-1)
     return weight * (soft_max - q_data.mean(-1))
+
+
+KINDS = 3
+"""Kinds of sampled actions: uniform, pi(s), pi(s')."""
 
 
 def sampled_actions(agent: sac.SAC, actor_params, obs, next_obs, key, repeats: int):
@@ -140,8 +159,9 @@ def learn(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array)
         q_sampled = agent.critic.apply(params, sampled_obs, sampled.reshape(rows * count, -1))
         q_sampled = q_sampled.reshape(q_data.shape[0], rows, count)
         bellman = ((q_data - target_q) ** 2).mean(-1)
+        kinds = KINDS if config.logsumexp == "over_kinds" else None
         conservative = conservative_term(
-            q_data, q_sampled, log_density[None], config.cql_weight, config.temperature
+            q_data, q_sampled, log_density[None], config.cql_weight, config.temperature, kinds
         )
         return (bellman + conservative).sum(), (bellman.sum(), conservative.mean(), q_data.mean())
 

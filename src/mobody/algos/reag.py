@@ -20,9 +20,11 @@ reconstruction, each assumption a row of `docs/fidelity.md`, each alternative a 
 - `none`: the source returns-to-go as they are (a plain DT on both datasets).
 
 **Units.** A CQL value is discounted (gamma 0.99) but a DT conditions on the undiscounted return
-to go. The critics' values are read as returns over the steps left: Q * h (1 - gamma) / (1 -
-gamma^h), h = episode_len - t (exact for a constant reward rate). Decided once; `summary` of the
-artifact records it with sigma_S, sigma_T and the mean shift of the labels.
+to go. The critics' values are read as returns over the h steps the row's episode has left in
+the data (exact for a constant reward rate): Q h (1 - gamma) / (1 - gamma^h) where the episode
+ends in a terminal (the value stops there), Q h (1 - gamma) where a time limit or the data's end
+cuts it (the critics bootstrap through the cut). Decided once; `summary` of the artifact records
+it with sigma_S, sigma_T and the mean shift of the labels.
 
 **DT** (CORL's settings): embed 128, 3 layers, 1 head, context 20, dropout 0.1 (embeddings,
 attention, residuals), tokens (R_t, s_t, a_t) with an absolute-timestep embedding, pre-LN blocks,

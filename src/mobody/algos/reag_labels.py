@@ -27,7 +27,8 @@ from mobody.envs.robots import EPISODE_STEPS
 from mobody.errors import MobodyError
 from mobody.model_files import pair_model_path, read_model, write_model
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
+"""Part of the cache key: 2 since the unit conversion reads each episode's length from the data."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,8 +55,9 @@ class ReturnConfig(Checked):
     dara_steps: int = 100_000
     """Classifier steps of the dara transport."""
     episode_len: int | None = None
-    """Episode length of the task (the horizon of the unit conversion; the timestep embedding's
-    range). None: the task's own, filled in when the run starts (1000; Adroit 200)."""
+    """Episode length of the task (the timestep embedding's range). None: the task's own, filled
+    in when the run starts (1000; Adroit 200). The labels do not depend on it: the critics' unit
+    conversion reads each episode's length from the data."""
 
 
 def episode_length(returns: ReturnConfig) -> int:
@@ -87,11 +89,22 @@ def returns_to_go(rewards: np.ndarray, episode_last: np.ndarray) -> np.ndarray:
     return suffix[: len(rewards)] - suffix[episode_last + 1]
 
 
-def as_return(q: np.ndarray, timestep: np.ndarray, discount: float, episode_len: int) -> np.ndarray:
-    """A discounted value read as the undiscounted return over the h = episode_len - t steps left:
-    Q h (1 - gamma) / (1 - gamma^h) (exact for a constant reward rate)."""
-    h = np.maximum(episode_len - np.asarray(timestep, np.float64), 1.0)
-    return np.asarray(q, np.float64) * h * (1.0 - discount) / (1.0 - discount**h)
+def horizons(terminals: np.ndarray, episode_last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, terminates) per row: the rows from it to its episode's last row, both counted (the
+    steps its return-to-go sums), and whether that episode ends in a terminal row."""
+    steps = np.asarray(episode_last, np.int64) - np.arange(len(episode_last)) + 1
+    return steps.astype(np.float64), np.asarray(terminals, bool)[episode_last]
+
+
+def as_return(q: np.ndarray, steps: np.ndarray, terminates: np.ndarray, discount: float) -> np.ndarray:
+    """A discounted value read as the undiscounted return over the `steps` h its episode has left in
+    the data (exact for a constant reward rate r): an episode that ends in a terminal row has a
+    value truncated there, Q = r (1 - gamma^h) / (1 - gamma), so Q h (1 - gamma) / (1 - gamma^h);
+    one cut by a time limit or the data's end is bootstrapped through the cut (the critics never
+    see it), Q = r / (1 - gamma), so Q h (1 - gamma)."""
+    h = np.maximum(np.asarray(steps, np.float64), 1.0)
+    horizon = np.where(np.asarray(terminates, bool), 1.0 - discount**h, 1.0)
+    return np.asarray(q, np.float64) * h * (1.0 - discount) / horizon
 
 
 def transport(form: str, g, mu_source, mu_target, sigma_source: float, sigma_target: float):
@@ -157,6 +170,7 @@ def _label_identity(config: ReturnConfig) -> dict:
         unused += ["critic_patience", "holdout_fraction"]
     if config.transport != "dara":
         unused += ["dara", "dara_steps"]
+    unused.append("episode_len")  # the DT's, not the labels'
     return {name: value for name, value in fields.items() if name not in unused}
 
 
@@ -180,8 +194,9 @@ def make_labels(
         )
         summary |= {"sigma_source": sigma_s, "sigma_target": sigma_t}
         summary["q_units"] = (
-            "Q h (1 - gamma) / (1 - gamma^h), h = episode_len - t: critic values read as the"
-            " undiscounted return over the steps left"
+            "critic values read as the undiscounted return over the h steps the row's episode has"
+            " left in the data: Q h (1 - gamma) / (1 - gamma^h) where the episode ends in a"
+            " terminal, Q h (1 - gamma) where a time limit or the data's end cuts it"
         )
     elif config.transport == "global_mv":
         m_s, s_s, m_t, s_t = g_source.mean(), g_source.std(), g_target.mean(), g_target.std()
@@ -290,17 +305,17 @@ def _critic_values(config, source: Dataset, target: Dataset, domains: dict, seed
     critic = cql._agent(config.cql, spec).critic
     discount = config.cql.sac.discount
 
-    def values(params, buffer, timestep):
+    def values(params, buffer, data: Dataset, episode_last):
         q = _in_chunks(
             lambda o, a: critic.apply(params, o, a).min(0), buffer["observations"], buffer["actions"]
         )
-        return as_return(q, timestep, discount, episode_length(config))
+        return as_return(q, *horizons(data.terminals, episode_last), discount)
 
-    t_source, t_target = domains["source"]["timestep"], domains["target"]["timestep"]
+    last_source, last_target = domains["source"]["episode_last"], domains["target"]["episode_last"]
     return {
-        "source_on_source": values(source_params, source_buffer, t_source),
-        "target_on_source": values(target_params, source_buffer, t_source),
-        "target_on_target": values(target_params, target_buffer, t_target),
+        "source_on_source": values(source_params, source_buffer, source, last_source),
+        "target_on_source": values(target_params, source_buffer, source, last_source),
+        "target_on_target": values(target_params, target_buffer, target, last_target),
     }
 
 
