@@ -181,6 +181,23 @@ def test_dynamics_mask_keeps_rows_whose_worst_member_clears_the_threshold():
     values = [[-1.0, -5.0, 0.0, -4.6], [-3.0, -1.0, -4.7, -1.0]]
     mask = bosa.dynamics_mask(BOSA, FixedLikelihood(values), rows(4, 0), jax.random.PRNGKey(0))
     np.testing.assert_array_equal(np.asarray(mask), [1.0, 0.0, 0.0, 1.0])
+    # a terminal row whose next observation is a placeholder never passes, however likely it looks
+    batch = rows(4, 0) | {"next_observation_missing": jnp.asarray([0.0, 0.0, 0.0, 1.0])}
+    mask = bosa.dynamics_mask(BOSA, FixedLikelihood(values), batch, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(mask), [1.0, 0.0, 0.0, 0.0])
+
+
+def test_bosa_step_masks_rows_without_a_next_observation():
+    """Through the sampled batch: the engine's buffers carry the flag, and the step's mask uses it."""
+    state = bosa_state()
+    batch = batch_for(bosa, BOSA)
+    flagged = {
+        name: batch[name] | {"next_observation_missing": jnp.ones(len(batch[name]["rewards"]))}
+        for name in ("source", "target")
+    }
+    _, metrics = bosa.update(BOSA, SPEC, state, flagged, jax.random.PRNGKey(3))
+    assert float(metrics["mask_ratio"]) == 0.0
+    assert float(metrics["critic_td_loss"]) == 0.0
 
 
 def bosa_state(seed: int = 0) -> bosa.State:

@@ -9,7 +9,8 @@ ODRL's offline-offline BOSA, the code behind the MOBODY paper's BOSA column (spe
 2. RL, TD3 on the mixed batch (128 target + 128 source rows), per step:
    - y = r + gamma (1 - d) min_i Q'_i(s', clip(pi'(s') + clip(N(0, 0.2), -0.5, 0.5), -1, 1));
    - the dynamics mask m = 1[min_e log p_trg^e(s'|s,a) > log eps'], eps' = 0.01, the
-     log-likelihood by the importance-weighted estimate (L = 1 sample);
+     log-likelihood by the importance-weighted estimate (L = 1 sample); m = 0 on terminal rows
+     whose next observation is a placeholder (as everywhere in mobody: never judged as real);
    - critic loss = sum_i mean(0.5 m (Q_i - y)^2) + omega (mean Q_1(s_src, a_src) + mean
      Q_2(s_src, a_src)), omega = 0.1 (masked rows still count in the mean);
    - every 2nd step: actor loss = -mean Q_1(s, pi(s)) / mean|Q_1| (detached) + lambda_policy
@@ -151,11 +152,15 @@ def attach(config: Config, spec: Spec, state: State, models: dict) -> State:
 
 
 def dynamics_mask(config: Config, cvaes: BosaModels, batch: dict, key: jax.Array) -> jax.Array:
-    """1 where min over members of log p_trg(s'|s,a) > log eps' (float, (rows,))."""
+    """1 where min over members of log p_trg(s'|s,a) > log eps' (float, (rows,)); 0 on a terminal
+    row whose next observation is a placeholder (`next_observation_missing`): the support of a
+    transition that never happened cannot be judged, so the row stays out of the TD term."""
     log_likelihood = cvaes.dynamics_log_likelihood(
         batch["observations"], batch["actions"], batch["next_observations"], key, config.likelihood_samples
     )
-    return (log_likelihood.min(0) > math.log(config.dynamics_threshold)).astype(jnp.float32)
+    mask = (log_likelihood.min(0) > math.log(config.dynamics_threshold)).astype(jnp.float32)
+    missing = batch.get("next_observation_missing")
+    return mask if missing is None else mask * (1.0 - missing)
 
 
 def td_target(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array) -> jax.Array:
