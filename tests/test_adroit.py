@@ -29,6 +29,8 @@ BROKEN = {
     "THJ1": (-0.524, 0.524),
     "THJ0": (-1.571, 0.0),
 }
+# ODRL's XMLs (spec §2.1's table): THJ0's lower bound is -1.57 x factor, not -1.571 x factor
+ODRL_THJ0_LOW = {"easy": -0.785, "medium": -0.3925, "hard": -0.19625}
 FINGERS = ("ff", "mf", "rf", "lf")
 # spec §2.2: total model mass, shifted or not
 TOTAL_MASS = {"pen": 65.8993, "door": 79.4072}
@@ -57,7 +59,8 @@ def test_broken_joint_scales_the_index_finger_and_thumb_ranges_only(robot, level
     factor = LEVELS[level]
     for joint, (low, high) in BROKEN.items():
         np.testing.assert_allclose(source.joint(joint).range, (low, high), atol=1e-12)
-        np.testing.assert_allclose(target.joint(joint).range, (low * factor, high * factor), atol=1e-12)
+        low = ODRL_THJ0_LOW[level] if joint == "THJ0" else low * factor
+        np.testing.assert_allclose(target.joint(joint).range, (low, high * factor), atol=1e-12)
     for j in range(source.njnt):
         if source.joint(j).name not in BROKEN:
             np.testing.assert_array_equal(target.jnt_range[j], source.jnt_range[j])

@@ -265,12 +265,18 @@ UNSCALED_SITES = frozenset({"Tch_mfproximal"})
 """ODRL leaves this touch site's position unscaled at every level."""
 
 
+# ODRL's broken-joint XMLs give the thumb's THJ0 the lower bound -1.57 x factor (-0.785 / -0.3925 /
+# -0.19625) where its base range says -1.571; kept for parity (docs/fidelity.md).
+ODRL_THJ0_LOW = {"easy": -0.785, "medium": -0.3925, "hard": -0.19625}
+
+
 def broken_joint_edits(root: ET.Element, level: str) -> list[Edit]:
     factor = ADROIT_LEVEL_FACTOR[level]
     edits = []
     for joint in BROKEN_JOINTS:
         low, high = (float(v) for v in _find(root, "joint", joint).attrib["range"].split())
-        edits.append(Edit("joint", joint, "range", f"{_number(low * factor)} {_number(high * factor)}"))
+        low = ODRL_THJ0_LOW[level] if joint == "THJ0" else low * factor
+        edits.append(Edit("joint", joint, "range", f"{_number(low)} {_number(high * factor)}"))
     return edits
 
 
