@@ -353,7 +353,8 @@ def test_the_report_prints_the_target_data_table_and_table_3s_mse_rows():
     walker = dynamics.task_names()[0]
     for variant, mse in (("dynamics-variant=combined", 2.5), (None, 1.5)):
         cell = {"algo": "mobody", "task": walker, "seed": 0, "variant": [variant] if variant else []}
-        entry = record("mobody", (), 0, 50.0) | {"cell": cell, "model_mse": {"one_step": mse, "rollout": 9.0}}
+        along = {"one_step": mse, "rollout": mse * 6, "horizon": 5}
+        entry = record("mobody", (), 0, 50.0) | {"cell": cell, "model_mse": along}
         records.append(entry)
     tables = {t.title: t for t in experiment_tables(records)}
     (size_table,) = [t for title, t in tables.items() if "target transitions" in title]
@@ -363,7 +364,11 @@ def test_the_report_prints_the_target_data_table_and_table_3s_mse_rows():
     (mse_table,) = [t for title, t in tables.items() if "dynamics learning" in title]
     rows = {row[0]: row for row in mse_table.rows}
     paper_mse = dynamics.paper_value(walker, "mobody", ":mse")[0]
-    assert rows[f"{walker} (model MSE)"][4] == f"1.500 (1 seed) (paper {paper_mse:.2f})"
+    assert rows[f"{walker} (model MSE, 1 step)"][4] == f"1.500 (1 seed) (paper {paper_mse:.2f})"
+    assert rows[f"{walker} (model MSE, 5-step rollout)"][4] == f"9.000 (1 seed) (paper {paper_mse:.2f})"
+    assert list(rows).index(f"{walker} (model MSE, 1 step)") < list(rows).index(
+        f"{walker} (model MSE, 5-step rollout)"
+    )
     assert rows[walker][2].startswith("50.00 (1 seed) (paper")
 
 
@@ -397,7 +402,7 @@ def test_every_experiment_grid_runs_in_smoke_and_reports_beside_the_paper(name, 
     assert title in report and "(paper " in report
     if experiment.model_mse:
         assert all(r["model_mse"]["transitions"] == 10_000 for r in records)
-        assert f"{task} (model MSE)" in report
+        assert f"{task} (model MSE, 1 step)" in report and f"{task} (model MSE, 5-step rollout)" in report
 
 
 def test_grid_configs_resolve_the_tasks_defaults_as_the_run_does():

@@ -91,19 +91,19 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
 def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:
     """For each paper experiment (`mobody.bench.experiments`) of which the records hold cells of at
     least two columns: ours (mean ± std over seeds) beside the paper's, per task and column; for
-    an experiment with model MSE rows (Table 3), also each cell's one-step model MSE along its
-    final policy's target trajectories."""
+    an experiment with model MSE rows (Table 3), also each cell's model MSE along its final
+    policy's target trajectories, one row per horizon (one step, and each rollout length)."""
     from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, paper_tables
 
     field = "final_score" if metric == "final" else "last5_score"
     scores: dict[tuple[str, str], list[float]] = {}
-    mses: dict[tuple[str, str], list[float]] = {}
+    mses: dict[int, dict[tuple[str, str], list[float]]] = {}  # horizon -> cell -> values
     walls: dict[tuple[str, str], list[float]] = {}
     for record in records:
         cell = Cell(**record["cell"])
         scores.setdefault((cell.task, cell.label), []).append(record[field])
-        if record.get("model_mse"):
-            mses.setdefault((cell.task, cell.label), []).append(record["model_mse"]["one_step"])
+        for horizon, value in model_mses(record.get("model_mse")):
+            mses.setdefault(horizon, {}).setdefault((cell.task, cell.label), []).append(value)
         wall = record.get("timings", {}).get("cell_wall_seconds")
         if wall is not None:
             walls.setdefault((cell.task, cell.label), []).append(wall)
@@ -124,9 +124,9 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         header = ["task"] + [names.get(column, column) for column in labels.values()]
         if experiment.transposed:  # the paper's row ids are our columns
             header = ["task"] + [f"{column} target transitions" for column in labels.values()]
-        blocks = [("", scores, None, 2)] + (
-            [(" (model MSE)", mses, MSE_ROW, 3)] if experiment.model_mse else []
-        )
+        blocks = [("", scores, None, 2)]
+        if experiment.model_mse:  # the paper's one MSE row (no horizon given) beside each of ours
+            blocks += [(f" (model MSE, {mse_label(h)})", mses[h], MSE_ROW, 3) for h in sorted(mses)]
         rows, marks = [], []
         for suffix, values, paper_suffix, digits in blocks:
             for task in tasks:
@@ -146,11 +146,28 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         note = f"`mobody bench run --grid {name}`; {experiment.description}. Columns: {columns_note}"
         if experiment.model_mse:
             note += (
-                "; model MSE: one-step next-state MSE (mean over rows and dims) of the cell's dynamics"
-                " model along target transitions of its final policy (`model_mse` in its record)"
+                "; model MSE: next-state MSE (mean over rows and dims) of the cell's dynamics model"
+                " along target transitions of its final policy (`model_mse` in its record), one step"
+                ' and each open-loop rollout horizon the records hold; the paper\'s "rollout MSE"'
+                " gives no horizon, so its number stands beside each"
             )
         tables.append(Table(f"{table['caption'][:90]} (ours, paper in brackets)", header, rows, marks, note))
     return tables
+
+
+def model_mses(model_mse: dict | None) -> list[tuple[int, float]]:
+    """(horizon, MSE) pairs of a record's `model_mse`: the one-step error (horizon 1) and the
+    open-loop rollout's at its horizon."""
+    if not model_mse:
+        return []
+    pairs = [(1, float(model_mse["one_step"]))]
+    if model_mse.get("rollout") is not None and model_mse.get("horizon"):
+        pairs.append((int(model_mse["horizon"]), float(model_mse["rollout"])))
+    return pairs
+
+
+def mse_label(horizon: int) -> str:
+    return "1 step" if horizon == 1 else f"{horizon}-step rollout"
 
 
 def _runtime_table(name, experiment, records, walls) -> Table | None:
