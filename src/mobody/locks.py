@@ -73,3 +73,21 @@ def exclusive_lock(lock_path: str | os.PathLike, what: str):
         raise MobodyError(f"{what} is in use by another mobody process{_holder(handle)}; wait for it to end")
 
     return _locked(lock_path, refuse)
+
+
+def wait_for_release(lock_path: str | os.PathLike, timeout: float) -> None:
+    """Return once no process holds `lock_path` (or it does not exist), after at most `timeout`
+    seconds (then the caller's own locking refuses as usual). Takes and drops the lock at once."""
+    import time
+
+    path = Path(lock_path)
+    deadline = time.monotonic() + timeout
+    while path.is_file() and not path.is_symlink():
+        with open(path, "rb") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                return
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    return
+        time.sleep(0.5)

@@ -32,6 +32,8 @@ from pathlib import Path
 
 from mobody.algos.registry import ALGORITHMS
 from mobody.bench.backends import (
+    GpuSlots,
+    check_gpus_per_cell,
     default_workers,
     execute,
     import_ray,
@@ -39,6 +41,7 @@ from mobody.bench.backends import (
     run_ray,
     seed_groups,
     train_command,
+    visible_gpus,
 )
 from mobody.bench.grid import Cell
 from mobody.bench.options import (
@@ -136,13 +139,16 @@ def run_grid(
     cpus_per_cell: float = 1.0,
     console=None,
     group_seeds: bool = False,
+    gpus_per_cell: float = 0.0,
 ) -> list[Outcome]:
     """Train every cell not yet done; the outcome of each cell, in grid order.
 
     Everything is validated (algorithms, settings, backend) before anything is written. A fresh
     cell's run directory (its config.json) is written here, from the resolved configs, and every
     cell then runs as `mobody train --resume` of its directory; with `group_seeds`, the pending
-    seeds of one algorithm, variant and task run as one such process (`seed_groups`).
+    seeds of one algorithm, variant and task run as one such process (`seed_groups`). With
+    `gpus_per_cell`, each process gets that share of a GPU (`mobody.bench.backends`); the local
+    backend then runs as many at once as the visible GPUs have shares, unless `workers` says fewer.
     """
     if not cells:
         raise MobodyError("the grid has no cells")
@@ -152,6 +158,10 @@ def run_grid(
         import_ray()  # missing: refused before anything is built or written
         if not cpus_per_cell > 0:
             raise MobodyError(f"--cpus-per-cell must be positive, not {cpus_per_cell}")
+    check_gpus_per_cell(gpus_per_cell)
+    gpu_slots = None
+    if gpus_per_cell > 0 and backend == "local":
+        gpu_slots = GpuSlots(visible_gpus(), gpus_per_cell).size  # no GPU here: refused now
     if len(set(cells)) != len(cells):
         raise MobodyError("the grid names a cell twice")
     if Path(root).exists() and not Path(root).is_dir():
@@ -201,7 +211,9 @@ def run_grid(
 
         # `execute` as this module has it (a test may stand in for it here)
         if backend == "local":
-            run_local(jobs, execute, workers or default_workers(), console, finished)
+            run_local(
+                jobs, execute, workers or gpu_slots or default_workers(), console, finished, gpus_per_cell
+            )
         else:
-            run_ray(jobs, execute, address, cpus_per_cell, console, finished)
+            run_ray(jobs, execute, address, cpus_per_cell, console, finished, gpus_per_cell)
     return [outcomes[c] for c in cells]

@@ -26,13 +26,15 @@ from mobody.errors import MobodyError
 
 @dataclasses.dataclass(frozen=True)
 class Version:
-    """Print the versions of mobody and the packages its results depend on."""
+    """Print the versions of mobody and the packages its results depend on, and the devices JAX sees."""
 
     def run(self) -> int:
-        from mobody.versions import package_versions
+        from mobody.versions import device_lines, package_versions
 
         for name, version in package_versions().items():
             console.print(f"{name} {version}", highlight=False)
+        for line in device_lines():
+            console.print(f"device {line}", highlight=False)
         return 0
 
 

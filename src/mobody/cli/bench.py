@@ -106,6 +106,10 @@ class BenchRunOptions:
     """Ray cluster address (default: start or join a local Ray instance)."""
     cpus_per_cell: float = 1.0
     """CPUs each Ray task reserves."""
+    gpus_per_cell: float = 0.0
+    """Share of one GPU each cell (or seed group) gets, e.g. 0.25 for four per GPU: its JAX
+    process preallocates 0.9 of that share of the device's memory; the local backend spreads the
+    cells over the visible GPUs (CUDA_VISIBLE_DEVICES, else nvidia-smi's), Ray places them."""
     group_seeds: bool = False
     """Train the seeds of each algorithm, variant and task as one process, the chunk vmapped over
     them (`mobody train --seeds`: one compilation for all, what fills a GPU); scores equal
@@ -167,6 +171,7 @@ class BenchRunOptions:
             self.cpus_per_cell,
             err_console,
             self.group_seeds,
+            self.gpus_per_cell,
         )
         status = print_outcomes(outcomes)
         if self.report and any(o.record is not None or o.status == "done" for o in outcomes):
