@@ -111,3 +111,50 @@ def test_ray_cells_get_rays_device_and_the_memory_limit(tmp_path):
     assert len(answers) == 4
     assert {fraction for _, fraction, _, _ in rows} == {"0.45"}
     assert {device for device, _, _, _ in rows} <= {"0", "1"}
+
+
+def test_a_node_report_names_what_it_cannot_see_or_run(tmp_path):
+    from mobody.bench.cluster import TOKEN_PREFIX, node_report
+    from mobody.versions import code_fingerprint
+
+    store, results = tmp_path / "store", tmp_path / "results"
+    for root in (store, results):
+        root.mkdir()
+    (store / (TOKEN_PREFIX + "abc")).write_text("abc")
+    paths = {"data store": str(store), "results directory": str(results)}
+    report = node_report(paths, "abc", code_fingerprint())
+    assert report["problems"] == [f"cannot see the results directory {results}"]
+    (results / (TOKEN_PREFIX + "abc")).write_text("abc")
+    assert node_report(paths, "abc", code_fingerprint())["problems"] == []
+    assert node_report(paths, "abc", "0" * 64)["problems"] == [
+        "runs another mobody (its code differs from the driver's)"
+    ]
+
+
+def test_the_cluster_check_passes_a_node_that_sees_everything_and_cleans_up(tmp_path):
+    """(The refusal of a node that cannot see the store needs a second node: the slow test below.)"""
+    ray = pytest.importorskip("ray")
+    from mobody.bench.cluster import TOKEN_PREFIX, check_cluster
+
+    ray.init(num_cpus=1, include_dashboard=False)
+    try:
+        assert check_cluster(ray, tmp_path / "store", tmp_path / "results") == 1
+    finally:
+        ray.shutdown()
+    leftovers = [p for root in ("store", "results") for p in (tmp_path / root).glob(TOKEN_PREFIX + "*")]
+    assert leftovers == []
+
+
+@pytest.mark.slow
+def test_a_two_node_ray_grid_survives_a_lost_node_and_refuses_a_blind_one(tmp_path):
+    """`scripts/ray_cluster_check.py` (about 10 minutes on 2 cores): a real head and worker node on
+    this machine; the worker node killed mid-grid; a worker node that cannot see the store."""
+    pytest.importorskip("ray")
+    import subprocess
+
+    script = Path(__file__).parent.parent / "scripts" / "ray_cluster_check.py"
+    answer = subprocess.run(
+        [sys.executable, str(script), "--work", str(tmp_path / "work")], capture_output=True, text=True
+    )
+    assert answer.returncode == 0, answer.stdout + answer.stderr[-3000:]
+    assert "| lost-node | yes |" in answer.stdout and "| blind-node | yes |" in answer.stdout

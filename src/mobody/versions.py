@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import importlib.metadata
 import platform
+from pathlib import Path
 
 import mobody
 
@@ -45,3 +48,16 @@ def device_lines() -> list[str]:
             memory = f", {stats['bytes_limit'] / 2**30:.1f} GiB"
         lines.append(f"{device.platform}:{device.id} {device.device_kind}{memory}")
     return lines
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """sha256 of this mobody's files (every .py and .json of the package, by relative path): two
+    processes with the same fingerprint run the same code, whatever its version string says."""
+    root = Path(mobody.__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(
+        p for p in root.rglob("*") if p.suffix in (".py", ".json") and "__pycache__" not in p.parts
+    ):
+        digest.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes() + b"\0")
+    return digest.hexdigest()

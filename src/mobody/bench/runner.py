@@ -215,5 +215,5 @@ def run_grid(
                 jobs, execute, workers or gpu_slots or default_workers(), console, finished, gpus_per_cell
             )
         else:
-            run_ray(jobs, execute, address, cpus_per_cell, console, finished, gpus_per_cell)
+            run_ray(jobs, execute, address, cpus_per_cell, console, finished, gpus_per_cell, results.root)
     return [outcomes[c] for c in cells]
