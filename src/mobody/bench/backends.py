@@ -250,17 +250,27 @@ def run_ray(
     console,
     on_finish,
     gpus_per_cell: float = 0.0,
+    results_root: Path | None = None,
 ) -> None:
     """Submit every job as a Ray task of `run_job` (`execute`) reserving `cpus_per_cell` CPUs and
     `gpus_per_cell` GPUs (Ray sets the task's `CUDA_VISIBLE_DEVICES`), run again from its
     checkpoints up to `CELL_RETRIES` times when its worker or node dies; `on_finish(cell, answer)`
-    for each cell as its task returns."""
+    for each cell as its task returns. First every node is checked against the cluster contract
+    (`mobody.bench.cluster`: the driver's code, store and `results_root`); every cell uses the
+    driver's store path."""
+    from mobody.bench.cluster import check_cluster
+    from mobody.data.store import data_dir
+
     ray = import_ray()
     if not ray.is_initialized():
         ray.init(address=address, log_to_driver=False)
+    if results_root is not None:
+        nodes = check_cluster(ray, data_dir(), Path(results_root))
+        if console is not None:
+            console.print(f"cluster check: {nodes} node(s) run this mobody and see the store and results")
     resources = {"num_cpus": cpus_per_cell} | ({"num_gpus": gpus_per_cell} if gpus_per_cell > 0 else {})
     remote = ray.remote(max_retries=CELL_RETRIES, retry_exceptions=False, **resources)(run_job)
-    env = cell_env(gpus_per_cell)
+    env = cell_env(gpus_per_cell) | {"MOBODY_DATA": str(data_dir())}
     futures = {remote.remote(group, *job, env): group for group, job in jobs.items()}
     cells, done = sum(len(group) for group in jobs), 0
     while futures:
