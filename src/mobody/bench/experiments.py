@@ -119,8 +119,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         ),
         row_suffix=":score",
         model_mse=True,
-        description="Table 3: dynamics models, their scores and the one-step MSE of each model along"
-        " its final policy's target trajectories",
+        description="Table 3: dynamics models, their scores and each model's MSE (one step, and the"
+        " open-loop rollout) along its final policy's target trajectories",
     ),
     "paper-iql-weights": Experiment(
         "iql_vs_targetq",
