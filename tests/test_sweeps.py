@@ -100,7 +100,7 @@ def test_the_oracle_and_offline_choices_and_the_regret():
         record("mopo", ("penalty=10",), 1, 25.0, 2.0),
         record("iql", (), 0, 50.0),  # not swept: no sweep table
     ]
-    sweep, choice = sweep_tables(records)
+    sweep, choice, _selection = sweep_tables(records)
     assert [row[0] for row in sweep.rows] == ["penalty=1", "penalty=5", "penalty=10"]  # numeric order
     assert sweep.rows[1][1] == "35.00 (FQE 1.0)" and sweep.marks[1][1] == "best"
     # oracle: penalty 5 (35); offline: penalty 1 (FQE 6) scores 15, a regret of 20

@@ -24,7 +24,7 @@ class ConfigError(MobodyError):
 
 ZERO_ALLOWED_INTS = (
     "seed", "starts", "random_steps", "dara_steps", "rollout_length", "model_batch", "continue_steps",
-    "fqe_steps", "mse_transitions",
+    "fqe_steps", "mse_transitions", "value_horizon",
 )  # fmt: skip
 """Integer fields (by name ending) that may be 0 (off: no such rollouts, no model rows, no
 classifier steps, no continuation); every other integer must be at least 1."""

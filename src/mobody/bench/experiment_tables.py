@@ -85,7 +85,73 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
                 " from the target data alone; regret = oracle score - offline choice's score",
             )
         )  # fmt: skip
+        selection = selector_table(algo, groups, tasks, score, field)
+        if selection is not None:
+            tables.append(selection)
     return tables
+
+
+SELECTORS = {
+    "fqe_start": "FQE, start states",
+    "fqe": "FQE, all states",
+    "model_start": "model, start states",
+    "model": "model, all states",
+}
+"""The offline selectors a record may hold (`offline_values` in result.json), by key."""
+
+
+def selector_values(record: dict) -> dict[str, float]:
+    """A record's offline values by selector (a record from before `offline_values`: its FQE)."""
+    values = dict(record.get("offline_values") or {})
+    if "fqe" not in values and record.get("offline_value") is not None:
+        values["fqe"] = record["offline_value"]
+    return {k: float(values[k]) for k in SELECTORS if values.get(k) is not None}
+
+
+def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str) -> Table | None:
+    """How well each offline selector the records hold ranks the sweep's points per task: Spearman's
+    rank correlation of its values with the target scores, and the regret of its choice."""
+    from mobody.bench.stats import spearman
+
+    values: dict[str, dict[tuple, float]] = {}
+    for key, group in groups.items():
+        found = [selector_values(r) for r in group]
+        for name in SELECTORS:
+            if all(name in f for f in found):
+                values.setdefault(name, {})[key] = float(np.mean([f[name] for f in found]))
+    if not values:
+        return None
+    names = [n for n in SELECTORS if n in values]
+    rows, correlations, regrets = [], {n: [] for n in names}, {n: [] for n in names}
+    for task in tasks:
+        points = [key for key in score if key[0] == task]
+        best = max(score[k] for k in points)
+        row = [task, str(len(points))]
+        for name in names:
+            if not all(k in values[name] for k in points):
+                row.append("–")
+                continue
+            rho = spearman([values[name][k] for k in points], [score[k] for k in points])
+            regret = best - score[max(points, key=lambda k: values[name][k])]
+            correlations[name].append(rho)
+            regrets[name].append(regret)
+            row.append(f"ρ {rho:.2f}, regret {regret:.2f}")
+        rows.append(row)
+    mean_row = ["mean over tasks", ""]
+    for name in names:
+        defined = [r for r in correlations[name] if np.isfinite(r)]
+        rho = float(np.mean(defined)) if defined else float("nan")
+        mean_row.append(f"ρ {rho:.2f}, regret {np.mean(regrets[name]):.2f}" if regrets[name] else "–")
+    rows.append(mean_row)
+    return Table(
+        f"{display_name(algo)}: how well each offline selector ranks the sweep",
+        ["task", "points", *(SELECTORS[n] for n in names)],
+        rows,
+        [[""] * len(r) for r in rows],
+        "ρ: Spearman's rank correlation between the selector's values and the target scores"
+        f" ({field}) over the task's sweep points (1: the same order); regret: best score - the score"
+        " of the point the selector picks. No target episodes are used by any selector",
+    )
 
 
 def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:

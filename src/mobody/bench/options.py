@@ -34,8 +34,8 @@ class GridOptions:
     train: tuple[tuple[str, object], ...] | dict = ()
     """The TrainConfig fields every cell sets over its preset's (`mobody bench run --steps ...`;
     a dict is stored as its sorted items), checked by TrainConfig's own rules. A cell's seed and
-    target rows are its own; `model_mse_transitions` applies to the cells with MOBODY's latent
-    model only."""
+    target rows are its own; `LATENT_MODEL_FIELDS` apply to the cells with MOBODY's latent model
+    only."""
 
     def __post_init__(self) -> None:
         given = dict(self.train)
@@ -114,11 +114,16 @@ def configs_of(cells: list[Cell], options: GridOptions):
     return config_of
 
 
+LATENT_MODEL_FIELDS = ("model_mse_transitions", "model_value_horizon")
+"""TrainConfig fields that measure MOBODY's latent model: a grid gives them to its cells that have one."""
+
+
 def train_config(cell: Cell, options: GridOptions, config):
     """A cell's TrainConfig (`config`: its algorithm's resolved Config)."""
     given = dict(options.train)
-    if not has_latent_model(ALGORITHMS[cell.algo], config):  # the MSE is of that model
-        given.pop("model_mse_transitions", None)
+    if not has_latent_model(ALGORITHMS[cell.algo], config):  # the MSE and value are of that model
+        for name in LATENT_MODEL_FIELDS:
+            given.pop(name, None)
     if cell.target_rows:
         given["target_rows"] = cell.target_rows
     return PRESETS[options.preset].train_config(seed=cell.seed, **given)

@@ -174,6 +174,7 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
         "last5_score": result["last5_score"],
         "final_returns": result["final_returns"],
         "offline_value": result.get("offline_value"),
+        **({"offline_values": result["offline_values"]} if result.get("offline_values") else {}),
         "model_mse": result.get("model_mse"),
         "steps": result["steps"],
         "curve": curve,

@@ -73,3 +73,26 @@ def probability_of_improvement_ci(
         )
     low, high = np.quantile(draws, [0.025, 0.975])
     return float(low), float(high)
+
+
+def ranks(values) -> np.ndarray:
+    """Ranks 1..n of `values`, ties given their mean rank."""
+    values = np.asarray(values, np.float64)
+    order = np.argsort(values, kind="stable")
+    ranked = np.empty(len(values))
+    ranked[order] = np.arange(1, len(values) + 1)
+    for value in np.unique(values):
+        tied = values == value
+        ranked[tied] = ranked[tied].mean()
+    return ranked
+
+
+def spearman(x, y) -> float:
+    """Spearman's rank correlation of two equal-length sequences (NaN when either is constant or
+    has fewer than 2 values)."""
+    if len(x) < 2:
+        return float("nan")
+    rx, ry = ranks(x), ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(rx, ry)[0, 1])

@@ -70,6 +70,12 @@ class Dataset:
         """Indices of the last row of each episode."""
         return np.flatnonzero(self.terminals | self.timeouts)
 
+    @property
+    def episode_starts(self) -> np.ndarray:
+        """Indices of the first row of each episode (row 0 and each row after an episode's end)."""
+        starts = np.concatenate([[0], self.episode_ends + 1])
+        return starts[starts < len(self)]
+
     def episode_returns(self) -> np.ndarray:
         """Undiscounted return of each episode (a trailing unfinished episode counts too)."""
         ends = self.episode_ends

@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import typing
 
-from mobody.checks import Checked
+from mobody.checks import Checked, ConfigError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +31,16 @@ class TrainConfig(Checked):
     """Also log metrics to TensorBoard (tensorboardX) or Weights & Biases."""
     fqe_steps: int = 0
     """Fitted-Q evaluation of the final policy on the target data, this many steps
-    (`offline_value` in result.json: a value from data alone, for offline model selection)."""
+    (`offline_value` in result.json: a value from data alone, for offline model selection; the
+    values at the data's episode starts and over its states in `offline_values`)."""
+    fqe_holdout_fraction: float = 0.0
+    """Share of the target data's episodes FQE is not fitted on, in [0, 1); its values are then
+    read at their states (0: fitted and read on all rows)."""
+    model_value_horizon: int = 0
+    """At the end, the final policy's discounted return in this many steps of the learned target
+    model, from the target data's episode starts and from 1,000 of its states, with the ensemble's
+    disagreement (`offline_values.model_start`, `.model`: a second offline selector; algorithms
+    with MOBODY's latent model only)."""
     target_rows: int | None = None
     """Train on the first this many target transitions only (the paper's target-data-size
     table; None: all of them). Pretrained models are trained on the same rows."""
@@ -41,6 +50,14 @@ class TrainConfig(Checked):
     algorithms with MOBODY's latent model only)."""
     model_mse_horizon: int = 5
     """Rollout length of that MSE (the model stepped open-loop with the policy's actions)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.fqe_holdout_fraction >= 1.0:
+            raise ConfigError(
+                "fqe-holdout-fraction must be below 1 (some episodes fit FQE),"
+                f" not {self.fqe_holdout_fraction}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

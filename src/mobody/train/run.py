@@ -33,11 +33,12 @@ from mobody.envs import get_task, normalized_score
 from mobody.errors import MobodyError
 from mobody.evaluate import VectorRollout
 from mobody.locks import exclusive_lock
-from mobody.offline_eval import FQEConfig, fqe_value
+from mobody.offline_eval import FQEConfig
 from mobody.train.checkpoints import restore_newest, save, saved_timings
 from mobody.train.config import TrainConfig, from_dict, to_jsonable
 from mobody.train.datasets import describe_datasets, has_latent_model, run_datasets
 from mobody.train.loggers import external_logger
+from mobody.train.offline import fqe_values, model_values
 from mobody.train.rundir import (
     FRESH_TIMINGS,
     RUN_LOCK,
@@ -133,11 +134,17 @@ class Run:
         self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps, self.task)
         self.datasets = datasets
         check_trainable(self.algo.artifacts(algo_config), datasets)  # e.g. too few rows for a holdout
-        if train_config.model_mse_transitions and not has_latent_model(self.algo, algo_config):
-            raise MobodyError(
-                f"--model-mse-transitions: {algo_name} with this config has no latent dynamics model"
-                " (MOBODY's; not with --mobody.dynamics-model gaussian or --mobody.no-use-rollouts)"
-            )
+        for option, wanted in (
+            ("model-mse-transitions", train_config.model_mse_transitions),
+            ("model-value-horizon", train_config.model_value_horizon),
+        ):
+            if wanted and not has_latent_model(self.algo, algo_config):
+                raise MobodyError(
+                    f"--{option}: {algo_name} with this config has no latent dynamics model"
+                    " (MOBODY's; not with --mobody.dynamics-model gaussian or --mobody.no-use-rollouts)"
+                )
+        if train_config.fqe_holdout_fraction and not train_config.fqe_steps:
+            raise MobodyError("--fqe-holdout-fraction needs --fqe-steps")
         self.artifact_progress = artifact_progress
         self.data_info = data_info or describe_datasets(datasets)
         self.checkpoints: ocp.CheckpointManager | None = None
@@ -389,13 +396,27 @@ class Run:
         )
         timings["final_eval_seconds"] = time.perf_counter() - start
         final_env.close()
-        offline = None
+        offline = {}
+        act = functools.partial(self.algo.act, self.config, self.spec, state)
         if train.fqe_steps > 0:
             start = time.perf_counter()
-            act = functools.partial(self.algo.act, self.config, self.spec, state)
-            rows = buffers_from({"target": self.datasets["target"]})["target"]
-            offline = fqe_value(act, rows, FQEConfig(steps=train.fqe_steps, seed=train.seed))
+            target = self.datasets["target"]
+            offline |= fqe_values(act, target, train.fqe_steps, train.fqe_holdout_fraction, train.seed)
             timings["fqe_seconds"] = time.perf_counter() - start
+        if train.model_value_horizon > 0:
+            start = time.perf_counter()
+            dynamics = next(m for m in models.values() if isinstance(m, latent.LatentDynamics))
+            discount = FQEConfig().discount
+            offline |= model_values(
+                act,
+                dynamics,
+                self.task,
+                self.datasets["target"],
+                train.model_value_horizon,
+                discount,
+                train.seed,
+            )
+            timings["model_value_seconds"] = time.perf_counter() - start
         model_mse = None
         if train.model_mse_transitions > 0:
             model_mse = self._model_mse(state, models)
@@ -417,10 +438,11 @@ class Run:
             "final_returns": [float(r) for r in returns],
             "timings": timings,
             **(
-                {}
-                if offline is None
-                else {"offline_value": offline["value"], "fqe_td_loss": offline["td_loss"]}
+                {"offline_value": offline["fqe"], "fqe_td_loss": offline["fqe_td_loss"]}
+                if "fqe" in offline
+                else {}
             ),
+            **({"offline_values": offline} if offline else {}),
             **({} if model_mse is None else {"model_mse": model_mse}),
         }
         with deferred_interrupt(), atomic_path(self.run_dir / "result.json") as tmp:

@@ -332,3 +332,31 @@ def policy_mse(
         "horizon": horizon,
         "rollout_starts": int(along["num_starts"]),
     }
+
+
+def policy_value(
+    dynamics: LatentDynamics, policy, observations, horizon: int, discount: float, done, key: jax.Array
+) -> dict:
+    """The policy's discounted return in the model: from each of `observations` (B, obs), `horizon`
+    steps of its deterministic actions (`policy`, jittable) through the model (sampled members,
+    raw rewards), stopped at the env's termination rule `done` (jittable next_obs -> bool).
+    {"value": mean over starts, "disagreement": the ensemble's mean uncertainty u over the steps
+    taken (how far the rollouts left what the model knows)}."""
+
+    @jax.jit
+    def run(observations, key):
+        def body(carry, k):
+            obs, alive, total, weight, u_sum, steps = carry
+            next_obs, reward, u = step(dynamics, obs, policy(obs), k, penalty=0.0)
+            total = total + alive * weight * reward
+            u_sum, steps = u_sum + (alive * u).sum(), steps + alive.sum()
+            alive = alive * (1.0 - done(next_obs).astype(jnp.float32))
+            return (next_obs, alive, total, weight * discount, u_sum, steps), None
+
+        ones = jnp.ones(observations.shape[0])
+        init = (observations, ones, jnp.zeros_like(ones), jnp.ones(()), jnp.zeros(()), jnp.zeros(()))
+        (_, _, total, _, u_sum, steps), _ = jax.lax.scan(body, init, jax.random.split(key, horizon))
+        return total.mean(), u_sum / jnp.maximum(steps, 1.0)
+
+    value, disagreement = run(jnp.asarray(observations, jnp.float32), key)
+    return {"value": float(value), "disagreement": float(disagreement)}
