@@ -398,7 +398,12 @@ def test_every_experiment_grid_runs_in_smoke_and_reports_beside_the_paper(name, 
         column.cell(task, 0).label for column in experiment.columns
     )
     report = (out / "report" / "report.md").read_text()
-    title = "Running time per run" if experiment.runtime else paper_tables()[experiment.table]["caption"][:90]
+    if experiment.runtime:
+        title = "Running time per run"
+    elif experiment.table == "table1":
+        title = "The paper's numbers for the same tasks"
+    else:
+        title = paper_tables()[experiment.table]["caption"][:90]
     assert title in report and "(paper " in report
     if experiment.model_mse:
         assert all(r["model_mse"]["transitions"] == 10_000 for r in records)

@@ -38,7 +38,7 @@ from mobody.algos import cql as cql_algo
 from mobody.algos import dara
 from mobody.algos.base import Spec, concat, init_actor_critic, real_draws
 from mobody.algos.iql import expectile_loss
-from mobody.checks import Checked
+from mobody.checks import Checked, ConfigError
 from mobody.dynamics import gaussian as gaussian_dynamics
 from mobody.dynamics import latent, termination
 from mobody.envs import get_task
@@ -101,6 +101,9 @@ class Config(Checked):
     """Source states each refresh starts rollouts from (and source pairs it relabels)."""
     target_starts: int = 2_000
     """Target states each refresh starts rollouts from."""
+    rollout_length: int | None = None
+    """The paper's one rollout length (its grid: 1, 2 or 3): sets both lengths below (the code's
+    form); None: each as given."""
     source_rollout_length: int = 1
     """Model steps of rollouts from source states."""
     target_rollout_length: int = 1
@@ -133,6 +136,14 @@ class Config(Checked):
     cql: cql_algo.Config = cql_algo.Config()
     """CQL's settings for `learner=cql` (its batch and domain fields are not used: the rows are
     MOBODY's source_batch + target_batch real rows and model_batch model rows)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.rollout_length is not None:  # the paper's one length is both of the code's
+            if {self.source_rollout_length, self.target_rollout_length} - {1, self.rollout_length}:
+                raise ConfigError("give mobody.rollout-length or the two rollout lengths, not both")
+            object.__setattr__(self, "source_rollout_length", self.rollout_length)
+            object.__setattr__(self, "target_rollout_length", self.rollout_length)
 
 
 class State(flax.struct.PyTreeNode):

@@ -159,7 +159,7 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
     least two columns: ours (mean ± std over seeds) beside the paper's, per task and column; for
     an experiment with model MSE rows (Table 3), also each cell's model MSE along its final
     policy's target trajectories, one row per horizon (one step, and each rollout length)."""
-    from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, paper_tables
+    from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, TABLE1, paper_tables
 
     field = "final_score" if metric == "final" else "last5_score"
     scores: dict[tuple[str, str], list[float]] = {}
@@ -175,6 +175,8 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
             walls.setdefault((cell.task, cell.label), []).append(wall)
     tables = []
     for name, experiment in EXPERIMENTS.items():
+        if experiment.table == TABLE1:  # the report's main comparison (`tables.paper_comparison_table`)
+            continue
         if experiment.runtime:
             table = _runtime_table(name, experiment, records, walls)
             if table is not None:
@@ -208,6 +210,12 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
                     row.append(text)
                 rows.append(row)
                 marks.append([""] * len(row))
+        printed = table.get("printed_totals")
+        if printed and not experiment.transposed:  # Tables 4 and 5 print a total per column
+            rows.append([f"Total (paper, printed, {len(tasks)} tasks)"] + [
+                "–" if printed.get(column) is None else f"{printed[column]:.2f}" for column in labels.values()
+            ])  # fmt: skip
+            marks.append([""] * len(rows[-1]))
         columns_note = "; ".join(f"{names.get(column, column)} = {label}" for label, column in labels.items())
         note = f"`mobody bench run --grid {name}`; {experiment.description}. Columns: {columns_note}"
         if experiment.model_mse:

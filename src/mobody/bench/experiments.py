@@ -23,6 +23,17 @@ def paper_tables() -> dict:
     return json.loads(resources.files("mobody.bench").joinpath("paper_tables.json").read_text())
 
 
+@functools.cache
+def paper_table1() -> dict:
+    """The paper's Table 1 (`paper_table1.json`): cells[task][algo] = [mean, std], printed totals."""
+    return json.loads(resources.files("mobody.bench").joinpath("paper_table1.json").read_text())
+
+
+TABLE1 = "table1"
+"""The `table` of the Table 1 experiment (its numbers are `paper_table1()`, its report table the
+main per-task comparison of `mobody.bench.tables`)."""
+
+
 class Column(NamedTuple):
     """One column of an experiment: the cells of an algorithm at one variant."""
 
@@ -70,6 +81,8 @@ class Experiment:
     def task_names(self) -> tuple[str, ...]:
         if self.tasks:
             return self.tasks
+        if self.table == TABLE1:
+            return tuple(paper_table1()["cells"])
         table = paper_tables()[self.table]
         if self.runtime or self.transposed:
             return tuple(table["columns"])
@@ -82,6 +95,8 @@ class Experiment:
     def paper_value(self, task: str, column: str, suffix: str | None = None):
         """The paper's [mean, std] (or runtime text) of one task and column; `suffix` picks a
         block of rows (default `row_suffix`, the scores)."""
+        if self.table == TABLE1:
+            return paper_table1()["cells"].get(task, {}).get(column)
         rows = paper_tables()[self.table]["rows"]
         if self.runtime or self.transposed:
             return rows.get(column, {}).get(task)
@@ -101,6 +116,11 @@ ABLATION = (
 )
 
 EXPERIMENTS: dict[str, Experiment] = {
+    "paper-table1": Experiment(
+        TABLE1,
+        _plain(PAPER_BASELINES),
+        description="Table 1: the 32 gravity and friction tasks, eight columns",
+    ),
     "paper-kinematic-morph": Experiment(
         "kinematic_morph", _plain(PAPER_BASELINES), description="appendix: 32 kinematic and morphology tasks"
     ),

@@ -127,6 +127,36 @@ def plot_levels(results: Results, out: Path) -> list[Path]:
     return _save(fig, out / "levels")
 
 
+def plot_figure3(records: list[dict], out: Path, metric: str = "final") -> list[Path]:
+    """The paper's Figure 3: sums over the kinematic, morphology and manipulation tasks per level."""
+    from mobody.bench.tuned_tables import GROUPS, _algo_order, figure3_sums
+
+    sums = figure3_sums(records, "final_score" if metric == "final" else "last5_score")
+    if not sums:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = [g for g in GROUPS if any(key[0] == g for key in sums)]
+    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 3.2), squeeze=False)
+    algos = sorted({a for values in sums.values() for a in values}, key=_algo_order)
+    width = 0.8 / len(algos)
+    for ax, group in zip(axes[0], groups, strict=True):
+        levels = [lv for g, lv in sums if g == group]
+        for j, algo in enumerate(algos):
+            heights = [sums[(group, lv)].get(algo, (0.0, None))[0] for lv in levels]
+            ax.bar(np.arange(len(levels)) + j * width, heights, width, label=display_name(algo))
+        ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
+        ax.set_title(f"{group} tasks")
+        ax.set_xlabel("shift level")
+        ax.set_ylabel("sum of normalized scores")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, out / "figure3")
+
+
 def _save(fig, stem: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 

@@ -76,11 +76,40 @@ SWEEP_VALUE = re.compile(r"[A-Za-z0-9.+-]+")
 """A sweep value: a number or a word (it becomes part of the cell's directory name)."""
 
 
-def parse_sweeps(items: tuple[str, ...], algos: list[str]) -> dict[str, list[tuple[str, ...]]]:
-    """`ALGO.OPTION=V1,V2,...` items -> {algo: every point of its sweep (the product of its
-    options' values), each a tuple of `OPTION=VALUE`}; an algorithm without a sweep is absent."""
-    options: dict[str, list[tuple[str, list[str]]]] = {}
+NAMED_SWEEPS: dict[str, tuple[str, ...]] = {
+    # the paper's tuning grid (its hyperparameter table and appendix text): MOBODY's BC weight x
+    # MOPO-style penalty x rollout length, MOPO's penalty x rollout length, TD3-BC's BC weight
+    "paper-tuning": (
+        "mobody.bc-coef=0.05,0.1,1,2", "mobody.penalty=1,5,10", "mobody.rollout-length=1,2,3",
+        "mopo.penalty=1,5,10", "mopo.rollout-length=1,2,3", "td3bc.bc-weight=0.05,0.1,1",
+    ),
+    # the paper's "rule of thumb" (BC weight 0.1, MOPO penalty 5): one point
+    "rule-of-thumb": ("mobody.bc-coef=0.1", "mobody.penalty=5"),
+}  # fmt: skip
+"""`--sweep NAME`: the items of a named sweep, for the grid's algorithms it covers."""
+
+
+def named_sweep_items(items: tuple[str, ...], algos: list[str]) -> list[str]:
+    """The items with each named sweep replaced by its items for the grid's algorithms."""
+    out = []
     for item in items:
+        if item not in NAMED_SWEEPS:
+            out.append(item)
+            continue
+        covered = [x for x in NAMED_SWEEPS[item] if x.partition(".")[0] in algos]
+        if not covered:
+            swept = sorted({x.partition(".")[0] for x in NAMED_SWEEPS[item]})
+            raise MobodyError(f"--sweep {item} sweeps {', '.join(swept)}: the grid runs none of them")
+        out += covered
+    return out
+
+
+def parse_sweeps(items: tuple[str, ...], algos: list[str]) -> dict[str, list[tuple[str, ...]]]:
+    """`ALGO.OPTION=V1,V2,...` items (or a named sweep, `NAMED_SWEEPS`) -> {algo: every point of
+    its sweep (the product of its options' values), each a tuple of `OPTION=VALUE`}; an algorithm
+    without a sweep is absent."""
+    options: dict[str, list[tuple[str, list[str]]]] = {}
+    for item in named_sweep_items(items, algos):
         key, sep, values_text = item.partition("=")
         head, dot, option = key.partition(".")
         if not sep or not dot or not option:
@@ -137,6 +166,24 @@ def resolve_tasks(text: str | None, grid: str | None) -> list[str]:
         raise MobodyError("give --tasks and/or --grid")
     resolved = [get_task(name).name for name in names]
     return list(dict.fromkeys(resolved))
+
+
+def with_sweeps(cells: list[Cell], sweeps: dict) -> list[Cell]:
+    """An experiment's cells and, after each cell of a swept algorithm, that cell at each point of
+    the sweep (its variant plus the point's items): the experiment's columns stay, the sweep adds
+    to them. A sweep of an option the column itself sets is refused."""
+    out = []
+    for cell in cells:
+        out.append(cell)
+        fixed = {item.partition("=")[0] for item in cell.variant}
+        for point in sweeps.get(cell.algo, []):
+            clash = fixed & {item.partition("=")[0] for item in point}
+            if clash:
+                raise MobodyError(
+                    f"--sweep {cell.algo}.{sorted(clash)[0]}: the column {cell.label} sets that option itself"
+                )
+            out.append(dataclasses.replace(cell, variant=(*cell.variant, *point)))
+    return out
 
 
 def expand(

@@ -16,7 +16,7 @@ import html
 from pathlib import Path
 
 from mobody.bench.experiment_tables import experiment_tables, sweep_tables
-from mobody.bench.figures import plot_aggregate, plot_curves, plot_levels, plot_rollouts
+from mobody.bench.figures import plot_aggregate, plot_curves, plot_figure3, plot_levels, plot_rollouts
 from mobody.bench.tables import (
     ALGO_ORDER,
     Results,
@@ -35,6 +35,7 @@ from mobody.bench.tables import (
     to_html,
     to_markdown,
 )
+from mobody.bench.tuned_tables import figure3_table, tuned_tables
 from mobody.data.store import atomic_path
 from mobody.errors import MobodyError
 
@@ -114,6 +115,7 @@ def write_report(
     intervals = iqm_intervals(results, reps)
     tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
     tables += sweep_tables(records, metric) + experiment_tables(records, metric)
+    tables += tuned_tables(records, metric) + [figure3_table(records, metric)]
     tables = [t for t in tables if t is not None]
     figures = {
         "Learning curves (target-domain evaluations, mean ± std over seeds)": plot_curves(results, out),
@@ -122,6 +124,9 @@ def write_report(
         ),
         "IQM with 95% stratified-bootstrap CIs": plot_aggregate(results, intervals, out),
         "Sum over robots per shift level": plot_levels(results, out),
+        "Sums over the kinematic, morphology and manipulation tasks (Figure 3)": plot_figure3(
+            records, out, metric
+        ),
     }
     figures = {k: v for k, v in figures.items() if v}
     title = f"mobody benchmark report: {root}"

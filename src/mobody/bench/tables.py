@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import html
-import json
 import math
-from importlib import resources
 
 import numpy as np
 
@@ -22,7 +20,9 @@ ALGO_ORDER = ("bosa", "iql", "td3bc", "mopo", "dara", "reag", "srpo", "mobody")
 
 
 def paper_table() -> dict:
-    return json.loads(resources.files("mobody.bench").joinpath("paper_table1.json").read_text())
+    from mobody.bench.experiments import paper_table1
+
+    return paper_table1()
 
 
 @dataclasses.dataclass
@@ -159,6 +159,17 @@ def paper_comparison_table(results: Results) -> Table | None:
             mark.append(rank.get(algo, ""))
         rows.append(row)
         marks.append(mark)
+    sums = ["Total (these tasks)"]
+    for algo in columns:
+        text = f"{sum(paper['cells'][t][algo][0] for t in tasks):.2f}"
+        ours = [results.scores.get(algo, {}).get(t) for t in tasks]
+        if all(o is not None for o in ours):
+            text += f" (ours {sum(float(o.mean()) for o in ours):.2f})"
+        sums.append(text)
+    printed = [f"Total (printed, {len(paper['cells'])} tasks)"]
+    printed += [f"{paper['printed_totals'][a]:.2f}" for a in columns]
+    rows += [sums, printed]
+    marks += [[""] * len(sums)] * 2
     return Table(
         "The paper's numbers for the same tasks (Table 1; ours in brackets where this run has the cell)",
         ["task", *map(display_name, columns)],

@@ -72,7 +72,7 @@ class BenchRunOptions:
     --grid, its own; given there, only these of its columns run)."""
     tasks: str | None = None
     """Tasks, comma-separated (and/or --grid; with a paper experiment, a subset of its tasks)."""
-    grid: Literal[tuple(GRIDS) + tuple(EXPERIMENTS)] | None = None
+    grid: Literal[tuple(dict.fromkeys((*GRIDS, *EXPERIMENTS)))] | None = None
     """A named task set: paper-table1 (the 32 gravity/friction tasks), paper-large-shift (their
     levels 0.1 and 5.0), kinematic-morph (the appendix shifts), adroit (the 12 pen/door tasks); or a
     paper experiment, which also fixes the algorithms and variants: paper-kinematic-morph,
@@ -93,8 +93,11 @@ class BenchRunOptions:
     """ALGO.OPTION=VALUE items for that algorithm's cells, e.g. mobody.dynamics.max-epochs=2."""
     sweep: tuple[str, ...] = ()
     """ALGO.OPTION=V1,V2,... items: that algorithm runs at every combination of its swept values
-    (e.g. mobody.penalty=1,5,10 mobody.bc-coef=0.05,0.1); the report prints the sweep table and
-    each task's choice, by target score (oracle) and by FQE value (offline, with --fqe-steps)."""
+    (e.g. mobody.penalty=1,5,10 mobody.bc-coef=0.05,0.1), or a named sweep: paper-tuning (the
+    paper's grid for mobody, mopo and td3bc), rule-of-thumb (mobody at bc-coef 0.1, penalty 5).
+    On a paper --grid the sweep adds to that algorithm's columns. The report prints the sweep
+    table, each task's choice by target score (oracle) and by offline value (--fqe-steps), and
+    the paper's tables three ways (default, oracle, offline)."""
     per_seed_models: bool | None = None
     """Each seed trains its own dynamics model (and other pretrained models), as the paper's runs
     do (default: yes for a named --grid, no otherwise: all seeds of a task share one)."""
@@ -125,7 +128,14 @@ class BenchRunOptions:
         return given_settings(self, TrainConfig)
 
     def run(self) -> int:
-        from mobody.bench.grid import expand, parse_names, parse_seeds, parse_sweeps, resolve_tasks
+        from mobody.bench.grid import (
+            expand,
+            parse_names,
+            parse_seeds,
+            parse_sweeps,
+            resolve_tasks,
+            with_sweeps,
+        )
         from mobody.bench.runner import run_grid
 
         if self.workers is not None and self.workers < 1:
@@ -134,8 +144,6 @@ class BenchRunOptions:
         target_rows = train.pop("target_rows", None)
         if self.grid in EXPERIMENTS:
             experiment = EXPERIMENTS[self.grid]
-            if self.sweep:
-                raise MobodyError(f"--grid {self.grid} fixes its variants: no --sweep")
             if target_rows is not None:
                 raise MobodyError(f"--grid {self.grid} fixes the target data: no --target-rows")
             if experiment.model_mse:
@@ -153,6 +161,7 @@ class BenchRunOptions:
                 cells = [c for c in cells if c.task in chosen]
             if not cells:
                 raise MobodyError(f"--algos leaves no cell of --grid {self.grid}")
+            cells = with_sweeps(cells, parse_sweeps(self.sweep, sorted({c.algo for c in cells})))
         else:
             algos = parse_names(self.algos or "mobody,mopo,dara,iql,td3bc", "algos")
             sweeps = parse_sweeps(self.sweep, algos)
