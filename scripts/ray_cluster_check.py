@@ -177,28 +177,41 @@ def blind_node(work: Path, env: dict, logs: Path) -> tuple[bool, str]:
     return refused and nothing and "Traceback" not in answer.stderr, (lines or [answer.stderr[-200:]])[0]
 
 
-def throughput(work: Path, env: dict, logs: Path, cells: int) -> list[tuple[str, float]]:
+TIMED = ("compile_seconds", "train_seconds", "eval_seconds", "final_eval_seconds")
+"""The parts of a cell's time its own process measures; the rest of its wall time is overhead
+(starting Python and JAX, loading the data, the driver's bookkeeping)."""
+
+
+def cell_times(root: Path) -> tuple[float, float]:
+    """(mean wall seconds per cell, mean of the timed parts) over a grid's records."""
+    walls, timed = [], []
+    for path in (root / "records").glob("*.json"):
+        timings = json.loads(path.read_text())["timings"]
+        walls.append(timings["cell_wall_seconds"])
+        timed.append(sum(timings.get(k, 0.0) for k in TIMED))
+    return sum(walls) / len(walls), sum(timed) / len(timed)
+
+
+def throughput(work: Path, env: dict, logs: Path, cells: int, steps: int) -> list[tuple]:
+    """(where, cells per minute, mean cell wall seconds, its timed part) for each backend."""
     grid = ["--algos", "td3bc", "--tasks", TASK, "--seeds", ",".join(map(str, range(cells)))]
-    grid += ["--preset", "smoke", "--no-report"]
+    grid += ["--preset", "smoke", "--steps", str(steps), "--eval-every", str(steps), "--no-report"]
     rows = []
-    for workers in (1, 2, 4):
+
+    def measure(where: str, out: Path, extra: list[str]) -> None:
         start = time.perf_counter()
-        run(
-            mobody(
-                "bench", "run", *grid, "--out", str(work / f"t-local-{workers}"), "--workers", str(workers)
-            ),
-            env,
-            logs / "throughput.log",
-        )
-        rows.append((f"local, {workers} worker(s)", cells / (time.perf_counter() - start) * 60))
+        run(mobody("bench", "run", *grid, "--out", str(out), *extra), env, logs / "throughput.log")
+        rate = cells / (time.perf_counter() - start) * 60
+        rows.append((where, rate, *cell_times(out)))
+
+    for workers in (1, 2, 4):
+        measure(f"local, {workers} worker(s)", work / f"t-local-{workers}", ["--workers", str(workers)])
     start_head(env, logs / "head.log")
     worker = start_worker(env, logs / "worker.log")
     try:
         wait_for_nodes(2, env)
-        start = time.perf_counter()
-        command = mobody("bench", "run", *grid, "--out", str(work / "t-ray"), "--backend", "ray")
-        run(command + ["--address", f"127.0.0.1:{PORT}"], env, logs / "throughput.log")
-        rows.append(("Ray, two nodes of 1 CPU", cells / (time.perf_counter() - start) * 60))
+        ray_args = ["--backend", "ray", "--address", f"127.0.0.1:{PORT}"]
+        measure("Ray, two nodes of 1 CPU", work / "t-ray", ray_args)
     finally:
         kill_node(worker)
         stop_ray(env, logs / "head.log")
@@ -213,6 +226,7 @@ def main() -> int:
     parser.add_argument(
         "--throughput", type=int, default=0, help="measure cells per minute on N smoke cells instead"
     )
+    parser.add_argument("--steps", type=int, default=2_000, help="training steps of each throughput cell")
     args = parser.parse_args()
     if shutil.which(RAY) is None:
         sys.exit('ray is not installed: pip install ".[ray]"')
@@ -226,9 +240,12 @@ def main() -> int:
     if run(mobody("data", "make", TASK, "--preset", "smoke"), env, logs / "data.log") != 0:
         sys.exit(f"smoke data failed: see {logs / 'data.log'}")
     if args.throughput:
-        print("| where | cells per minute |\n|---|---|")
-        for where, rate in throughput(work, env, logs, args.throughput):
-            print(f"| {where} | {rate:.1f} |")
+        print(
+            "| where | cells per minute | wall per cell (s) | of it timed in the cell (s) | overhead share |"
+        )
+        print("|---|---|---|---|---|")
+        for where, rate, wall, timed in throughput(work, env, logs, args.throughput, args.steps):
+            print(f"| {where} | {rate:.1f} | {wall:.1f} | {timed:.1f} | {1 - timed / wall:.0%} |")
         return 0
     if run(mobody("bench", "run", *GRID, "--out", str(work / "reference")), env, logs / "reference.log") != 0:
         sys.exit(f"the reference grid failed: see {logs / 'reference.log'}")
