@@ -32,6 +32,10 @@ def test_a_sweep_is_the_product_of_its_options_values():
     assert cell.label == "mobody[penalty=5,bc-coef=0.1]"
     assert cell.settings() == ("mobody.penalty=5", "mobody.bc-coef=0.1")
     assert Cell(**json.loads(json.dumps(cell.__dict__))) == cell  # a record's JSON round-trips
+    # a word with an underscore (the published code's encoder loss) is a sweep value
+    assert parse_sweeps(("mobody.dynamics-variant=mobody,encoder_2025",), ["mobody"])["mobody"][1] == (
+        "dynamics-variant=encoder_2025",
+    )
     for bad, message in [
         (("mobody.penalty",), "expected ALGO.OPTION"),
         (("td3bc.alpha=1,2",), "not one of the grid's algorithms"),
@@ -146,15 +150,18 @@ def test_a_smoke_sweep_end_to_end_then_a_wider_one_runs_only_the_new_points(tmp_
 
 
 def test_every_paper_experiment_names_real_tasks_and_valid_variants():
-    from mobody.bench.experiments import EXPERIMENTS, paper_tables
+    from mobody.bench.experiments import EXPERIMENTS, TABLE1, paper_table1, paper_tables
     from mobody.envs import get_task
 
     assert {"paper-ablation-walker2d", "paper-dynamics", "paper-hparams", "paper-kinematic-morph"} <= set(
         EXPERIMENTS
     )
     for name, experiment in EXPERIMENTS.items():
-        table = paper_tables()[experiment.table]
-        known = table["rows"] if experiment.runtime or experiment.transposed else table["columns"]
+        if experiment.table == TABLE1:
+            known = paper_table1()["algorithms"]
+        else:
+            table = paper_tables()[experiment.table]
+            known = table["rows"] if experiment.runtime or experiment.transposed else table["columns"]
         assert {column.id for column in experiment.columns} <= set(known), name
         for task in experiment.task_names():
             get_task(task)
@@ -187,15 +194,18 @@ def test_the_report_puts_an_experiment_beside_the_paper():
     assert experiment_tables(records[:2]) == []  # one column only: nothing to compare
 
 
-def test_an_experiment_grid_refuses_other_tasks_and_sweeps(tmp_path, monkeypatch, capsys):
+def test_an_experiment_grid_refuses_other_tasks_and_sweeps_of_what_a_column_sets(
+    tmp_path, monkeypatch, capsys
+):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     base = ["bench", "run", "--grid", "paper-ablation-hopper", "--out", str(tmp_path / "r")]
     assert main(base + ["--tasks", "walker2d-gravity-0.5"]) == 2
-    assert main(base + ["--sweep", "mobody.penalty=1,5"]) == 2
+    assert main(base + ["--sweep", "mobody.dynamics-variant=mobody,no_cycle"]) == 2
+    assert main(base + ["--sweep", "td3bc.bc-weight=1,2"]) == 2
     assert main(base + ["--algos", "td3bc"]) == 2
     err = capsys.readouterr().err
-    assert "has no task walker2d-gravity-0.5" in err and "fixes its variants" in err
-    assert "runs mobody, not td3bc" in err
+    assert "has no task walker2d-gravity-0.5" in err and "sets that option itself" in err
+    assert "'td3bc' is not one of the grid's algorithms" in err and "runs mobody, not td3bc" in err
     assert not (tmp_path / "r").exists()
 
 

@@ -72,8 +72,9 @@ class Cell:
         return tuple(f"{self.algo}.{item}" for item in self.variant)
 
 
-SWEEP_VALUE = re.compile(r"[A-Za-z0-9.+-]+")
-"""A sweep value: a number or a word (it becomes part of the cell's directory name)."""
+SWEEP_VALUE = re.compile(r"[A-Za-z0-9._+-]+")
+"""A sweep value: a number or a word, `_` allowed (`encoder_2025`); it becomes part of the cell's
+directory name."""
 
 
 NAMED_SWEEPS: dict[str, tuple[str, ...]] = {
