@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import bosa, cql, dara, iql, mobody, mopo, reag, srpo, td3bc
+from mobody.algos import bosa, cql, dara, igdf, iql, mobody, mopo, reag, srpo, td3bc
 from mobody.algos.base import Spec, concat
 from mobody.algos.registry import ALGORITHMS
 from mobody.train import buffers_from
@@ -36,7 +36,12 @@ SMALL = {
     ),
     "cql": dataclasses.replace(ALGORITHMS["cql"].smoke(cql.Config()), source_batch=8, target_batch=8),
     "reag": dataclasses.replace(reag.smoke(reag.Config()), batch_size=4),
+    "igdf": dataclasses.replace(
+        igdf.smoke(igdf.Config()), iql=iql.Config(hidden_dims=(16, 16), source_batch=8, target_batch=8)
+    ),
 }
+SCORED = ("igdf",)
+"""Algorithms whose source rows carry a per-row `score` (their `setup` adds it to the buffer)."""
 
 
 def random_rows(n: int, seed: int) -> dict:
@@ -64,6 +69,8 @@ def batch_for(algo, config, seed=0) -> dict:
     batch = {}
     for i, (name, (_, size, *window)) in enumerate(algo.draws(config).items()):
         batch[name] = random_windows(size, window[0], seed + i) if window else random_rows(size, seed + i)
+    if algo.NAME in SCORED:
+        batch["source"]["score"] = jnp.linspace(-1.0, 0.0, batch["source"]["rewards"].shape[0])
     return batch
 
 

@@ -71,6 +71,8 @@ def test_same_seed_gives_identical_metrics(tmp_path):
 
 RESUMED = {
     "iql": iql.Config(hidden_dims=(16, 16)),
+    # per-row scores from a cached artifact, added to the source buffer by `setup` on every start
+    "igdf": ALGORITHMS["igdf"].smoke(ALGORITHMS["igdf"].Config()),
     # a pretrained artifact attached to the state (restored from the checkpoint, then re-attached)
     "bosa": dataclasses.replace(
         bosa.smoke(bosa.Config()), cvae=dataclasses.replace(bosa.smoke(bosa.Config()).cvae, steps=20)
@@ -78,7 +80,9 @@ RESUMED = {
 }
 
 
-@pytest.mark.parametrize("algo", ["iql", pytest.param("bosa", marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "algo", ["iql", *(pytest.param(a, marks=pytest.mark.slow) for a in ("bosa", "igdf"))]
+)
 def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
     config = RESUMED[algo]

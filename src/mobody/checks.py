@@ -24,10 +24,10 @@ class ConfigError(MobodyError):
 
 ZERO_ALLOWED_INTS = (
     "seed", "starts", "random_steps", "dara_steps", "rollout_length", "model_batch", "continue_steps",
-    "fqe_steps", "mse_transitions",
+    "fqe_steps", "mse_transitions", "pretrain_steps",
 )  # fmt: skip
 """Integer fields (by name ending) that may be 0 (off: no such rollouts, no model rows, no
-classifier steps, no continuation); every other integer must be at least 1."""
+classifier steps, no continuation, no pretraining); every other integer must be at least 1."""
 
 NON_NEGATIVE_FLOATS = ("weight", "coef", "penalty", "clip", "noise", "std", "band", "filter", "eta", "alpha")
 """Float fields (by name ending) that may be 0 but not negative (loss weights, noise, clips)."""

@@ -120,15 +120,17 @@ def cosine_adam(lr: float, total_steps: int) -> optax.GradientTransformation:
     return optax.adam(optax.cosine_decay_schedule(lr, max(total_steps, 1)))
 
 
-def critic_regression_step(critic, tx, params, opt_state, observations, actions, target_q):
-    """One Adam step of sum_i MSE(Q_i(s, a), y) for a critic ensemble (y already detached).
+def critic_regression_step(critic, tx, params, opt_state, observations, actions, target_q, weights=None):
+    """One Adam step of sum_i MSE(Q_i(s, a), y) for a critic ensemble (y already detached);
+    `weights` (rows,), where given, weight each row's squared error: sum_i mean(w (Q_i - y)^2).
 
     Returns (params, opt_state, loss, mean Q): the critic update shared by every algorithm.
     """
+    weights = 1.0 if weights is None else weights
 
     def loss_fn(p):
         q = critic.apply(p, observations, actions)
-        return ((q - target_q) ** 2).mean(1).sum(), q.mean()
+        return (weights * (q - target_q) ** 2).mean(1).sum(), q.mean()
 
     (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     params, opt_state = adam_step(tx, grads, opt_state, params)

@@ -17,6 +17,7 @@ The update is split into `value_step` and `actor_step` so that DARA reuses it un
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Literal
 
 import flax.struct
@@ -120,8 +121,12 @@ def expectile_loss(diff: jax.Array, expectile: float) -> jax.Array:
     return (weight * diff**2).mean()
 
 
-def value_step(config: Config, spec: Spec, state: State, batch: Batch) -> tuple[State, jax.Array, dict]:
-    """Steps 1-3: V and Q updates and the target critics. Returns the advantage for the actor."""
+def value_step(
+    config: Config, spec: Spec, state: State, batch: Batch, critic_weights: jax.Array | None = None
+) -> tuple[State, jax.Array, dict]:
+    """Steps 1-3: V and Q updates and the target critics. Returns the advantage for the actor.
+    `critic_weights` (rows,), where given, weight each row's Q regression error (IGDF, OTDF,
+    LoDADA); the V step is unweighted."""
     _, critic, value, _, critic_tx, value_tx = _nets(config, spec)
     target_q = critic.apply(state.target_critic_params, batch["observations"], batch["actions"]).min(0)
 
@@ -146,6 +151,7 @@ def value_step(config: Config, spec: Spec, state: State, batch: Batch) -> tuple[
         batch["observations"],
         batch["actions"],
         q_target,
+        critic_weights,
     )
     state = state.replace(
         value_params=value_params,
@@ -179,8 +185,20 @@ def temperature(config: Config) -> float:
     return LOCOMOTION_TEMPERATURE if config.temperature is None else config.temperature
 
 
-def actor_step(config: Config, spec: Spec, state: State, batch: Batch, advantage: jax.Array):
-    """Step 4: advantage-weighted regression of the actor onto the data actions."""
+def actor_step(
+    config: Config,
+    spec: Spec,
+    state: State,
+    batch: Batch,
+    advantage: jax.Array,
+    collapse_weights: bool = False,
+    extra_loss: Callable[[dict], tuple[jax.Array, dict]] | None = None,
+):
+    """Step 4: advantage-weighted regression of the actor onto the data actions.
+
+    `collapse_weights`: the [N, 1] x [N] broadcast of OTDF's and LoDADA's reference code, whose
+    mean over [N, N] is mean(weights) mean(per-row loss): the advantage weighting cancels.
+    `extra_loss(actor_params) -> (loss, metrics)` is added to the actor loss (their CVAE term)."""
     actor, _, _, actor_tx, _, _ = _nets(config, spec)
     weights = jnp.minimum(jnp.exp(temperature(config) * advantage), config.max_weight)
 
@@ -190,12 +208,16 @@ def actor_step(config: Config, spec: Spec, state: State, batch: Batch, advantage
             per_row = ((jnp.tanh(mean) - batch["actions"]) ** 2).sum(-1)
         else:
             per_row = -tanh_gaussian_log_prob(mean, log_std, batch["actions"])
-        return (weights * per_row).mean()
+        loss = weights.mean() * per_row.mean() if collapse_weights else (weights * per_row).mean()
+        if extra_loss is None:
+            return loss, {}
+        extra, metrics = extra_loss(params)
+        return loss + extra, metrics
 
-    actor_loss, grads = jax.value_and_grad(actor_loss_fn)(state.actor_params)
+    (actor_loss, extra_metrics), grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor_params)
     actor_params, actor_opt = adam_step(actor_tx, grads, state.actor_opt, state.actor_params)
     state = state.replace(actor_params=actor_params, actor_opt=actor_opt, step=state.step + 1)
-    return state, {"actor_loss": actor_loss, "weight": weights.mean()}
+    return state, {"actor_loss": actor_loss, "weight": weights.mean()} | extra_metrics
 
 
 def update(config: Config, spec: Spec, state: State, batch: dict, key: jax.Array) -> tuple[State, dict]:
