@@ -25,7 +25,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("mobody.nets", "mobody.sac", "mobody.evaluate", "mobody.model_buffer", "mobody.offline_eval"),
     ("mobody.data",),
     ("mobody.artifacts", "mobody.model_files"),
-    ("mobody.dynamics", "mobody.cvae"),
+    ("mobody.dynamics", "mobody.cvae", "mobody.target_cvae", "mobody.optimal_transport"),
     ("mobody.algos.__init__", "mobody.algos.base", "mobody.algos.protocol"),
     ("mobody.chunks",),
     ("mobody.algos",),

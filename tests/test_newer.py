@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -140,3 +141,143 @@ def test_igdf_pretraining_lowers_the_loss_and_the_odrl_switch_skips_it():
     assert float(igdf.contrastive_loss(trained, r, negatives)) < float(
         igdf.contrastive_loss(untrained, r, negatives)
     )
+
+
+# --- OTDF ---
+
+
+def _ott_scores(x: np.ndarray, y: np.ndarray, epsilon: float, iterations: int):
+    """The reference's computation (make_otdf_cost.py) with ott-jax's log-domain Sinkhorn."""
+    ott = pytest.importorskip("ott")
+    from ott.geometry import costs, pointcloud
+    from ott.problems.linear import linear_problem
+    from ott.solvers.linear import sinkhorn as ott_sinkhorn
+
+    del ott
+    geom = pointcloud.PointCloud(
+        jnp.asarray(x), jnp.asarray(y), cost_fn=costs.Cosine(), scale_cost="max_cost", epsilon=epsilon
+    )
+    solver = ott_sinkhorn.Sinkhorn(
+        threshold=1e-30, max_iterations=iterations, min_iterations=iterations, inner_iterations=1
+    )
+    out = solver(linear_problem.LinearProblem(geom))
+    plan = geom.transport_from_potentials(out.f, out.g)
+    return np.asarray(plan), -np.einsum("ij,ij->i", plan, np.asarray(costs.Cosine().all_pairs(x, y)))
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 100])
+def test_sinkhorn_matches_ott_jax_and_meets_its_marginals(iterations):
+    from mobody.optimal_transport import chunk_scores, cosine_cost, sinkhorn
+
+    rng = np.random.default_rng(0)
+    x = (rng.normal(size=(120, 9)) + 0.5).astype(np.float32)
+    y = (rng.normal(size=(70, 9)) + 0.7).astype(np.float32)
+    cost = np.asarray(cosine_cost(jnp.asarray(x), jnp.asarray(y)))
+    norms = np.linalg.norm(x, axis=1)[:, None] * np.linalg.norm(y, axis=1)[None]
+    np.testing.assert_allclose(cost, 1 - x @ y.T / (norms + 1e-8), atol=1e-6)
+    scaled = cost / cost.max()
+    epsilon = 0.05 * scaled.mean()
+    plan = np.asarray(sinkhorn(jnp.asarray(scaled), jnp.asarray(epsilon), iterations))
+    reference_plan, reference_scores = _ott_scores(x, y, float(epsilon), iterations)
+    np.testing.assert_allclose(plan, reference_plan, rtol=2e-4, atol=1e-6 * plan.max())
+    scores = np.asarray(chunk_scores(jnp.asarray(x), jnp.asarray(y), iterations, 0.05))
+    np.testing.assert_allclose(scores, reference_scores, rtol=1e-4)
+    np.testing.assert_allclose(scores, -(plan * cost).sum(1), rtol=1e-5)
+    # the last update is f's: the rows meet a = 1/n exactly; the columns b = 1/m once converged
+    np.testing.assert_allclose(plan.sum(1), np.full(120, 1 / 120), rtol=1e-5)
+    if iterations == 100:
+        np.testing.assert_allclose(plan.sum(0), np.full(70, 1 / 70), rtol=1e-4)
+    assert plan.min() >= 0
+
+
+def test_ot_scores_chunks_contiguously_and_per_row_mass_removes_the_chunk_size():
+    from mobody.optimal_transport import OTConfig, chunk_scores, features, ot_scores
+
+    source, target = dataset(25, 0), dataset(12, 1)
+    reference = ot_scores(OTConfig(chunk_rows=10, iterations=20, chunk_mass="reference"), source, target)
+    per_row = ot_scores(OTConfig(chunk_rows=10, iterations=20), source, target)
+    x, y = features(source), jnp.asarray(features(target))
+    assert x.shape == (25, 5 + 2 + 5) and reference.dtype == np.float32
+    expected = np.concatenate(
+        [np.asarray(chunk_scores(jnp.asarray(x[i : i + 10]), y, 20, 0.05)) for i in (0, 10, 20)]
+    )
+    np.testing.assert_allclose(reference, expected, rtol=1e-6)
+    np.testing.assert_allclose(per_row, reference * np.repeat([10, 10, 5], [10, 10, 5]), rtol=1e-6)
+    assert len(ot_scores(OTConfig(chunk_rows=5, iterations=3), source, target)) == 25  # no empty chunk
+
+
+def test_otdf_normalises_filters_and_weighs_each_batch():
+    from mobody.algos import otdf
+
+    config = dataclasses.replace(otdf.smoke(otdf.Config()), iql=iql.Config(source_batch=128, target_batch=8))
+    assert otdf.kept_rows(config) == 102  # floor(128 x 0.8)
+    c = np.random.default_rng(6).normal(size=128).astype(np.float32) * 1e-4
+    source = rows(128, 3) | {"score": jnp.asarray(c)}
+    kept, weights = otdf.filter_and_weigh(config, source, rows(8, 5))
+    c_hat = (c - c.max()) / (c.max() - c.min() + 1e-8)
+    assert c_hat.min() == pytest.approx(-1.0, abs=1e-4) and c_hat.max() == 0.0
+    order = np.argsort(-c_hat)[:102]
+    np.testing.assert_allclose(
+        np.asarray(kept["observations"][:102]), np.asarray(source["observations"])[order]
+    )
+    np.testing.assert_allclose(
+        np.asarray(weights), np.concatenate([np.exp(c_hat[order]), np.ones(8)]), rtol=1e-5
+    )
+    assert np.all(np.asarray(otdf.normalised(jnp.zeros(4))) == 0.0)  # equal scores: no division by zero
+
+
+@pytest.mark.parametrize("collapse", [False, True])
+def test_actor_step_weighting_per_row_or_collapsed_matches_numpy(collapse):
+    config = iql.Config(hidden_dims=(8,), temperature=3.0)
+    state = iql.init(config, SPEC, jax.random.PRNGKey(0))
+    batch = rows(6, 7)
+    advantage = jnp.asarray(np.linspace(-1, 1, 6), jnp.float32)
+    mean, _ = iql.actor_network(config, SPEC).apply(state.actor_params, batch["observations"])
+    bc = ((np.tanh(np.asarray(mean)) - np.asarray(batch["actions"])) ** 2).sum(-1)
+    w = np.minimum(np.exp(3.0 * np.asarray(advantage)), 100.0)
+    _, metrics = iql.actor_step(config, SPEC, state, batch, advantage, collapse_weights=collapse)
+    # the reference's [N] x [N, 1] product, averaged over [N, N]
+    expected = (w[:, None] * bc[None, :]).mean() if collapse else (w * bc).mean()
+    assert float(metrics["actor_loss"]) == pytest.approx(expected, rel=1e-5)
+
+
+def test_decoder_only_likelihood_is_the_references_estimate():
+    from mobody.cvae import CVAE, _normal_log_prob, importance_log_likelihood
+    from mobody.target_cvae import TargetCVAEConfig, init_cvae
+
+    cvae = init_cvae(TargetCVAEConfig(hidden_dim=16), 5, 2, jax.random.PRNGKey(0))
+    module = CVAE(16, 4, 2, squash=True)
+    r, key = rows(4, 8), jax.random.PRNGKey(3)
+    obs, act = r["observations"], r["actions"]
+    got = cvae.log_likelihood(obs, act, key, 10, latent_terms=False)
+    mean, log_std = module.apply(cvae.params, obs, act, method=CVAE.encode)
+    z = mean + jnp.exp(log_std) * jax.random.normal(key, (10, *mean.shape))
+    decoded = np.stack([np.asarray(module.apply(cvae.params, obs, zl, method=CVAE.decode)) for zl in z])
+    sigma = math.sqrt(0.5 / 4)
+    log_px = (
+        -0.5 * ((np.asarray(act) - decoded) / sigma) ** 2 - math.log(sigma) - 0.5 * math.log(2 * math.pi)
+    ).sum(-1)
+    expected = np.log(np.exp(log_px - log_px.max(0)).sum(0)) + log_px.max(0)
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-4)
+    full = importance_log_likelihood(module, cvae.params, obs, act, 0.5, key, 10)
+    log_w = log_px + np.asarray(
+        _normal_log_prob(z, 0.0, 0.0).sum(-1) - _normal_log_prob(z, mean, log_std).sum(-1)
+    )
+    np.testing.assert_allclose(np.asarray(full), np.log(np.exp(log_w).mean(0)), rtol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(cvae.log_likelihood(obs, act, key, 10)), np.asarray(full), rtol=1e-6
+    )
+
+
+def test_target_cvae_pretrains_on_target_rows():
+    from mobody.target_cvae import TargetCVAEConfig, init_cvae, pretrain
+
+    config = TargetCVAEConfig(hidden_dim=16, pretrain_steps=300, batch=16)
+    cvae, summary = pretrain(config, dataset(64, 1), seed=0)
+    assert summary["steps"] == 300 and np.isfinite(summary["cvae_loss"])
+    r = rows(64, 1)  # the same rows as dataset(64, 1)
+    before = init_cvae(config, 5, 2, jax.random.split(jax.random.PRNGKey(0))[0])
+    key = jax.random.PRNGKey(0)
+    after_ll = cvae.log_likelihood(r["observations"], r["actions"], key, 4).mean()
+    before_ll = before.log_likelihood(r["observations"], r["actions"], key, 4).mean()
+    assert float(after_ll) > float(before_ll)

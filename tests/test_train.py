@@ -73,6 +73,8 @@ RESUMED = {
     "iql": iql.Config(hidden_dims=(16, 16)),
     # per-row scores from a cached artifact, added to the source buffer by `setup` on every start
     "igdf": ALGORITHMS["igdf"].smoke(ALGORITHMS["igdf"].Config()),
+    # two artifacts: per-row scores into the buffer (setup) and a frozen CVAE in the state (attach)
+    "otdf": ALGORITHMS["otdf"].smoke(ALGORITHMS["otdf"].Config()),
     # a pretrained artifact attached to the state (restored from the checkpoint, then re-attached)
     "bosa": dataclasses.replace(
         bosa.smoke(bosa.Config()), cvae=dataclasses.replace(bosa.smoke(bosa.Config()).cvae, steps=20)
@@ -81,7 +83,7 @@ RESUMED = {
 
 
 @pytest.mark.parametrize(
-    "algo", ["iql", *(pytest.param(a, marks=pytest.mark.slow) for a in ("bosa", "igdf"))]
+    "algo", ["iql", *(pytest.param(a, marks=pytest.mark.slow) for a in ("bosa", "igdf", "otdf"))]
 )
 def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))

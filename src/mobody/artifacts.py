@@ -15,6 +15,8 @@ the model the algorithm uses. Its `train` is pure computation; all file I/O is `
 from __future__ import annotations
 
 import logging
+import math
+import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -24,6 +26,7 @@ import jax
 import numpy as np
 
 from mobody.data.dataset import Dataset
+from mobody.errors import MobodyError
 from mobody.locks import waiting_lock
 from mobody.model_files import read_model, write_model
 
@@ -73,6 +76,40 @@ class Artifact(Protocol):
         """A model of the right shapes with initial parameters (speed benchmarks: a step costs the
         same whatever the model has learned)."""
         ...
+
+
+def train_in_chunks(
+    run_chunk: Callable[[Any, jax.Array], tuple[Any, dict]],
+    state: Any,
+    steps: int,
+    key: jax.Array,
+    phase: str,
+    progress: Progress | None = None,
+    chunk: int = 1_000,
+) -> tuple[Any, dict]:
+    """`steps` training steps of a pretrained piece as compiled chunks of `chunk` steps:
+    `run_chunk(state, keys)` runs one (the keys of its steps: `split(fold_in(key, done), length)`)
+    and returns the state and its mean metrics. After each chunk, a non-finite metric stops the
+    training (MobodyError) and `progress` gets a line. Returns (state, {"steps", last metrics})."""
+    done, summary, start = 0, {}, time.perf_counter()
+    while done < steps:
+        length = min(chunk, steps - done)
+        state, metrics = run_chunk(state, jax.random.split(jax.random.fold_in(key, done), length))
+        done += length
+        summary = {name: float(value) for name, value in metrics.items()}
+        if not all(np.isfinite(list(summary.values()))):
+            raise MobodyError(f"{phase} diverged by step {done}: {summary}")
+        if progress is not None:
+            progress(
+                {
+                    "phase": phase,
+                    "epoch": math.ceil(done / chunk),
+                    "grad_steps": done,
+                    "steps_per_second": done / max(time.perf_counter() - start, 1e-9),
+                    "summary": ", ".join(f"{name} {value:.4g}" for name, value in summary.items()),
+                }
+            )
+    return state, {"steps": done, **summary}
 
 
 CHECKPOINT_FORMAT = 1

@@ -151,13 +151,22 @@ def ensemble_elbo_loss(module: CVAE, params, condition, x, noise, kl_weight: flo
 
 
 def importance_log_likelihood(
-    module: CVAE, params, condition, x, kl_weight: float, key: jax.Array, samples: int = 1
+    module: CVAE,
+    params,
+    condition,
+    x,
+    kl_weight: float,
+    key: jax.Array,
+    samples: int = 1,
+    latent_terms: bool = True,
 ) -> jax.Array:
     """log p(x | c) by importance weighting with `samples` latents from q(z | c, x): (..., rows).
 
     w_l = log N(x; dec(c, z_l), beta / 4) + log N(z_l; 0, 1) - log q(z_l | c, x), summed over dims;
     the estimate is logsumexp_l w_l - log L. `x` is the value whose likelihood is wanted (BOSA's
-    actor passes pi(s), so gradients flow through it).
+    actor passes pi(s), so gradients flow through it). `latent_terms=False` is OTDF's and
+    LoDADA's form: logsumexp_l log N(x; dec(c, z_l), beta / 4), without log p(z) - log q(z | c, x)
+    and without - log L.
     """
     mean, log_std = module.apply(params, condition, x, method=CVAE.encode)
     noise = jax.random.normal(key, (samples, *mean.shape), mean.dtype)
@@ -165,6 +174,8 @@ def importance_log_likelihood(
     decoded = jax.vmap(lambda zl: module.apply(params, condition, zl, method=CVAE.decode))(z)
     decoder_log_std = 0.5 * math.log(kl_weight / 4.0)
     log_px = _normal_log_prob(x, decoded, decoder_log_std).sum(-1)
+    if not latent_terms:
+        return jax.nn.logsumexp(log_px, axis=0)
     log_pz = _normal_log_prob(z, 0.0, 0.0).sum(-1)
     log_qz = _normal_log_prob(z, mean, log_std).sum(-1)
     return jax.nn.logsumexp(log_px + log_pz - log_qz, axis=0) - math.log(samples)

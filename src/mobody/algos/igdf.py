@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
@@ -41,7 +40,7 @@ import optax
 
 from mobody.algos import iql
 from mobody.algos.base import Spec, concat
-from mobody.artifacts import Progress
+from mobody.artifacts import Progress, train_in_chunks
 from mobody.checks import Checked
 from mobody.data.dataset import Dataset
 from mobody.errors import MobodyError
@@ -51,8 +50,6 @@ from mobody.nets import MLP, adam_step
 NAME = "igdf"
 CACHE_FORMAT = 1
 """Part of the encoders' cache key: bump when a code change alters what pretraining produces."""
-PROGRESS_EVERY = 1_000
-"""Pretraining steps per compiled chunk (one progress line each)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,7 +195,7 @@ def check_data(source: Dataset, target: Dataset) -> None:
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _pretrain_chunk(config: EncoderConfig, state: tuple, data: dict, keys: jax.Array):
+def _pretrain_chunk(config: EncoderConfig, data: dict, state: tuple, keys: jax.Array):
     tx = optax.adam(config.lr)
 
     def body(state, key):
@@ -213,7 +210,7 @@ def _pretrain_chunk(config: EncoderConfig, state: tuple, data: dict, keys: jax.A
         return (encoders, opt), loss
 
     state, losses = jax.lax.scan(body, state, keys)
-    return state, losses.mean()
+    return state, {"contrastive_loss": losses.mean()}
 
 
 def pretrain(
@@ -225,26 +222,11 @@ def pretrain(
     init_key, train_key = jax.random.split(jax.random.PRNGKey(seed))
     encoders = init_encoders(config, target.obs_dim, target.act_dim, init_key)
     state = (encoders, optax.adam(config.lr).init(encoders))
-    done, loss, start = 0, float("nan"), time.perf_counter()
-    while done < config.pretrain_steps:
-        length = min(PROGRESS_EVERY, config.pretrain_steps - done)
-        state, mean_loss = _pretrain_chunk(
-            config, state, data, jax.random.split(jax.random.fold_in(train_key, done), length)
-        )
-        done, loss = done + length, float(mean_loss)
-        if not np.isfinite(loss):
-            raise MobodyError(f"IGDF's contrastive pretraining diverged by step {done}")
-        if progress is not None:
-            progress(
-                {
-                    "phase": "IGDF encoders",
-                    "epoch": math.ceil(done / PROGRESS_EVERY),
-                    "grad_steps": done,
-                    "steps_per_second": done / max(time.perf_counter() - start, 1e-9),
-                    "summary": f"contrastive_loss {loss:.4g}",
-                }
-            )
-    return state[0], {"steps": done, "contrastive_loss": loss}
+    state, summary = train_in_chunks(
+        lambda state, keys: _pretrain_chunk(config, data, state, keys),
+        state, config.pretrain_steps, train_key, "IGDF encoders", progress,
+    )  # fmt: skip
+    return state[0], summary
 
 
 @dataclasses.dataclass(frozen=True)

@@ -92,6 +92,11 @@ def _nets(config: Config, spec: Spec):
     )
 
 
+def actor_network(config: Config, spec: Spec) -> TanhGaussianActor:
+    """The actor module (`act` and the actor step apply it; OTDF's and LoDADA's CVAE terms too)."""
+    return _nets(config, spec)[0]
+
+
 def draws(config: Config) -> dict:
     return real_draws(config)
 
