@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mobody.algos import bosa, cql, dara, igdf, iql, mobody, mopo, otdf, reag, srpo, td3bc
+from mobody.algos import bosa, cql, dara, igdf, iql, lodada, mobody, mopo, otdf, reag, srpo, td3bc
 from mobody.algos.base import Spec, concat
 from mobody.algos.registry import ALGORITHMS
 from mobody.train import buffers_from
@@ -42,8 +42,11 @@ SMALL = {
     "otdf": dataclasses.replace(
         otdf.smoke(otdf.Config()), iql=iql.Config(hidden_dims=(16, 16), source_batch=8, target_batch=8)
     ),
+    "lodada": dataclasses.replace(
+        lodada.smoke(lodada.Config()), iql=iql.Config(hidden_dims=(16, 16), source_batch=8, target_batch=8)
+    ),
 }
-SCORED = ("igdf", "otdf")
+SCORED = ("igdf", "otdf", "lodada")
 """Algorithms whose source rows carry a per-row `score` (their `setup` adds it to the buffer)."""
 
 

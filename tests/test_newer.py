@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from itertools import permutations
 
 import jax
 import jax.numpy as jnp
@@ -281,3 +282,78 @@ def test_target_cvae_pretrains_on_target_rows():
     after_ll = cvae.log_likelihood(r["observations"], r["actions"], key, 4).mean()
     before_ll = before.log_likelihood(r["observations"], r["actions"], key, 4).mean()
     assert float(after_ll) > float(before_ll)
+
+
+# --- LoDADA ---
+
+
+def test_lodada_divergence_tiers_and_weights_match_numpy():
+    from mobody.algos import lodada
+    from mobody.algos.lodada_filter import divergence, tier_keep
+
+    D = np.array([1e-9, 0.2, 0.5, 0.9, 1.0])
+    clipped = np.clip(D, 1e-6, 1 - 1e-6)
+    p = 20 / (300 + 20)
+    np.testing.assert_allclose(
+        divergence(D, 300, 20, True), -np.log((1 - p) * clipped / (p * (1 - clipped))), rtol=1e-10
+    )
+    np.testing.assert_allclose(divergence(D, 300, 20, False), -np.log(clipped / (1 - clipped)), rtol=1e-10)
+    # 7 valid clusters: floor(7/3) = 2 get 0.9, the next 2 get 0.8, the other 3 get 0.7
+    ratios = tier_keep(np.array([5.0, 1.0, 3.0, 0.5, 9.0, 2.0, 4.0]), (0.9, 0.8, 0.7))
+    np.testing.assert_allclose(ratios, [0.7, 0.9, 0.8, 0.9, 0.7, 0.8, 0.7])
+    config = lodada.Config(divergence_weight=3.0)
+    d = jnp.asarray([0.5, 2.0, -1.0, 1.0])
+    d_hat = (np.asarray(d) - 2.0) / (2.0 - -1.0 + 1e-8)
+    fixed = np.asarray(lodada.critic_weights(config, d, 2))
+    np.testing.assert_allclose(fixed, np.concatenate([np.exp(-3.0 * (d_hat + 1)), [1, 1]]), rtol=1e-5)
+    assert fixed[:4].max() == pytest.approx(1.0) and fixed[:4].min() == pytest.approx(
+        math.exp(-3.0), rel=1e-5
+    )
+    reference = np.asarray(lodada.critic_weights(dataclasses.replace(config, weight_range="reference"), d, 2))
+    np.testing.assert_allclose(reference[:4], np.exp(-3.0 * d_hat), rtol=1e-5)
+    assert reference[:4].min() == pytest.approx(1.0)  # the reference's source rows weigh >= 1
+
+
+def test_lodada_radius_and_nearest_centroid_match_numpy():
+    from scipy.spatial.distance import cdist
+
+    from mobody.algos.lodada_filter import nearest, radius_threshold
+
+    rng = np.random.default_rng(0)
+    points, labels = rng.normal(size=(30, 4)), np.arange(30) % 3
+    labels[29] = 3  # a one-point cluster: radius 0
+    radii = []
+    for k in range(4):
+        p = points[labels == k]
+        radii.append(0.5 * max(np.linalg.norm(a - b) for a in p for b in p) if len(p) > 1 else 0.0)
+    assert radius_threshold(points, labels, 4, 1.5) == pytest.approx(1.5 * np.mean(radii))
+    centroids, queries = rng.normal(size=(4, 4)), rng.normal(size=(50, 4))
+    index, distance = nearest(queries, centroids, block=7)
+    distances = cdist(queries, centroids)
+    np.testing.assert_array_equal(index, distances.argmin(1))
+    np.testing.assert_allclose(distance, distances.min(1), rtol=1e-6)
+
+
+def test_lodada_filter_keeps_each_clusters_tier_share_of_its_lowest_divergence_rows():
+    from mobody.algos import lodada_filter
+
+    config = lodada_filter.FilterConfig(
+        clusters=3, kmeans_init=2, classifier_hidden_dims=(8,), classifier_epochs=3, diameter_threshold=5.0
+    )
+    source, target = dataset(300, 0), dataset(60, 1)
+    kept, summary = lodada_filter.make_filter(config, source, target, seed=0)
+    assert summary["valid_clusters"] == 3 and summary["outside_radius"] == 0  # delta 5: nothing drops
+    index, d = kept["index"], kept["divergence"]
+    assert np.all(np.diff(index) > 0) and len(d) == len(index) and np.all(np.isfinite(d))
+    # the same clusters by hand: each keeps floor(n xi) rows, xi one of 0.9 / 0.8 / 0.7 per tier
+    from sklearn.cluster import KMeans
+
+    kmeans = KMeans(n_clusters=3, random_state=0, n_init=2).fit(target.next_observations.astype(np.float64))
+    labels, _ = lodada_filter.nearest(source.next_observations, kmeans.cluster_centers_)
+    sizes = np.bincount(labels, minlength=3)
+    kept_per_cluster = np.bincount(labels[index], minlength=3)
+    shares = [
+        [math.floor(n * r) for n, r in zip(sizes, p, strict=True)] for p in permutations((0.9, 0.8, 0.7))
+    ]
+    assert list(kept_per_cluster) in shares  # one cluster per tier (floor(3 / 3) = 1)
+    assert summary["kept_rows"] == len(index) and len(index) / len(source) == pytest.approx(0.8, abs=0.05)

@@ -75,6 +75,8 @@ RESUMED = {
     "igdf": ALGORITHMS["igdf"].smoke(ALGORITHMS["igdf"].Config()),
     # two artifacts: per-row scores into the buffer (setup) and a frozen CVAE in the state (attach)
     "otdf": ALGORITHMS["otdf"].smoke(ALGORITHMS["otdf"].Config()),
+    # the filter's kept rows replace the source buffer (setup), with per-row divergences
+    "lodada": ALGORITHMS["lodada"].smoke(ALGORITHMS["lodada"].Config()),
     # a pretrained artifact attached to the state (restored from the checkpoint, then re-attached)
     "bosa": dataclasses.replace(
         bosa.smoke(bosa.Config()), cvae=dataclasses.replace(bosa.smoke(bosa.Config()).cvae, steps=20)
@@ -83,7 +85,7 @@ RESUMED = {
 
 
 @pytest.mark.parametrize(
-    "algo", ["iql", *(pytest.param(a, marks=pytest.mark.slow) for a in ("bosa", "igdf", "otdf"))]
+    "algo", ["iql", *(pytest.param(a, marks=pytest.mark.slow) for a in ("bosa", "igdf", "otdf", "lodada"))]
 )
 def test_resume_matches_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
