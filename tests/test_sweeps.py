@@ -153,9 +153,10 @@ def test_every_paper_experiment_names_real_tasks_and_valid_variants():
         EXPERIMENTS
     )
     for name, experiment in EXPERIMENTS.items():
-        table = paper_tables()[experiment.table]
-        known = table["rows"] if experiment.runtime or experiment.transposed else table["columns"]
-        assert {column.id for column in experiment.columns} <= set(known), name
+        if experiment.table:  # beyond-paper has no paper table
+            table = paper_tables()[experiment.table]
+            known = table["rows"] if experiment.runtime or experiment.transposed else table["columns"]
+            assert {column.id for column in experiment.columns} <= set(known), name
         for task in experiment.task_names():
             get_task(task)
         cells = experiment.cells([0, 1])
@@ -165,6 +166,10 @@ def test_every_paper_experiment_names_real_tasks_and_valid_variants():
         assert all(config_of(c).dynamics_seed == c.seed for c in seeded)
     kinematic = EXPERIMENTS["paper-kinematic-morph"].task_names()
     assert len(kinematic) == 32 and all(t.endswith(("-medium", "-hard")) for t in kinematic)
+    beyond = EXPERIMENTS["beyond-paper"]
+    assert len(beyond.task_names()) == 32 and {c.algo for c in beyond.cells([0])} == {
+        "iql", "dara", "igdf", "otdf", "lodada", "mobody"
+    }  # fmt: skip
     ablation = {c.label for c in EXPERIMENTS["paper-ablation-hopper"].cells([0])}
     assert "mobody[learner=cql]" in ablation and "mobody[q-weighted=false]" in ablation
 
@@ -185,6 +190,21 @@ def test_the_report_puts_an_experiment_beside_the_paper():
     paper = experiment.paper_value(task, "a1")[0]
     assert table.rows[0][1] == f"10.50 ± 0.50 (paper {paper:.2f})" and table.rows[0][3].startswith("–")
     assert experiment_tables(records[:2]) == []  # one column only: nothing to compare
+
+
+def test_the_beyond_paper_report_has_a_column_per_method():
+    from mobody.bench.experiments import EXPERIMENTS
+    from mobody.bench.report import experiment_tables
+
+    task = EXPERIMENTS["beyond-paper"].task_names()[0]
+    records = []
+    for algo, score in (("igdf", 20.0), ("otdf", 30.0), ("lodada", 40.0)):
+        cell = {"algo": algo, "task": task, "seed": 0, "variant": []}
+        records.append(record(algo, (), 0, score) | {"cell": cell})
+    (table,) = experiment_tables(records)
+    assert table.header == ["task", "IQL", "DARA", "IGDF", "OTDF", "LoDADA", "MOBODY"]
+    assert table.rows[0][3:6] == ["20.00 (1 seed)", "30.00 (1 seed)", "40.00 (1 seed)"]
+    assert "paper" not in table.rows[0][3] and "beyond-paper" in table.note
 
 
 def test_an_experiment_grid_refuses_other_tasks_and_sweeps(tmp_path, monkeypatch, capsys):

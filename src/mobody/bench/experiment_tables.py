@@ -93,7 +93,7 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
     least two columns: ours (mean ± std over seeds) beside the paper's, per task and column; for
     an experiment with model MSE rows (Table 3), also each cell's model MSE along its final
     policy's target trajectories, one row per horizon (one step, and each rollout length)."""
-    from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, paper_tables
+    from mobody.bench.experiments import EXPERIMENTS, MSE_ROW
 
     field = "final_score" if metric == "final" else "last5_score"
     scores: dict[tuple[str, str], list[float]] = {}
@@ -119,8 +119,8 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         present = {label for label in labels for task in tasks if (task, label) in scores}
         if len(present) < 2:
             continue
-        table = paper_tables()[experiment.table]
-        names = table["column_names"]
+        table = experiment.paper_table()
+        names = table.get("column_names") or {c.id: display_name(c.algo) for c in experiment.columns}
         header = ["task"] + [names.get(column, column) for column in labels.values()]
         if experiment.transposed:  # the paper's row ids are our columns
             header = ["task"] + [f"{column} target transitions" for column in labels.values()]
@@ -151,7 +151,8 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
                 ' and each open-loop rollout horizon the records hold; the paper\'s "rollout MSE"'
                 " gives no horizon, so its number stands beside each"
             )
-        tables.append(Table(f"{table['caption'][:90]} (ours, paper in brackets)", header, rows, marks, note))
+        title = f"{table['caption'][:90]} (ours, paper in brackets)" if table else experiment.description[:90]
+        tables.append(Table(title, header, rows, marks, note))
     return tables
 
 

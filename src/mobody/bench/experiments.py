@@ -15,6 +15,9 @@ import json
 from importlib import resources
 from typing import NamedTuple
 
+from mobody.bench.grid import GRIDS
+
+TABLE1_TASKS = GRIDS["paper-table1"]
 PAPER_BASELINES = ("bosa", "iql", "td3bc", "dara", "mopo", "reag", "srpo", "mobody")
 
 
@@ -51,7 +54,7 @@ default for an experiment with MSE rows)."""
 @dataclasses.dataclass(frozen=True)
 class Experiment:
     table: str
-    """Its table in `paper_tables.json`."""
+    """Its table in `paper_tables.json` ("": none, an experiment beyond the paper's)."""
     columns: tuple[Column, ...]
     tasks: tuple[str, ...] = ()
     """Tasks (default: the table's rows; a row id `TASK:score` counts as TASK)."""
@@ -66,6 +69,10 @@ class Experiment:
     model_mse: bool = False
     """The table also has `TASK:mse` rows: the dynamics model's MSE along the final policy's
     target-domain trajectories, measured at the end of each cell (`--model-mse-transitions`)."""
+
+    def paper_table(self) -> dict:
+        """Its table in `paper_tables.json`; {} for an experiment the paper has no table of."""
+        return paper_tables()[self.table] if self.table else {}
 
     def task_names(self) -> tuple[str, ...]:
         if self.tasks:
@@ -82,10 +89,15 @@ class Experiment:
     def paper_value(self, task: str, column: str, suffix: str | None = None):
         """The paper's [mean, std] (or runtime text) of one task and column; `suffix` picks a
         block of rows (default `row_suffix`, the scores)."""
-        rows = paper_tables()[self.table]["rows"]
+        rows = self.paper_table().get("rows", {})
         if self.runtime or self.transposed:
             return rows.get(column, {}).get(task)
         return rows.get(task + (self.row_suffix if suffix is None else suffix), {}).get(column)
+
+
+NEWER_METHODS = ("iql", "dara", "igdf", "otdf", "lodada", "mobody")
+"""The `beyond-paper` grid's columns: the paper's IQL backbone, DARA and MOBODY beside IGDF
+(ICML 2024), OTDF (ICLR 2025) and LoDADA (2026)."""
 
 
 def _plain(algos) -> tuple:
@@ -101,6 +113,13 @@ ABLATION = (
 )
 
 EXPERIMENTS: dict[str, Experiment] = {
+    "beyond-paper": Experiment(
+        "",
+        _plain(NEWER_METHODS),
+        tasks=TABLE1_TASKS,
+        description="Table 1's 32 gravity/friction tasks: IQL, DARA and MOBODY beside the newer IGDF, OTDF"
+        " and LoDADA (no paper numbers: the paper predates them)",
+    ),
     "paper-kinematic-morph": Experiment(
         "kinematic_morph", _plain(PAPER_BASELINES), description="appendix: 32 kinematic and morphology tasks"
     ),

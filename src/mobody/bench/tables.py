@@ -285,8 +285,12 @@ def _one_seed_each(per_task: dict) -> bool:
     return all(values.size == 1 for values in per_task.values())
 
 
+NEWER_NAMES = {"igdf": "IGDF", "otdf": "OTDF", "lodada": "LoDADA"}
+"""Display names of the methods newer than the paper (`--grid beyond-paper`)."""
+
+
 def display_name(algo: str) -> str:
-    return paper_table()["algorithms"].get(algo, algo)
+    return paper_table()["algorithms"].get(algo, NEWER_NAMES.get(algo, algo))
 
 
 # rendering
