@@ -101,3 +101,23 @@ def test_mobodys_one_rollout_length_sets_both():
     assert mobody.Config().rollout_length is None and mobody.Config().source_rollout_length == 1
     with pytest.raises(MobodyError, match="not both"):
         mobody.Config(rollout_length=2, target_rollout_length=3)
+
+
+def test_a_smoke_table_1_grid_with_a_sweep_reports_three_ways(tmp_path, monkeypatch):
+    """`--grid paper-table1` on one task with a sweep: the report prints Table 1 at the default,
+    oracle and offline choices, and how well FQE ranks the sweep."""
+    from mobody.bench.results import ResultsDir
+    from mobody.cli import main
+
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    out = tmp_path / "table1"
+    argv = ["bench", "run", "--grid", "paper-table1", "--algos", "td3bc", "--tasks", "hopper-gravity-2.0"]
+    argv += ["--seeds", "0", "--preset", "smoke", "--steps", "100", "--eval-every", "50", "--fqe-steps", "30"]
+    assert main(argv + ["--sweep", "td3bc.bc-weight=0.5,2", "--out", str(out)]) == 0
+    labels = sorted(Cell(**r["cell"]).label for r in ResultsDir(out).records())
+    assert labels == ["td3bc", "td3bc[bc-weight=0.5]", "td3bc[bc-weight=2]"]
+    report = (out / "report" / "report.md").read_text()
+    for mode in ("default", "oracle", "offline"):
+        assert f"Table 1, {mode} choice" in report
+    assert "Total (paper, printed, 32 tasks)" in report and "779.14" in report  # TD3-BC's printed total
+    assert "how well each offline selector ranks the sweep" in report
