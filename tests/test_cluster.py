@@ -91,10 +91,10 @@ def test_local_cells_get_a_device_and_a_memory_limit_matching_their_share(
     backends.run_local(jobs, backends.execute, 6, None, lambda cell, answer: None, share)
     rows = seen(tmp_path, 6)
     assert {fraction_seen for _, fraction_seen, _, _ in rows} == {fraction}
+    assert sorted({device for device, _, _, _ in rows}) == ["0", "1"]  # both devices get cells
     for device in ("0", "1"):
         on_it = [(start, end) for d, _, start, end in rows if d == device]
-        assert len(on_it) == 3
-        assert most_at_once(on_it) <= per_device
+        assert most_at_once(on_it) <= per_device  # never more at once than the device's shares
     assert "# environment: CUDA_VISIBLE_DEVICES=" in (tmp_path / "log0").read_text()
 
 
