@@ -5,15 +5,21 @@
 - `exclusive_lock`: a run directory or a grid's results directory: a second process is refused at
   once with a one-line error (training the same run twice would make both wrong).
 
-A lock file holds the pid of its holder (for the messages). Locks die with their process, so a
-killed process never leaves a stale lock behind.
+A lock file holds the pid of its holder (for the messages), written over the first bytes
+(`PID_WIDTH`, never truncated). It is opened without following a symlink (`O_NOFOLLOW`) and only
+as a regular file of one link whose content is a pid or nothing: a lock path that is a link to,
+or a hard link of, a file elsewhere, or a file that is not a lock, is refused, never written.
+Locks die with their process, so a killed process never leaves a stale lock behind.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
+import re
+import stat
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,22 +30,52 @@ PARENT_ENV = "MOBODY_PARENT_PID"
 """Set for a grid cell's process: the pid of the driver it must not outlive (`mobody.cli.follow_parent`)."""
 
 
+PID_WIDTH = 20
+"""The bytes a holder's pid (space-padded) takes at the start of a lock file."""
+
+_LOCK_CONTENT = re.compile(rb"\s*\d*\s*")
+
+
 def _holder(handle) -> str:
-    handle.seek(0)
-    pid = handle.read().strip()
+    pid = os.pread(handle.fileno(), 64, 0).decode(errors="replace").strip()
     return f" (pid {pid})" if pid.isdigit() else ""
 
 
 def _claim(handle) -> None:
-    handle.seek(0)
-    handle.truncate()
-    handle.write(str(os.getpid()))
-    handle.flush()
+    """Write our pid over the first `PID_WIDTH` bytes: the file is never truncated."""
+    os.pwrite(handle.fileno(), f"{os.getpid():<{PID_WIDTH}}".encode(), 0)
+
+
+def open_no_follow(path: str | os.PathLike, flags: int, mode: int = 0o666) -> int:
+    """`os.open` of `path` that never follows a symlink at its last component (`O_NOFOLLOW`) and
+    opens only a regular file: a MobodyError names the path otherwise."""
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), mode)
+    except OSError as error:
+        if error.errno == errno.ELOOP or os.path.islink(path):
+            raise MobodyError(f"{path} is a symbolic link; mobody never writes through one") from None
+        raise
+    info = os.fstat(fd)
+    if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
+        os.close(fd)
+        what = "a hard link of another file" if stat.S_ISREG(info.st_mode) else "not a regular file"
+        raise MobodyError(f"{path} is {what}; mobody writes only its own regular files")
+    return fd
+
+
+def open_append(path: str | os.PathLike, binary: bool = False):
+    """`path` opened to append (made if absent) without following a symlink (`open_no_follow`)."""
+    fd = open_no_follow(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+    return os.fdopen(fd, "ab" if binary else "a")
 
 
 def _open(lock_path: Path):
     lock_path.parent.mkdir(parents=True, exist_ok=True)
-    return open(lock_path, "a+")
+    fd = open_no_follow(lock_path, os.O_RDWR | os.O_CREAT)
+    if os.fstat(fd).st_size > 64 or not _LOCK_CONTENT.fullmatch(os.pread(fd, 256, 0)):
+        os.close(fd)
+        raise MobodyError(f"{lock_path} is not a mobody lock file (it holds other content); move it away")
+    return os.fdopen(fd, "r+b")
 
 
 @contextlib.contextmanager

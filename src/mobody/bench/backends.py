@@ -19,7 +19,7 @@ from mobody.bench.grid import Cell
 from mobody.bench.results import build_record
 from mobody.bench.watch import score_text, watch
 from mobody.errors import MobodyError
-from mobody.locks import PARENT_ENV
+from mobody.locks import PARENT_ENV, open_append
 
 _RUNNING: set[subprocess.Popen] = set()
 """The cells' `mobody train` processes this process is waiting on (stopped on Ctrl-C)."""
@@ -54,10 +54,10 @@ def execute(cells: tuple[Cell, ...], command: list[str], run_dirs: list[str], lo
     for path in logs:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
     for pointer in logs[1:]:
-        with open(pointer, "ab") as log:
+        with open_append(pointer, binary=True) as log:
             log.write(f"$ {' '.join(command)}\n(one seed group: the output is in {log_path})\n".encode())
     env = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="120")
-    with open(log_path, "ab") as log:
+    with open_append(log_path, binary=True) as log:
         log.write(f"$ {' '.join(command)}\n".encode())
         log.flush()
         # the cell dies with this process (`mobody.cli.follow_parent`): a driver killed with -9

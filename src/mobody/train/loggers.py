@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from mobody.errors import MobodyError
+from mobody.train.owned import record
 
 LOGGER_PACKAGES = {
     "tensorboard": ("tensorboardX", "TensorBoard logging needs tensorboardX: pip install 'mobody[wandb]'"),
@@ -42,13 +43,17 @@ class _WandB:
         check_logger("wandb")
         import wandb
 
+        self.run_dir = run_dir
         self.run = wandb.init(project="mobody", config=config, dir=str(run_dir), name=run_dir.name)
+        record(run_dir, "wandb")  # what W&B wrote is the run's: --overwrite may remove it
 
     def log(self, step: int, values: dict) -> None:
         self.run.log({k: v for k, v in values.items() if k != "step"}, step=step)
+        record(self.run_dir, "wandb")
 
     def close(self) -> None:
         self.run.finish()
+        record(self.run_dir, "wandb")
 
 
 def external_logger(kind: str, run_dir: Path, config: dict):

@@ -32,7 +32,7 @@ from mobody.dynamics import latent
 from mobody.envs import get_task, normalized_score
 from mobody.errors import MobodyError
 from mobody.evaluate import VectorRollout
-from mobody.locks import exclusive_lock
+from mobody.locks import exclusive_lock, open_append
 from mobody.offline_eval import FQEConfig, fqe_value
 from mobody.train.checkpoints import restore_newest, save, saved_timings
 from mobody.train.config import TrainConfig, from_dict, to_jsonable
@@ -362,7 +362,7 @@ class Run:
 
     def _log(self, step: int, metrics: dict, evaluation: dict, logger) -> dict:
         line = {"step": step, **evaluation, **metrics}
-        with deferred_interrupt(), open(self.run_dir / "metrics.jsonl", "a") as f:
+        with deferred_interrupt(), open_append(self.run_dir / "metrics.jsonl") as f:
             f.write(json.dumps(line) + "\n")
         if logger is not None:
             logger.log(step, line)

@@ -7,8 +7,6 @@ import contextlib
 import json
 import logging
 import os
-import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -20,6 +18,7 @@ from mobody.algos.registry import ALGORITHMS
 from mobody.data.store import read_json_object
 from mobody.errors import MobodyError
 from mobody.locks import exclusive_lock
+from mobody.train.owned import remove_owned, survey
 
 log = logging.getLogger(__name__)
 
@@ -103,48 +102,10 @@ TIMINGS_FILE = "timings.json"
 
 FRESH_TIMINGS = {"train_seconds": 0.0, "eval_seconds": 0.0, "compile_seconds": 0.0}
 
-RUN_ENTRIES = frozenset(
-    {
-        "config.json",
-        "metrics.jsonl",
-        "result.json",
-        TIMINGS_FILE,
-        "checkpoints",
-        "corrupt-checkpoints",
-        "tensorboard",
-        "wandb",
-        RUN_LOCK,
-    }
-)
-"""What a run directory holds: `fresh_run_dir(..., overwrite=True)` removes these and nothing else."""
-
-RUN_SUBDIR_ENTRIES = {
-    "checkpoints": re.compile(r"\d+(\.orbax-checkpoint-tmp.*)?"),  # a step, or orbax's unfinished one
-    "corrupt-checkpoints": re.compile(r"\d+-\d+"),  # <step>-<time> (`Run._set_aside`)
-    "tensorboard": re.compile(r"events\.out\.tfevents\..*"),
-}
-"""The names a run writes inside its subdirectories: anything else there is the user's, and an
---overwrite that would remove it is refused."""
-
-
-_RUN_TEMPORARY = re.compile(r"\.(config\.json|metrics\.jsonl|result\.json|timings\.json)\.[^/]*\.tmp")
-"""`atomic_path`'s temporary file of a run file it writes, left by a kill before its rename."""
-
 
 def _foreign_entries(path: Path) -> list[str]:
-    """What in run directory `path` a run does not write (relative names)."""
-    foreign = [
-        entry.name
-        for entry in path.iterdir()
-        if entry.name not in RUN_ENTRIES and not (_RUN_TEMPORARY.fullmatch(entry.name) and entry.is_file())
-    ]
-    for name, pattern in RUN_SUBDIR_ENTRIES.items():
-        inside = path / name
-        if inside.is_symlink() or (inside.exists() and not inside.is_dir()):
-            foreign.append(name)
-        elif inside.is_dir():
-            foreign += [f"{name}/{e.name}" for e in inside.iterdir() if not pattern.fullmatch(e.name)]
-    return sorted(foreign)
+    """What in run directory `path` a run does not write, at every depth (relative paths)."""
+    return survey(path)[0]
 
 
 def _is_run_config(path: Path) -> bool:
@@ -161,6 +122,8 @@ def check_run_dir(path: Path, overwrite: bool) -> bool:
     (with `overwrite`) a previous run; whether there is a previous run to remove. Leaves nothing
     behind (an absent path's parent is probed with a directory made and removed at once)."""
     path = Path(path)
+    if path.is_symlink():
+        raise MobodyError(f"{path} is a symbolic link; give the directory it points to as --out")
     if path.exists() and not path.is_dir():
         raise MobodyError(f"{path} is a file, not a run directory")
     if not path.exists():  # made only after the data is built: refuse now what could not be made
@@ -192,8 +155,6 @@ def fresh_run_dir(path: Path, overwrite: bool) -> Path:
     if check_run_dir(path, overwrite):
         with exclusive_lock(path / RUN_LOCK, f"run directory {path}"):  # never under a live run
             check_run_dir(path, overwrite)  # again under the lock: nothing was added since
-            for entry in path.iterdir():
-                if entry.name != RUN_LOCK:
-                    shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+            remove_owned(path, keep=(RUN_LOCK,))  # only what a run wrote, checked at every depth
     path.mkdir(parents=True, exist_ok=True)  # `check_run_dir` probed that it can be made
     return path
