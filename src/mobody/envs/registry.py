@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import hashlib
 import os
+import stat
 import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
@@ -145,21 +147,61 @@ def compiled_model(name: str, domain: str = "target") -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(model_xml(name, domain))
 
 
+def private_dir() -> str:
+    """The per-user directory of the generated MJCF files: `$XDG_CACHE_HOME/mobody-xml` (default
+    `~/.cache/mobody-xml`), made with mode 0700 and checked to be a real directory of this user
+    that no one else may write (else a one-line error); never a shared fixed path of the system's
+    temporary folder, where another user could plant a model first."""
+    cache = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    directory = os.path.join(cache, "mobody-xml")
+    try:
+        os.makedirs(directory, mode=0o700, exist_ok=True)
+    except OSError:  # a home that cannot be written: a fresh private directory of this process
+        return _process_dir()
+    info = os.lstat(directory)
+    if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid():
+        raise MobodyError(f"{directory} is not a directory of this user; mobody keeps its models only in its own")
+    if info.st_mode & 0o077:
+        os.chmod(directory, 0o700)  # ours: made private before any model is read from it
+    return directory
+
+
+@functools.cache
+def _process_dir() -> str:
+    return tempfile.mkdtemp(prefix="mobody-xml-")  # mode 0700, a name no one can choose first
+
+
 def xml_path(name: str, domain: str = "target") -> str:
-    """A file holding the task's MJCF (what the env loads); content-addressed, written atomically."""
+    """A file holding the task's MJCF (what the env loads), in `private_dir()`; content-addressed
+    and checked by content before use: a file there that does not hold the model is written again
+    (atomically)."""
     task = get_task(name)
     text = model_xml(name, domain)
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
-    directory = os.path.join(tempfile.gettempdir(), f"mobody-xml-{os.getuid()}")
+    directory = private_dir()
     stem = task.name if domain == "target" else f"{task.robot}-source"
     path = os.path.join(directory, f"{stem}-{digest}.xml")
-    if not os.path.exists(path):
-        os.makedirs(directory, exist_ok=True)
+    if _content(path) != text:
         fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
         with os.fdopen(fd, "w") as f:
             f.write(text)
         os.replace(tmp, path)  # atomic: concurrent builders never see a partial file
     return path
+
+
+def _content(path: str) -> str | None:
+    """The text of the regular file `path` (never through a symlink), or None."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            return None
+        try:
+            return f.read().decode()
+        except UnicodeDecodeError:
+            return None
 
 
 def _check_domain(domain: str) -> str:
