@@ -104,9 +104,11 @@ def parse_sweeps(items: tuple[str, ...], algos: list[str]) -> dict[str, list[tup
 
 
 def parse_names(text: str, what: str) -> list[str]:
-    names = [part.strip() for part in text.split(",") if part.strip()]
-    if not names:
+    names = [part.strip() for part in text.split(",")]
+    if not any(names):
         raise MobodyError(f"--{what} is empty")
+    if not all(names):
+        raise MobodyError(f"--{what} has an empty item ({text!r}): separate the values by single commas")
     if len(set(names)) != len(names):
         raise MobodyError(f"--{what} names something twice: {text}")
     return names

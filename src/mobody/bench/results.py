@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import socket
 from pathlib import Path
 
@@ -23,6 +24,31 @@ from mobody.data.store import atomic_path, read_json_object
 from mobody.errors import MobodyError
 
 GRID_FORMAT = 1
+
+
+RESULTS_ENTRIES = re.compile(r"grid\.json|\.lock|runs|logs|records|report|\.grid\.json\.[^/]*\.tmp")
+"""The names a grid writes at the top of its results directory."""
+
+
+def check_results_dir(root: Path) -> None:
+    """Refuse `root` as a results directory when it is a file or a link, or holds what a grid
+    does not write (the user's: a grid never writes among a user's files, as `train --out`),
+    or a grid's names without its grid.json; reads only."""
+    if root.is_symlink():
+        raise MobodyError(f"{root} is a symbolic link; give the directory it points to as --out")
+    if root.exists() and not root.is_dir():
+        raise MobodyError(f"{root} is a file, not a results directory: choose another --out")
+    if not root.is_dir():
+        return
+    names = sorted(entry.name for entry in root.iterdir())
+    foreign = [name for name in names if not RESULTS_ENTRIES.fullmatch(name)]
+    if not foreign and names and "grid.json" not in names and set(names) != {".lock"}:
+        foreign = [name for name in names if name != ".lock"]
+    if foreign:
+        raise MobodyError(
+            f"{root} is not a mobody results directory (first: {root / foreign[0]}); a grid writes only"
+            " into a new or empty directory or its own: choose another --out"
+        )
 
 
 class ResultsDir:

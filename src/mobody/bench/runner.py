@@ -49,7 +49,7 @@ from mobody.bench.options import (
     model_seeded,
     train_config,
 )
-from mobody.bench.results import ResultsDir
+from mobody.bench.results import ResultsDir, check_results_dir
 from mobody.bench.settings import parse_settings
 from mobody.bench.watch import cell_progress
 from mobody.errors import MobodyError
@@ -154,8 +154,9 @@ def run_grid(
             raise MobodyError(f"--cpus-per-cell must be positive, not {cpus_per_cell}")
     if len(set(cells)) != len(cells):
         raise MobodyError("the grid names a cell twice")
-    if Path(root).exists() and not Path(root).is_dir():
-        raise MobodyError(f"{root} is a file, not a results directory: choose another --out")
+    if workers is not None and workers < 1:
+        raise MobodyError(f"--workers must be at least 1, not {workers}")
+    check_results_dir(Path(root))
     config_of = configs_of(cells, options)
     results = ResultsDir(root)
     results.check_options(options)

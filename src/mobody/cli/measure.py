@@ -47,7 +47,7 @@ class BenchSpeed:
         if self.all:
             names = choices
         else:
-            names = [name.strip() for name in (self.algo or "").split(",") if name.strip()]
+            names = [name.strip() for name in (self.algo or "").split(",")]  # an empty item is refused
             unknown = [name for name in names if name not in choices]
             if not names or unknown:
                 raise MobodyError(

@@ -183,7 +183,9 @@ class TrainOptions:
     def claim(self, run):
         from mobody.train import fresh_run_dir
 
+        made = not Path(run.run_dir).exists()
         fresh_run_dir(run.run_dir, self.overwrite)
+        run.made_dir = made
         return run
 
     def new_run(self, loaded: dict | None = None):

@@ -29,7 +29,17 @@ MADE_NAME_PATTERN = re.compile(r"(medium|demo|quick|smoke)-s\d+(-[0-9a-f]{8})?")
 
 
 def data_dir() -> Path:
-    return Path(os.environ.get("MOBODY_DATA", "~/.cache/mobody")).expanduser()
+    """The store (`$MOBODY_DATA`, default ~/.cache/mobody): refused when it names something that is
+    not a directory (a regular file, a dangling link) or is set but empty."""
+    given = os.environ.get("MOBODY_DATA")
+    if given is not None and not given.strip():
+        raise MobodyError("MOBODY_DATA is set but empty: unset it or name the data store's directory")
+    path = Path(given or "~/.cache/mobody").expanduser()
+    if path.is_symlink() and not path.exists():
+        raise MobodyError(f"MOBODY_DATA={path} is a link to nothing: name the data store's directory")
+    if path.exists() and not path.is_dir():
+        raise MobodyError(f"MOBODY_DATA={path} is not a directory: name the data store's directory")
+    return path
 
 
 def check_name(name: str) -> str:

@@ -160,7 +160,7 @@ def private_dir() -> str:
         return _process_dir()
     info = os.lstat(directory)
     if not stat.S_ISDIR(info.st_mode) or info.st_uid != os.getuid():
-        raise MobodyError(f"{directory} is not a directory of this user; mobody keeps its models only in its own")
+        raise MobodyError(f"{directory} is not a directory of this user; mobody keeps models only in its own")
     if info.st_mode & 0o077:
         os.chmod(directory, 0o700)  # ours: made private before any model is read from it
     return directory

@@ -56,9 +56,42 @@ def _other_layout(manager: ocp.CheckpointManager, step: int, state) -> bool:
     except Exception:  # noqa: BLE001
         return False
     flat = jax.tree_util.tree_flatten_with_path(flax.serialization.to_state_dict(state))[0]
-    ours = {(".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path), tuple(np.shape(leaf)))
+    ours = {(".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path), tuple(_shape(leaf)))
             for path, leaf in flat}  # fmt: skip
     return saved != ours
+
+
+def _shape(leaf) -> tuple:
+    return tuple(leaf.shape) if hasattr(leaf, "shape") else np.shape(leaf)
+
+
+def check_resumable(run_dir: Path, template) -> None:
+    """Before a resumed run does any work (the lock, a compilation): its metrics.jsonl reads (a
+    damaged line is named), `checkpoints/` is a directory, and its newest checkpoint is not of
+    another state layout (`template`: the state's shapes, e.g. from `jax.eval_shape`)."""
+    from mobody.train.rundir import read_metrics
+
+    metrics = run_dir / "metrics.jsonl"
+    if metrics.is_symlink() or (metrics.exists() and not metrics.is_file()):
+        raise MobodyError(f"{metrics} is not a regular file")
+    if metrics.exists():
+        read_metrics(metrics)
+    directory = run_dir / "checkpoints"
+    if directory.is_symlink() or (directory.exists() and not directory.is_dir()):
+        raise MobodyError(f"{directory} is not a directory of checkpoints")
+    if not directory.is_dir():
+        return
+    manager = ocp.CheckpointManager(directory.absolute(), options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        step = manager.latest_step()
+        if step is not None and _other_layout(manager, step, template):
+            started = read_run_config(run_dir).get("versions", {})
+            raise MobodyError(
+                f"{directory / str(step)}: saved with another state layout than this code's (the run was"
+                f" started with mobody {started.get('mobody', '?')}); resume it with that version"
+            )
+    finally:
+        manager.close()
 
 
 def _set_aside_all(manager: ocp.CheckpointManager, run_dir: Path, failed: list) -> None:

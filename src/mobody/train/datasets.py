@@ -33,3 +33,31 @@ def describe_datasets(datasets: dict[str, Dataset]) -> dict:
 def has_latent_model(algo, config) -> bool:
     """Whether the algorithm with this config trains on MOBODY's latent dynamics model."""
     return any(isinstance(a, LatentArtifact) for a in algo.artifacts(config).values())
+
+
+MIN_DRAW_ROWS = 10
+"""The fewest rows a batch may be drawn from (`--target-rows 1` would train on one transition)."""
+
+MAX_DRAWS_PER_ROW = 100
+"""A batch may hold at most this many times the rows it draws from: more is a typo, each row
+drawn a hundred times a step, and fills the memory (`--source-batch 100000000`)."""
+
+
+def check_batches(draws: dict, datasets: dict[str, Dataset]) -> None:
+    """Refuse a batch (`algo.draws`) drawn from fewer than `MIN_DRAW_ROWS` rows, or of more than
+    `MAX_DRAWS_PER_ROW` times the rows it draws from: its dataset's, or, for a buffer the
+    algorithm builds from the data (pooled, windows), all the data's. Writes nothing."""
+    total = sum(len(d) for d in datasets.values())
+    for batch, draw in draws.items():
+        buffer, rows = draw[0], draw[1]
+        have = len(datasets[buffer]) if buffer in datasets else total
+        if have < MIN_DRAW_ROWS:
+            raise MobodyError(
+                f"the {batch} batch would be drawn from {have} row(s) of {buffer} data; a run needs at"
+                f" least {MIN_DRAW_ROWS} (more --target-rows, or more data)"
+            )
+        if rows > MAX_DRAWS_PER_ROW * have:
+            raise MobodyError(
+                f"the {batch} batch of {rows:,} rows is more than {MAX_DRAWS_PER_ROW} times the {have:,}"
+                f" rows it draws from ({buffer} data): use a smaller batch"
+            )

@@ -39,8 +39,15 @@ _ITEM = {
     "array_metadatas": {re.compile(r"process_\d+"): FILE},
     "d": {_HEX: FILE},
 }
-CHECKPOINT_TREE = {"_CHECKPOINT_METADATA": FILE, "_METADATA": FILE, "commit_success.txt": FILE, "default": _ITEM}
+CHECKPOINT_TREE = {
+    "_CHECKPOINT_METADATA": FILE, "_METADATA": FILE, "commit_success.txt": FILE, "default": _ITEM
+}  # fmt: skip
 """What orbax writes in one checkpoint directory (`checkpoints/<step>/`), level by level."""
+
+_TEMPORARY = re.compile(
+    r"\.(config\.json|metrics\.jsonl|result\.json|timings\.json|mobody-files\.json)\..*\.tmp"
+)
+"""`atomic_path`'s temporary file of a run file it writes, left by a kill before its rename."""
 
 RUN_TREE = {
     "config.json": FILE,
@@ -49,7 +56,7 @@ RUN_TREE = {
     "timings.json": FILE,
     ".lock": FILE,
     RECORD: FILE,
-    re.compile(r"\.(config\.json|metrics\.jsonl|result\.json|timings\.json|mobody-files\.json)\.[^/]*\.tmp"): FILE,
+    _TEMPORARY: FILE,
     "checkpoints": {re.compile(r"\d+(\.orbax-checkpoint-tmp.*)?"): CHECKPOINT_TREE},
     "corrupt-checkpoints": {re.compile(r"\d+-\d+"): CHECKPOINT_TREE},
     "tensorboard": {re.compile(r"events\.out\.tfevents\..*"): FILE},
@@ -97,9 +104,8 @@ def survey(root: Path, tree: dict = RUN_TREE) -> tuple[list[str], list[Path], li
             path = f"{relative}{entry.name}"
             sub = RECORDED if rule == RECORDED else _rule(rule, entry.name)
             mode = entry.stat(follow_symlinks=False).st_mode
-            if sub == RECORDED and rule == RECORDED and path not in listed:
-                foreign.append(path)
-            elif sub is None or stat.S_ISLNK(mode) and rule != RECORDED:
+            unlisted = rule == RECORDED and path not in listed
+            if unlisted or sub is None or (stat.S_ISLNK(mode) and rule != RECORDED):
                 foreign.append(path)
             elif stat.S_ISDIR(mode) and sub != FILE:
                 directories.append(Path(entry.path))
@@ -118,7 +124,8 @@ def remove_owned(root: Path, keep: tuple[str, ...] = ()) -> None:
     naming it, the first foreign path, before deleting anything."""
     foreign, files, directories = survey(root)
     if foreign:
-        raise MobodyError(f"{root} holds files mobody did not write (first: {root / foreign[0]}); nothing removed")
+        first = root / foreign[0]
+        raise MobodyError(f"{root} holds what mobody did not write (first: {first}); nothing removed")
     kept = {Path(root) / name for name in keep}
     for path in files:
         if path not in kept:

@@ -34,10 +34,11 @@ from mobody.errors import MobodyError
 from mobody.evaluate import VectorRollout
 from mobody.locks import exclusive_lock, open_append
 from mobody.offline_eval import FQEConfig, fqe_value
-from mobody.train.checkpoints import restore_newest, save, saved_timings
+from mobody.train.checkpoints import check_resumable, restore_newest, save, saved_timings
 from mobody.train.config import TrainConfig, from_dict, to_jsonable
-from mobody.train.datasets import describe_datasets, has_latent_model, run_datasets
+from mobody.train.datasets import check_batches, describe_datasets, has_latent_model, run_datasets
 from mobody.train.loggers import external_logger
+from mobody.train.owned import remove_owned
 from mobody.train.rundir import (
     FRESH_TIMINGS,
     RUN_LOCK,
@@ -47,6 +48,11 @@ from mobody.train.rundir import (
     read_run_config,
 )
 from mobody.versions import package_versions
+
+
+def out_of_memory(error: BaseException) -> bool:
+    """Whether `error` is the device (XLA) or the host running out of memory."""
+    return isinstance(error, MemoryError) or "RESOURCE_EXHAUSTED" in str(error)[:2000]
 
 
 class TrainingDiverged(MobodyError):
@@ -133,6 +139,7 @@ class Run:
         self.spec = Spec(first.obs_dim, first.act_dim, train_config.steps, self.task)
         self.datasets = datasets
         check_trainable(self.algo.artifacts(algo_config), datasets)  # e.g. too few rows for a holdout
+        check_batches(self.algo.draws(algo_config), datasets)
         if train_config.model_mse_transitions and not has_latent_model(self.algo, algo_config):
             raise MobodyError(
                 f"--model-mse-transitions: {algo_name} with this config has no latent dynamics model"
@@ -140,6 +147,9 @@ class Run:
             )
         self.artifact_progress = artifact_progress
         self.data_info = data_info or describe_datasets(datasets)
+        self.made_dir = False
+        """Whether mobody made the run directory for this run (`fresh_run_dir`): an out-of-memory
+        start removes it then."""
         self.checkpoints: ocp.CheckpointManager | None = None
         """Opened by `run`, after config.json: a directory without one holds nothing else of ours."""
 
@@ -170,7 +180,7 @@ class Run:
         for name, dataset in datasets.items():
             if dataset.checksum() != saved["data"].get(name, {}).get("checksum"):
                 raise MobodyError(f"{run_dir}: the {name} dataset changed since the run started (checksum)")
-        return cls(
+        run = cls(
             run_dir,
             saved["algo"],
             saved["task"],
@@ -180,6 +190,10 @@ class Run:
             data_info=saved["data"],
             artifact_progress=artifact_progress,
         )
+        # every file the run reads back, checked before any work (the lock, a compilation)
+        shapes = jax.eval_shape(lambda: run.algo.init(run.config, run.spec, run._keys()[0]))
+        check_resumable(run.run_dir, shapes)
+        return run
 
     def create(self) -> None:
         """Write the run directory's config.json (atomically) unless it is there: the run is then
@@ -220,9 +234,24 @@ class Run:
 
         `progress(step, total, evaluation)` after every chunk, and once before the first chunk of
         a resumed run, its evaluation marked `"resumed": True` (no training time has passed)."""
+        made = not self.run_dir.exists()
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        with exclusive_lock(self.run_dir / RUN_LOCK, f"run directory {self.run_dir}"):
-            return self._run(progress)
+        fresh = not (self.run_dir / "config.json").exists()
+        try:
+            with exclusive_lock(self.run_dir / RUN_LOCK, f"run directory {self.run_dir}"):
+                return self._run(progress)
+        except Exception as error:
+            if not out_of_memory(error):
+                raise
+            if fresh:  # nothing trained: what this run wrote goes, the directory with it if it made it
+                remove_owned(self.run_dir, keep=(RUN_LOCK,))
+                (self.run_dir / RUN_LOCK).unlink(missing_ok=True)
+                if made or self.made_dir:
+                    self.run_dir.rmdir()
+            raise MobodyError(
+                f"{self.algo_name} with these options does not fit in memory ({type(error).__name__});"
+                " use smaller batches or networks" + ("" if fresh else f"; the run in {self.run_dir} is kept")
+            ) from None
 
     def _run(self, progress: Callable[[int, int, dict], None] | None) -> RunResult:
         session = self._open()
