@@ -33,9 +33,43 @@ NON_NEGATIVE_FLOATS = ("weight", "coef", "penalty", "clip", "noise", "std", "ban
 """Float fields (by name ending) that may be 0 but not negative (loss weights, noise, clips)."""
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+FLOAT32_TINY = 1.1754943508222875e-38
+"""The largest and the smallest normal float32: every float a run computes with is one."""
+
+MAX_COUNT = 2**31 - 1
+"""The largest integer of any option: the device counts in int32."""
+
+MAX_STEPS = 10**9
+"""The most steps (`*steps`, `eval_every`) an option may ask for: more than any run can reach."""
+
+MAX_EPISODES = 10_000
+"""The most episodes of one evaluation (each one an environment at once)."""
+
+MAX_WIDTH = 65_536
+"""The largest size in a tuple of sizes (hidden layer widths)."""
+
+
+def number_problem(value) -> str | None:
+    """What any number of an option must be, whatever its name: an integer int32 holds, a float
+    finite and not rounded to 0 in float32 (what the device computes in)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int) and abs(value) > MAX_COUNT:
+        return f"must be at most {MAX_COUNT:,} (the device counts in int32)"
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "must be a finite number"
+        if abs(value) > FLOAT32_MAX:
+            return "is not finite in float32 (at most 3.4e38)"
+        if 0.0 < abs(value) < FLOAT32_TINY:
+            return "rounds to 0 in float32 (at least 1.2e-38 unless 0)"
+    return None
+
+
 def _float_problem(name: str, value: float) -> str | None:
-    if not math.isfinite(value):
-        return "must be a finite number"
+    if number_problem(value):
+        return number_problem(value)
     if name in ("discount", "tau") and not 0.0 < value <= 1.0:
         return "must be in (0, 1]"
     if name == "expectile" and not 0.0 < value < 1.0:
@@ -67,6 +101,12 @@ def check_seed(value: int, option: str = "--seed") -> int:
 
 
 def _int_problem(name: str, value: int) -> str | None:
+    if number_problem(value):
+        return number_problem(value)
+    if (name.endswith("steps") or name == "eval_every") and value > MAX_STEPS:
+        return f"must be at most {MAX_STEPS:,}"
+    if name.endswith("episodes") and value > MAX_EPISODES:
+        return f"must be at most {MAX_EPISODES:,}"
     if name.endswith("seed"):
         return seed_problem(value)
     if name.endswith(ZERO_ALLOWED_INTS):
@@ -90,10 +130,10 @@ def value_problem(name: str, value, kind: type | None = None) -> str | None:
         if not value:
             return "needs at least one value"
         for item in value:
-            if isinstance(item, int) and not isinstance(item, bool) and item < 1:
-                return f"has {item}: every size must be at least 1"
-            if isinstance(item, float) and (not math.isfinite(item) or item < 0.0):
-                return f"has {item}: every value must be finite and not negative"
+            if isinstance(item, int) and not isinstance(item, bool) and not 1 <= item <= MAX_WIDTH:
+                return f"has {item}: every size must be in [1, {MAX_WIDTH:,}]"
+            if isinstance(item, float) and (number_problem(item) or item < 0.0):
+                return f"has {item}: every value must be finite in float32 and not negative"
     return None
 
 

@@ -115,7 +115,7 @@ class Config(Checked):
     """Capacity of the FIFO model buffer."""
     dynamics: latent.Config = latent.Config()
     """The latent dynamics model (see docs/dynamics.md)."""
-    dynamics_variant: str = "mobody"
+    dynamics_variant: Literal[latent.VARIANTS] = "mobody"
     """mobody, no_cycle / no_cycle_paper (A3 as the code / the paper has it), encoder_2025 (the
     published code's encoder loss), target_only (A1), combined or pretrain_finetune (Table 3)."""
     dynamics_model: Literal["latent", "gaussian"] = "latent"

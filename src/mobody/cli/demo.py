@@ -56,6 +56,8 @@ class Demo:
         from mobody.envs import get_task
         from mobody.progress import phase_bars
 
+        if self.workers is not None and self.workers < 1:  # refused before any data is made
+            raise MobodyError(f"--workers must be at least 1, not {self.workers}")
         if self.steps < 1_000 or self.dynamics_epochs < 1:
             raise MobodyError("--steps must be at least 1,000 and --dynamics-epochs at least 1")
         baselines = list(dict.fromkeys(self.baselines))

@@ -55,6 +55,7 @@ class TrainOptions:
             raise MobodyError("--seeds names every seed: no --seed or --resume with it")
         from mobody.train import check_logger
 
+        self.refuse_other_algorithms()
         check_logger(self.settings_given().get("logger", "none"))
         if self.resume:
             ignored = self.options_given(besides=("resume", "data"))
@@ -130,6 +131,21 @@ class TrainOptions:
                 highlight=False,
             )
         return 0
+
+    def refuse_other_algorithms(self) -> None:
+        """Refuse an option of an algorithm other than `--algo`'s (it would be dropped)."""
+        given = []
+        for name, algo in ALGORITHMS.items():
+            config, default = getattr(self, name, None), algo.Config()
+            if name != self.algo and config is not None and config != default:
+                given += [
+                    f"--{name}.{field.name.replace('_', '-')}"
+                    for field in dataclasses.fields(config)
+                    if getattr(config, field.name) != getattr(default, field.name)
+                ]
+        if given:
+            which = f"--algo {self.algo}" if self.algo else "no --algo"
+            raise MobodyError(f"{', '.join(given)}: an option of another algorithm than {which}'s")
 
     def settings_given(self) -> dict:
         """The TrainConfig fields these options give (the rest are the preset's)."""

@@ -150,7 +150,7 @@ def variant_config(name: str, base: Config | None = None) -> Config:
         return dataclasses.replace(base, encoder_form="decay_2025")
     if name in ("target_only", "combined", "pretrain_finetune"):
         return dataclasses.replace(base, train_domains=name, single_action_encoder=True, cycle_loss=False)
-    raise ValueError(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
+    raise ConfigError(f"unknown dynamics variant {name!r}; choose from {', '.join(VARIANTS)}")
 
 
 @dataclasses.dataclass(frozen=True)
