@@ -193,6 +193,11 @@ class DataImport:
                 max_episode_steps=self.max_episode_steps,
                 clip_actions=self.clip_actions,
             )
+        if len(dataset) < MIN_IMPORT_ROWS:
+            raise MobodyError(
+                f"{self.file or self.minari}: {len(dataset)} transition(s); a dataset a run trains on"
+                f" needs at least {MIN_IMPORT_ROWS}"
+            )
         dataset.metadata["dataset_name"] = self.name
         with store.entry_lock(path):
             self._check_replaceable(path)
@@ -210,6 +215,11 @@ class DataImport:
             raise MobodyError(
                 f"{path} was not written by `mobody data import`; --force only replaces imports"
             )
+
+
+MIN_IMPORT_ROWS = 10
+"""The fewest transitions an import may hold (`mobody.train.datasets.MIN_DRAW_ROWS`: a run draws
+its batches from them)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -152,11 +152,26 @@ def check_identity(
         raise DatasetError(f"the file holds target data of {recorded_task}, not of {task.name}", source)
 
 
+MAX_VALUE = 1e6
+"""The largest magnitude a data value may have: no quantity of a simulated robot comes near, and
+beyond it the squares and sums training takes of a batch (variances, MSEs, normalisation) leave
+float32 (1e30 squared is inf)."""
+
+
 def _check_finite(name: str, array: np.ndarray, source: str | os.PathLike | None) -> None:
     finite = np.isfinite(array)
     if not finite.all():
         bad = np.flatnonzero(~finite.reshape(len(array), -1).all(axis=1))
         raise DatasetError(f"{name!r} has NaN or inf at row {bad[0]} ({len(bad)} such rows)", source)
+    huge = np.abs(array) > MAX_VALUE
+    if huge.any():
+        bad = np.flatnonzero(huge.reshape(len(array), -1).any(axis=1))
+        value = array.reshape(len(array), -1)[bad[0]][huge.reshape(len(array), -1)[bad[0]]][0]
+        raise DatasetError(
+            f"{name!r} has {float(value):.3g} at row {bad[0]} ({len(bad)} such rows): beyond {MAX_VALUE:.0e},"
+            " no robot's quantity, and squares of it leave float32",
+            source,
+        )
 
 
 def clip_action_rows(dataset: Dataset, source: str | os.PathLike | None = None) -> int:
