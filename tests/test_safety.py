@@ -398,7 +398,7 @@ def test_a_grid_never_overwrites_a_foreign_directory_at_a_cell(tmp_path, data_di
     foreign = ResultsDir(root).run_dir(cells[0])
     foreign.mkdir(parents=True)
     (foreign / "notes.txt").write_text("mine")
-    with pytest.raises(MobodyError, match="not a mobody run directory"):
+    with pytest.raises(MobodyError, match="not a mobody (run|results) directory"):
         run_grid(root, cells, options)
     assert (foreign / "notes.txt").read_text() == "mine"
 

@@ -55,6 +55,8 @@ def _other_layout(manager: ocp.CheckpointManager, step: int, state) -> bool:
         saved = {(leaf.name, tuple(leaf.shape)) for leaf in jax.tree.leaves(manager.item_metadata(step))}
     except Exception:  # noqa: BLE001
         return False
+    if not saved:  # no metadata read (damage): not a layout
+        return False
     flat = jax.tree_util.tree_flatten_with_path(flax.serialization.to_state_dict(state))[0]
     ours = {(".".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path), tuple(_shape(leaf)))
             for path, leaf in flat}  # fmt: skip
@@ -81,7 +83,11 @@ def check_resumable(run_dir: Path, template) -> None:
         raise MobodyError(f"{directory} is not a directory of checkpoints")
     if not directory.is_dir():
         return
-    manager = ocp.CheckpointManager(directory.absolute(), options=ocp.CheckpointManagerOptions(create=False))
+    manager = ocp.CheckpointManager(
+        directory.absolute(),
+        options=ocp.CheckpointManagerOptions(create=False),
+        item_handlers=ocp.StandardCheckpointHandler(),  # so that its metadata reads
+    )
     try:
         step = manager.latest_step()
         if step is not None and _other_layout(manager, step, template):
