@@ -55,7 +55,8 @@ class TrainOptions:
             raise MobodyError("--seeds names every seed: no --seed or --resume with it")
         from mobody.train import check_logger
 
-        self.refuse_other_algorithms()
+        if not self.resume and self.algo is not None:  # --resume refuses every option it would ignore
+            self.refuse_other_algorithms()
         check_logger(self.settings_given().get("logger", "none"))
         if self.resume:
             ignored = self.options_given(besides=("resume", "data"))
@@ -144,8 +145,7 @@ class TrainOptions:
                     if getattr(config, field.name) != getattr(default, field.name)
                 ]
         if given:
-            which = f"--algo {self.algo}" if self.algo else "no --algo"
-            raise MobodyError(f"{', '.join(given)}: an option of another algorithm than {which}'s")
+            raise MobodyError(f"{', '.join(given)}: an option of another algorithm than --algo {self.algo}'s")
 
     def settings_given(self) -> dict:
         """The TrainConfig fields these options give (the rest are the preset's)."""
