@@ -11,6 +11,10 @@ Scenarios (all on smoke data in a private store under --work, so a user's store 
 - grid:       a 2-cell `mobody bench run` driver killed with SIGKILL at a random moment; its cells
               must die with it (no orphan `mobody train`), then the same command is rerun.
 - two-drivers: two `bench run` on one results directory at once: one refused, one finishes.
+- overwrite:  `mobody train` killed at a random moment, then a user's file put in a random
+              directory of the run (at any depth: inside a checkpoint too) and its `.lock` made a
+              symlink to a user's file: `--overwrite` must be refused in one line with both files
+              untouched; with them gone, `--overwrite` must train a run identical to the reference.
 - dynamics:   `mobody dynamics train` (smoke, 40 epochs) killed with SIGKILL at a random moment
               after its first epoch checkpoint (`<model>.partial`), then the same command again:
               the model file must hold the parameters and info of an uninterrupted training.
@@ -123,6 +127,40 @@ def killed_run(index: int, work: Path, env: dict, rng: random.Random, reference_
     return kills, outcome(run_dir)
 
 
+def killed_overwrite(index: int, work: Path, env: dict, rng: random.Random, reference_wall: float):
+    """(kills, refused with the user's files untouched, the outcome of the `--overwrite` after)."""
+    run_dir = work / "runs" / f"overwrite-{index}"
+    log = work / "logs" / f"{run_dir.name}.log"
+    fresh = mobody("train", "--algo", "td3bc", *TRAIN, "--out", str(run_dir))
+    process = start(fresh, env, log)
+    time.sleep(rng.uniform(0.5, reference_wall))
+    killed = process.poll() is None
+    if killed:
+        process.send_signal(signal.SIGKILL)
+    process.wait()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    places = sorted(p for p in run_dir.rglob("*") if p.is_dir() and not p.is_symlink()) + [run_dir]
+    mine = rng.choice(places) / "user-notes.txt"
+    mine.write_text("a user's file\n")
+    victim = work / f"victim-{index}.txt"
+    victim.write_text("a user's file a link points to\n")
+    (run_dir / ".lock").unlink(missing_ok=True)
+    (run_dir / ".lock").symlink_to(victim)
+    with open(log, "ab") as out:
+        refused = subprocess.run([*fresh, "--overwrite"], env=env, stdout=out, stderr=subprocess.PIPE)
+        out.write(refused.stderr)
+    lines = [line for line in refused.stderr.decode(errors="replace").splitlines() if line.strip()]
+    kept = mine.read_text() == "a user's file\n" and victim.read_text() == "a user's file a link points to\n"
+    safe = refused.returncode == 2 and len(lines) == 1 and kept
+    print(
+        f"overwrite {index}: user's file at {mine.relative_to(run_dir)}, refused cleanly {safe}", flush=True
+    )
+    mine.unlink()
+    (run_dir / ".lock").unlink()
+    run([*fresh, "--overwrite"], env, log)
+    return int(killed), safe, outcome(run_dir)
+
+
 def dynamics_outcome(store: Path) -> tuple | None:
     """(info without timings, parameter arrays) of the one finished model in `store`, or None."""
     import flax.serialization
@@ -204,7 +242,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--scenarios",
-        default="run,truncate,dynamics,grid,two-drivers",
+        default="run,truncate,overwrite,dynamics,grid,two-drivers",
         help="comma-separated subset to run",
     )
     args = parser.parse_args()
@@ -250,6 +288,17 @@ def main() -> int:
         )
         rows.append(
             (name, count, kills, same, f"fell back past a damaged checkpoint {fallbacks}x" if damage else "-")
+        )
+
+    if "overwrite" in scenarios:
+        count = max(1, args.kills // 4)
+        same = kills = safe = 0
+        for i in range(count):
+            k, refused, result = killed_overwrite(i, work, env, rng, run_wall)
+            kills, safe = kills + k, safe + refused
+            same += refused and result == reference
+        rows.append(
+            ("overwrite after a kill, a user's file inside", count, kills, same, f"refused cleanly {safe}x")
         )
 
     if "dynamics" in scenarios:
