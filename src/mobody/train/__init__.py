@@ -11,6 +11,7 @@ Modules, each with one job:
 - `config`: `TrainConfig`, the `--preset`s, configs to and from JSON;
 - `datasets`: which rows a run trains on, what config.json records of them;
 - `rundir`: the run directory's files, reading them back, `fresh_run_dir`;
+- `owned`: what in a run directory mobody wrote, checked at every depth (`survey`, `remove_owned`);
 - `loggers`: TensorBoard / W&B;
 - `run`: `Run`, one run from start or checkpoint to `result.json`;
 - `group`: `SeedGroup`, runs that differ in their seed as one vmapped program.
