@@ -385,3 +385,22 @@ def test_data_values_beyond_what_training_can_square_are_refused():
         getattr(bad, field).reshape(-1)[7] = np.float32(value)
         with pytest.raises(DatasetError, match=field):
             validate(bad, TASK)
+
+
+def test_a_configuration_that_cannot_fit_in_memory_is_refused_before_anything_is_written(tmp_path):
+    from mobody.algos import td3bc
+    from mobody.algos.base import Spec
+    from mobody.train import Run, TrainConfig
+    from mobody.train.memory import available_bytes, check_fits, lower_bound_bytes
+
+    spec = Spec(11, 3, 10, TASK)
+    small, huge = td3bc.Config(), td3bc.Config(hidden_dims=(60_000, 60_000))
+    assert lower_bound_bytes(td3bc, huge, spec) > 100 * lower_bound_bytes(td3bc, small, spec)
+    check_fits(td3bc, small, spec, "td3bc")
+    if lower_bound_bytes(td3bc, huge, spec) <= (available_bytes() or 0):
+        pytest.skip("a device with more than 160 GiB")
+    data = {"source": synthetic(400, 0), "target": synthetic(100, 1)}
+    train = TrainConfig(steps=10, eval_every=10, eval_episodes=1, final_eval_episodes=1)
+    with pytest.raises(MobodyError, match="GiB"):
+        Run(tmp_path / "run", "td3bc", TASK, huge, train, data)
+    assert not (tmp_path / "run").exists()

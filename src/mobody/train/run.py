@@ -38,6 +38,7 @@ from mobody.train.checkpoints import check_resumable, restore_newest, save, save
 from mobody.train.config import TrainConfig, from_dict, to_jsonable
 from mobody.train.datasets import check_batches, describe_datasets, has_latent_model, run_datasets
 from mobody.train.loggers import external_logger
+from mobody.train.memory import check_fits
 from mobody.train.owned import remove_owned
 from mobody.train.rundir import (
     FRESH_TIMINGS,
@@ -140,6 +141,7 @@ class Run:
         self.datasets = datasets
         check_trainable(self.algo.artifacts(algo_config), datasets)  # e.g. too few rows for a holdout
         check_batches(self.algo.draws(algo_config), datasets)
+        check_fits(self.algo, algo_config, self.spec, algo_name)  # refused before anything is written
         if train_config.model_mse_transitions and not has_latent_model(self.algo, algo_config):
             raise MobodyError(
                 f"--model-mse-transitions: {algo_name} with this config has no latent dynamics model"
