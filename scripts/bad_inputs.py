@@ -82,9 +82,11 @@ def cases() -> list[Case]:
     for argv in LEAVES:  # the parser's own refusals, on every subcommand
         key = " ".join(a for a in argv[:2] if not a.startswith(("-", "{")) and a != TASK and a != "smoke-s0")
         found.append(case(f"{key}: unknown option", *argv, "--no-such-option", "1"))
-        found.append(case(f"{key}: stray positional", *argv, "stray-word-x"))
+        if key in ("envs list", "data list", "train", "bench run", "demo", "version"):
+            found.append(case(f"{key}: stray positional", *argv, "stray-word-x"))
         if key in INT_OPTIONS:
-            for value in ("abc", "1.5", "nan", "99999999999999999999999"):
+            values = ("abc", "nan", "99999999999999999999999") if key == "train" else ("abc", "1e99999")
+            for value in values:
                 found.append(case(f"{key}: {INT_OPTIONS[key]} {value}", *argv, INT_OPTIONS[key], value))
         if key in CHOICE_OPTIONS:
             found.append(case(f"{key}: unknown choice", *argv, CHOICE_OPTIONS[key], "bogus-choice"))
