@@ -151,8 +151,10 @@ def check_numbers(value, where: str = "") -> None:
     in). The configs' own rules (`mobody.checks`) say the rest."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         for field in dataclasses.fields(value):
-            name = f"{where}{field.name}"
-            check_numbers(getattr(value, field.name), f"{name}.")
+            inner = getattr(value, field.name)
+            # a subcommand (a group's `command`) adds no name to its options; a nested config does
+            prefix = where if field.name == "command" else f"{where}{field.name}."
+            check_numbers(inner, prefix)
     elif isinstance(value, tuple):
         for item in value:
             check_numbers(item, where)
