@@ -176,8 +176,10 @@ def test_train_cli_errors(tmp_path, monkeypatch, capsys):
     assert main(["train", "--algo", "td3bc", "--task", "hopper-gravity-9", "--preset", "smoke"]) == 2
     err = capsys.readouterr().err
     assert err.count("mobody: error:") == 3
-    with pytest.raises(SystemExit):  # tyro refuses an unknown algorithm with its own message
-        main(["train", "--algo", "nosuchalgo", "--task", TASK])
+    # the parser's refusal of an unknown algorithm: one line that lists the valid ones
+    assert main(["train", "--algo", "nosuchalgo", "--task", TASK]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "nosuchalgo" in lines[0] and all(name in lines[0] for name in ALGORITHMS)
 
 
 class CountingAlgo:
