@@ -310,6 +310,9 @@ def test_a_parser_box_becomes_one_line():
         (["train", "--algo", "td3bc", "--task", TASK, "--iql.actor-lr", "0.1"], "--iql.actor-lr"),
         (["train", "--algo", "td3bc", "--task", TASK, "--mobody.dynamics.max-epochs", "3"], "--mobody"),
         (["demo", "--workers", "0"], "--workers"),
+        (["data", "make", TASK, "--preset", "smoke", "--source-size", "5000000000"], "--source-size"),
+        (["bench", "speed", "--algo", "td3bc", "--steps", "99999999999"], "--steps"),
+        (["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--sweep", "td3bc.bc-weight=1,,2"], "empty"),
     ],
 )
 def test_every_refusal_is_one_line_exit_2_and_writes_nothing(argv, said, tmp_path, monkeypatch, capsys):
