@@ -147,7 +147,7 @@ def parser_message(text: str) -> str:
 
 def check_numbers(value, where: str = "") -> None:
     """Refuse a number of the parsed command (nested options included) that its use cannot hold:
-    an integer beyond int64 or a float that is not finite in float32 (what the device computes
+    an integer beyond int32 or a float that is not finite in float32 (what the device computes
     in). The configs' own rules (`mobody.checks`) say the rest."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         for field in dataclasses.fields(value):
