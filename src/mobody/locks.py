@@ -69,6 +69,23 @@ def open_append(path: str | os.PathLike, binary: bool = False):
     return os.fdopen(fd, "ab" if binary else "a")
 
 
+def check_lock(lock_path: str | os.PathLike) -> None:
+    """Refuse, before any work, a lock path `_open` would refuse (a link, a hard link, not a lock);
+    reads only."""
+    path = Path(lock_path)
+    if path.is_symlink():
+        raise MobodyError(f"{path} is a symbolic link; mobody never writes through one")
+    if not path.exists():
+        return
+    info = path.stat()
+    if not stat.S_ISREG(info.st_mode) or info.st_nlink != 1:
+        what = "a hard link of another file" if stat.S_ISREG(info.st_mode) else "not a regular file"
+        raise MobodyError(f"{path} is {what}; mobody writes only its own regular files")
+    with open(path, "rb") as handle:
+        if info.st_size > 64 or not _LOCK_CONTENT.fullmatch(handle.read(256)):
+            raise MobodyError(f"{path} is not a mobody lock file (it holds other content); move it away")
+
+
 def _open(lock_path: Path):
     lock_path.parent.mkdir(parents=True, exist_ok=True)
     fd = open_no_follow(lock_path, os.O_RDWR | os.O_CREAT)

@@ -126,6 +126,24 @@ def prepare(
     return names, datasets_of
 
 
+def precheck(cell: Cell, config, train) -> None:
+    """Refuse a cell whose configs cannot run whatever its data: too few target rows to draw a
+    batch from, or a state and batch beyond the device's memory."""
+    from mobody.algos.base import Spec
+    from mobody.envs import get_task
+    from mobody.train.datasets import MIN_DRAW_ROWS
+    from mobody.train.memory import check_fits
+
+    if train.target_rows is not None and train.target_rows < MIN_DRAW_ROWS:
+        raise MobodyError(
+            f"--target-rows {train.target_rows}: a run draws its batches from at least {MIN_DRAW_ROWS}"
+        )
+    robot = get_task(cell.task).robot_spec
+    check_fits(
+        ALGORITHMS[cell.algo], config, Spec(robot.obs_dim, robot.act_dim, train.steps, cell.task), cell.algo
+    )
+
+
 def run_grid(
     root: str | os.PathLike,
     cells: list[Cell],
@@ -168,20 +186,26 @@ def run_grid(
     pending = [cell for cell in cells if states[cell] != "done"]
     if not pending:
         return [outcomes[c] for c in cells]
+    for cell in pending:  # what the configs alone refuse, before any data is built
+        precheck(cell, config_of(cell), train_config(cell, options, config_of(cell)))
     data_names, datasets = prepare(pending, config_of, options, console)
+    data_info = {}  # checksums hash every row: once per task (and target cut), not per cell
+    fresh = {}
+    for cell in (c for c in pending if states[c] == "fresh"):  # every run checked before any is written
+        config = config_of(cell)
+        train = train_config(cell, options, config)
+        rows = run_datasets(datasets[cell.task], train)
+        if (cell.task, cell.target_rows) not in data_info:
+            data_info[(cell.task, cell.target_rows)] = describe_datasets(rows)
+        info = data_info[(cell.task, cell.target_rows)]
+        fresh[cell] = Run(results.run_dir(cell), cell.algo, cell.task, config, train, rows, info)
     with results.lock():
         results.check_options(options)  # again, now that no other driver can write it
         results.write_options(options)
-        data_info = {}  # checksums hash every row: once per task (and target cut), not per cell
-        for cell in (c for c in pending if results.state(c) == "fresh"):
-            config = config_of(cell)
-            train = train_config(cell, options, config)
-            rows = run_datasets(datasets[cell.task], train)
-            if (cell.task, cell.target_rows) not in data_info:
-                data_info[(cell.task, cell.target_rows)] = describe_datasets(rows)
-            run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
-            info = data_info[(cell.task, cell.target_rows)]
-            Run(run_dir, cell.algo, cell.task, config, train, rows, info).create()
+        for cell, run in fresh.items():
+            if results.state(cell) == "fresh":
+                fresh_run_dir(results.run_dir(cell), overwrite=True)
+                run.create()
         jobs = {
             group: (
                 train_command([results.run_dir(c) for c in group], data_names[group[0].task]),

@@ -90,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
 def parse(argv: list[str]):
     """The command `argv` names, parsed by tyro; any refusal of the parser's (its boxed message)
     is a one-line MobodyError, and so is a value a config refuses while tyro builds it."""
+    refuse_repeats(argv)
     captured = io.StringIO()
     wide = not any(arg in ("-h", "--help") for arg in argv)  # help keeps the terminal's width
     columns = os.environ.get("COLUMNS")
@@ -115,6 +116,22 @@ def parse(argv: list[str]):
             os.environ.pop("COLUMNS") if columns is None else os.environ.__setitem__("COLUMNS", columns)
     sys.stderr.write(captured.getvalue())  # what the parser said without refusing (warnings)
     return parsed
+
+
+def refuse_repeats(argv: list[str]) -> None:
+    """Refuse an option given twice (`--x 1 --x 2`, `--flag --no-flag`): the parser would keep
+    the last one and silently drop the other."""
+    seen = set()
+    for arg in argv:
+        if arg == "--":
+            break
+        if not arg.startswith("--") or arg in ("--help",):
+            continue
+        name = arg.partition("=")[0]
+        base = name.replace("--no-", "--", 1) if name.startswith("--no-") else name
+        if base in seen:
+            raise MobodyError(f"{name} given twice (or with its --no- form): give each option once")
+        seen.add(base)
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")

@@ -58,6 +58,11 @@ class Demo:
 
         if self.workers is not None and self.workers < 1:  # refused before any data is made
             raise MobodyError(f"--workers must be at least 1, not {self.workers}")
+        from pathlib import Path
+
+        from mobody.bench.results import check_results_dir
+
+        check_results_dir(Path(self.out))
         if self.steps < 1_000 or self.dynamics_epochs < 1:
             raise MobodyError("--steps must be at least 1,000 and --dynamics-epochs at least 1")
         baselines = list(dict.fromkeys(self.baselines))

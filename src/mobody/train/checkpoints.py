@@ -71,8 +71,10 @@ def check_resumable(run_dir: Path, template) -> None:
     """Before a resumed run does any work (the lock, a compilation): its metrics.jsonl reads (a
     damaged line is named), `checkpoints/` is a directory, and its newest checkpoint is not of
     another state layout (`template`: the state's shapes, e.g. from `jax.eval_shape`)."""
-    from mobody.train.rundir import read_metrics
+    from mobody.locks import check_lock
+    from mobody.train.rundir import RUN_LOCK, read_metrics
 
+    check_lock(run_dir / RUN_LOCK)
     metrics = run_dir / "metrics.jsonl"
     if metrics.is_symlink() or (metrics.exists() and not metrics.is_file()):
         raise MobodyError(f"{metrics} is not a regular file")

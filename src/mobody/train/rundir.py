@@ -17,7 +17,7 @@ from pathlib import Path
 from mobody.algos.registry import ALGORITHMS
 from mobody.data.store import read_json_object
 from mobody.errors import MobodyError
-from mobody.locks import exclusive_lock
+from mobody.locks import check_lock, exclusive_lock
 from mobody.train.owned import remove_owned, survey
 
 log = logging.getLogger(__name__)
@@ -134,6 +134,7 @@ def check_run_dir(path: Path, overwrite: bool) -> bool:
             raise MobodyError(
                 f"{path} cannot be made: {parent} is not a writable directory ({error.strerror})"
             ) from None
+    check_lock(path / RUN_LOCK)  # the lock a run takes: never a link or a user's file
     if path.exists() and any(entry.name != RUN_LOCK for entry in path.iterdir()):
         foreign = _foreign_entries(path)
         if foreign or not _is_run_config(path / "config.json"):
