@@ -84,6 +84,22 @@ class Outcome:
     wall_seconds: float = 0.0
 
 
+def headed(reporter, task: str, console):
+    """`reporter`, saying "datasets for TASK" before its first report: data found in the store
+    prints nothing (a refusal that follows stays one line)."""
+    if reporter is None:
+        return None
+    said = []
+
+    def report(*args) -> None:
+        if not said:
+            said.append(True)
+            console.print(f"datasets for {task}", highlight=False)
+        reporter(*args)
+
+    return report
+
+
 def prepare(
     cells: list[Cell], config_of, options: GridOptions, console=None
 ) -> tuple[dict[str, str], dict[str, dict]]:
@@ -99,10 +115,9 @@ def prepare(
     names, datasets_of = {}, {}
     done: set[Path] = set()
     for task in dict.fromkeys(c.task for c in cells):
-        if console is not None:
-            console.print(f"datasets for {task}", highlight=False)
         bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
         with bars as reporter:
+            reporter = headed(reporter, task, console)
             datasets = training_pair(task, options.data_preset, name=options.data, reporter=reporter)
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
