@@ -4,6 +4,7 @@ no traceback, nothing written. A spread of cases in CI; every case with `-m slow
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "bad_inputs.py"
 def sweep():
     spec = importlib.util.spec_from_file_location("bad_inputs", SCRIPT)
     module = importlib.util.module_from_spec(spec)
+    sys.modules["bad_inputs"] = module  # its dataclasses look their module up
     spec.loader.exec_module(module)
     return module
 
