@@ -299,26 +299,30 @@ def _hdf5(path: Path, n: int = 30, obs_dim: int = 11, act: float = 1.0, obs=None
         f["terminals"], f["timeouts"] = np.zeros(n, bool), timeouts
 
 
-def prepare(work: Path, env: dict) -> Path:
-    """The store (smoke data of TASK) and the fixtures, made once under `work`; the fixtures' path."""
+def prepare(work: Path, env: dict, light: bool = False) -> Path:
+    """The store (smoke data of TASK) and the fixtures, made once under `work`; the fixtures' path.
+    `light`: the files alone (no data, no run: for the cases that need neither)."""
     import numpy as np
 
     fx = work / "fixtures"
-    if (fx / ".ready").exists():
+    if (fx / ".ready").exists() or (light and (fx / ".light").exists()):
         return fx
     shutil.rmtree(fx, ignore_errors=True)
     fx.mkdir(parents=True)
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env, "check": True}
-    subprocess.run([sys.executable, "-m", "mobody.cli", "data", "make", TASK, "--preset", "smoke"], **quiet)
-    run = fx / "run"
-    train = [*TRAIN, "--steps", "20", "--eval-every", "10", "--out", str(run)]
-    subprocess.run([sys.executable, "-m", "mobody.cli", *train], **quiet)
     (fx / "afile").write_text("a user's file\n")
     (fx / "text.txt").write_text("not a dataset\n")
     (fx / "victim.txt").write_text("a user's file that a link points to\n")
     (fx / "user").mkdir()
     (fx / "user" / "notes.txt").write_text("mine\n")
     (fx / "dangling").symlink_to(fx / "no-such-target")
+    if light:
+        (fx / ".light").write_text("")
+        return fx
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "env": env, "check": True}
+    subprocess.run([sys.executable, "-m", "mobody.cli", "data", "make", TASK, "--preset", "smoke"], **quiet)
+    run = fx / "run"
+    train = [*TRAIN, "--steps", "20", "--eval-every", "10", "--out", str(run)]
+    subprocess.run([sys.executable, "-m", "mobody.cli", *train], **quiet)
     step = sorted((run / "checkpoints").iterdir())[0].name
 
     def copy(name: str) -> Path:
@@ -424,13 +428,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="cases at once")
     parser.add_argument("--match", default="", help="only the cases whose name holds this")
     parser.add_argument("--json", type=Path, help="write every case's outcome here")
+    parser.add_argument("--light", action="store_true", help="no data or run fixtures (cases needing neither)")
     args = parser.parse_args(argv)
     work = args.work.absolute()
     (work / "cases").mkdir(parents=True, exist_ok=True)
     store = work / "store"
     env = dict(os.environ, MOBODY_DATA=str(store), MOBODY_COMPILE_CACHE="off", COLUMNS="80")
     env.pop("MOBODY_PARENT_PID", None)
-    fx = prepare(work, env)
+    fx = prepare(work, env, args.light)
     chosen = [c for c in cases() if args.match in c.name]
     if args.sample:
         chosen = sorted(

@@ -33,14 +33,15 @@ def test_the_sweep_has_150_cases_over_every_subcommand():
 
 def test_a_sample_of_bad_inputs_is_refused_cleanly(tmp_path, capsys):
     module = sweep()
-    names = [
+    names = [  # cases that need no data or run fixture (`--light`): CI stays fast
         "train: --out a user's directory",
-        "train: --resume a damaged metrics line",
         "bench run: empty sweep item",
         "train: unknown choice",
+        "data list: MOBODY_DATA a regular file",
     ]
     for name in names:
-        assert module.main(["--work", str(tmp_path), "--match", name]) == 0, capsys.readouterr().out
+        argv = ["--work", str(tmp_path), "--light", "--match", name]
+        assert module.main(argv) == 0, capsys.readouterr().out
     assert "0 tracebacks" in capsys.readouterr().out
 
 
