@@ -28,7 +28,7 @@ from mobody.bench.grid import Cell
 from mobody.bench.results import build_record
 from mobody.bench.watch import score_text, watch
 from mobody.errors import MobodyError
-from mobody.locks import PARENT_ENV, wait_for_release
+from mobody.locks import PARENT_ENV, open_append, wait_for_release
 
 _RUNNING: set[subprocess.Popen] = set()
 """The cells' `mobody train` processes this process is waiting on (stopped on Ctrl-C)."""
@@ -143,10 +143,10 @@ def execute(
     for path in logs:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
     for pointer in logs[1:]:
-        with open(pointer, "ab") as log:
+        with open_append(pointer, binary=True) as log:
             log.write(f"$ {' '.join(command)}\n(one seed group: the output is in {log_path})\n".encode())
     env = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="120") | (env_extra or {})
-    with open(log_path, "ab") as log:
+    with open_append(log_path, binary=True) as log:
         log.write(f"$ {' '.join(command)}\n".encode())
         if env_extra:
             log.write(

@@ -52,7 +52,7 @@ from mobody.bench.options import (
     model_seeded,
     train_config,
 )
-from mobody.bench.results import ResultsDir
+from mobody.bench.results import ResultsDir, check_results_dir
 from mobody.bench.settings import parse_settings
 from mobody.bench.watch import cell_progress
 from mobody.errors import MobodyError
@@ -87,6 +87,22 @@ class Outcome:
     wall_seconds: float = 0.0
 
 
+def headed(reporter, task: str, console):
+    """`reporter`, saying "datasets for TASK" before its first report: data found in the store
+    prints nothing (a refusal that follows stays one line)."""
+    if reporter is None:
+        return None
+    said = []
+
+    def report(*args) -> None:
+        if not said:
+            said.append(True)
+            console.print(f"datasets for {task}", highlight=False)
+        reporter(*args)
+
+    return report
+
+
 def prepare(
     cells: list[Cell], config_of, options: GridOptions, console=None
 ) -> tuple[dict[str, str], dict[str, dict]]:
@@ -102,10 +118,9 @@ def prepare(
     names, datasets_of = {}, {}
     done: set[Path] = set()
     for task in dict.fromkeys(c.task for c in cells):
-        if console is not None:
-            console.print(f"datasets for {task}", highlight=False)
         bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
         with bars as reporter:
+            reporter = headed(reporter, task, console)
             datasets = training_pair(task, options.data_preset, name=options.data, reporter=reporter)
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
@@ -127,6 +142,24 @@ def prepare(
                 obtain(artifact, rows, progress, path=path)
                 done.add(path)
     return names, datasets_of
+
+
+def precheck(cell: Cell, config, train) -> None:
+    """Refuse a cell whose configs cannot run whatever its data: too few target rows to draw a
+    batch from, or a state and batch beyond the device's memory."""
+    from mobody.algos.base import Spec
+    from mobody.envs import get_task
+    from mobody.train.datasets import MIN_DRAW_ROWS
+    from mobody.train.memory import check_fits
+
+    if train.target_rows is not None and train.target_rows < MIN_DRAW_ROWS:
+        raise MobodyError(
+            f"--target-rows {train.target_rows}: a run draws its batches from at least {MIN_DRAW_ROWS}"
+        )
+    robot = get_task(cell.task).robot_spec
+    check_fits(
+        ALGORITHMS[cell.algo], config, Spec(robot.obs_dim, robot.act_dim, train.steps, cell.task), cell.algo
+    )
 
 
 def run_grid(
@@ -164,8 +197,9 @@ def run_grid(
         gpu_slots = GpuSlots(visible_gpus(), gpus_per_cell).size  # no GPU here: refused now
     if len(set(cells)) != len(cells):
         raise MobodyError("the grid names a cell twice")
-    if Path(root).exists() and not Path(root).is_dir():
-        raise MobodyError(f"{root} is a file, not a results directory: choose another --out")
+    if workers is not None and workers < 1:
+        raise MobodyError(f"--workers must be at least 1, not {workers}")
+    check_results_dir(Path(root))
     config_of = configs_of(cells, options)
     results = ResultsDir(root)
     results.check_options(options)
@@ -177,20 +211,26 @@ def run_grid(
     pending = [cell for cell in cells if states[cell] != "done"]
     if not pending:
         return [outcomes[c] for c in cells]
+    for cell in pending:  # what the configs alone refuse, before any data is built
+        precheck(cell, config_of(cell), train_config(cell, options, config_of(cell)))
     data_names, datasets = prepare(pending, config_of, options, console)
+    data_info = {}  # checksums hash every row: once per task (and target cut), not per cell
+    fresh = {}
+    for cell in (c for c in pending if states[c] == "fresh"):  # every run checked before any is written
+        config = config_of(cell)
+        train = train_config(cell, options, config)
+        rows = run_datasets(datasets[cell.task], train)
+        if (cell.task, cell.target_rows) not in data_info:
+            data_info[(cell.task, cell.target_rows)] = describe_datasets(rows)
+        info = data_info[(cell.task, cell.target_rows)]
+        fresh[cell] = Run(results.run_dir(cell), cell.algo, cell.task, config, train, rows, info)
     with results.lock():
         results.check_options(options)  # again, now that no other driver can write it
         results.write_options(options)
-        data_info = {}  # checksums hash every row: once per task (and target cut), not per cell
-        for cell in (c for c in pending if results.state(c) == "fresh"):
-            config = config_of(cell)
-            train = train_config(cell, options, config)
-            rows = run_datasets(datasets[cell.task], train)
-            if (cell.task, cell.target_rows) not in data_info:
-                data_info[(cell.task, cell.target_rows)] = describe_datasets(rows)
-            run_dir = fresh_run_dir(results.run_dir(cell), overwrite=True)
-            info = data_info[(cell.task, cell.target_rows)]
-            Run(run_dir, cell.algo, cell.task, config, train, rows, info).create()
+        for cell, run in fresh.items():
+            if results.state(cell) == "fresh":
+                fresh_run_dir(results.run_dir(cell), overwrite=True)
+                run.create()
         jobs = {
             group: (
                 train_command([results.run_dir(c) for c in group], data_names[group[0].task]),

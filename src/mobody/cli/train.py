@@ -55,6 +55,8 @@ class TrainOptions:
             raise MobodyError("--seeds names every seed: no --seed or --resume with it")
         from mobody.train import check_logger
 
+        if not self.resume and self.algo is not None:  # --resume refuses every option it would ignore
+            self.refuse_other_algorithms()
         check_logger(self.settings_given().get("logger", "none"))
         if self.resume:
             ignored = self.options_given(besides=("resume", "data"))
@@ -131,6 +133,20 @@ class TrainOptions:
             )
         return 0
 
+    def refuse_other_algorithms(self) -> None:
+        """Refuse an option of an algorithm other than `--algo`'s (it would be dropped)."""
+        given = []
+        for name, algo in ALGORITHMS.items():
+            config, default = getattr(self, name, None), algo.Config()
+            if name != self.algo and config is not None and config != default:
+                given += [
+                    f"--{name}.{field.name.replace('_', '-')}"
+                    for field in dataclasses.fields(config)
+                    if getattr(config, field.name) != getattr(default, field.name)
+                ]
+        if given:
+            raise MobodyError(f"{', '.join(given)}: an option of another algorithm than --algo {self.algo}'s")
+
     def settings_given(self) -> dict:
         """The TrainConfig fields these options give (the rest are the preset's)."""
         from mobody.train import TrainConfig
@@ -183,7 +199,9 @@ class TrainOptions:
     def claim(self, run):
         from mobody.train import fresh_run_dir
 
+        made = not Path(run.run_dir).exists()
         fresh_run_dir(run.run_dir, self.overwrite)
+        run.made_dir = made
         return run
 
     def new_run(self, loaded: dict | None = None):
