@@ -107,23 +107,9 @@ def plot_levels(results: Results, out: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     shifts = sorted({s for s, _ in sums}, key=lambda s: s != "gravity")
-    fig, axes = plt.subplots(1, len(shifts), figsize=(5 * len(shifts), 3.2), squeeze=False)
-    algos = results.algos
-    width = 0.8 / len(algos)
-    for ax, shift in zip(axes[0], shifts, strict=True):
-        levels = [lv for s, lv in sums if s == shift]
-        for j, algo in enumerate(algos):
-            heights = [sums[(shift, lv)].get(algo, 0.0) for lv in levels]
-            ax.bar(np.arange(len(levels)) + j * width, heights, width, label=display_name(algo))
-        ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
-        ax.set_title(f"{shift} shift")
-        ax.set_xlabel("shift level")
-        ax.set_ylabel("sum of normalized scores")
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
+    fig = _grouped_bars(sums, shifts, results.algos, lambda v: v, "{} shift")
     return _save(fig, out / "levels")
 
 
@@ -137,24 +123,35 @@ def plot_figure3(records: list[dict], out: Path, metric: str = "final") -> list[
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     groups = [g for g in GROUPS if any(key[0] == g for key in sums)]
-    fig, axes = plt.subplots(1, len(groups), figsize=(5 * len(groups), 3.2), squeeze=False)
     algos = sorted({a for values in sums.values() for a in values}, key=_algo_order)
+    fig = _grouped_bars(sums, groups, algos, lambda v: v[0], "{} tasks")
+    return _save(fig, out / "figure3")
+
+
+def _grouped_bars(sums: dict, panels: list, algos: list, height, title: str):
+    """One panel per first key of `sums` ((panel, level) -> {algo: value}), a bar per algorithm
+    and level; `height(value)` is the bar."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.2), squeeze=False)
     width = 0.8 / len(algos)
-    for ax, group in zip(axes[0], groups, strict=True):
-        levels = [lv for g, lv in sums if g == group]
+    for ax, panel in zip(axes[0], panels, strict=True):
+        levels = [lv for key, lv in sums if key == panel]
         for j, algo in enumerate(algos):
-            heights = [sums[(group, lv)].get(algo, (0.0, None))[0] for lv in levels]
+            heights = [height(sums[(panel, lv)][algo]) if algo in sums[(panel, lv)] else 0.0 for lv in levels]
             ax.bar(np.arange(len(levels)) + j * width, heights, width, label=display_name(algo))
         ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
-        ax.set_title(f"{group} tasks")
+        ax.set_title(title.format(panel))
         ax.set_xlabel("shift level")
         ax.set_ylabel("sum of normalized scores")
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
-    return _save(fig, out / "figure3")
+    return fig
 
 
 def _save(fig, stem: Path) -> list[Path]:
