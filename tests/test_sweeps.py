@@ -211,6 +211,17 @@ def test_the_beyond_paper_report_has_a_column_per_method():
     assert table.header == ["task", "IQL", "DARA", "IGDF", "OTDF", "LoDADA", "MOBODY"]
     assert table.rows[0][3:6] == ["20.00 (1 seed)", "30.00 (1 seed)", "40.00 (1 seed)"]
     assert "paper" not in table.rows[0][3] and "beyond-paper" in table.note
+    # the title is the description's headline, never cut mid-word
+    assert table.title.endswith("beside the newer IGDF, OTDF and LoDADA")
+
+
+def test_a_long_title_is_cut_at_a_word_boundary():
+    from mobody.bench.experiment_tables import headline
+
+    assert headline("short (a note)") == "short"
+    long = "word " * 40
+    cut = headline(long, limit=23)
+    assert cut == "word word word word …" and len(cut) <= 23 + 2
 
 
 def test_an_experiment_grid_refuses_other_tasks_and_sweeps_of_what_a_column_sets(

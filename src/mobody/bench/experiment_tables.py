@@ -154,6 +154,15 @@ def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str
     )
 
 
+def headline(text: str, limit: int = 100) -> str:
+    """A table's title from a caption or description: the text before its first parenthesis, cut
+    at a word boundary with an ellipsis when longer than `limit` (never mid-word)."""
+    text = text.split(" (", 1)[0].strip()
+    if len(text) <= limit:
+        return text
+    return text[: text.rfind(" ", 0, limit)].rstrip(",;:") + " …"
+
+
 def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:
     """For each paper experiment (`mobody.bench.experiments`) of which the records hold cells of at
     least two columns: ours (mean ± std over seeds) beside the paper's, per task and column; for
@@ -225,7 +234,9 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
                 ' and each open-loop rollout horizon the records hold; the paper\'s "rollout MSE"'
                 " gives no horizon, so its number stands beside each"
             )
-        title = f"{table['caption'][:90]} (ours, paper in brackets)" if table else experiment.description[:90]
+        title = headline(experiment.description)
+        if table:
+            title = f"{headline(table['caption'])} (ours, paper in brackets)"
         tables.append(Table(title, header, rows, marks, note))
     return tables
 
