@@ -58,6 +58,15 @@ def start(command: list[str], env: dict, log: Path) -> subprocess.Popen:
     return subprocess.Popen(command, env=env, stdout=out, stderr=subprocess.STDOUT)
 
 
+def kill_if_running(process: subprocess.Popen) -> bool:
+    """SIGKILL the process if it has not ended yet, then reap it; whether it was killed."""
+    alive = process.poll() is None
+    if alive:
+        process.send_signal(signal.SIGKILL)
+    process.wait()
+    return alive
+
+
 def outcome(run_dir: Path) -> tuple | None:
     """(metrics lines, final returns) of a finished run, or None."""
     result = run_dir / "result.json"
@@ -111,10 +120,7 @@ def killed_run(index: int, work: Path, env: dict, rng: random.Random, reference_
                 time.sleep(rng.uniform(0.0, 1.0))
             else:
                 time.sleep(rng.uniform(0.5, reference_wall))
-            if process.poll() is None:
-                process.send_signal(signal.SIGKILL)
-                kills += 1
-            process.wait()
+            kills += kill_if_running(process)
             if damage and kills:
                 truncate_newest_checkpoint(run_dir)
         else:
@@ -134,10 +140,7 @@ def killed_overwrite(index: int, work: Path, env: dict, rng: random.Random, refe
     fresh = mobody("train", "--algo", "td3bc", *TRAIN, "--out", str(run_dir))
     process = start(fresh, env, log)
     time.sleep(rng.uniform(0.5, reference_wall))
-    killed = process.poll() is None
-    if killed:
-        process.send_signal(signal.SIGKILL)
-    process.wait()
+    killed = kill_if_running(process)
     run_dir.mkdir(parents=True, exist_ok=True)
     places = sorted(p for p in run_dir.rglob("*") if p.is_dir() and not p.is_symlink()) + [run_dir]
     mine = rng.choice(places) / "user-notes.txt"
@@ -190,10 +193,7 @@ def killed_dynamics(index: int, work: Path, env: dict, rng: random.Random) -> tu
     while not list((store / "dynamics").glob("*.partial")) and time.time() < deadline:
         time.sleep(0.02)
     time.sleep(rng.uniform(0.0, 2.0))
-    killed = process.poll() is None
-    if killed:
-        process.send_signal(signal.SIGKILL)
-    process.wait()
+    killed = kill_if_running(process)
     cut = bool(list((store / "dynamics").glob("*.partial"))) and dynamics_outcome(store) is None
     run(mobody(*DYNAMICS), env, log)
     result = dynamics_outcome(store)
@@ -207,10 +207,7 @@ def killed_grid(index: int, work: Path, env: dict, rng: random.Random, reference
     command = mobody("bench", "run", *GRID, "--out", str(root), "--workers", "2")
     driver = start(command, env, log)
     time.sleep(rng.uniform(1.0, reference_wall))
-    killed = driver.poll() is None
-    if killed:
-        driver.send_signal(signal.SIGKILL)
-    driver.wait()
+    killed = kill_if_running(driver)
     deadline = time.time() + 15
     while train_processes(str(root)) and time.time() < deadline:
         time.sleep(0.2)
