@@ -17,25 +17,9 @@ import pytest
 from mobody.cli import main, parser_message
 from mobody.errors import MobodyError
 from mobody.locks import exclusive_lock, open_append, waiting_lock
+from synthetic import synthetic
 
 TASK = "hopper-gravity-2.0"  # obs 11, act 3
-
-
-def synthetic(n: int, seed: int):
-    from mobody.data.dataset import Dataset
-
-    rng = np.random.default_rng(seed)
-    obs = rng.normal(size=(n + 1, 11)).astype(np.float32)
-    ends = (np.arange(n) % 50) == 49
-    ends[-1] = True
-    return Dataset(
-        observations=obs[:-1],
-        actions=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-        rewards=rng.normal(size=n).astype(np.float32),
-        next_observations=obs[1:].copy(),
-        terminals=np.zeros(n, bool),
-        timeouts=ends,
-    )
 
 
 RUN_CONFIG = {"algo": "td3bc", "task": TASK, "algo_config": {}, "train": {}}

@@ -14,28 +14,12 @@ from mobody.algos import bosa, iql, td3bc
 from mobody.algos.base import Spec
 from mobody.algos.registry import ALGORITHMS
 from mobody.cli import main
-from mobody.data.dataset import Dataset
 from mobody.errors import MobodyError
 from mobody.train import Run, TrainConfig, TrainingDiverged, buffers_from, make_chunk, make_step
+from synthetic import synthetic
 
 TASK = "hopper-gravity-2.0"  # obs 11, act 3
 TINY = td3bc.Config(hidden_dims=(16, 16), source_batch=16, target_batch=16)
-
-
-def synthetic(n: int, seed: int, episode: int = 50) -> Dataset:
-    rng = np.random.default_rng(seed)
-    obs = rng.normal(size=(n + 1, 11)).astype(np.float32)
-    ends = (np.arange(n) % episode) == episode - 1
-    ends[-1] = True
-    next_obs = obs[1:].copy()
-    return Dataset(
-        observations=obs[:-1],
-        actions=rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-        rewards=rng.normal(size=n).astype(np.float32),
-        next_observations=next_obs,
-        terminals=np.zeros(n, bool),
-        timeouts=ends,
-    )
 
 
 DATA = {"source": synthetic(400, 0), "target": synthetic(100, 1)}
