@@ -125,15 +125,17 @@ def test_the_report_scores_each_selector_by_rank_correlation_and_regret():
         selection_record("alpha=4", 20.0, {"fqe": 3.0, "fqe_start": 2.0}),
     ]
     *_, table = sweep_tables(records)
-    assert table.header == ["task", "points", "FQE, start states", "FQE, all states"]
+    assert table.header == ["task", "points", "random pick: regret", "FQE, start states", "FQE, all states"]
     row = table.rows[0]
+    # a random point's expected regret: 30 - mean(10, 30, 20) = 10
+    assert row[2] == "10.00"
     # FQE at the starts ranks (3, 1, 2) against scores (1, 3, 2): rho -1; it picks alpha=1 (10): regret 20
-    assert row[:2] == [TASK, "3"] and row[2] == "ρ -1.00, regret 20.00"
+    assert row[:2] == [TASK, "3"] and row[3] == "ρ -1.00, regret 20.00"
     # over all states (1, 2, 3) against (1, 3, 2): rho 0.5; it picks alpha=4 (20): regret 10
-    assert row[3] == "ρ 0.50, regret 10.00"
-    assert table.rows[-1][0] == "mean over tasks"
+    assert row[4] == "ρ 0.50, regret 10.00"
+    assert table.rows[-1][:3] == ["mean over tasks", "", "10.00"]
     # an old record (offline_value only) still counts as FQE over all states
     old = [r | {"offline_values": None} for r in records]
     groups = {(TASK, (r["cell"]["variant"][0],)): [r] for r in old}
     score = {k: g[0]["final_score"] for k, g in groups.items()}
-    assert selector_table("td3bc", groups, [TASK], score, "final_score").header[2:] == ["FQE, all states"]
+    assert selector_table("td3bc", groups, [TASK], score, "final_score").header[3:] == ["FQE, all states"]

@@ -110,7 +110,8 @@ def selector_values(record: dict) -> dict[str, float]:
 
 def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str) -> Table | None:
     """How well each offline selector the records hold ranks the sweep's points per task: Spearman's
-    rank correlation of its values with the target scores, and the regret of its choice."""
+    rank correlation of its values with the target scores and the regret of its choice, beside the
+    expected regret of a point picked at random."""
     from mobody.bench.stats import spearman
 
     values: dict[str, dict[tuple, float]] = {}
@@ -123,10 +124,12 @@ def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str
         return None
     names = [n for n in SELECTORS if n in values]
     rows, correlations, regrets = [], {n: [] for n in names}, {n: [] for n in names}
+    chance = []  # what a selector has to beat: the expected regret of a point picked at random
     for task in tasks:
         points = [key for key in score if key[0] == task]
         best = max(score[k] for k in points)
-        row = [task, str(len(points))]
+        chance.append(best - float(np.mean([score[k] for k in points])))
+        row = [task, str(len(points)), f"{chance[-1]:.2f}"]
         for name in names:
             if not all(k in values[name] for k in points):
                 row.append("–")
@@ -137,7 +140,7 @@ def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str
             regrets[name].append(regret)
             row.append(f"ρ {rho:.2f}, regret {regret:.2f}")
         rows.append(row)
-    mean_row = ["mean over tasks", ""]
+    mean_row = ["mean over tasks", "", f"{np.mean(chance):.2f}"]
     for name in names:
         defined = [r for r in correlations[name] if np.isfinite(r)]
         rho = float(np.mean(defined)) if defined else float("nan")
@@ -145,12 +148,13 @@ def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str
     rows.append(mean_row)
     return Table(
         f"{display_name(algo)}: how well each offline selector ranks the sweep",
-        ["task", "points", *(SELECTORS[n] for n in names)],
+        ["task", "points", "random pick: regret", *(SELECTORS[n] for n in names)],
         rows,
         [[""] * len(r) for r in rows],
         "ρ: Spearman's rank correlation between the selector's values and the target scores"
         f" ({field}) over the task's sweep points (1: the same order); regret: best score - the score"
-        " of the point the selector picks. No target episodes are used by any selector",
+        " of the point the selector picks; random pick: the expected regret of a point drawn uniformly"
+        " (what a selector must beat). No target episodes are used by any selector",
     )
 
 
