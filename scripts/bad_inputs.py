@@ -428,7 +428,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="cases at once")
     parser.add_argument("--match", default="", help="only the cases whose name holds this")
     parser.add_argument("--json", type=Path, help="write every case's outcome here")
-    parser.add_argument("--light", action="store_true", help="no data or run fixtures (cases needing neither)")
+    parser.add_argument(
+        "--light", action="store_true", help="no data or run fixtures (cases needing neither)"
+    )
     args = parser.parse_args(argv)
     work = args.work.absolute()
     (work / "cases").mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,10 @@ With --train it first builds the task's `demo` datasets with `mobody data make -
 policies must already be in the store (`mobody data make TASK --preset demo`). The copies are
 actor-only (what collects data) and land in `src/mobody/data/policies/`, named like their store
 files, so the next build of that task on any machine collects instead of training. Refuses a
-policy that missed its band: a shipped policy has to be at the level it claims.
+policy that missed its band: a shipped policy has to be at the level it claims. `--outside-band
+REASON` ships one anyway where data was already built from it (the CPU campaign's hopper target):
+its metadata keeps `in_band: false` and its level, so `data list` says MISSED for every rebuild,
+and records REASON as `shipped_outside_band`.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from mobody.data import make, policy_files
+from mobody.data import make, policy_files, store
 from mobody.envs import get_task
 
 
@@ -28,7 +31,13 @@ def main(argv: list[str] | None = None) -> int:
         "--domain", choices=("source", "target", "both"), default="both",
         help="ship only this domain's policy (a robot's source policy while a target one missed its band)",
     )  # fmt: skip
+    parser.add_argument(
+        "--outside-band", metavar="REASON", default=None,
+        help="ship a policy that missed its band, recording why (its metadata still says MISSED)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.outside_band is not None and not args.outside_band.strip():
+        parser.error("--outside-band needs a reason (it is recorded in the shipped policy)")
     task = get_task(args.task).name
     config = make.PRESETS["demo"]
     if args.train:
@@ -41,13 +50,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"no {domain} policy in the store ({stored}); run with --train", file=sys.stderr)
             return 2
         _, behavior = policy_files.load_policy(build.agent(domain), stored)
-        if not behavior["in_band"]:
+        missed = not behavior["in_band"]
+        if missed and args.outside_band is None:
             print(f"the {domain} policy missed its band ({behavior['level_definition']})", file=sys.stderr)
             return 2
+        extra = {"shipped_outside_band": args.outside_band.strip()} if missed else {}
         shipped = policy_files.SHIPPED_POLICIES / stored.name
-        shipped.write_bytes(policy_files.actor_only(stored))
+        with store.atomic_path(shipped) as tmp:
+            tmp.write_bytes(policy_files.actor_only(stored, extra))
         size = shipped.stat().st_size // 1024
-        print(f"{shipped} ({size} KiB, normalized {behavior['normalized_score']:.1f})")
+        level = f"normalized {behavior['normalized_score']:.1f}" + (", outside its band" if missed else "")
+        print(f"{shipped} ({size} KiB, {level})")
     return 0
 
 

@@ -297,3 +297,39 @@ def test_cli_rejects_bad_make_options(data_dir, capsys):
     assert main(["data", "make", TASK, "--source-size", "0"]) == 2
     err = capsys.readouterr().err
     assert err.count("mobody: error:") == 3
+
+
+def test_ship_policies_refuses_a_policy_outside_its_band_unless_told_why(tmp_path, monkeypatch, capsys):
+    import importlib.util
+    from pathlib import Path
+
+    from mobody.data import make, policy_files
+
+    script = Path(__file__).resolve().parent.parent / "scripts" / "ship_policies.py"
+    spec = importlib.util.spec_from_file_location("ship_policies", script)
+    ship = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ship)
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    monkeypatch.setattr(policy_files, "SHIPPED_POLICIES", tmp_path / "shipped")
+    build = make._Build("hopper-friction-0.1", "demo", 0, make.PRESETS["demo"], False, None)
+    stored = build._policy_path("target")
+    stored.parent.mkdir(parents=True)
+    behavior = {"in_band": False, "level_definition": "ODRL's band [40, 60]", "normalized_score": 60.9}
+    policy_files.save_policy(build.agent("target").init(jax.random.PRNGKey(0)), behavior, stored)
+    shipped = tmp_path / "shipped" / stored.name
+    argv = ["hopper-friction-0.1", "--domain", "target"]
+    assert ship.main(argv) == 2 and not shipped.exists()
+    assert "the target policy missed its band (ODRL's band [40, 60])" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a reason is required, and recorded
+        ship.main([*argv, "--outside-band", "  "])
+    assert not shipped.exists()
+    assert ship.main([*argv, "--outside-band", "the campaign's data was built from it"]) == 0
+    assert "normalized 60.9, outside its band" in capsys.readouterr().out
+    _, metadata = policy_files.load_policy(build.agent("target"), shipped)
+    assert metadata["in_band"] is False and metadata["actor_only"] is True  # still says MISSED
+    assert metadata["shipped_outside_band"] == "the campaign's data was built from it"
+    # and a dataset collected by it says so beside its MISSED band
+    behavior = {"return": 61.0, "accepted_returns": [40.0, 60.0], "reference_returns": [0.0, 100.0]}
+    line = summary.behaviour_level({"behavior": behavior | metadata})
+    assert "MISSED its band [40.0, 60.0]" in line
+    assert "shipped outside its band: the campaign's data was built from it" in line

@@ -64,10 +64,10 @@ def with_file(behavior: dict, path: Path, data: bytes) -> dict:
     return behavior | {"policy_file": path.name, "policy_sha256": digest}
 
 
-def actor_only(path: Path) -> bytes:
+def actor_only(path: Path, extra: dict | None = None) -> bytes:
     """The bytes of an actor-only copy of the behaviour policy saved at `path` (what ships: the
-    actor is what collects; a tenth of the full training state)."""
+    actor is what collects; a tenth of the full training state), `extra` added to its metadata."""
     payload = flax.serialization.msgpack_restore(path.read_bytes())
-    behavior = json.loads(payload["behavior"]) | {"actor_only": True}
+    behavior = json.loads(payload["behavior"]) | {"actor_only": True} | (extra or {})
     slim = {"actor_params": payload["state"]["actor_params"], "behavior": json.dumps(behavior)}
     return flax.serialization.msgpack_serialize(slim)

@@ -71,6 +71,8 @@ def behaviour_level(metadata: dict) -> str | None:
     continued = behavior.get("continued_env_steps", 0)
     notes = [f"{continued} of them a continuation" if continued else ""]
     notes.append("policy shipped with mobody" if behavior.get("actor_only") else "")
+    reason = behavior.get("shipped_outside_band")
+    notes.append(f"shipped outside its band: {reason}" if reason else "")
     notes = "; ".join(note for note in notes if note)
     return (
         f"behaviour policy at normalized {normalized(behavior['return']):.1f}, {verdict}"
