@@ -104,16 +104,23 @@ def test_the_oracle_and_offline_choices_and_the_regret():
         record("mopo", ("penalty=10",), 1, 25.0, 2.0),
         record("iql", (), 0, 50.0),  # not swept: no sweep table
     ]
-    sweep, choice, _selection = sweep_tables(records)
+    sweep, choice, _selection = sweep_tables(records, selector="fqe")
     assert [row[0] for row in sweep.rows] == ["penalty=1", "penalty=5", "penalty=10"]  # numeric order
-    assert sweep.rows[1][1] == "35.00 (FQE 1.0)" and sweep.marks[1][1] == "best"
+    assert sweep.rows[1][1] == "35.00 (FQE, all states: 1.0)" and sweep.marks[1][1] == "best"
+    assert choice.header[3] == "offline choice (best FQE, all states)"
     # oracle: penalty 5 (35); offline: penalty 1 (FQE 6) scores 15, a regret of 20
     assert choice.rows == [[TASK, "penalty=5", "35.00", "penalty=1", "15.00", "20.00"]]
     text = to_markdown(choice)
     assert "oracle choice" in text and "regret" in text
     # without FQE values the offline column says how to get them
     no_fqe = [r | {"offline_value": None} for r in records]
-    assert "--fqe-steps" in sweep_tables(no_fqe)[1].rows[0][3]
+    assert "--fqe-steps" in sweep_tables(no_fqe, selector="fqe")[1].rows[0][3]
+    # another selector: its values, its name, and the option that makes them
+    model = [r | {"offline_values": {"model_start": -r["offline_value"]}} for r in records[:-1]]
+    sweep, choice, _ = sweep_tables(model, selector="model_start")
+    assert sweep.rows[1][1] == "35.00 (model, start states: -1.0)"
+    assert choice.rows == [[TASK, "penalty=5", "35.00", "penalty=5", "35.00", "0.00"]]
+    assert "--model-value-horizon" in sweep_tables(records, selector="model_start")[1].rows[0][3]
 
 
 def test_records_without_a_variant_still_read(tmp_path):

@@ -11,11 +11,14 @@ from mobody.bench.grid import Cell
 from mobody.bench.tables import Table, display_name, score_text
 
 
-def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
+def sweep_tables(records: list[dict], metric: str = "final", selector: str | None = None) -> list[Table]:
     """For each swept algorithm: the score (mean over seeds) of every point of its sweep per task,
-    the FQE value where the runs have one, and a table of each task's choice, by target score
-    (oracle: what the paper did) and by FQE value (offline: from data alone), with the oracle
-    score the offline choice gives up (its regret)."""
+    its offline value (`selector`, default `DEFAULT_SELECTOR`) where the runs have one, a table of
+    each task's choice, by target score (oracle: what the paper did) and by that value (offline:
+    from data alone), with the oracle score the offline choice gives up (its regret), and how well
+    each selector the runs hold ranks the sweep."""
+    selector = DEFAULT_SELECTOR if selector is None else selector
+    label = SELECTORS[selector]
     field = "final_score" if metric == "final" else "last5_score"
     runs: dict[str, dict[tuple[str, tuple], list[dict]]] = {}
     for record in records:
@@ -29,8 +32,8 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
         score = {k: float(np.mean([r[field] for r in g])) for k, g in groups.items()}
         value = {}
         for k, g in groups.items():
-            found = [r.get("offline_value") for r in g if r.get("offline_value") is not None]
-            if len(found) == len(g):
+            found = [selector_values(r).get(selector) for r in g]
+            if all(v is not None for v in found):
                 value[k] = float(np.mean(found))
         oracle = {
             task: max((v for v in variants if (task, v) in score), key=lambda v: score[(task, v)])
@@ -46,7 +49,7 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
                     continue
                 text = f"{score[(task, variant)]:.2f}"
                 if (task, variant) in value:
-                    text += f" (FQE {value[(task, variant)]:.1f})"
+                    text += f" ({label}: {value[(task, variant)]:.1f})"
                 row.append(text)
                 mark.append("best" if variant == oracle[task] else "")
             rows.append(row)
@@ -61,7 +64,7 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
                 regret = score[(task, best)] - score[(task, offline)]
                 line += [",".join(offline), f"{score[(task, offline)]:.2f}", f"{regret:.2f}"]
             else:
-                line += ["– (no FQE values: --fqe-steps)", "", ""]
+                line += [f"– (no {label} values: {SELECTOR_OPTIONS[selector]})", "", ""]
             choices.append(line)
         n_seeds = sorted({len(g) for g in groups.values()})
         seeds = "/".join(map(str, n_seeds))
@@ -71,14 +74,15 @@ def sweep_tables(records: list[dict], metric: str = "final") -> list[Table]:
                 ["setting", *tasks],
                 rows,
                 marks,
-                "best per task marked; FQE: fitted-Q value of the final policy on the target data",
+                f"best per task marked; in brackets the final policy's offline value ({label}), from"
+                " the target data alone",
             )
         )
         tables.append(
             Table(
                 f"{display_name(algo)}: the setting chosen per task",
-                ["task", "oracle choice (best target score)", "its score", "offline choice (best FQE)",
-                 "its score", "regret"],
+                ["task", "oracle choice (best target score)", "its score",
+                 f"offline choice (best {label})", "its score", "regret"],
                 choices,
                 [[""] * len(line) for line in choices],
                 "oracle: the paper's protocol (it looks at target-environment scores); offline: chosen"
@@ -98,6 +102,17 @@ SELECTORS = {
     "model": "model, all states",
 }
 """The offline selectors a record may hold (`offline_values` in result.json), by key."""
+
+SELECTOR_OPTIONS = {
+    "fqe_start": "--fqe-steps",
+    "fqe": "--fqe-steps",
+    "model_start": "--model-value-horizon",
+    "model": "--model-value-horizon",
+}
+"""The `bench run` option that makes each selector's values."""
+
+DEFAULT_SELECTOR = "fqe"
+"""The offline value the report's offline choices maximise (sweep tables, Tables 1, 4 and 5)."""
 
 
 def selector_values(record: dict) -> dict[str, float]:

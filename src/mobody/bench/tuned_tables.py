@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from mobody.bench.experiment_tables import DEFAULT_SELECTOR, SELECTORS, selector_values
 from mobody.bench.grid import Cell
 from mobody.bench.tables import Table, _rank_marks, display_name
 
 PAPER_TABLES = {"Table 1": "paper-table1", "Table 4": "paper-kinematic-morph", "Table 5": "paper-adroit"}
 """The paper's headline tables by their number, as experiments (`mobody.bench.experiments`)."""
-
-DEFAULT_SELECTOR = "fqe"
-"""The offline value the offline choice maximises (a key of `experiment_tables.SELECTORS`)."""
 
 MODES = ("default", "oracle", "offline")
 
@@ -34,8 +32,6 @@ def choices(records: list[dict], field: str, selector: str = DEFAULT_SELECTOR) -
     """{mode: {algo: {task: (score, variant)}}}: each algorithm's mean score over seeds per task
     at its default setting, its oracle choice and its offline choice (absent where the records
     lack the cells or the offline values)."""
-    from mobody.bench.experiment_tables import selector_values
-
     points: dict[tuple[str, str], dict[tuple, list[dict]]] = {}
     for record in records:
         cell = Cell(**record["cell"])
@@ -115,8 +111,8 @@ def _paper_table(number: str, experiment, mode: str, chosen: dict, tasks: list, 
         "default": "each algorithm at its default setting (the cells without a sweep point)",
         "oracle": "each task's best sweep point by target score (the paper's protocol: it looks at"
         " target-environment episodes); the point in brackets",
-        "offline": f"each task's sweep point with the best offline value ({DEFAULT_SELECTOR}; no target"
-        " episodes); the point in brackets",
+        "offline": "each task's sweep point with the best offline value"
+        f" ({SELECTORS[DEFAULT_SELECTOR]}; no target episodes); the point in brackets",
     }[mode]
     return Table(
         f"{number}, {mode} choice (ours, paper in brackets)",
