@@ -112,7 +112,13 @@ SELECTOR_OPTIONS = {
 """The `bench run` option that makes each selector's values."""
 
 DEFAULT_SELECTOR = "fqe"
-"""The offline value the report's offline choices maximise (sweep tables, Tables 1, 4 and 5)."""
+"""The offline value the report's offline choices maximise (sweep tables, Tables 1, 4 and 5).
+
+FQE over all target states ranked MOBODY's sweeps best of the four in the one measurement so far
+(docs/benchmarks.md, 3 tasks x 6 points, one seed, 20k steps): mean Spearman rho 0.45 and mean
+regret 7.51 against the final scores (FQE at the start states: -0.03, 10.66; the model's value:
+-0.31, 8.22 and -0.43, 11.37). None beat a random pick there (expected regret 6.98): the report
+prints that column beside the selectors."""
 
 
 def selector_values(record: dict) -> dict[str, float]:
