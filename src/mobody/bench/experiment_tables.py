@@ -30,11 +30,7 @@ def sweep_tables(records: list[dict], metric: str = "final", selector: str | Non
         tasks = sorted({task for task, _ in groups})
         variants = sorted({v for _, v in groups}, key=lambda v: [_sort_key(item) for item in v])
         score = {k: float(np.mean([r[field] for r in g])) for k, g in groups.items()}
-        value = {}
-        for k, g in groups.items():
-            found = [selector_values(r).get(selector) for r in g]
-            if all(v is not None for v in found):
-                value[k] = float(np.mean(found))
+        value = {k: v for k, g in groups.items() if (v := group_value(g, selector)) is not None}
         oracle = {
             task: max((v for v in variants if (task, v) in score), key=lambda v: score[(task, v)])
             for task in tasks
@@ -129,6 +125,13 @@ def selector_values(record: dict) -> dict[str, float]:
     return {k: float(values[k]) for k in SELECTORS if values.get(k) is not None}
 
 
+def group_value(records: list[dict], selector: str) -> float | None:
+    """The mean of `selector`'s values over `records` (one sweep point's seeds), None unless every
+    record holds one."""
+    found = [selector_values(r).get(selector) for r in records]
+    return float(np.mean(found)) if all(v is not None for v in found) else None
+
+
 def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str) -> Table | None:
     """How well each offline selector the records hold ranks the sweep's points per task: Spearman's
     rank correlation of its values with the target scores and the regret of its choice, beside the
@@ -137,10 +140,9 @@ def selector_table(algo: str, groups: dict, tasks: list, score: dict, field: str
 
     values: dict[str, dict[tuple, float]] = {}
     for key, group in groups.items():
-        found = [selector_values(r) for r in group]
         for name in SELECTORS:
-            if all(name in f for f in found):
-                values.setdefault(name, {})[key] = float(np.mean([f[name] for f in found]))
+            if (value := group_value(group, name)) is not None:
+                values.setdefault(name, {})[key] = value
     if not values:
         return None
     names = [n for n in SELECTORS if n in values]

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mobody.bench.experiment_tables import DEFAULT_SELECTOR, SELECTORS, selector_values
+from mobody.bench.experiment_tables import DEFAULT_SELECTOR, SELECTORS, group_value
 from mobody.bench.grid import Cell
 from mobody.bench.tables import Table, _rank_marks, display_name
 
@@ -44,11 +44,7 @@ def choices(records: list[dict], field: str, selector: str = DEFAULT_SELECTOR) -
             out["default"].setdefault(algo, {})[task] = (score[()], ())
         best = max(score, key=score.get)
         out["oracle"].setdefault(algo, {})[task] = (score[best], best)
-        values = {}
-        for variant, group in by_variant.items():
-            found = [selector_values(r).get(selector) for r in group]
-            if all(v is not None for v in found):
-                values[variant] = float(np.mean(found))
+        values = {v: x for v, group in by_variant.items() if (x := group_value(group, selector)) is not None}
         if len(values) == len(score):
             chosen = max(values, key=values.get)
             out["offline"].setdefault(algo, {})[task] = (score[chosen], chosen)
