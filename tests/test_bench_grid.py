@@ -163,6 +163,31 @@ def test_a_report_plots_the_model_rollouts_of_the_cells_that_log_them(tmp_path):
     assert plot_rollouts(collect([plain]), tmp_path / "none") == []
 
 
+def test_provenance_tables_show_each_seeds_model_and_each_dataset():
+    from mobody.bench.provenance_tables import data_table, model_table
+
+    def record(algo, seed, mse=None, checksum="abc"):
+        found = {"cell": {"algo": algo, "task": TASK, "seed": seed}, "config": {"data": {}}}
+        found["config"]["data"]["target"] = {"checksum": checksum, "size": 500}
+        level = {"episodes": 4, "mean_return": 10.0, "behaviour_normalized": 52.0, "in_band": True}
+        found["data_levels"] = {"target": level | {"band": [40.0, 60.0], "normalized": 48.5}}
+        if mse is not None:
+            model = {"label": "latent dynamics", "holdout": "target rows", "holdout_mse": mse}
+            found["models"] = {"dynamics": model | {"epochs": 30, "stop_reason": "early_stop"}}
+        return found
+
+    records = [record("mobody", 0, 0.5), record("mobody", 2, 1.5, "def"), record("td3bc", 0)]
+    table = model_table(records)
+    assert table.header[-3:] == ["seed 0", "seed 2", "mean"]
+    assert table.rows == [[TASK, "MOBODY", "latent dynamics", "target rows", "0.5 (30 ep, early stop)",
+                           "1.5 (30 ep, early stop)", "1"]]  # fmt: skip
+    rows = data_table(records).rows  # one row per dataset: two target datasets here
+    assert [(row[2], row[-1]) for row in rows] == [("abc", "2"), ("def", "1")]
+    assert rows[0][5:9] == ["52.0", "[40.0, 60.0]", "in", "48.5"]
+    older = [{k: v for k, v in r.items() if k not in ("models", "data_levels")} for r in records]
+    assert model_table(older) is None and data_table(older) is None
+
+
 # the runner end to end (smoke preset: tiny networks, data and budget)
 
 
@@ -183,6 +208,20 @@ def test_grid_runs_resumes_and_reports(store):
     uninterrupted = json.loads(results.record_path(cells[1]).read_text())
     assert uninterrupted["config"]["data"]["source"]["checksum"]
     assert [p[0] for p in uninterrupted["curve"]] == [0, 100, 200]
+    # each record names the model it trained on and the level of its data
+    (model,) = uninterrupted["models"].values()
+    assert model["label"] == "latent dynamics" and model["file"].endswith(".msgpack")
+    assert model["holdout_mse"] == pytest.approx(
+        np.mean([model["member_holdout_mse"][e] for e in model["elites"]])
+    )
+    assert model["stop_reason"] in ("early_stop", "max_epochs") and model["epochs"] >= 1
+    td3bc = json.loads(first)
+    assert "models" not in td3bc and td3bc["data_levels"]["target"]["episodes"] >= 1
+    for level in uninterrupted["data_levels"].values():
+        low, high = level["band"]
+        assert np.isfinite(level["normalized"]) and level["in_band"] == (
+            low <= level["behaviour_normalized"] <= high
+        )
 
     # interrupt the MOBODY cell after its first checkpoint: drop what came after it
     run_dir = results.run_dir(cells[1])
@@ -206,6 +245,9 @@ def test_grid_runs_resumes_and_reports(store):
     assert f"| {TASK} |" in markdown and "| Total |" in markdown
     assert "TD3-BC" in markdown and "MOBODY" in markdown and "IQM" in markdown
     assert "P(row > column)" in markdown and "(ours" in markdown
+    assert (
+        "### Dynamics models the runs trained on" in markdown and "### Data the runs trained on" in markdown
+    )
     page = written["html"].read_text()
     assert "data:image/png;base64," in page and 'class="best"' in page
     assert all(p.exists() for p in written["figures"])

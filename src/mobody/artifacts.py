@@ -78,6 +78,12 @@ class Artifact(Protocol):
         ...
 
 
+ARTIFACT_SUMMARY = "describe"
+"""The optional method `describe(trained) -> dict` (JSON numbers and strings) of an artifact: what
+a run records of the model it trained on beside its label and cache file (a dynamics ensemble: its
+holdout MSEs, elites, epochs and why training stopped). An artifact without one records only those."""
+
+
 def train_in_chunks(
     run_chunk: Callable[[Any, jax.Array], tuple[Any, dict]],
     state: Any,
@@ -241,9 +247,17 @@ def obtain_models(
     artifacts: Mapping[str, Artifact],
     datasets: Mapping[str, Dataset],
     progress: Callable[[str], Progress | None] | None = None,
-) -> dict[str, Any]:
-    """{name: model} for an algorithm's declared artifacts (`progress(label)` makes each one's)."""
-    return {
-        name: artifact.model(obtain(artifact, datasets, progress(artifact.label) if progress else None))
-        for name, artifact in artifacts.items()
-    }
+) -> tuple[dict[str, Any], dict[str, dict]]:
+    """({name: model}, {name: what a run records of it}) for an algorithm's declared artifacts
+    (`progress(label)` makes each one's): the record is its label, its cache file's name and what
+    its `describe` says (`ARTIFACT_SUMMARY`)."""
+    models, described = {}, {}
+    for name, artifact in artifacts.items():
+        path = artifact.cache_path(datasets)
+        trained = obtain(artifact, datasets, progress(artifact.label) if progress else None, path=path)
+        models[name] = artifact.model(trained)
+        describe = getattr(artifact, ARTIFACT_SUMMARY, None)
+        described[name] = {"label": artifact.label, "file": path.name}
+        if describe is not None:
+            described[name] |= describe(trained)
+    return models, described

@@ -3,10 +3,11 @@
 Writes `report.md`, a self-contained `report.html` (figures inlined) and the figures as PNG and
 SVG: the per-task table (normalized target score, mean ± std over seeds, best and second best
 marked, column totals), the same cells as the paper reports them (Table 1, shipped in
-`paper_table1.json`), the per-shift-level sums of the paper's Figure 5, learning curves, and the
-IQM with stratified-bootstrap 95% CIs and the probability of improvement. The tables are
-`mobody.bench.tables` and `mobody.bench.experiment_tables`, the figures `mobody.bench.figures`;
-this module assembles them (their names are importable from here too).
+`paper_table1.json`), the dynamics models and the data the runs trained on, the per-shift-level
+sums of the paper's Figure 5, learning curves, and the IQM with stratified-bootstrap 95% CIs and
+the probability of improvement. The tables are `mobody.bench.tables`,
+`mobody.bench.provenance_tables` and `mobody.bench.experiment_tables`, the figures
+`mobody.bench.figures`; this module assembles them (their names are importable from here too).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 
 from mobody.bench.experiment_tables import experiment_tables, sweep_tables
 from mobody.bench.figures import plot_aggregate, plot_curves, plot_figure3, plot_levels, plot_rollouts
+from mobody.bench.provenance_tables import data_table, model_table
 from mobody.bench.tables import (
     ALGO_ORDER,
     Results,
@@ -112,6 +114,7 @@ def write_report(
     results = collect(records, metric)
     out = report_dir(Path(out) if out is not None else root / "report", default=out is None)
     tables = [score_table(results), paper_comparison_table(results), level_table(results)]
+    tables += [model_table(records), data_table(records)]
     intervals = iqm_intervals(results, reps)
     tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
     tables += sweep_tables(records, metric) + experiment_tables(records, metric)

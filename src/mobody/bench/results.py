@@ -202,6 +202,8 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
         "offline_value": result.get("offline_value"),
         **({"offline_values": result["offline_values"]} if result.get("offline_values") else {}),
         "model_mse": result.get("model_mse"),
+        **({"models": result["models"]} if result.get("models") else {}),
+        **({"data_levels": result["data_levels"]} if result.get("data_levels") else {}),
         "steps": result["steps"],
         "curve": curve,
         **({"rollout": rollout} if rollout else {}),

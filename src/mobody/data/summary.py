@@ -53,20 +53,29 @@ def summarize(dataset: Dataset) -> dict[str, Any]:
     }
 
 
+def _normalizer(behavior: dict):
+    """Return -> normalized score with the behaviour record's reference returns, or None."""
+    random, expert = behavior.get("reference_returns", (None, None))
+    if None in (random, expert) or expert == random:
+        return None
+    return lambda value: 100.0 * (value - random) / (expert - random)
+
+
+def _behavior(metadata: dict) -> dict | None:
+    behavior = metadata.get("behavior") if isinstance(metadata, dict) else None
+    return behavior if isinstance(behavior, dict) and "return" in behavior else None
+
+
 def behaviour_level(metadata: dict) -> str | None:
     """One line on the behaviour policy of a made dataset: its normalized level, the band it was
     built for and whether it reached it (None for data without a behaviour record)."""
-    behavior = metadata.get("behavior") if isinstance(metadata, dict) else None
-    if not isinstance(behavior, dict) or "return" not in behavior:
+    behavior = _behavior(metadata)
+    if behavior is None:
         return None
     low, high = behavior.get("accepted_returns", (None, None))
-    random, expert = behavior.get("reference_returns", (None, None))
-    if None in (low, high, random, expert) or expert == random:
+    normalized = _normalizer(behavior)
+    if None in (low, high) or normalized is None:
         return f"behaviour return {behavior['return']:.1f}"
-
-    def normalized(value: float) -> float:
-        return 100.0 * (value - random) / (expert - random)
-
     verdict = "in its band" if behavior.get("in_band") else "MISSED its band"
     continued = behavior.get("continued_env_steps", 0)
     notes = [f"{continued} of them a continuation" if continued else ""]
@@ -79,3 +88,27 @@ def behaviour_level(metadata: dict) -> str | None:
         f" [{normalized(low):.1f}, {normalized(high):.1f}] after {behavior.get('trained_env_steps', 0)}"
         " env steps of training" + (f" ({notes})" if notes else "")
     )
+
+
+def data_level(dataset: Dataset) -> dict[str, Any]:
+    """What a run records of a dataset's level: its episodes and their mean return and, for made
+    data, its behaviour policy's evaluated return, whether that was in the band it was built for,
+    and both normalized with the build's reference returns (with the band)."""
+    returns = dataset.episode_returns()
+    level: dict[str, Any] = {
+        "episodes": int(len(returns)),
+        "mean_return": float(returns.mean()) if len(returns) else None,
+    }
+    behavior = _behavior(dataset.metadata)
+    if behavior is None:
+        return level
+    level |= {"behaviour_return": float(behavior["return"]), "in_band": bool(behavior.get("in_band"))}
+    normalized = _normalizer(behavior)
+    if normalized is not None:
+        level["behaviour_normalized"] = normalized(behavior["return"])
+        if level["mean_return"] is not None:
+            level["normalized"] = normalized(level["mean_return"])
+        low, high = behavior.get("accepted_returns", (None, None))
+        if None not in (low, high):
+            level["band"] = [normalized(low), normalized(high)]
+    return level

@@ -86,3 +86,20 @@ def member_mean(x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     weights = jnp.reshape(mask, (1, -1) + (1,) * (x.ndim - 2)).astype(x.dtype)
     per_row = x[0, 0].size if x.ndim > 2 else 1
     return jnp.sum(x * weights, axis=axes) / (jnp.sum(mask) * per_row)
+
+
+def ensemble_summary(info: Any, holdout: str) -> dict:
+    """What a run records of a trained ensemble (a `LatentInfo` or `GaussianInfo`): the elites'
+    mean best holdout MSE (`holdout` says over what), each member's, the elites, the epochs and why
+    training stopped, its gradient steps and seconds."""
+    best = [float(mse) for mse in info.best_holdout_mse]
+    return {
+        "holdout_mse": float(np.mean([best[member] for member in info.elites])),
+        "holdout": holdout,
+        "member_holdout_mse": best,
+        "elites": [int(member) for member in info.elites],
+        "epochs": int(info.epochs),
+        "stop_reason": info.stop_reason,
+        "grad_steps": int(info.grad_steps),
+        "train_seconds": float(info.train_seconds),
+    }

@@ -7,6 +7,7 @@ at the target data's episode start states (what the target score measures) and o
 from __future__ import annotations
 
 import functools
+import time
 
 import jax
 import jax.numpy as jnp
@@ -66,3 +67,17 @@ def model_values(act, dynamics, task: str, target: Dataset, horizon: int, discou
 
 def _as_array(act, observations):
     return jnp.asarray(act(observations), jnp.float32)
+
+
+def policy_model_mse(act, models: dict, task: str, train) -> dict:
+    """The latent dynamics model's MSE along target transitions of the final policy (`act`,
+    jitted) and its seconds; `train` the run's TrainConfig."""
+    start = time.perf_counter()
+    dynamics = next(m for m in models.values() if isinstance(m, latent.LatentDynamics))
+    policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
+    key = jax.random.PRNGKey(train.seed + 2_000_000)
+    along = latent.policy_mse(
+        dynamics, task, policy, train.model_mse_transitions, train.model_mse_horizon, key,
+        seed=train.seed + 2_000_000,
+    )  # fmt: skip
+    return along | {"seconds": time.perf_counter() - start}

@@ -18,7 +18,6 @@ from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -28,6 +27,7 @@ from mobody.artifacts import Progress, check_trainable, obtain_models
 from mobody.chunks import all_finite, buffers_from, episode_policy, make_chunk, periodic_in_blocks
 from mobody.data.dataset import Dataset
 from mobody.data.store import atomic_path
+from mobody.data.summary import data_level
 from mobody.dynamics import latent
 from mobody.envs import get_task, normalized_score
 from mobody.errors import MobodyError
@@ -39,7 +39,7 @@ from mobody.train.config import TrainConfig, from_dict, to_jsonable
 from mobody.train.datasets import check_batches, describe_datasets, has_latent_model, run_datasets
 from mobody.train.loggers import external_logger
 from mobody.train.memory import check_fits
-from mobody.train.offline import fqe_values, model_values
+from mobody.train.offline import fqe_values, model_values, policy_model_mse
 from mobody.train.owned import remove_owned
 from mobody.train.rundir import (
     FRESH_TIMINGS,
@@ -156,6 +156,7 @@ class Run:
             raise MobodyError("--fqe-holdout-fraction needs --fqe-steps")
         self.artifact_progress = artifact_progress
         self.data_info = data_info or describe_datasets(datasets)
+        self.models_used: dict[str, dict] = {}
         self.made_dir = False
         """Whether mobody made the run directory for this run (`fresh_run_dir`): an out-of-memory
         start removes it then."""
@@ -235,7 +236,7 @@ class Run:
                 ) from None
         finally:
             manager.close()
-        models = obtain_models(self.algo.artifacts(self.config), self.datasets, self.artifact_progress)
+        models = self._models()
         return self.algo.attach(self.config, self.spec, state, models), step
 
     def run(self, progress: Callable[[int, int, dict], None] | None = None) -> RunResult:
@@ -316,8 +317,7 @@ class Run:
             )
             evaluations = self._read_metrics(upto=step)
             buffers = buffers_from(self.datasets)
-            # pretrained artifacts (e.g. MOBODY's dynamics model): from the cache or trained once
-            models = obtain_models(self.algo.artifacts(self.config), self.datasets, self.artifact_progress)
+            models = self._models()
             buffers = self.algo.setup(self.config, self.spec, buffers, models, jax.random.fold_in(key, 7))
             state = self.algo.attach(self.config, self.spec, state, models)
             policy = episode_policy(self.algo, self.config, self.spec)
@@ -337,6 +337,14 @@ class Run:
         except BaseException:
             Session.close_parts(self, evaluator, logger)
             raise
+
+    def _models(self) -> dict:
+        """The pretrained models the algorithm declares (e.g. MOBODY's dynamics model), from the
+        cache or trained once; what the run records of each (`obtain_models`) in `models_used`."""
+        models, self.models_used = obtain_models(
+            self.algo.artifacts(self.config), self.datasets, self.artifact_progress
+        )
+        return models
 
     def _next_length(self, session: Session) -> int:
         """Steps of the next chunk: to the next evaluation, or to the end."""
@@ -450,7 +458,7 @@ class Run:
             timings["model_value_seconds"] = time.perf_counter() - start
         model_mse = None
         if train.model_mse_transitions > 0:
-            model_mse = self._model_mse(state, models)
+            model_mse = policy_model_mse(jax.jit(act), models, self.task, train)
             timings["model_mse_seconds"] = model_mse.pop("seconds")
         scores = normalized_score(self.task, returns)
         # the last five evaluations of training (the one at step 0, before any update, only when
@@ -475,23 +483,11 @@ class Run:
             ),
             **({"offline_values": offline} if offline else {}),
             **({} if model_mse is None else {"model_mse": model_mse}),
+            **({"models": self.models_used} if self.models_used else {}),
+            "data_levels": {name: data_level(dataset) for name, dataset in self.datasets.items()},
         }
         with deferred_interrupt(), atomic_path(self.run_dir / "result.json") as tmp:
             tmp.write_text(json.dumps(result, indent=2))
         return RunResult(
             self.run_dir, result["final_score"], result["last5_score"], result["final_returns"], evaluations
         )
-
-    def _model_mse(self, state, models: dict) -> dict:
-        """The latent dynamics model's MSE along target transitions of the final policy."""
-        start = time.perf_counter()
-        train = self.train_config
-        dynamics = next(m for m in models.values() if isinstance(m, latent.LatentDynamics))
-        act = jax.jit(functools.partial(self.algo.act, self.config, self.spec, state))
-        policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
-        key = jax.random.PRNGKey(train.seed + 2_000_000)
-        along = latent.policy_mse(
-            dynamics, self.task, policy, train.model_mse_transitions, train.model_mse_horizon, key,
-            seed=train.seed + 2_000_000,
-        )  # fmt: skip
-        return along | {"seconds": time.perf_counter() - start}

@@ -15,6 +15,7 @@ import jax
 
 from mobody.artifacts import Checkpoint, Progress, obtain
 from mobody.data.dataset import Dataset
+from mobody.dynamics.ensemble import ensemble_summary
 from mobody.dynamics.gaussian.cache import cache_path, load, save
 from mobody.dynamics.gaussian.config import Config, GaussianInfo
 from mobody.dynamics.gaussian.inference import GaussianDynamics, untrained_dynamics
@@ -58,6 +59,9 @@ class GaussianArtifact:
 
     def model(self, trained: tuple[GaussianDynamics, GaussianInfo]) -> GaussianDynamics:
         return trained[0]
+
+    def describe(self, trained: tuple[GaussianDynamics, GaussianInfo]) -> dict:
+        return ensemble_summary(trained[1], "pooled source+target rows, [s' - s, r]")
 
     def untrained(self, obs_dim: int, act_dim: int, key: jax.Array) -> GaussianDynamics:
         return untrained_dynamics(self.config, obs_dim, act_dim, key)

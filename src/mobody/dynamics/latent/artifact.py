@@ -16,6 +16,7 @@ import jax.numpy as jnp
 
 from mobody.artifacts import Checkpoint, Progress, obtain
 from mobody.data.dataset import Dataset
+from mobody.dynamics.ensemble import ensemble_summary
 from mobody.dynamics.latent.cache import cache_path, load, save
 from mobody.dynamics.latent.config import Config, LatentInfo
 from mobody.dynamics.latent.inference import LatentDynamics, make_dynamics
@@ -63,6 +64,9 @@ class LatentArtifact:
 
     def model(self, trained: tuple[Params, LatentInfo]) -> LatentDynamics:
         return make_dynamics(*trained)
+
+    def describe(self, trained: tuple[Params, LatentInfo]) -> dict:
+        return ensemble_summary(trained[1], "target rows, next state")
 
     def untrained(self, obs_dim: int, act_dim: int, key: jax.Array) -> LatentDynamics:
         """Initial parameters, elites 0..num_elites-1 (speed benchmarks)."""

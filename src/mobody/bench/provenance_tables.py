@@ -1,0 +1,96 @@
+"""What a grid's runs trained on, from their records: the pretrained dynamics models (holdout MSE,
+epochs, why training stopped, per seed) and the datasets' levels (behaviour policy and data, the
+band each was built for). Records written before runs kept these (`models`, `data_levels`) have
+no rows here."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mobody.bench.grid import Cell
+from mobody.bench.tables import Table, display_name
+
+
+def model_table(records: list[dict]) -> Table | None:
+    """One row per (task, algorithm, model): each seed's model (the elites' mean best holdout
+    MSE, its epochs and whether early stopping ended it) and the mean over seeds."""
+    found: dict[tuple[str, str, str, str], dict[int, dict]] = {}
+    for record in records:
+        cell = Cell(**record["cell"])
+        for model in (record.get("models") or {}).values():
+            if isinstance(model, dict) and isinstance(model.get("holdout_mse"), int | float):
+                key = (cell.task, cell.label, model.get("label", "?"), model.get("holdout", ""))
+                found.setdefault(key, {})[cell.seed] = model
+    if not found:
+        return None
+    seeds = sorted({seed for per_seed in found.values() for seed in per_seed})
+    rows = []
+    for (task, algo, label, holdout), per_seed in sorted(found.items()):
+        row = [task, display_name(algo), label, holdout]
+        for seed in seeds:
+            model = per_seed.get(seed)
+            if model is None:
+                row.append("–")
+                continue
+            stop = "early stop" if model.get("stop_reason") == "early_stop" else model.get("stop_reason", "?")
+            row.append(f"{model['holdout_mse']:.4g} ({model.get('epochs', '?')} ep, {stop})")
+        row.append(f"{np.mean([m['holdout_mse'] for m in per_seed.values()]):.4g}")
+        rows.append(row)
+    header = ["task", "algorithm", "model", "holdout", *(f"seed {s}" for s in seeds), "mean"]
+    note = (
+        "The elites' mean best holdout MSE of the model each run trained on (lower is better),"
+        " its epochs and why its training stopped. MOBODY's latent model is scored on target rows"
+        " (next state), MOPO's Gaussian one on pooled source and target rows ([s' - s, r]): the two"
+        " columns do not compare across models."
+    )
+    return Table("Dynamics models the runs trained on", header, rows, [[""] * len(header)] * len(rows), note)
+
+
+def data_table(records: list[dict]) -> Table | None:
+    """One row per dataset the runs trained on (task, domain, checksum): its rows and episodes,
+    its behaviour policy's normalized level and band, the data's mean normalized episode return,
+    and how many runs used it."""
+    found: dict[tuple[str, str, str], dict] = {}
+    for record in records:
+        levels = record.get("data_levels")
+        if not isinstance(levels, dict):
+            continue
+        described = (record.get("config") or {}).get("data") or {}
+        for domain, level in levels.items():
+            info = described.get(domain) or {}
+            key = (record["cell"]["task"], domain, str(info.get("checksum", "?")))
+            entry = found.setdefault(key, {"level": level, "size": info.get("size"), "runs": 0})
+            entry["runs"] += 1
+    if not found:
+        return None
+
+    def number(value) -> str:
+        return f"{value:.1f}" if isinstance(value, int | float) else "–"
+
+    rows = []
+    for (task, domain, checksum), entry in sorted(found.items()):
+        level = entry["level"]
+        band = level.get("band")
+        reached = "" if "in_band" not in level else "in" if level["in_band"] else "MISSED"
+        rows.append(
+            [
+                task,
+                domain,
+                checksum[:12],
+                str(entry["size"] if entry["size"] is not None else "–"),
+                str(level.get("episodes", "–")),
+                number(level.get("behaviour_normalized")),
+                f"[{band[0]:.1f}, {band[1]:.1f}]" if band else "–",
+                reached,
+                number(level.get("normalized")),
+                str(entry["runs"]),
+            ]
+        )
+    header = ["task", "data", "checksum", "rows", "episodes", "behaviour policy", "band", "", "data mean"]
+    header.append("runs")
+    note = (
+        "Normalized with the reference returns the data was built with (source: D4RL's for the robot;"
+        " target: ODRL's for the task). Behaviour policy: its evaluation when it was chosen; data"
+        " mean: the mean episode return of the rows collected with it (sampled actions)."
+    )
+    return Table("Data the runs trained on", header, rows, [[""] * len(header)] * len(rows), note)
