@@ -188,6 +188,55 @@ def test_provenance_tables_show_each_seeds_model_and_each_dataset():
     assert model_table(older) is None and data_table(older) is None
 
 
+def test_bench_merge_copies_finished_cells_and_refuses_what_would_mix(tmp_path, capsys):
+    from mobody.bench.results import merge_results
+    from mobody.locks import exclusive_lock
+
+    def results_dir(root, options, scores):
+        root.mkdir()
+        (root / "grid.json").write_text(json.dumps({"format": 1, "options": options}))
+        for seed, score in scores.items():
+            cell = {"algo": "td3bc", "task": TASK, "seed": seed}
+            record = {"cell": cell, "final_score": score, "last5_score": score, "final_returns": [score]}
+            record |= {"steps": 10, "curve": [[10, score]], "config": {}, "timings": {}}
+            ResultsDir(root).write_record(record)
+        return root
+
+    here = results_dir(tmp_path / "here", {"steps": 10}, {0: 1.0, 1: 2.0})
+    home = tmp_path / "home"
+    assert main(["bench", "merge", str(here), str(home)]) == 0
+    assert "2 finished cells merged, 0 already there" in " ".join(capsys.readouterr().out.split())
+    assert (home / "grid.json").read_text() == (here / "grid.json").read_text()
+    assert [r["final_score"] for r in ResultsDir(home).records()] == [1.0, 2.0]
+    assert merge_results(here, home) == (0, 2)
+    assert merge_results(results_dir(tmp_path / "more", {"steps": 10}, {2: 3.0}), home) == (1, 0)
+    before = sorted(p.name for p in (home / "records").iterdir())
+
+    refused = {
+        "another record": results_dir(tmp_path / "other", {"steps": 10}, {0: 9.0, 5: 1.0}),
+        "other options": results_dir(tmp_path / "longer", {"steps": 20}, {7: 1.0}),
+    }
+    for message, source in refused.items():
+        with pytest.raises(MobodyError, match=message):
+            merge_results(source, home)
+    damaged = results_dir(tmp_path / "damaged", {"steps": 10}, {8: 1.0})
+    (damaged / "records" / "bad.json").write_text("{")
+    with pytest.raises(MobodyError, match="bad.json: damaged record"):
+        merge_results(damaged, home)
+    assert sorted(p.name for p in (home / "records").iterdir()) == before  # nothing written
+    with exclusive_lock(home / ".lock", "a driver"), pytest.raises(MobodyError):
+        merge_results(results_dir(tmp_path / "later", {"steps": 10}, {9: 1.0}), home)
+    assert sorted(p.name for p in (home / "records").iterdir()) == before
+    mine = tmp_path / "mine"  # a directory of the user's is never written into
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(MobodyError, match="not a mobody results directory"):
+        merge_results(here, mine)
+    with pytest.raises(MobodyError, match="no grid.json"):
+        merge_results(mine / "nothing", home)
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
 # the runner end to end (smoke preset: tiny networks, data and budget)
 
 

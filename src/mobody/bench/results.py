@@ -211,3 +211,47 @@ def build_record(cell: Cell, run_dir: Path, wall_seconds: float) -> dict:
         "host": socket.gethostname(),
         "config": config,
     }
+
+
+def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[int, int]:
+    """Copy the finished cells (grid.json and records/) of the results directory `source` into
+    `into`, a new or empty directory or one of the same grid: a grid run on another machine comes
+    home, or a grid's results outlive the machine they ran on, and `bench run --out INTO` then
+    skips those cells. Everything is checked before anything is written: both directories, the
+    grid options (the same, or none yet in `into`), every record (a damaged one is refused by
+    name) and every cell `into` has finished already (the same record, or refused). Run
+    directories, logs and reports stay where they are. Returns (records copied, already there)."""
+    source, into = ResultsDir(source), ResultsDir(into)
+    for directory in (source.root, into.root):
+        check_results_dir(directory)
+    if into.root.exists() and source.root.resolve() == into.root.resolve():
+        raise MobodyError(f"{source.root} and {into.root} are one directory")
+    options_path = source.root / "grid.json"
+    if not options_path.is_file():
+        raise MobodyError(f"{source.root}: no grid.json; not the results directory of a `mobody bench run`")
+    options = read_json_object(options_path, "grid.json")
+    theirs = into.root / "grid.json"
+    if theirs.exists() and read_json_object(theirs, "grid.json") != options:
+        raise MobodyError(
+            f"{into.root} holds a grid trained with other options than {source.root}'s:"
+            " merge into another directory"
+        )
+    incoming = {path.name: read_record(path) for path in sorted((source.root / "records").glob("*.json"))}
+    if not incoming:
+        raise MobodyError(f"{source.root}: no finished runs (records/*.json) to merge")
+    there = {name: into.root / "records" / name for name in incoming}
+    clashes = [name for name, path in there.items() if path.exists() and read_record(path) != incoming[name]]
+    if clashes:
+        raise MobodyError(
+            f"{into.root} has another record of {len(clashes)} of these cells (first: {there[clashes[0]]});"
+            " merge into another directory"
+        )
+    fresh = [name for name, path in there.items() if not path.exists()]
+    with into.lock():  # no driver writes `into` meanwhile
+        if not (into.root / "grid.json").exists():
+            with atomic_path(into.root / "grid.json") as tmp:
+                tmp.write_text(options_path.read_text())
+        for name in fresh:
+            with atomic_path(there[name]) as tmp:
+                tmp.write_text((source.root / "records" / name).read_text())
+    return len(fresh), len(incoming) - len(fresh)

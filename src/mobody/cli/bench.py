@@ -224,12 +224,35 @@ class BenchReport:
 
 
 @dataclasses.dataclass(frozen=True)
+class BenchMerge:
+    """Copy the finished cells of one results directory into another (of the same grid, or new).
+
+    For a grid that ran on another machine, or results that must outlive the machine they ran
+    on: `bench run --out INTO` then skips the merged cells and `bench report INTO` shows them.
+    Only grid.json and the records travel (not run directories, checkpoints or logs); nothing is
+    written unless the options match and no cell has a different record there."""
+
+    source: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="FROM")]
+    """Results directory to copy the finished cells of."""
+    into: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="INTO")]
+    """Results directory to copy them into (created if missing)."""
+
+    def run(self) -> int:
+        from mobody.bench.results import merge_results
+
+        copied, there = merge_results(self.source, self.into)
+        console.print(f"{self.into}: {copied} finished cells merged, {there} already there", highlight=False)
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
 class Bench:
     """Benchmarks: grids of runs and their report, throughput, cost."""
 
     command: Union[
         subcommand(BenchRun, "run"),
         subcommand(BenchReport, "report"),
+        subcommand(BenchMerge, "merge"),
         subcommand(BenchSpeed, "speed"),
         subcommand(BenchDynamics, "dynamics"),
         subcommand(BenchCost, "cost"),
