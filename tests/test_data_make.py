@@ -186,6 +186,65 @@ def test_a_policy_that_missed_its_band_trains_on_in_segments_and_resumes(tmp_pat
     assert base.source_path != whole.source_path
 
 
+class Killed(Exception):
+    pass
+
+
+@pytest.mark.parametrize("task", [TASK, "ant-gravity-5.0"])  # ant: its reward reads derived positions
+def test_a_killed_behaviour_training_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
+    tmp_path, task
+):
+    from mobody.artifacts import Checkpoint
+    from mobody.data.behavior import train_behavior
+
+    config = dataclasses.replace(TINY.source_training, max_env_steps=600, eval_every=200)
+    never = Level(target_return=1e9, low=1e9, high=1e9 + 1, definition="never reached")
+    whole = train_behavior(task, "source", never, config, seed=3)
+    checkpoint = Checkpoint(tmp_path / "policy.msgpack.partial", label="source policy")
+
+    def kill_after(step):
+        def progress(steps, evaluation, metrics):
+            if steps == step:
+                raise Killed
+
+        return progress
+
+    with pytest.raises(Killed):  # killed after the evaluation at 400 (random actions until 200)
+        train_behavior(task, "source", never, config, seed=3, progress=kill_after(400), checkpoint=checkpoint)
+    assert (
+        checkpoint.read()[0]["steps"] == 400 and checkpoint.read()[0]["episode"]["steps"] > 0
+    )  # mid-episode
+    seen = []
+    resumed = train_behavior(
+        task, "source", never, config, seed=3, progress=lambda s, e, m: seen.append(s), checkpoint=checkpoint
+    )
+    assert seen == [500, 600]  # only the steps after the checkpoint were trained
+    assert [dataclasses.asdict(e) for e in resumed.evaluations] == [
+        dataclasses.asdict(e) for e in whole.evaluations
+    ]
+    assert resumed.chosen == whole.chosen and resumed.env_steps == whole.env_steps == 600
+    for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    fresh = Checkpoint(checkpoint.path, fresh=True, label="source policy")  # --force: starts over
+    seen.clear()
+    train_behavior(
+        task, "source", never, config, seed=3, progress=lambda s, e, m: seen.append(s), checkpoint=fresh
+    )
+    assert seen[0] == 100
+
+
+def test_a_build_checkpoints_its_policy_trainings_and_leaves_no_checkpoint(data_dir, monkeypatch):
+    from mobody.artifacts import Checkpoint
+
+    saved = []
+    save = Checkpoint.save
+    monkeypatch.setattr(Checkpoint, "save", lambda self, *a: (saved.append(self.path.name), save(self, *a)))
+    make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    policies = sorted(p.name for p in (data_dir / "policies").glob("*.msgpack"))
+    assert sorted(set(saved)) == [f"{name}.partial" for name in policies]  # both trainings saved themselves
+    assert not list((data_dir / "policies").glob("*.partial"))  # and their checkpoints went with the policies
+
+
 def test_a_policy_in_its_band_is_not_continued(data_dir):
     wide = dataclasses.replace(_continued(200), source_band=1_000.0)  # any return is in the band
     made = make_datasets(TASK, preset="tiny", seed=0, config=wide)

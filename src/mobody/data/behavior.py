@@ -3,16 +3,18 @@
 The loop alternates host and device: `chunk` env steps with the current policy (host, one
 jitted action call per step), then `chunk` SAC updates in one jitted `lax.scan` that samples
 its batches from a device-resident replay buffer. Every `eval_every` steps the policy is
-evaluated with *sampled* actions (the way it will collect data); each evaluated actor is
-kept, and training stops at the first evaluation inside the target band, or when one
-overshoots it, or at the step budget. The chosen checkpoint is the evaluated one closest to
-the target (the first inside the band when there is one).
+evaluated with *sampled* actions (the way it will collect data); the evaluated state closest
+to the target so far is kept, and training stops at the first evaluation inside the target
+band, or when one overshoots it, or at the step budget. The chosen checkpoint is the evaluated
+one closest to the target (the first inside the band when there is one). With a `Checkpoint`,
+each evaluation saves the training and a cut-off one resumes exactly (`train_behavior`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import time
 from collections.abc import Callable
 
@@ -21,9 +23,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from mobody import sac
+from mobody.artifacts import Checkpoint
 from mobody.checks import Checked
 from mobody.envs import get_task, make
 from mobody.evaluate import VectorRollout
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,9 +105,16 @@ def train_behavior(
     seed: int,
     warm_start: sac.State | None = None,
     progress: Callable[[int, Evaluation | None, dict], None] | None = None,
+    checkpoint: Checkpoint | None = None,
     **env_kwargs,
 ) -> BehaviorResult:
-    """Online SAC in one domain of a task until `level` is reached (see module doc)."""
+    """Online SAC in one domain of a task until `level` is reached (see module doc).
+
+    With `checkpoint`, every evaluation saves the whole training there (SAC state, the evaluated
+    state closest to the target so far, the replay buffer, keys, the numpy generator, the
+    evaluations and where the env's episode began), and a call with the same arguments resumes
+    from it: it replays the current episode's actions from its reset to put the env back
+    exactly, so the result is the one an uninterrupted training gives."""
     start = time.perf_counter()
     env = make(task, domain, **env_kwargs)
     episode_limit = get_task(task).robot_spec.episode_steps
@@ -132,10 +144,17 @@ def train_behavior(
         returns = evaluator.returns(policy, seed=seed + 10_000 + step)
         return Evaluation(step, float(np.mean(returns)), [float(r) for r in returns])
 
-    evaluations = [evaluate(0)] if warm_start is not None else []
-    kept_states = [state] if warm_start is not None else []
-    obs, _ = env.reset(seed=seed)
-    episode_steps, steps, metrics = 0, 0, {}
+    evaluations: list[Evaluation] = []
+    closest: _Closest = _Closest(level)
+    if warm_start is not None:
+        evaluations.append(evaluate(0))
+        closest.offer(0, evaluations[0], state)
+    episode = _Episode(env, seed)
+    obs = episode.reset()
+    steps, metrics, seconds_before = 0, {}, 0.0
+    resumed = None if checkpoint is None else _resume(checkpoint, state, buffer, episode, level, rng)
+    if resumed is not None:
+        state, closest, buffer, key, steps, evaluations, obs, seconds_before = resumed
     while not _should_stop(evaluations, level) and steps < config.max_env_steps:
         n = min(config.chunk, config.max_env_steps - steps)
         rows = {k: np.zeros((n,) + v.shape[1:], np.float32) for k, v in buffer.items()}
@@ -145,14 +164,12 @@ def train_behavior(
                 action = rng.uniform(-1.0, 1.0, act_dim)
             else:
                 action = np.asarray(act_at(agent, state.actor_params, obs[None], act_key, i))[0]
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            episode_steps += 1
+            next_obs, reward, terminated, truncated, _ = episode.step(action)
             rows["observations"][i], rows["actions"][i], rows["rewards"][i] = obs, action, reward
             rows["next_observations"][i], rows["terminals"][i] = next_obs, float(terminated)
             obs = next_obs
-            if terminated or truncated or episode_steps >= episode_limit:
-                obs, _ = env.reset()
-                episode_steps = 0
+            if terminated or truncated or episode.steps >= episode_limit:
+                obs = episode.reset(row=steps + i + 1)
         buffer = _insert(buffer, {k: jnp.asarray(v) for k, v in rows.items()}, steps)
         steps += n
         if steps >= random_steps:
@@ -163,24 +180,136 @@ def train_behavior(
         if steps % config.eval_every == 0 or steps >= config.max_env_steps:
             evaluation = evaluate(steps)
             evaluations.append(evaluation)
-            kept_states.append(state)
+            closest.offer(len(evaluations) - 1, evaluation, state)
+            if checkpoint is not None:
+                seconds = time.perf_counter() - start + seconds_before
+                _save(checkpoint, state, closest, buffer, key, rng, steps, evaluations, episode, obs, seconds)
         if progress is not None:
             progress(steps, evaluation, metrics)
     env.close()
     evaluator.close()
     if not evaluations:  # a budget smaller than one chunk and no evaluation yet
         evaluations.append(evaluate(steps))
-        kept_states.append(state)
+        closest.offer(0, evaluations[0], state)
     index, in_band = _choose(evaluations, level)
+    if index != closest.index:
+        raise RuntimeError(f"behaviour policy: kept evaluation {closest.index}, chose {index}")
     return BehaviorResult(
         sac=agent,
-        state=kept_states[index],
+        state=closest.state,
         evaluations=evaluations,
         chosen=evaluations[index],
         in_band=in_band,
         env_steps=steps,
-        seconds=time.perf_counter() - start,
+        seconds=time.perf_counter() - start + seconds_before,
     )
+
+
+class _Closest:
+    """The evaluated training state closest to the target return so far (the earliest of equals):
+    what `_choose` picks, since training stops at the first evaluation that reaches the band."""
+
+    def __init__(self, level: Level, index: int = -1, distance: float = np.inf, state=None) -> None:
+        self.level, self.index, self.distance, self.state = level, index, distance, state
+
+    def offer(self, index: int, evaluation: Evaluation, state) -> None:
+        distance = abs(evaluation.mean_return - self.level.target_return)
+        if distance < self.distance:
+            self.index, self.distance, self.state = index, distance, state
+
+
+class _Episode:
+    """The training env and where its current episode began: the buffer row of its first step
+    and the env's generator before its reset (None: the first reset, seeded), which is all a
+    resumed training needs to put the env back by replaying that episode's actions."""
+
+    def __init__(self, env, seed: int) -> None:
+        self.env, self.seed, self.steps = env, seed, 0
+        self.start_row, self.reset_rng = 0, None
+
+    def reset(self, row: int | None = None, rng_state: dict | None = None) -> np.ndarray:
+        generator = self.env.unwrapped.np_random.bit_generator
+        if row is None:  # the first episode of the training
+            self.start_row, self.reset_rng = 0, None
+            obs, _ = self.env.reset(seed=self.seed)
+        else:
+            if rng_state is not None:
+                generator.state = rng_state
+            self.start_row, self.reset_rng = row, generator.state
+            obs, _ = self.env.reset()
+        self.steps = 0
+        return obs
+
+    def step(self, action):
+        self.steps += 1
+        return self.env.step(action)
+
+
+def _save(checkpoint, state, closest, buffer, key, rng, steps, evaluations, episode, obs, seconds) -> None:
+    arrays = {
+        "state": state,
+        "closest": closest.state,
+        "buffer": {k: np.asarray(v[:steps]) for k, v in buffer.items()},
+        "key": key,
+    }
+    info = {
+        "steps": steps,
+        "closest": [closest.index, closest.distance],
+        "evaluations": [dataclasses.asdict(e) for e in evaluations],
+        "rng": rng.bit_generator.state,
+        "episode": {"start_row": episode.start_row, "reset_rng": episode.reset_rng, "steps": episode.steps},
+        "obs": np.asarray(obs, np.float64).tolist(),
+        "seconds": seconds,
+    }
+    checkpoint.save(arrays, info)
+
+
+def _resume(checkpoint, state, buffer, episode: _Episode, level: Level, rng: np.random.Generator):
+    """(state, closest, buffer, key, steps, evaluations, obs, seconds so far) of the training
+    saved in `checkpoint`, with the env put back where it was and `rng` where it was; None (the
+    training starts over, with a warning) when there is none or it does not fit these arguments."""
+    saved = checkpoint.read()
+    if saved is None:
+        return None
+    info, raw = saved
+    steps = int(info["steps"])
+    if steps > len(buffer["actions"]):
+        log.warning("%s: %s holds more steps than this budget; starting over", checkpoint.label,
+                    checkpoint.path)  # fmt: skip
+        return None
+    template = {
+        "state": state,
+        "closest": state,
+        "buffer": {k: np.zeros((steps,) + v.shape[1:], np.float32) for k, v in buffer.items()},
+        "key": jax.random.PRNGKey(0),
+    }
+    restored = checkpoint.restore(template, raw)
+    if restored is None:
+        return None
+    saved_episode = info["episode"]
+    start = int(saved_episode["start_row"])
+    if saved_episode["reset_rng"] is None:
+        obs = episode.reset()
+    else:
+        obs = episode.reset(row=start, rng_state=saved_episode["reset_rng"])
+    for action in np.asarray(restored["buffer"]["actions"][start:steps]):
+        obs = episode.step(action)[0]
+    if episode.steps != saved_episode["steps"] or not np.array_equal(
+        np.asarray(obs, np.float64), np.asarray(info["obs"], np.float64)
+    ):
+        log.warning("%s: the env does not replay to where %s left it; starting over", checkpoint.label,
+                    checkpoint.path)  # fmt: skip
+        episode.reset()
+        return None
+    saved_rows = restored["buffer"]
+    full = {k: jax.lax.dynamic_update_slice_in_dim(v, saved_rows[k], 0, axis=0) for k, v in buffer.items()}
+    index, distance = info["closest"]
+    closest = _Closest(level, int(index), float(distance), restored["closest"])
+    evaluations = [Evaluation(**e) for e in info["evaluations"]]
+    rng.bit_generator.state = info["rng"]
+    log.info("%s: resuming from %s at env step %d", checkpoint.label, checkpoint.path, steps)
+    seconds = float(info.get("seconds", 0.0))
+    return restored["state"], closest, full, restored["key"], steps, evaluations, obs, seconds
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -33,6 +33,7 @@ from pathlib import Path
 import jax
 
 from mobody import sac
+from mobody.artifacts import Checkpoint
 from mobody.checks import Checked
 from mobody.data import store
 from mobody.data.behavior import BehaviorConfig, BehaviorResult, Level, sampling_policy, train_behavior
@@ -276,6 +277,11 @@ class _Build:
         name = policy_name(self.preset, self.seed, config or self.config, domain)
         return store.policy_path(spec.name, spec.robot, domain, name)
 
+    def _checkpoint(self, domain: str, policy: Path) -> Checkpoint:
+        """Where the training of the policy file `policy` saves itself at each evaluation (beside
+        it, `.partial`), so a killed build resumes it; `--force` starts it over."""
+        return Checkpoint(Checkpoint.beside(policy), fresh=self.force, label=f"{domain} policy")
+
     def agent(self, domain: str) -> sac.SAC:
         spec = get_task(self.task).robot_spec
         return sac.SAC(self._training(domain).sac, spec.obs_dim, spec.act_dim)
@@ -335,6 +341,7 @@ class _Build:
             self._seed(domain) + done + steps,  # each segment its own noise
             warm_start=state,
             progress=None if progress is None else _training_progress(progress, steps),
+            checkpoint=self._checkpoint(domain, path),
         )
         done += steps
         continued = _behavior_metadata(result, level, spec.name, domain, True)
@@ -347,6 +354,7 @@ class _Build:
             "checkpoint_env_steps": behavior.get("trained_env_steps", 0) + result.chosen.env_steps,
         }
         written = save_policy(result.state, continued, path)
+        self._checkpoint(domain, path).remove()
         self.built.append(f"{domain} policy (continued, {done} more env steps)")
         return result.state, with_file(continued, path, written)
 
@@ -379,9 +387,11 @@ class _Build:
             self._seed(domain),
             warm_start=warm_start,
             progress=None if progress is None else _training_progress(progress, training.max_env_steps),
+            checkpoint=self._checkpoint(domain, path),
         )
         behavior = _behavior_metadata(result, level, spec.name, domain, warm_start is not None)
         written = save_policy(result.state, behavior, path)
+        self._checkpoint(domain, path).remove()
         self.built.append(f"{domain} policy")
         return result.state, with_file(behavior, path, written)
 
