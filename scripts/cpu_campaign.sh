@@ -10,7 +10,10 @@
 # before its blocks, a block's three dynamics models just before its six cells), all into one results directory
 # (`bench run` skips finished cells and resumes interrupted ones), and rewrites the report after
 # each block. Settings: CAMPAIGN_OUT (results, default campaign-results), MOBODY_DATA (the store),
-# CAMPAIGN_NICE (default 19: the campaign yields the CPU to anything else).
+# CAMPAIGN_NICE (default 19: the campaign yields the CPU to anything else), CAMPAIGN_KEEP (a
+# results directory in a checkout, e.g. docs/results-cpu/results: the finished cells are merged
+# into it after each block, `mobody bench merge`, so that committing it keeps them when the
+# machine goes; nothing else of the campaign outlives the machine but the shipped policies).
 set -euo pipefail
 
 OUT=${CAMPAIGN_OUT:-campaign-results}
@@ -34,6 +37,10 @@ for task in "${TASKS[@]}"; do
     nice -n "$NICE" mobody bench run --algos iql,td3bc,dara,mopo,mobody "${common[@]}"
     nice -n "$NICE" mobody bench run --algos mobody --sweep mobody.dynamics-variant=encoder_2025 "${common[@]}"
     nice -n "$NICE" mobody bench report "$OUT"
+    if [[ -n ${CAMPAIGN_KEEP:-} ]]; then
+      mobody bench merge "$OUT" "$CAMPAIGN_KEEP"
+      mobody bench report "$CAMPAIGN_KEEP"
+    fi
   done
 done
 echo "=== campaign done ($(date -u +%FT%TZ))"
