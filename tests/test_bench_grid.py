@@ -256,6 +256,8 @@ def test_grid_runs_resumes_and_reports(store):
     first = results.record_path(cells[0]).read_text()
     uninterrupted = json.loads(results.record_path(cells[1]).read_text())
     assert uninterrupted["config"]["data"]["source"]["checksum"]
+    machine = uninterrupted["config"]["machine"]  # what its numbers depend on besides code and packages
+    assert 1 <= machine["cores_visible"] <= machine["cores"] and machine["cpu"]
     assert [p[0] for p in uninterrupted["curve"]] == [0, 100, 200]
     # each record names the model it trained on and the level of its data
     (model,) = uninterrupted["models"].values()

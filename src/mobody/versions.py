@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.metadata
+import os
 import platform
 from pathlib import Path
 
@@ -31,6 +32,27 @@ def package_versions() -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             versions[name] = "not installed"
     return versions
+
+
+def machine() -> dict:
+    """What a run's numbers depend on besides the code and the packages: the CPU model, its
+    vector extensions and the cores this process may use. Same seed on another CPU, or on the same
+    one with another number of cores visible (`taskset`), gives other float32 results: XLA's CPU
+    kernels split their work by the threads they have (measured for SAC updates, docs/datasets.md)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            name, _, value = line.partition(":")
+            if name.strip() == "model name":
+                model = value.strip()
+            elif name.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:  # not Linux: the processor name alone
+        pass
+    visible = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    extensions = sorted(f for f in flags if f.startswith(("avx", "amx")) or f in ("fma", "sse4_2"))
+    return {"cpu": model, "cpu_extensions": extensions, "cores": os.cpu_count(), "cores_visible": visible}
 
 
 def device_lines() -> list[str]:

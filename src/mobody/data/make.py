@@ -44,7 +44,7 @@ from mobody.data.policy_files import load_policy, save_policy, shipped_policy, w
 from mobody.envs import get_task
 from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS, DEFAULT_EXPERT_RETURN, RANDOM_RETURN
 from mobody.errors import MobodyError
-from mobody.versions import package_versions
+from mobody.versions import machine, package_versions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -471,6 +471,7 @@ def _collect(task, domain, state, training, size, num_envs, seed, behavior, prog
             "collection_seconds": time.perf_counter() - start,
             "seed": seed,
             "versions": package_versions(),
+            "machine": machine(),
         }
     )
     return dataset

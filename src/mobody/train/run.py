@@ -49,7 +49,7 @@ from mobody.train.rundir import (
     read_metrics,
     read_run_config,
 )
-from mobody.versions import package_versions
+from mobody.versions import machine, package_versions
 
 
 def out_of_memory(error: BaseException) -> bool:
@@ -173,6 +173,7 @@ class Run:
             "seed": self.train_config.seed,
             "data": self.data_info,
             "versions": package_versions(),
+            "machine": machine(),
             "git_revision": git_revision(),
         }
 
