@@ -36,11 +36,13 @@ for task in "${TASKS[@]}"; do
     # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
     nice -n "$NICE" mobody bench run --algos iql,td3bc,dara,mopo,mobody "${common[@]}"
     nice -n "$NICE" mobody bench run --algos mobody --sweep mobody.dynamics-variant=encoder_2025 "${common[@]}"
-    nice -n "$NICE" mobody bench report "$OUT"
-    if [[ -n ${CAMPAIGN_KEEP:-} ]]; then
-      mobody bench merge "$OUT" "$CAMPAIGN_KEEP"
-      mobody bench report "$CAMPAIGN_KEEP"
-    fi
+    for dir in "$OUT" ${CAMPAIGN_KEEP:+"$CAMPAIGN_KEEP"}; do
+      if [[ $dir != "$OUT" ]]; then mobody bench merge "$OUT" "$dir"; fi
+      # both scores the issue asks for: the final evaluation and the last evaluations of training
+      nice -n "$NICE" mobody bench report "$dir"
+      # (beside the results directory: a grid's directory holds only what `bench run` writes)
+      nice -n "$NICE" mobody bench report "$dir" --metric last5 --out "${dir%/}-report-last5"
+    done
   done
 done
 echo "=== campaign done ($(date -u +%FT%TZ))"

@@ -233,6 +233,48 @@ def test_a_killed_behaviour_training_resumes_where_it_stopped_and_ends_as_an_uni
     assert seen[0] == 100
 
 
+def test_a_checkpoint_the_env_does_not_replay_to_is_not_resumed_from(tmp_path, caplog):
+    from mobody.artifacts import Checkpoint
+    from mobody.data.behavior import train_behavior
+    from mobody.model_files import read_model, write_model
+
+    config = dataclasses.replace(TINY.source_training, max_env_steps=400, eval_every=200)
+    never = Level(target_return=1e9, low=1e9, high=1e9 + 1, definition="never reached")
+    checkpoint = Checkpoint(tmp_path / "policy.msgpack.partial", label="source policy")
+
+    def kill(steps, evaluation, metrics):
+        if steps == 200:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train_behavior(TASK, "source", never, config, seed=3, progress=kill, checkpoint=checkpoint)
+    info, arrays = read_model(checkpoint.path, 1)
+    info["obs"] = [value + 1.0 for value in info["obs"]]  # not where the replayed episode ends
+    write_model(checkpoint.path, 1, info, arrays)
+    seen = []
+    train_behavior(
+        TASK, "source", never, config, seed=3, progress=lambda s, e, m: seen.append(s), checkpoint=checkpoint
+    )
+    assert seen[0] == 100 and "does not replay" in caplog.text  # started over, said why
+
+
+def test_data_level_of_made_and_of_imported_data():
+    from synthetic import synthetic
+
+    imported = synthetic(200, seed=0, episode=50)
+    assert summary.data_level(imported) == {"episodes": 4, "mean_return": pytest.approx(
+        float(imported.episode_returns().mean()))}  # fmt: skip
+    behavior = {"return": 30.0, "in_band": False, "reference_returns": [10.0, 110.0]}
+    behavior["accepted_returns"] = [50.0, 70.0]
+    made = dataclasses.replace(imported, metadata={"behavior": behavior})
+    level = summary.data_level(made)
+    assert level["behaviour_normalized"] == pytest.approx(20.0) and level["band"] == pytest.approx(
+        [40.0, 60.0]
+    )
+    assert level["normalized"] == pytest.approx(100 * (level["mean_return"] - 10.0) / 100.0)
+    assert level["in_band"] is False
+
+
 def test_a_build_checkpoints_its_policy_trainings_and_leaves_no_checkpoint(data_dir, monkeypatch):
     from mobody.artifacts import Checkpoint
 
