@@ -194,8 +194,8 @@ class Killed(Exception):
 def test_a_killed_behaviour_training_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
     tmp_path, task
 ):
-    from mobody.artifacts import Checkpoint
     from mobody.data.behavior import train_behavior
+    from mobody.model_files import Checkpoint
 
     config = dataclasses.replace(TINY.source_training, max_env_steps=600, eval_every=200)
     never = Level(target_return=1e9, low=1e9, high=1e9 + 1, definition="never reached")
@@ -234,9 +234,8 @@ def test_a_killed_behaviour_training_resumes_where_it_stopped_and_ends_as_an_uni
 
 
 def test_a_checkpoint_the_env_does_not_replay_to_is_not_resumed_from(tmp_path, caplog):
-    from mobody.artifacts import Checkpoint
     from mobody.data.behavior import train_behavior
-    from mobody.model_files import read_model, write_model
+    from mobody.model_files import Checkpoint, read_model, write_model
 
     config = dataclasses.replace(TINY.source_training, max_env_steps=400, eval_every=200)
     never = Level(target_return=1e9, low=1e9, high=1e9 + 1, definition="never reached")
@@ -276,7 +275,7 @@ def test_data_level_of_made_and_of_imported_data():
 
 
 def test_a_build_checkpoints_its_policy_trainings_and_leaves_no_checkpoint(data_dir, monkeypatch):
-    from mobody.artifacts import Checkpoint
+    from mobody.model_files import Checkpoint
 
     saved = []
     save = Checkpoint.save

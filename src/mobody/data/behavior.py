@@ -23,10 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mobody import sac
-from mobody.artifacts import Checkpoint
 from mobody.checks import Checked
 from mobody.envs import get_task, make
 from mobody.evaluate import VectorRollout
+from mobody.model_files import Checkpoint
 
 log = logging.getLogger(__name__)
 

@@ -33,7 +33,6 @@ from pathlib import Path
 import jax
 
 from mobody import sac
-from mobody.artifacts import Checkpoint
 from mobody.checks import Checked
 from mobody.data import store
 from mobody.data.behavior import BehaviorConfig, BehaviorResult, Level, sampling_policy, train_behavior
@@ -44,6 +43,7 @@ from mobody.data.policy_files import load_policy, save_policy, shipped_policy, w
 from mobody.envs import get_task
 from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS, DEFAULT_EXPERT_RETURN, RANDOM_RETURN
 from mobody.errors import MobodyError
+from mobody.model_files import Checkpoint
 from mobody.versions import machine, package_versions
 
 

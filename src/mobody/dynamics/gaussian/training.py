@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mobody.artifacts import Checkpoint
 from mobody.data.dataset import Dataset
 from mobody.dynamics.fitting import (
     EarlyStopping,
@@ -32,6 +31,7 @@ from mobody.dynamics.gaussian.inference import GaussianDynamics, make_dynamics
 from mobody.dynamics.gaussian.losses import batch_loss
 from mobody.dynamics.gaussian.model import GaussianModel, Params, fit_scaler, standardise
 from mobody.errors import MobodyError
+from mobody.model_files import Checkpoint
 
 log = logging.getLogger(__name__)
 

@@ -48,7 +48,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mobody.artifacts import Checkpoint
 from mobody.data.dataset import Dataset
 from mobody.dynamics.fitting import (
     EarlyStopping,
@@ -68,6 +67,7 @@ from mobody.dynamics.latent.config import DOMAINS, Config, LatentInfo
 from mobody.dynamics.latent.losses import batch_loss, draw_noise
 from mobody.dynamics.latent.model import LatentModel, Params
 from mobody.errors import MobodyError
+from mobody.model_files import Checkpoint
 
 log = logging.getLogger(__name__)
 
