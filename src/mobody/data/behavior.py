@@ -228,11 +228,11 @@ class _Episode:
         self.start_row, self.reset_rng = 0, None
 
     def reset(self, row: int | None = None, rng_state: dict | None = None) -> np.ndarray:
-        generator = self.env.unwrapped.np_random.bit_generator
         if row is None:  # the first episode of the training
             self.start_row, self.reset_rng = 0, None
             obs, _ = self.env.reset(seed=self.seed)
         else:
+            generator = self.env.unwrapped.np_random.bit_generator
             if rng_state is not None:
                 generator.state = rng_state
             self.start_row, self.reset_rng = row, generator.state
