@@ -23,8 +23,8 @@ SEEDS=(0 1 2)
 SUBSET=100000
 
 for task in "${TASKS[@]}"; do
-  # a task's data just before its blocks: a behaviour policy's SAC training does not resume, the
-  # dynamics models and cells do (per epoch, per evaluation), so a stop loses least this way
+  # a task's data just before its blocks (its behaviour policies' SAC trainings resume from their
+  # last evaluation, the dynamics models and cells per epoch and per evaluation)
   echo "=== data for $task ($(date -u +%FT%TZ))"
   nice -n "$NICE" mobody data make "$task" --preset medium
   for seed in "${SEEDS[@]}"; do

@@ -184,6 +184,11 @@ def test_provenance_tables_show_each_seeds_model_and_each_dataset():
     rows = data_table(records).rows  # one row per dataset: two target datasets here
     assert [(row[2], row[-1]) for row in rows] == [("abc", "2"), ("def", "1")]
     assert rows[0][5:9] == ["52.0", "[40.0, 60.0]", "in", "48.5"]
+    imported = record("iql", 0, checksum="fff")  # data without a behaviour record, and a damaged entry
+    imported["data_levels"] = {"target": {"episodes": 4, "mean_return": 12.5}, "source": "?"}
+    assert data_table([imported]).rows == [
+        [TASK, "target", "fff", "500", "4", "–", "–", "", "12.5 (return)", "1"]
+    ]
     older = [{k: v for k, v in r.items() if k not in ("models", "data_levels")} for r in records]
     assert model_table(older) is None and data_table(older) is None
 
@@ -206,7 +211,7 @@ def test_bench_merge_copies_finished_cells_and_refuses_what_would_mix(tmp_path, 
     home = tmp_path / "home"
     assert main(["bench", "merge", str(here), str(home)]) == 0
     assert "2 finished cells merged, 0 already there" in " ".join(capsys.readouterr().out.split())
-    assert (home / "grid.json").read_text() == (here / "grid.json").read_text()
+    assert json.loads((home / "grid.json").read_text()) == json.loads((here / "grid.json").read_text())
     assert [r["final_score"] for r in ResultsDir(home).records()] == [1.0, 2.0]
     assert merge_results(here, home) == (0, 2)
     assert merge_results(results_dir(tmp_path / "more", {"steps": 10}, {2: 3.0}), home) == (1, 0)
@@ -223,6 +228,10 @@ def test_bench_merge_copies_finished_cells_and_refuses_what_would_mix(tmp_path, 
     (damaged / "records" / "bad.json").write_text("{")
     with pytest.raises(MobodyError, match="bad.json: damaged record"):
         merge_results(damaged, home)
+    renamed = results_dir(tmp_path / "renamed", {"steps": 10}, {8: 1.0})
+    (renamed / "records" / f"td3bc-{TASK}-s8.json").rename(renamed / "records" / f"td3bc-{TASK}-s9.json")
+    with pytest.raises(MobodyError, match="under another name"):
+        merge_results(renamed, home)
     assert sorted(p.name for p in (home / "records").iterdir()) == before  # nothing written
     with exclusive_lock(home / ".lock", "a driver"), pytest.raises(MobodyError):
         merge_results(results_dir(tmp_path / "later", {"steps": 10}, {9: 1.0}), home)

@@ -86,6 +86,27 @@ def test_sac_update_moves_every_parameter_and_temperature_direction():
     assert float(metrics["entropy"]) > -2.0 and float(new.log_alpha) < float(state.log_alpha)
 
 
+def test_the_kept_state_is_the_one_choose_picks_whatever_the_band_and_returns():
+    from mobody.data.behavior import Evaluation, _Closest
+
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        low, high = sorted(rng.uniform(0, 200, 2))
+        level = Level(
+            target_return=float(rng.uniform(low - 20, high + 20)), low=low, high=high, definition="t"
+        )
+        returns = rng.uniform(-50, 250, rng.integers(1, 8))
+        returns[rng.random(len(returns)) < 0.1] = (
+            np.nan
+        )  # a diverged evaluation is never chosen over a finite one
+        evaluations = [Evaluation(i, float(r), [float(r)]) for i, r in enumerate(returns)]
+        closest = _Closest(level)
+        for i, e in enumerate(evaluations):
+            closest.offer(i, e, state=i)
+        index, _ = _choose(evaluations, level)
+        assert closest.index == closest.state == index, (trial, level, returns)
+
+
 def test_choose_prefers_the_first_checkpoint_in_band_else_the_closest():
     level = Level(target_return=100.0, low=90.0, high=110.0, definition="test")
     evals = [dataclasses.make_dataclass("E", ["mean_return"])(r) for r in (10.0, 95.0, 105.0)]
@@ -190,71 +211,91 @@ class Killed(Exception):
     pass
 
 
-@pytest.mark.parametrize("task", [TASK, "ant-gravity-5.0"])  # ant: its reward reads derived positions
+NEVER = Level(target_return=1e9, low=1e9, high=1e9 + 1, definition="never reached")
+
+
+def _kill_at(step):
+    def progress(steps, evaluation, metrics):
+        if steps == step:
+            raise Killed
+
+    return progress
+
+
+# hopper: killed in the random-action phase (its float64 actions must replay as stepped) and
+# after it; ant: its reward reads derived positions, which the replay must also restore
+@pytest.mark.parametrize(("task", "kills"), [(TASK, (200, 400)), ("ant-gravity-5.0", (400,))])
 def test_a_killed_behaviour_training_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
-    tmp_path, task
+    tmp_path, task, kills
 ):
     from mobody.data.behavior import train_behavior
     from mobody.model_files import Checkpoint
 
     config = dataclasses.replace(TINY.source_training, max_env_steps=600, eval_every=200)
-    never = Level(target_return=1e9, low=1e9, high=1e9 + 1, definition="never reached")
-    whole = train_behavior(task, "source", never, config, seed=3)
-    checkpoint = Checkpoint(tmp_path / "policy.msgpack.partial", label="source policy")
-
-    def kill_after(step):
-        def progress(steps, evaluation, metrics):
-            if steps == step:
-                raise Killed
-
-        return progress
-
-    with pytest.raises(Killed):  # killed after the evaluation at 400 (random actions until 200)
-        train_behavior(task, "source", never, config, seed=3, progress=kill_after(400), checkpoint=checkpoint)
-    assert (
-        checkpoint.read()[0]["steps"] == 400 and checkpoint.read()[0]["episode"]["steps"] > 0
-    )  # mid-episode
-    seen = []
-    resumed = train_behavior(
-        task, "source", never, config, seed=3, progress=lambda s, e, m: seen.append(s), checkpoint=checkpoint
-    )
-    assert seen == [500, 600]  # only the steps after the checkpoint were trained
-    assert [dataclasses.asdict(e) for e in resumed.evaluations] == [
-        dataclasses.asdict(e) for e in whole.evaluations
-    ]
-    assert resumed.chosen == whole.chosen and resumed.env_steps == whole.env_steps == 600
-    for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    whole = train_behavior(task, "source", NEVER, config, seed=3)
+    seen: list[int] = []
+    for kill in kills:
+        checkpoint = Checkpoint(tmp_path / f"policy-{kill}.msgpack.partial", label="source policy")
+        with pytest.raises(Killed):  # killed after the evaluation at `kill` (random actions until 200)
+            train_behavior(
+                task, "source", NEVER, config, seed=3, progress=_kill_at(kill), checkpoint=checkpoint
+            )
+        assert checkpoint.read()[0]["steps"] == kill
+        if kill == 200:  # the random phase's episodes are the same on every machine
+            assert checkpoint.read()[0]["episode"]["actions"]  # killed mid-episode
+        seen.clear()
+        resumed = train_behavior(
+            task,
+            "source",
+            NEVER,
+            config,
+            seed=3,
+            progress=lambda s, e, m: seen.append(s),
+            checkpoint=checkpoint,
+        )
+        assert seen == list(range(kill + 100, 700, 100))  # only the steps after the checkpoint were trained
+        assert [dataclasses.asdict(e) for e in resumed.evaluations] == [
+            dataclasses.asdict(e) for e in whole.evaluations
+        ]
+        assert resumed.chosen == whole.chosen and resumed.env_steps == whole.env_steps == 600
+        for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     fresh = Checkpoint(checkpoint.path, fresh=True, label="source policy")  # --force: starts over
     seen.clear()
     train_behavior(
-        task, "source", never, config, seed=3, progress=lambda s, e, m: seen.append(s), checkpoint=fresh
+        task, "source", NEVER, config, seed=3, progress=lambda s, e, m: seen.append(s), checkpoint=fresh
     )
     assert seen[0] == 100
 
 
-def test_a_checkpoint_the_env_does_not_replay_to_is_not_resumed_from(tmp_path, caplog):
+def test_a_checkpoint_of_another_call_or_that_does_not_replay_is_not_resumed_from(tmp_path, caplog):
     from mobody.data.behavior import train_behavior
     from mobody.model_files import Checkpoint, read_model, write_model
 
     config = dataclasses.replace(TINY.source_training, max_env_steps=400, eval_every=200)
-    never = Level(target_return=1e9, low=1e9, high=1e9 + 1, definition="never reached")
     checkpoint = Checkpoint(tmp_path / "policy.msgpack.partial", label="source policy")
 
-    def kill(steps, evaluation, metrics):
-        if steps == 200:
-            raise Killed
+    def killed_then_rerun(seed: int, damage=None) -> list[int]:
+        anew = Checkpoint(checkpoint.path, fresh=True, label="source policy")  # started over by seed 3
+        with pytest.raises(Killed):
+            train_behavior(TASK, "source", NEVER, config, seed=3, progress=_kill_at(200), checkpoint=anew)
+        if damage is not None:
+            info, arrays = read_model(checkpoint.path, 1)
+            damage(info)
+            write_model(checkpoint.path, 1, info, arrays)
+        seen = []
+        progress = lambda s, e, m: seen.append(s)  # noqa: E731
+        train_behavior(TASK, "source", NEVER, config, seed=seed, progress=progress, checkpoint=checkpoint)
+        return seen
 
-    with pytest.raises(Killed):
-        train_behavior(TASK, "source", never, config, seed=3, progress=kill, checkpoint=checkpoint)
-    info, arrays = read_model(checkpoint.path, 1)
-    info["obs"] = [value + 1.0 for value in info["obs"]]  # not where the replayed episode ends
-    write_model(checkpoint.path, 1, info, arrays)
-    seen = []
-    train_behavior(
-        TASK, "source", never, config, seed=3, progress=lambda s, e, m: seen.append(s), checkpoint=checkpoint
-    )
-    assert seen[0] == 100 and "does not replay" in caplog.text  # started over, said why
+    def moved(info):
+        info["obs"] = [value + 1.0 for value in info["obs"]]  # not where the replayed episode ends
+
+    assert (
+        killed_then_rerun(3, moved)[0] == 100 and "does not replay" in caplog.text
+    )  # started over, said why
+    assert killed_then_rerun(4)[0] == 100 and "other arguments" in caplog.text  # saved by seed 3
+    assert killed_then_rerun(3)[0] == 300  # the same call resumes
 
 
 def test_data_level_of_made_and_of_imported_data():

@@ -75,8 +75,9 @@ class Checkpoint:
     every epoch, atomically: parameters, optimiser state, snapshots, row orders, the
     random key and its bookkeeping. Started again with the same inputs (the same cache path: the
     same config, datasets and seed), it resumes at the next epoch and ends with the model an
-    uninterrupted training gives. `cached` removes the file once the model file is saved; nothing
-    else is ever written or removed. `fresh=True` (a retrain) ignores an existing file.
+    uninterrupted training gives. Its owner removes the file once the result is saved (`cached`
+    for a model, `mobody.data.make` for a behaviour policy); only this file is ever written or
+    removed. `fresh=True` (a retrain) ignores an existing file.
     """
 
     def __init__(self, path: Path, fresh: bool = False, label: str = "") -> None:

@@ -36,10 +36,11 @@ def package_versions() -> dict[str, str]:
 
 def machine() -> dict:
     """What a run's numbers depend on besides the code and the packages: the CPU model, its
-    vector extensions and the cores this process may use. Same seed on another CPU, or on the same
-    one with another number of cores visible (`taskset`), gives other float32 results: XLA's CPU
-    kernels split their work by the threads they have (measured for SAC updates, docs/datasets.md)."""
-    model, flags = platform.processor() or platform.machine(), set()
+    vector extensions, the cores this process may use, JAX's devices and `XLA_FLAGS`. Same seed
+    on another CPU, or on the same one with another number of cores visible (`taskset`), gives
+    other float32 results: XLA's CPU kernels split their work by the threads they have
+    (measured for SAC updates, docs/datasets.md)."""
+    model, flags = None, set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             name, _, value = line.partition(":")
@@ -50,9 +51,18 @@ def machine() -> dict:
                 break
     except OSError:  # not Linux: the processor name alone
         pass
+    import jax
+
     visible = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     extensions = sorted(f for f in flags if f.startswith(("avx", "amx")) or f in ("fma", "sse4_2"))
-    return {"cpu": model, "cpu_extensions": extensions, "cores": os.cpu_count(), "cores_visible": visible}
+    return {
+        "cpu": model or platform.processor() or platform.machine(),
+        "cpu_extensions": extensions,
+        "cores": os.cpu_count(),
+        "cores_visible": visible,
+        "devices": [f"{d.platform}:{d.device_kind}" for d in jax.devices()],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
 
 
 def device_lines() -> list[str]:

@@ -57,6 +57,8 @@ def data_table(records: list[dict]) -> Table | None:
             continue
         described = (record.get("config") or {}).get("data") or {}
         for domain, level in levels.items():
+            if not isinstance(level, dict):  # a record edited by hand: its row is left out
+                continue
             info = described.get(domain) or {}
             key = (record["cell"]["task"], domain, str(info.get("checksum", "?")))
             entry = found.setdefault(key, {"level": level, "size": info.get("size"), "runs": 0})
@@ -70,8 +72,11 @@ def data_table(records: list[dict]) -> Table | None:
     rows = []
     for (task, domain, checksum), entry in sorted(found.items()):
         level = entry["level"]
-        band = level.get("band")
+        band = level.get("band") if isinstance(level.get("band"), list) and len(level["band"]) == 2 else None
         reached = "" if "in_band" not in level else "in" if level["in_band"] else "MISSED"
+        mean = number(level.get("normalized"))
+        if "normalized" not in level:  # imported data: no reference returns recorded with it
+            mean = f"{number(level.get('mean_return'))} (return)"
         rows.append(
             [
                 task,
@@ -82,7 +87,7 @@ def data_table(records: list[dict]) -> Table | None:
                 number(level.get("behaviour_normalized")),
                 f"[{band[0]:.1f}, {band[1]:.1f}]" if band else "–",
                 reached,
-                number(level.get("normalized")),
+                mean,
                 str(entry["runs"]),
             ]
         )
@@ -91,6 +96,7 @@ def data_table(records: list[dict]) -> Table | None:
     note = (
         "Normalized with the reference returns the data was built with (source: D4RL's for the robot;"
         " target: ODRL's for the task). Behaviour policy: its evaluation when it was chosen; data"
-        " mean: the mean episode return of the rows collected with it (sampled actions)."
+        " mean: the mean episode return of the rows collected with it (sampled actions); data"
+        " without a behaviour record (imported) shows its raw mean episode return."
     )
     return Table("Data the runs trained on", header, rows, [[""] * len(header)] * len(rows), note)

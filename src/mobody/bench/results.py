@@ -222,36 +222,48 @@ def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[i
     name) and every cell `into` has finished already (the same record, or refused). Run
     directories, logs and reports stay where they are. Returns (records copied, already there)."""
     source, into = ResultsDir(source), ResultsDir(into)
-    for directory in (source.root, into.root):
-        check_results_dir(directory)
+    check_results_dir(source.root)
     if into.root.exists() and source.root.resolve() == into.root.resolve():
         raise MobodyError(f"{source.root} and {into.root} are one directory")
     options_path = source.root / "grid.json"
     if not options_path.is_file():
         raise MobodyError(f"{source.root}: no grid.json; not the results directory of a `mobody bench run`")
     options = read_json_object(options_path, "grid.json")
-    theirs = into.root / "grid.json"
-    if theirs.exists() and read_json_object(theirs, "grid.json") != options:
-        raise MobodyError(
-            f"{into.root} holds a grid trained with other options than {source.root}'s:"
-            " merge into another directory"
-        )
-    incoming = {path.name: read_record(path) for path in sorted((source.root / "records").glob("*.json"))}
+    if not isinstance(options.get("options"), dict):
+        raise MobodyError(f"{options_path}: damaged grid.json (no options object)")
+    incoming = {}
+    for path in sorted((source.root / "records").glob("*.json")):
+        record = read_record(path)
+        if path != source.record_path(Cell(**record["cell"])):
+            raise MobodyError(f"{path}: the record of cell {Cell(**record['cell']).name}, under another name")
+        incoming[path.name] = record
     if not incoming:
         raise MobodyError(f"{source.root}: no finished runs (records/*.json) to merge")
-    there = {name: into.root / "records" / name for name in incoming}
-    clashes = [name for name, path in there.items() if path.exists() and read_record(path) != incoming[name]]
-    if clashes:
-        raise MobodyError(
-            f"{into.root} has another record of {len(clashes)} of these cells (first: {there[clashes[0]]});"
-            " merge into another directory"
-        )
-    fresh = [name for name, path in there.items() if not path.exists()]
+
+    def fresh_records() -> list[str]:
+        """The records `into` lacks, after refusing an `into` that would mix."""
+        check_results_dir(into.root)
+        theirs = into.root / "grid.json"
+        if theirs.exists() and read_json_object(theirs, "grid.json") != options:
+            raise MobodyError(
+                f"{into.root} holds a grid trained with other options than {source.root}'s:"
+                " merge into another directory"
+            )
+        there = {name: into.root / "records" / name for name in incoming}
+        clashes = [n for n, path in there.items() if path.exists() and read_record(path) != incoming[n]]
+        if clashes:
+            raise MobodyError(
+                f"{into.root} has another record of {len(clashes)} of these cells (first:"
+                f" {there[clashes[0]]}); merge into another directory"
+            )
+        return [name for name, path in there.items() if not path.exists()]
+
+    fresh = fresh_records()  # before anything is written
     with into.lock():  # no driver writes `into` meanwhile
+        fresh = fresh_records()  # again: one may have started since
         if not (into.root / "grid.json").exists():
             with atomic_path(into.root / "grid.json") as tmp:
-                tmp.write_text(options_path.read_text())
-        for name in fresh:
-            with atomic_path(there[name]) as tmp:
-                tmp.write_text((source.root / "records" / name).read_text())
+                tmp.write_text(json.dumps(options, indent=1))
+        for name in fresh:  # what was checked, in the form `write_record` writes
+            into.write_record(incoming[name])
     return len(fresh), len(incoming) - len(fresh)

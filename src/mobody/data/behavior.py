@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -146,15 +148,19 @@ def train_behavior(
 
     evaluations: list[Evaluation] = []
     closest: _Closest = _Closest(level)
-    if warm_start is not None:
-        evaluations.append(evaluate(0))
-        closest.offer(0, evaluations[0], state)
     episode = _Episode(env, seed)
-    obs = episode.reset()
     steps, metrics, seconds_before = 0, {}, 0.0
-    resumed = None if checkpoint is None else _resume(checkpoint, state, buffer, episode, level, rng)
+    identity = _identity(task, domain, level, config, seed, warm_start, env_kwargs)
+    resumed = (
+        None if checkpoint is None else _resume(checkpoint, identity, state, buffer, episode, level, rng)
+    )
     if resumed is not None:
         state, closest, buffer, key, steps, evaluations, obs, seconds_before = resumed
+    else:
+        if warm_start is not None:
+            evaluations.append(evaluate(0))
+            closest.offer(0, evaluations[0], state)
+        obs = episode.reset()
     while not _should_stop(evaluations, level) and steps < config.max_env_steps:
         n = min(config.chunk, config.max_env_steps - steps)
         rows = {k: np.zeros((n,) + v.shape[1:], np.float32) for k, v in buffer.items()}
@@ -183,7 +189,20 @@ def train_behavior(
             closest.offer(len(evaluations) - 1, evaluation, state)
             if checkpoint is not None:
                 seconds = time.perf_counter() - start + seconds_before
-                _save(checkpoint, state, closest, buffer, key, rng, steps, evaluations, episode, obs, seconds)
+                saved = (
+                    identity,
+                    state,
+                    closest,
+                    buffer,
+                    key,
+                    rng,
+                    steps,
+                    evaluations,
+                    episode,
+                    obs,
+                    seconds,
+                )
+                _save(checkpoint, *saved)
         if progress is not None:
             progress(steps, evaluation, metrics)
     env.close()
@@ -206,26 +225,43 @@ def train_behavior(
 
 
 class _Closest:
-    """The evaluated training state closest to the target return so far (the earliest of equals):
-    what `_choose` picks, since training stops at the first evaluation that reaches the band."""
+    """The evaluated training state `_choose` picks, kept as the evaluations come: the first one
+    inside the band, once there is one; before, the one closest to the target return (the
+    earliest of equals; a non-finite return is never closer)."""
 
-    def __init__(self, level: Level, index: int = -1, distance: float = np.inf, state=None) -> None:
-        self.level, self.index, self.distance, self.state = level, index, distance, state
+    def __init__(
+        self, level: Level, index: int = -1, distance: float = np.inf, state=None, in_band: bool = False
+    ) -> None:
+        self.level, self.index, self.distance, self.state, self.in_band = (
+            level,
+            index,
+            distance,
+            state,
+            in_band,
+        )
 
     def offer(self, index: int, evaluation: Evaluation, state) -> None:
-        distance = abs(evaluation.mean_return - self.level.target_return)
-        if distance < self.distance:
-            self.index, self.distance, self.state = index, distance, state
+        if self.in_band:
+            return
+        in_band = self.level.low <= evaluation.mean_return <= self.level.high
+        distance = _distance(evaluation, self.level)
+        if in_band or distance < self.distance or self.index < 0:
+            self.index, self.distance, self.state, self.in_band = index, distance, state, in_band
 
 
 class _Episode:
-    """The training env and where its current episode began: the buffer row of its first step
-    and the env's generator before its reset (None: the first reset, seeded), which is all a
-    resumed training needs to put the env back by replaying that episode's actions."""
+    """The training env and where its current episode began: the buffer row of its first step,
+    the env's generator before its reset (None: the first reset, seeded) and the actions stepped
+    since, as given (float64 random actions would not replay from their float32 buffer copies),
+    which is all a resumed training needs to put the env back by replaying them."""
 
     def __init__(self, env, seed: int) -> None:
-        self.env, self.seed, self.steps = env, seed, 0
-        self.start_row, self.reset_rng = 0, None
+        self.env, self.seed = env, seed
+        self.start_row, self.reset_rng, self.actions = 0, None, []
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
 
     def reset(self, row: int | None = None, rng_state: dict | None = None) -> np.ndarray:
         if row is None:  # the first episode of the training
@@ -237,15 +273,30 @@ class _Episode:
                 generator.state = rng_state
             self.start_row, self.reset_rng = row, generator.state
             obs, _ = self.env.reset()
-        self.steps = 0
+        self.actions = []
         return obs
 
     def step(self, action):
-        self.steps += 1
+        self.actions.append(np.array(action, np.float64))
         return self.env.step(action)
 
 
-def _save(checkpoint, state, closest, buffer, key, rng, steps, evaluations, episode, obs, seconds) -> None:
+def _identity(task, domain, level, config, seed, warm_start, env_kwargs) -> dict:
+    """What a checkpoint must have been saved by to be resumed: the call's arguments (a digest of
+    the warm-start state's arrays)."""
+    warm = None
+    if warm_start is not None:
+        digest = hashlib.sha256()
+        for leaf in jax.tree.leaves(warm_start):
+            digest.update(np.asarray(leaf).tobytes())
+        warm = digest.hexdigest()
+    return json.loads(json.dumps({
+        "task": task, "domain": domain, "level": dataclasses.asdict(level), "config": config.identity(),
+        "seed": seed, "warm_start": warm, "env_kwargs": {k: repr(v) for k, v in sorted(env_kwargs.items())},
+    }))  # fmt: skip
+
+
+def _save(checkpoint, identity, state, closest, buffer, key, rng, steps, evaluations, episode, obs, seconds):
     arrays = {
         "state": state,
         "closest": closest.state,
@@ -253,30 +304,45 @@ def _save(checkpoint, state, closest, buffer, key, rng, steps, evaluations, epis
         "key": key,
     }
     info = {
+        "identity": identity,
         "steps": steps,
-        "closest": [closest.index, closest.distance],
+        "closest": [closest.index, closest.distance, closest.in_band],
         "evaluations": [dataclasses.asdict(e) for e in evaluations],
         "rng": rng.bit_generator.state,
-        "episode": {"start_row": episode.start_row, "reset_rng": episode.reset_rng, "steps": episode.steps},
+        # as stepped, in JSON: exact float64 (the arrays would come back as float32)
+        "episode": {
+            "start_row": episode.start_row,
+            "reset_rng": episode.reset_rng,
+            "actions": [action.tolist() for action in episode.actions],
+        },
         "obs": np.asarray(obs, np.float64).tolist(),
         "seconds": seconds,
     }
-    checkpoint.save(arrays, info)
+    try:
+        checkpoint.save(arrays, info)
+    except OSError as error:  # a full disk costs the resumability, not the training
+        log.warning(
+            "%s: could not save %s (%s); training on without it", checkpoint.label, checkpoint.path, error
+        )
 
 
-def _resume(checkpoint, state, buffer, episode: _Episode, level: Level, rng: np.random.Generator):
+def _resume(
+    checkpoint, identity: dict, state, buffer, episode: _Episode, level: Level, rng: np.random.Generator
+):
     """(state, closest, buffer, key, steps, evaluations, obs, seconds so far) of the training
     saved in `checkpoint`, with the env put back where it was and `rng` where it was; None (the
-    training starts over, with a warning) when there is none or it does not fit these arguments."""
+    training starts over, with a warning) when there is none or it was saved by another call."""
     saved = checkpoint.read()
     if saved is None:
         return None
     info, raw = saved
-    steps = int(info["steps"])
-    if steps > len(buffer["actions"]):
-        log.warning("%s: %s holds more steps than this budget; starting over", checkpoint.label,
-                    checkpoint.path)  # fmt: skip
-        return None
+
+    def refuse(why: str) -> None:
+        log.warning("%s: not resuming from %s (%s); starting over", checkpoint.label, checkpoint.path, why)
+
+    if info.get("identity") != identity:
+        return refuse("saved by a training with other arguments")
+    steps, saved_episode = int(info["steps"]), info["episode"]
     template = {
         "state": state,
         "closest": state,
@@ -286,25 +352,18 @@ def _resume(checkpoint, state, buffer, episode: _Episode, level: Level, rng: np.
     restored = checkpoint.restore(template, raw)
     if restored is None:
         return None
-    saved_episode = info["episode"]
-    start = int(saved_episode["start_row"])
     if saved_episode["reset_rng"] is None:
         obs = episode.reset()
     else:
-        obs = episode.reset(row=start, rng_state=saved_episode["reset_rng"])
-    for action in np.asarray(restored["buffer"]["actions"][start:steps]):
-        obs = episode.step(action)[0]
-    if episode.steps != saved_episode["steps"] or not np.array_equal(
-        np.asarray(obs, np.float64), np.asarray(info["obs"], np.float64)
-    ):
-        log.warning("%s: the env does not replay to where %s left it; starting over", checkpoint.label,
-                    checkpoint.path)  # fmt: skip
-        episode.reset()
-        return None
+        obs = episode.reset(row=int(saved_episode["start_row"]), rng_state=saved_episode["reset_rng"])
+    for action in saved_episode["actions"]:
+        obs = episode.step(np.asarray(action, np.float64))[0]
+    if not np.array_equal(np.asarray(obs, np.float64), np.asarray(info["obs"], np.float64)):
+        return refuse("the env does not replay to where it was left")
     saved_rows = restored["buffer"]
     full = {k: jax.lax.dynamic_update_slice_in_dim(v, saved_rows[k], 0, axis=0) for k, v in buffer.items()}
-    index, distance = info["closest"]
-    closest = _Closest(level, int(index), float(distance), restored["closest"])
+    index, distance, in_band = info["closest"]
+    closest = _Closest(level, int(index), float(distance), restored["closest"], bool(in_band))
     evaluations = [Evaluation(**e) for e in info["evaluations"]]
     rng.bit_generator.state = info["rng"]
     log.info("%s: resuming from %s at env step %d", checkpoint.label, checkpoint.path, steps)
@@ -333,9 +392,15 @@ def _should_stop(evaluations: list[Evaluation], level: Level) -> bool:
     return bool(evaluations) and evaluations[-1].mean_return >= level.low
 
 
+def _distance(evaluation: Evaluation, level: Level) -> float:
+    """How far an evaluation is from the target return; infinite for a non-finite return (a
+    diverged training), so that it is never the closest."""
+    distance = abs(evaluation.mean_return - level.target_return)
+    return distance if np.isfinite(distance) else np.inf
+
+
 def _choose(evaluations: list[Evaluation], level: Level) -> tuple[int, bool]:
     for i, e in enumerate(evaluations):
         if level.low <= e.mean_return <= level.high:
             return i, True
-    distances = [abs(e.mean_return - level.target_return) for e in evaluations]
-    return int(np.argmin(distances)), False
+    return int(np.argmin([_distance(e, level) for e in evaluations])), False

@@ -328,6 +328,7 @@ class _Build:
         training = self._training(domain)
         agent = self.agent(domain)
         if path.exists() and not self.force:
+            self._checkpoint(domain, path).remove()  # a kill between the save and the removal
             return load_policy(agent, path)
         level = self._level(domain)
         done = behavior.get("continued_env_steps", 0)
@@ -370,11 +371,13 @@ class _Build:
         agent = self.agent(domain)
         path = self._policy_path(domain)
         if self.has_policy(domain):
+            self._checkpoint(domain, path).remove()  # a kill between the save and the removal
             return load_policy(agent, path)
         shipped = None if self.force else shipped_policy(path)
         if shipped is not None:
             with store.atomic_path(path) as tmp:
                 tmp.write_bytes(shipped.read_bytes())
+            self._checkpoint(domain, path).remove()  # a training of it cut off before: not needed now
             self.built.append(f"{domain} policy (copied from the shipped one)")
             return load_policy(agent, path)
         level = self._level(domain)

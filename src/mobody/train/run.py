@@ -486,6 +486,7 @@ class Run:
             **({} if model_mse is None else {"model_mse": model_mse}),
             **({"models": self.models_used} if self.models_used else {}),
             "data_levels": {name: data_level(dataset) for name, dataset in self.datasets.items()},
+            "machine": machine(),  # where it finished (config.json: where it started)
         }
         with deferred_interrupt(), atomic_path(self.run_dir / "result.json") as tmp:
             tmp.write_text(json.dumps(result, indent=2))
