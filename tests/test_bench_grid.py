@@ -193,6 +193,34 @@ def test_provenance_tables_show_each_seeds_model_and_each_dataset():
     assert model_table(older) is None and data_table(older) is None
 
 
+def test_a_small_grid_has_a_table_per_task_with_both_scores_beside_the_paper():
+    from mobody.bench.tables import PER_TASK_TABLES_UP_TO, per_task_tables
+
+    def record(algo, task, seed, final, last5):
+        cell = {"algo": algo, "task": task, "seed": seed}
+        return {
+            "cell": cell,
+            "final_score": final,
+            "last5_score": last5,
+            "steps": 100,
+            "curve": [],
+            "timings": {},
+        }
+
+    records = [record("mobody", TASK, s, 10.0 + s, 5.0) for s in (0, 1)]
+    records += [record("td3bc", TASK, s, 20.0 + s, 6.0) for s in (0, 1)]
+    (table,) = per_task_tables(records)
+    paper = paper_table()["cells"][TASK]
+    assert table.title == TASK and table.rows == [
+        ["TD3-BC", "20.50 ± 0.50", "6.00 ± 0.00", f"{paper['td3bc'][0]:.2f} ± {paper['td3bc'][1]:.2f}"],
+        ["MOBODY", "10.50 ± 0.50", "5.00 ± 0.00", f"{paper['mobody'][0]:.2f} ± {paper['mobody'][1]:.2f}"],
+    ]
+    assert [m[1] for m in table.marks] == ["best", "second"]
+    wide = [record("td3bc", f"hopper-gravity-{g}", 0, 1.0, 1.0) for g in ("0.1", "0.5", "2.0", "5.0")]
+    wide += [record("td3bc", f"walker2d-gravity-{g}", 0, 1.0, 1.0) for g in ("0.1", "0.5", "2.0")]
+    assert len(wide) > PER_TASK_TABLES_UP_TO and per_task_tables(wide) == []
+
+
 def test_bench_merge_copies_finished_cells_and_refuses_what_would_mix(tmp_path, capsys):
     from mobody.bench.results import merge_results
     from mobody.locks import exclusive_lock

@@ -32,6 +32,7 @@ from mobody.bench.tables import (
     level_table,
     paper_comparison_table,
     paper_table,
+    per_task_tables,
     score_table,
     score_text,
     to_html,
@@ -114,7 +115,7 @@ def write_report(
     results = collect(records, metric)
     out = report_dir(Path(out) if out is not None else root / "report", default=out is None)
     tables = [score_table(results), paper_comparison_table(results), level_table(results)]
-    tables += [model_table(records), data_table(records)]
+    tables += per_task_tables(records) + [model_table(records), data_table(records)]
     intervals = iqm_intervals(results, reps)
     tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
     tables += sweep_tables(records, metric) + experiment_tables(records, metric)

@@ -333,3 +333,43 @@ def to_html(table: Table) -> str:
     )
     note = f"<p class='note'>{html.escape(table.note)}</p>" if table.note else ""
     return f"<h3>{html.escape(table.title)}</h3><table><tr>{head}</tr>{body}</table>{note}"
+
+
+PER_TASK_TABLES_UP_TO = 6
+"""A report of at most this many tasks also has one table per task (`per_task_tables`)."""
+
+
+def per_task_tables(records: list[dict]) -> list[Table]:
+    """One table per task, an algorithm (or sweep point) per row: both scores (the final
+    evaluation and the mean of the last five evaluations, each mean ± std over seeds) beside the
+    paper's Table 1 cell, best and second best marked by the final score. Only for grids of at
+    most `PER_TASK_TABLES_UP_TO` tasks: a wide grid has the per-task table's row instead."""
+    final, last5 = collect(records, "final"), collect(records, "last5")
+    if len(final.tasks) > PER_TASK_TABLES_UP_TO:
+        return []
+    paper, usual_n = paper_table(), _mode_n(final)
+    tables = []
+    for task in final.tasks:
+        algos = [a for a in final.algos if task in final.scores[a]]
+        rank = _rank_marks({a: float(final.scores[a][task].mean()) for a in algos})
+        rows, marks = [], []
+        for algo in algos:
+            cell = paper["cells"].get(task, {}).get(algo)
+            rows.append(
+                [
+                    display_name(algo),
+                    score_text(final.scores[algo][task], usual_n),
+                    score_text(last5.scores[algo][task], usual_n),
+                    f"{cell[0]:.2f} ± {cell[1]:.2f}" if cell else "–",
+                ]
+            )
+            marks.append(["", rank.get(algo, ""), "", ""])
+        steps = sorted(set().union(*(final.steps[a] for a in algos)))
+        note = (
+            f"Normalized target score, mean ± std over seeds, {', '.join(map(str, steps))} gradient steps;"
+            " final: the 50-episode evaluation at the end; last 5: the mean of the last five"
+            " evaluations of training. The paper: 1M steps, 3 seeds."
+        )
+        header = ["algorithm", "final", "last 5 evaluations", "paper (Table 1)"]
+        tables.append(Table(f"{task}", header, rows, marks, note))
+    return tables
