@@ -1,0 +1,69 @@
+"""Where the CPU campaign stands (docs/results-cpu/README.md), for the progress table and notes.
+
+    python scripts/cpu_campaign_status.py [--root /work/campaign] [--keep docs/results-cpu/results]
+
+Reads only: the finished cells (records) of the campaign's results directory and of the copy kept
+in the checkout, the dynamics models in its store (finished, or the epoch a `.partial` reached),
+the behaviour policies (stored, shipped with mobody, or the env step their SAC training's
+`.partial` reached) of the campaign's three tasks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+TASKS = {"hopper-friction-0.1": "hopper", "walker2d-gravity-0.1": "walker2d", "ant-gravity-5.0": "ant"}
+CELLS, MODELS = 54, 27
+
+
+def _partial_info(path: Path) -> dict:
+    """The info of a `.partial` checkpoint (its arrays are not read into memory as arrays)."""
+    import flax.serialization
+
+    try:
+        return json.loads(flax.serialization.msgpack_restore(path.read_bytes())["info"])
+    except Exception as error:  # noqa: BLE001 - a file being written, or of another layout
+        return {"unreadable": f"{type(error).__name__}"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=Path("/work/campaign"))
+    parser.add_argument("--keep", type=Path, default=Path(__file__).parents[1] / "docs/results-cpu/results")
+    args = parser.parse_args(argv)
+    for name, directory in (("results", args.root / "results"), ("kept", args.keep)):
+        records = sorted((directory / "records").glob("*.json")) if directory.is_dir() else []
+        print(f"cells ({name}, {directory}): {len(records)} / {CELLS}")
+    store = args.root / "store"
+    models = sorted((store / "dynamics").glob("*.msgpack")) if (store / "dynamics").is_dir() else []
+    print(f"dynamics models finished: {len(models)} / {MODELS}")
+    for partial in sorted((store / "dynamics").glob("*.partial")) if (store / "dynamics").is_dir() else []:
+        info = _partial_info(partial)
+        history = info.get("val_history") or info.get("target_val_history") or []
+        print(f"  training: {partial.name[:24]}… epoch {info.get('epoch', len(history))}")
+    shipped_dir = Path(__file__).parents[1] / "src/mobody/data/policies"
+    for task, robot in TASKS.items():
+        for domain, owner in (("source", robot), ("target", task)):
+            name = f"{owner}-{domain}-medium-s0.msgpack"
+            where = []
+            if (shipped_dir / name).exists():
+                where.append("shipped")
+            if (store / "policies" / name).exists():
+                where.append("stored")
+            partial = store / "policies" / f"{name}.partial"
+            if partial.exists():
+                info = _partial_info(partial)
+                evaluations = info.get("evaluations") or [{}]
+                where.append(
+                    f"training: env step {info.get('steps', '?')}, last return"
+                    f" {evaluations[-1].get('mean_return', float('nan')):.1f}"
+                )
+            print(f"{task} {domain} policy: {', '.join(where) or 'not started'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
