@@ -43,6 +43,12 @@ class DataMake:
     """The same for the target behaviour policy."""
     continue_segment: int | None = None
     """Env steps per saved segment of a continuation (default 50,000)."""
+    source_eval_every: int | None = None
+    """Evaluate the source behaviour policy every this many env steps, a multiple of 1,000
+    (default: the preset's, 5,000): more often catches a policy that jumps across its band
+    between two evaluations. The policy and data get names of their own."""
+    target_eval_every: int | None = None
+    """The same for the target behaviour policy."""
     warm_start: bool | None = None
     """Start the target behaviour policy from the source one (default: the preset's; medium and
     quick do, smoke does not)."""
@@ -57,11 +63,17 @@ class DataMake:
             raise MobodyError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}")
         config = PRESETS[self.preset]
         counts = ("source_size", "target_size", "source_steps", "target_steps", "continue_segment")
-        counts += ("source_continue_steps", "target_continue_steps")
+        counts += ("source_continue_steps", "target_continue_steps", "source_eval_every", "target_eval_every")
         given = {name: getattr(self, name) for name in counts if getattr(self, name) is not None}
         bad = [f"--{name.replace('_', '-')} {value}" for name, value in given.items() if value < 1]
         if bad:
             raise MobodyError(f"sizes and step budgets must be at least 1 ({', '.join(bad)})")
+        for domain in ("source", "target"):
+            every, chunk = getattr(self, f"{domain}_eval_every"), getattr(config, f"{domain}_training").chunk
+            if every is not None and every % chunk:
+                raise MobodyError(
+                    f"--{domain}-eval-every {every}: give a multiple of {chunk} (an update chunk's steps)"
+                )
         continuing = self.source_continue_steps or self.target_continue_steps
         if self.continue_segment is not None and not continuing:
             raise MobodyError("--continue-segment needs --source-continue-steps or --target-continue-steps")
@@ -72,6 +84,7 @@ class DataMake:
         for domain in ("source", "target"):
             training = getattr(config, f"{domain}_training")
             changes = {"max_env_steps": getattr(self, f"{domain}_steps")}
+            changes["eval_every"] = getattr(self, f"{domain}_eval_every")
             changes["continue_steps"] = getattr(self, f"{domain}_continue_steps")
             if changes["continue_steps"] is not None:
                 changes["continue_segment"] = self.continue_segment
