@@ -2,15 +2,16 @@
 
     python scripts/ship_policies.py halfcheetah-gravity-5.0 [--train] [--seed 0]
 
-With --train it first builds the task's `demo` datasets with `mobody data make --preset demo
---force` semantics (SAC trained anew, about an hour per task on 2 cores); without it the
-policies must already be in the store (`mobody data make TASK --preset demo`). The copies are
-actor-only (what collects data) and land in `src/mobody/data/policies/`, named like their store
-files, so the next build of that task on any machine collects instead of training. Refuses a
-policy that missed its band: a shipped policy has to be at the level it claims. `--outside-band
-REASON` ships one anyway where data was already built from it (the CPU campaign's hopper target):
-its metadata keeps `in_band: false` and its level, so `data list` says MISSED for every rebuild,
-and records REASON as `shipped_outside_band`.
+`--preset medium --target-eval-every 1000` ships the policy a `data make` with those options
+built (its name has their hash). With --train it first builds the task's `demo` datasets with
+`mobody data make --preset demo --force` semantics (SAC trained anew, about an hour per task on
+2 cores); without it the policies must already be in the store (`mobody data make TASK --preset
+demo`). The copies are actor-only (what collects data) and land in `src/mobody/data/policies/`,
+named like their store files, so the next build of that task on any machine collects instead of
+training. Refuses a policy that missed its band: a shipped policy has to be at the level it
+claims. `--outside-band REASON` ships one anyway where data was already built from it (the CPU
+campaign's hopper target): its metadata keeps `in_band: false` and its level, so `data list`
+says MISSED for every rebuild, and records REASON as `shipped_outside_band`.
 """
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mobody.cli.data import DataMake
 from mobody.data import make, policy_files, store
 from mobody.envs import get_task
+from mobody.errors import MobodyError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,6 +35,15 @@ def main(argv: list[str] | None = None) -> int:
         help="ship only this domain's policy (a robot's source policy while a target one missed its band)",
     )  # fmt: skip
     parser.add_argument(
+        "--preset", default="demo",
+        help="the preset whose policies to ship (demo and medium share theirs); with --*-eval-every, medium",
+    )  # fmt: skip
+    for domain in ("source", "target"):
+        parser.add_argument(
+            f"--{domain}-eval-every", type=int, default=None,
+            help=f"the {domain} policy was built with `data make --{domain}-eval-every N` (its own name)",
+        )  # fmt: skip
+    parser.add_argument(
         "--outside-band", metavar="REASON", default=None,
         help="ship a policy that missed its band, recording why (its metadata still says MISSED)",
     )  # fmt: skip
@@ -39,10 +51,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.outside_band is not None and not args.outside_band.strip():
         parser.error("--outside-band needs a reason (it is recorded in the shipped policy)")
     task = get_task(args.task).name
-    config = make.PRESETS["demo"]
+    try:
+        every = {"source_eval_every": args.source_eval_every, "target_eval_every": args.target_eval_every}
+        config = DataMake(task, preset=args.preset, **every).make_config()
+    except MobodyError as error:
+        parser.error(str(error))
     if args.train:
-        make.make_datasets(task, "demo", args.seed, config=config, force=True)
-    build = make._Build(task, "demo", args.seed, config, False, None)
+        make.make_datasets(task, args.preset, args.seed, config=config, force=True)
+    build = make._Build(task, args.preset, args.seed, config, False, None)
     policy_files.SHIPPED_POLICIES.mkdir(exist_ok=True)
     for domain in ("source", "target") if args.domain == "both" else (args.domain,):
         stored = build._policy_path(domain)
