@@ -268,6 +268,28 @@ def test_a_killed_behaviour_training_resumes_where_it_stopped_and_ends_as_an_uni
     assert seen[0] == 100
 
 
+def test_a_checkpoint_of_the_older_format_resumes_after_the_random_phase(tmp_path, caplog):
+    from mobody.data.behavior import train_behavior
+    from mobody.model_files import Checkpoint, read_model, write_model
+
+    config = dataclasses.replace(TINY.source_training, max_env_steps=600, eval_every=200)
+    whole = train_behavior(TASK, "source", NEVER, config, seed=3)
+    checkpoint = Checkpoint(tmp_path / "policy.msgpack.partial", label="source policy")
+    with pytest.raises(Killed):
+        train_behavior(TASK, "source", NEVER, config, seed=3, progress=_kill_at(400), checkpoint=checkpoint)
+    info, arrays = read_model(checkpoint.path, 1)  # as mobody wrote it before 9bcafc5
+    del info["identity"]
+    info["episode"]["steps"] = len(info["episode"].pop("actions"))
+    info["closest"] = info["closest"][:2]
+    write_model(checkpoint.path, 1, info, arrays)
+    seen = []
+    progress = lambda s, e, m: seen.append(s)  # noqa: E731
+    resumed = train_behavior(TASK, "source", NEVER, config, seed=3, progress=progress, checkpoint=checkpoint)
+    assert "older format" in caplog.text and seen == [500, 600]  # resumed, not started over
+    for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_a_checkpoint_of_another_call_or_that_does_not_replay_is_not_resumed_from(tmp_path, caplog):
     from mobody.data.behavior import train_behavior
     from mobody.model_files import Checkpoint, read_model, write_model

@@ -340,7 +340,10 @@ def _resume(
     def refuse(why: str) -> None:
         log.warning("%s: not resuming from %s (%s); starting over", checkpoint.label, checkpoint.path, why)
 
-    if info.get("identity") != identity:
+    # a checkpoint of mobody before 9bcafc5 keeps no identity (its file name, a hash of the build,
+    # is it) and no episode actions (the buffer's are those stepped after the random phase)
+    legacy = "identity" not in info
+    if not legacy and info["identity"] != identity:
         return refuse("saved by a training with other arguments")
     steps, saved_episode = int(info["steps"]), info["episode"]
     template = {
@@ -356,15 +359,21 @@ def _resume(
         obs = episode.reset()
     else:
         obs = episode.reset(row=int(saved_episode["start_row"]), rng_state=saved_episode["reset_rng"])
-    for action in saved_episode["actions"]:
+    actions = saved_episode.get("actions")
+    if legacy:
+        log.warning("%s: %s is of an older format; resuming on its file name's word", checkpoint.label,
+                    checkpoint.path)  # fmt: skip
+        actions = np.asarray(restored["buffer"]["actions"][int(saved_episode["start_row"]) : steps])
+    for action in actions:
         obs = episode.step(np.asarray(action, np.float64))[0]
     if not np.array_equal(np.asarray(obs, np.float64), np.asarray(info["obs"], np.float64)):
         return refuse("the env does not replay to where it was left")
     saved_rows = restored["buffer"]
     full = {k: jax.lax.dynamic_update_slice_in_dim(v, saved_rows[k], 0, axis=0) for k, v in buffer.items()}
-    index, distance, in_band = info["closest"]
-    closest = _Closest(level, int(index), float(distance), restored["closest"], bool(in_band))
     evaluations = [Evaluation(**e) for e in info["evaluations"]]
+    index, distance = info["closest"][:2]
+    in_band = level.low <= evaluations[int(index)].mean_return <= level.high
+    closest = _Closest(level, int(index), float(distance), restored["closest"], in_band)
     rng.bit_generator.state = info["rng"]
     log.info("%s: resuming from %s at env step %d", checkpoint.label, checkpoint.path, steps)
     seconds = float(info.get("seconds", 0.0))
