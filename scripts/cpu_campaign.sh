@@ -21,17 +21,22 @@ NICE=${CAMPAIGN_NICE:-19}
 TASKS=(hopper-friction-0.1 walker2d-gravity-0.1 ant-gravity-5.0)
 SEEDS=(0 1 2)
 SUBSET=100000
+# the target behaviour policies are evaluated every 1,000 env steps, not the preset's 5,000:
+# hopper's jumped from a normalized 21 to 60.9, past its 40-60 band, within one 5,000-step
+# interval. The data of these options has one name for every task (a hash of the options):
+MAKE=(--preset medium --target-eval-every 1000)
+DATA=medium-s0-9668c302
 
 for task in "${TASKS[@]}"; do
   # a task's data just before its blocks (its behaviour policies' SAC trainings resume from their
   # last evaluation, the dynamics models and cells per epoch and per evaluation)
   echo "=== data for $task ($(date -u +%FT%TZ))"
-  nice -n "$NICE" mobody data make "$task" --preset medium
+  nice -n "$NICE" mobody data make "$task" "${MAKE[@]}"
   for seed in "${SEEDS[@]}"; do
     echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
     common=(--tasks "$task" --seeds "$seed" --steps 100000 --per-seed-models True
             --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET
-            --out "$OUT" --no-report)
+            --data "$DATA" --out "$OUT" --no-report)
     # the five algorithms at their defaults, then MOBODY with the 2025 code's encoder loss (a
     # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
     nice -n "$NICE" mobody bench run --algos iql,td3bc,dara,mopo,mobody "${common[@]}"
