@@ -404,7 +404,20 @@ def test_cli_make_continue_options(data_dir, capsys):
     assert "needs --source-continue-steps" in capsys.readouterr().err
     assert main(["data", "make", TASK, "--preset", "smoke", "--target-continue-steps", "0"]) == 2
     assert "--target-continue-steps 0" in capsys.readouterr().err
+    assert main(["data", "make", TASK, "--target-eval-every", "1500"]) == 2  # not a multiple of the chunk
+    assert "--target-eval-every 1500: give a multiple of 1000" in " ".join(capsys.readouterr().err.split())
     assert not data_dir.exists()  # refused before anything is written
+
+
+def test_eval_every_options_give_the_target_policy_and_the_data_names_of_their_own():
+    from mobody.cli.data import DataMake
+    from mobody.data.make import dataset_name, policy_name
+
+    config = DataMake(TASK, target_eval_every=1000).make_config()
+    assert config.target_training.eval_every == 1000 and config.source_training.eval_every == 5000
+    assert policy_name("medium", 0, config, "source") == "medium-s0"  # the source policy is the preset's
+    assert policy_name("medium", 0, config, "target").startswith("medium-s0-")
+    assert dataset_name("medium", 0, config).startswith("medium-s0-")
 
 
 def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, capsys):
