@@ -40,8 +40,8 @@ def model_table(records: list[dict]) -> Table | None:
     note = (
         "The elites' mean best holdout MSE of the model each run trained on (lower is better),"
         " its epochs and why its training stopped. MOBODY's latent model is scored on target rows"
-        " (next state), MOPO's Gaussian one on pooled source and target rows ([s' - s, r]): the two"
-        " columns do not compare across models."
+        " (next state), MOPO's Gaussian one on pooled source and target rows ([s' - s, r]): rows of"
+        " the two kinds do not compare."
     )
     return Table("Dynamics models the runs trained on", header, rows, [[""] * len(header)] * len(rows), note)
 
