@@ -15,7 +15,9 @@ import json
 import sys
 from pathlib import Path
 
-TASKS = {"hopper-friction-0.1": "hopper", "walker2d-gravity-0.1": "walker2d", "ant-gravity-5.0": "ant"}
+TASKS = ("hopper-friction-0.1", "walker2d-gravity-0.1", "ant-gravity-5.0")
+MAKE = {"preset": "medium", "target_eval_every": 1000}
+"""The options of the campaign's `data make` (scripts/cpu_campaign.sh), which name its policies."""
 CELLS, MODELS = 54, 27
 
 
@@ -44,16 +46,22 @@ def main(argv: list[str] | None = None) -> int:
         info = _partial_info(partial)
         history = info.get("val_history") or info.get("target_val_history") or []
         print(f"  training: {partial.name[:24]}… epoch {info.get('epoch', len(history))}")
-    shipped_dir = Path(__file__).parents[1] / "src/mobody/data/policies"
-    for task, robot in TASKS.items():
-        for domain, owner in (("source", robot), ("target", task)):
-            name = f"{owner}-{domain}-medium-s0.msgpack"
-            where = []
-            if (shipped_dir / name).exists():
-                where.append("shipped")
-            if (store / "policies" / name).exists():
+    import os
+
+    os.environ["MOBODY_DATA"] = str(store)  # where the policy paths below point
+    from mobody.cli.data import DataMake
+    from mobody.data import make
+    from mobody.data.policy_files import shipped_policy
+
+    for task in TASKS:
+        config = DataMake(task, **MAKE).make_config()
+        build = make._Build(task, MAKE["preset"], 0, config, False, None)
+        for domain in ("source", "target"):
+            path = build._policy_path(domain)
+            where = ["shipped"] if shipped_policy(path) is not None else []
+            if path.exists():
                 where.append("stored")
-            partial = store / "policies" / f"{name}.partial"
+            partial = path.with_name(path.name + ".partial")
             if partial.exists():
                 info = _partial_info(partial)
                 evaluations = info.get("evaluations") or [{}]
@@ -61,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"training: env step {info.get('steps', '?')}, last return"
                     f" {evaluations[-1].get('mean_return', float('nan')):.1f}"
                 )
-            print(f"{task} {domain} policy: {', '.join(where) or 'not started'}")
+            print(f"{task} {domain} policy ({path.name}): {', '.join(where) or 'not started'}")
     return 0
 
 
