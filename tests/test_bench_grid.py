@@ -274,6 +274,30 @@ def test_bench_merge_copies_finished_cells_and_refuses_what_would_mix(tmp_path, 
     assert [p.name for p in mine.iterdir()] == ["notes.txt"]
 
 
+def test_the_campaign_status_script_counts_cells_and_names_the_campaigns_policies(
+    tmp_path, capsys, monkeypatch
+):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parent.parent / "scripts" / "cpu_campaign_status.py"
+    spec = importlib.util.spec_from_file_location("cpu_campaign_status", script)
+    status = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(status)
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "unused"))
+    kept = tmp_path / "kept"
+    (kept / "records").mkdir(parents=True)
+    (kept / "records" / "a.json").write_text("{}")
+    assert status.main(["--root", str(tmp_path / "campaign"), "--keep", str(kept)]) == 0
+    out = capsys.readouterr().out
+    assert "cells (results" in out and ": 0 / 54" in out and f"cells (kept, {kept}): 1 / 54" in out
+    assert (
+        "hopper-friction-0.1 target policy (hopper-friction-0.1-target-medium-s0-42f1b974.msgpack): shipped"
+        in out
+    )
+    assert not (tmp_path / "campaign").exists()  # it only reads
+
+
 # the runner end to end (smoke preset: tiny networks, data and budget)
 
 
