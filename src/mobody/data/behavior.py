@@ -371,9 +371,10 @@ def _resume(
     saved_rows = restored["buffer"]
     full = {k: jax.lax.dynamic_update_slice_in_dim(v, saved_rows[k], 0, axis=0) for k, v in buffer.items()}
     evaluations = [Evaluation(**e) for e in info["evaluations"]]
-    index, distance = info["closest"][:2]
-    in_band = level.low <= evaluations[int(index)].mean_return <= level.high
-    closest = _Closest(level, int(index), float(distance), restored["closest"], in_band)
+    index = int(info["closest"][0])  # its distance and band follow from its evaluation
+    chosen = evaluations[index]
+    in_band = level.low <= chosen.mean_return <= level.high
+    closest = _Closest(level, index, _distance(chosen, level), restored["closest"], in_band)
     rng.bit_generator.state = info["rng"]
     log.info("%s: resuming from %s at env step %d", checkpoint.label, checkpoint.path, steps)
     seconds = float(info.get("seconds", 0.0))
