@@ -168,7 +168,7 @@ def cases() -> list[Case]:
     # data: sizes, names, files
     for option, value in [("--source-size", "0"), ("--source-size", "-1"), ("--target-size", "0"),
                           ("--source-size", "5000000000"), ("--seed", "-1"), ("--seed", "2000000000"),
-                          ("--source-steps", "0"), ("--continue-segment", "0"), ("--preset", "huge")]:  # fmt: skip
+                          ("--source-steps", "0"), ("--source-continue-steps", "0"), ("--preset", "huge")]:  # fmt: skip
         found.append(case(f"data make: {option} {value}", "data", "make", TASK, option, value))
     imp = ["data", "import", "--task", TASK, "--domain", "target", "--name", "x1"]
     found += [

@@ -21,17 +21,25 @@ NICE=${CAMPAIGN_NICE:-19}
 TASKS=(hopper-friction-0.1 walker2d-gravity-0.1 ant-gravity-5.0)
 SEEDS=(0 1 2)
 SUBSET=100000
-# the target behaviour policies are evaluated every 1,000 env steps, not the preset's 5,000:
-# hopper's jumped from a normalized 21 to 60.9, past its 40-60 band, within one 5,000-step
-# interval. The data of these options has one name for every task (a hash of the options):
-MAKE=(--preset medium --target-eval-every 1000)
-DATA=medium-s0-9668c302
+# Each task's `data make` options (scripts/cpu_campaign_status.py keeps the same). The target
+# behaviour policies are evaluated every 1,000 env steps, not the preset's 5,000: hopper's jumped
+# from a normalized 21 to 60.9, past its 40-60 band, within one 5,000-step interval. walker2d's
+# and ant's source policies ended the preset's 400k-step budget below their bands: their SAC
+# trainings go on toward them (up to 1M more env steps; stopped at the first evaluation in band).
+declare -A MAKE=(
+  [hopper-friction-0.1]="--preset medium --target-eval-every 1000"
+  [walker2d-gravity-0.1]="--preset medium --target-eval-every 1000 --source-continue-steps 1000000"
+  [ant-gravity-5.0]="--preset medium --target-eval-every 1000 --source-continue-steps 1000000"
+)
+# the pair each task's options make (a hash of the options), for `bench run --data`
+DATA=hopper-friction-0.1=medium-s0-9668c302,walker2d-gravity-0.1=medium-s0-289635c9,ant-gravity-5.0=medium-s0-289635c9
 
 for task in "${TASKS[@]}"; do
   # a task's data just before its blocks (its behaviour policies' SAC trainings resume from their
   # last evaluation, the dynamics models and cells per epoch and per evaluation)
   echo "=== data for $task ($(date -u +%FT%TZ))"
-  nice -n "$NICE" mobody data make "$task" "${MAKE[@]}"
+  # shellcheck disable=SC2086  # the options are words
+  nice -n "$NICE" mobody data make "$task" ${MAKE[$task]}
   for seed in "${SEEDS[@]}"; do
     echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
     common=(--tasks "$task" --seeds "$seed" --steps 100000 --per-seed-models True

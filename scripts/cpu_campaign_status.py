@@ -15,9 +15,15 @@ import json
 import sys
 from pathlib import Path
 
-TASKS = ("hopper-friction-0.1", "walker2d-gravity-0.1", "ant-gravity-5.0")
-MAKE = {"preset": "medium", "target_eval_every": 1000}
-"""The options of the campaign's `data make` (scripts/cpu_campaign.sh), which name its policies."""
+_CONTINUED = {"preset": "medium", "target_eval_every": 1000, "source_continue_steps": 1_000_000}
+MAKE = {
+    "hopper-friction-0.1": {"preset": "medium", "target_eval_every": 1000},
+    "walker2d-gravity-0.1": _CONTINUED,
+    "ant-gravity-5.0": _CONTINUED,
+}
+"""Each task's `data make` options in the campaign (scripts/cpu_campaign.sh), which name its
+policies (a test checks that the two say the same)."""
+TASKS = tuple(MAKE)
 CELLS, MODELS = 54, 27
 
 
@@ -29,6 +35,22 @@ def _partial_info(path: Path) -> dict:
         return json.loads(flax.serialization.msgpack_restore(path.read_bytes())["info"])
     except Exception as error:  # noqa: BLE001 - a file being written, or of another layout
         return {"unreadable": f"{type(error).__name__}"}
+
+
+def _policy_state(path: Path, shipped_policy) -> str:
+    """Shipped, stored, and where its SAC training's checkpoint (`.partial`) is."""
+    where = ["shipped"] if shipped_policy(path) is not None else []
+    if path.exists():
+        where.append("stored")
+    partial = path.with_name(path.name + ".partial")
+    if partial.exists():
+        info = _partial_info(partial)
+        evaluations = info.get("evaluations") or [{}]
+        where.append(
+            f"training: env step {info.get('steps', '?')}, last return"
+            f" {evaluations[-1].get('mean_return', float('nan')):.1f}"
+        )
+    return ", ".join(where) or "not started"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,22 +76,14 @@ def main(argv: list[str] | None = None) -> int:
     from mobody.data.policy_files import shipped_policy
 
     for task in TASKS:
-        config = DataMake(task, **MAKE).make_config()
-        build = make._Build(task, MAKE["preset"], 0, config, False, None)
+        config = DataMake(task, **MAKE[task]).make_config()
+        build = make._Build(task, MAKE[task]["preset"], 0, config, False, None)
         for domain in ("source", "target"):
-            path = build._policy_path(domain)
-            where = ["shipped"] if shipped_policy(path) is not None else []
-            if path.exists():
-                where.append("stored")
-            partial = path.with_name(path.name + ".partial")
-            if partial.exists():
-                info = _partial_info(partial)
-                evaluations = info.get("evaluations") or [{}]
-                where.append(
-                    f"training: env step {info.get('steps', '?')}, last return"
-                    f" {evaluations[-1].get('mean_return', float('nan')):.1f}"
-                )
-            print(f"{task} {domain} policy ({path.name}): {', '.join(where) or 'not started'}")
+            paths = [build._policy_path(domain)]
+            if build._training(domain).continue_steps:  # the policy it continues comes first
+                paths.insert(0, build._policy_path(domain, build._with_continuation(domain, 0)))
+            for path in paths:
+                print(f"{task} {domain} policy ({path.name}): {_policy_state(path, shipped_policy)}")
     return 0
 
 

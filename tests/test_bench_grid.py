@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import re
 import shutil
 
 import numpy as np
@@ -296,6 +297,19 @@ def test_the_campaign_status_script_counts_cells_and_names_the_campaigns_policie
         in out
     )
     assert not (tmp_path / "campaign").exists()  # it only reads
+    # the campaign's own script: the same data make options per task, and the pairs they name
+    from mobody.cli.data import DataMake
+    from mobody.data.make import dataset_name
+
+    loop = (script.parent / "cpu_campaign.sh").read_text()
+    made = {task: words.split() for task, words in re.findall(r'^  \[([\w.-]+)\]="([^"]+)"$', loop, re.M)}
+    options = GridOptions(data=re.search(r"^DATA=(\S+)$", loop, re.M).group(1))
+    assert list(made) == list(status.MAKE)
+    for task, words in made.items():
+        given = {k.removeprefix("--").replace("-", "_"): int(v) if v.isdigit() else v
+                 for k, v in zip(words[::2], words[1::2], strict=True)}  # fmt: skip
+        assert given == status.MAKE[task]
+        assert options.data_for(task) == dataset_name("medium", 0, DataMake(task, **given).make_config())
 
 
 # the runner end to end (smoke preset: tiny networks, data and budget)
@@ -426,6 +440,40 @@ def test_bench_run_cli_errors(store, capsys):
     err = capsys.readouterr().err
     assert err.count("mobody: error:") == 5
     assert "no-such-option" in err
+
+
+def test_data_names_a_pair_for_every_task_or_per_task(store, capsys):
+    other = "hopper-friction-0.5"
+    assert GridOptions(data="mine").data == "mine" and GridOptions(data="mine").data_for(TASK) == "mine"
+    spelled = GridOptions(data=f" {TASK}=a , mine,{other}=b")
+    assert spelled.data == f"mine,{other}=b,{TASK}=a"  # one spelling: the same grid.json either way
+    assert GridOptions(data=spelled.data) == spelled
+    assert (spelled.data_for(TASK), spelled.data_for(other), spelled.data_for("ant-gravity-5.0")) == (
+        "a",
+        "b",
+        "mine",
+    )
+    assert GridOptions(data=f"{TASK}=a").data_for(other) is None  # the default pair
+    refused = [("a,b", "two names for every task"), (f"{TASK}=a,{TASK}=b", f"two names for {TASK}")]
+    refused += [("a,,b", "an empty item"), ("x/y", "bad dataset name"), ("hopper-gravity-9=a", "gravity-9")]
+    for bad, why in refused:
+        with pytest.raises(MobodyError, match=why):
+            GridOptions(data=bad)
+    out = str(store / "r")
+    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--out", out, "--data", "a,b"]) == 2
+    assert "two names for every task" in capsys.readouterr().err and not (store / "r").exists()
+
+    # each task's cells train on its own pair
+    from mobody.bench.options import configs_of
+    from mobody.bench.runner import prepare
+    from mobody.data.make import make_datasets
+
+    make_datasets(TASK, preset="smoke", seed=1)  # smoke-s1
+    make_datasets(other, preset="smoke", seed=0)
+    cells = [Cell("td3bc", TASK, 0), Cell("td3bc", other, 0)]
+    options = GridOptions(preset="smoke", data_preset="smoke", data=f"{TASK}=smoke-s1,smoke-s0")
+    names, _ = prepare(cells, configs_of(cells, options), options)
+    assert names == {TASK: "smoke-s1", other: "smoke-s0"}
 
 
 def test_ray_backend(store):

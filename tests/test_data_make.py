@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+from pathlib import Path
 
 import h5py
 import jax
@@ -17,6 +18,7 @@ from mobody.data import load_hdf5, summary, validate
 from mobody.data.behavior import BehaviorConfig, Level, _choose, sampling_policy
 from mobody.data.collect import collect
 from mobody.data.make import MakeConfig, make_datasets, source_level, target_level
+from mobody.errors import MobodyError
 from mobody.nets import sample_tanh_gaussian
 
 TASK = "hopper-gravity-2.0"
@@ -168,43 +170,84 @@ def test_make_is_deterministic_and_uses_the_store(data_dir):
     assert other.source.checksum() != checksums[0]
 
 
-def _continued(steps: int, segment: int = 100) -> MakeConfig:
-    training = dataclasses.replace(TINY.source_training, continue_steps=steps, continue_segment=segment)
+def _continued(steps: int) -> MakeConfig:
+    training = dataclasses.replace(TINY.source_training, continue_steps=steps)
     return dataclasses.replace(TINY, source_training=training)
 
 
-@pytest.mark.slow  # SAC continuation in segments; 70 s
-def test_a_policy_that_missed_its_band_trains_on_in_segments_and_resumes(tmp_path, monkeypatch):
-    # uninterrupted: the base policy (400 steps, far below hopper's medium band), then 2 x 100 more
+def _params_equal(a, b) -> None:
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.slow  # six tiny SAC trainings; 60 s
+def test_a_policy_that_missed_its_band_trains_on_from_its_checkpoint_as_one_longer_training(
+    tmp_path, monkeypatch
+):
+    from mobody.data.make import _Build
+    from mobody.data.policy_files import load_policy
+
+    # the base policy (400 steps, far below hopper's medium band) keeps its training's checkpoint;
+    # a continuation of 200 goes on from it and ends as one training of a 600-step budget does
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "a"))
     whole = make_datasets(TASK, preset="tiny", seed=0, config=_continued(200))
-    assert whole.built[:3] == [
-        "source policy",
-        "source policy (continued, 100 more env steps)",
-        "source policy (continued, 200 more env steps)",
-    ]
+    assert whole.built[:2] == ["source policy", "source policy (continued, 200 more env steps)"]
     behavior = whole.source.metadata["behavior"]
     assert behavior["continued_env_steps"] == 200 and behavior["in_band"] is False
     assert behavior["trained_env_steps"] == 400 + 200
+    assert behavior["continued_with"] == "the training's checkpoint"
     assert behavior["continued_from"].startswith("hopper-source-tiny-s0-")
     assert behavior["policy_file"] != behavior["continued_from"]
     assert whole.source.metadata["make"]["config"]["source_training"]["continue_steps"] == 200
     assert "(200 of them a continuation)" in summary.behaviour_level(whole.source.metadata)
+    policies = tmp_path / "a" / "policies"
+    assert (policies / f"{behavior['continued_from']}.partial").exists()  # still outside: kept
+    longer = dataclasses.replace(
+        TINY, source_training=dataclasses.replace(TINY.source_training, max_env_steps=600)
+    )
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "one"))
+    one = make_datasets(TASK, preset="tiny", seed=0, config=longer)
+    assert one.source.metadata["behavior"]["evaluations"] == behavior["evaluations"]
+    assert one.source.checksum() == whole.source.checksum()
+    agent = _Build(TASK, "tiny", 0, TINY, False, None).agent("source")
+    one_file = tmp_path / "one" / "policies" / one.source.metadata["behavior"]["policy_file"]
+    _params_equal(load_policy(agent, policies / behavior["policy_file"])[0], load_policy(agent, one_file)[0])
 
-    # interrupted after the first segment (a run asked for 100 only), then asked for 200: it
-    # trains the second segment only and ends with the same policy and data
+    # a continuation of 100, then one of 200: the second trains the last 100 steps only
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "b"))
     make_datasets(TASK, preset="tiny", seed=0, config=_continued(100))
     resumed = make_datasets(TASK, preset="tiny", seed=0, config=_continued(200))
     assert resumed.built[0] == "source policy (continued, 200 more env steps)"
     assert resumed.source.checksum() == whole.source.checksum()
     assert resumed.target.checksum() == whole.target.checksum()  # warm-started from the same policy
+    # a shorter one after a longer: its training went on past that budget; refused, not redone
+    with pytest.raises(MobodyError, match="at env step 600, past this budget of 450 env steps"):
+        make_datasets(TASK, preset="tiny", seed=0, config=_continued(50))
 
     # the base policy keeps its own name and data: a continuation never replaces it
     base = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     assert base.built == ["source data", "target policy", "target data"]
-    assert base.source.checksum() != whole.source.checksum()
     assert base.source_path != whole.source_path
+    # the same rows exactly when the longer training's closest evaluation is one of the first 400 steps
+    chosen_before = whole.source.metadata["behavior"]["checkpoint_env_steps"] <= 400
+    assert (base.source.checksum() == whole.source.checksum()) is chosen_before
+
+    # no checkpoint left (a shipped policy, or one trained before they were kept): from the policy
+    # with a fresh replay buffer, its own training, whose checkpoint stays while it is outside
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "c"))
+    make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    for kept in (tmp_path / "c" / "policies").glob("*.partial"):
+        kept.unlink()
+    fresh = make_datasets(TASK, preset="tiny", seed=0, config=_continued(200))
+    behavior = fresh.source.metadata["behavior"]
+    assert behavior["continued_with"] == "a fresh replay buffer" and behavior["continued_env_steps"] == 200
+    assert behavior["trained_env_steps"] == 600
+    # another training: it evaluates the policy it starts from (env step 0), then every eval_every steps
+    evaluated = [step for step, _ in behavior["evaluations"]]
+    assert (
+        evaluated == [0, 200] and behavior["evaluations"] != whole.source.metadata["behavior"]["evaluations"]
+    )
+    assert (tmp_path / "c" / "policies" / f"{Path(behavior['policy_file']).name}.partial").exists()
 
 
 class Killed(Exception):
@@ -337,16 +380,28 @@ def test_data_level_of_made_and_of_imported_data():
     assert level["in_band"] is False
 
 
-def test_a_build_checkpoints_its_policy_trainings_and_leaves_no_checkpoint(data_dir, monkeypatch):
+def test_a_build_checkpoints_its_policy_trainings_and_keeps_only_those_outside_their_band(
+    data_dir, monkeypatch
+):
     from mobody.model_files import Checkpoint
 
     saved = []
     save = Checkpoint.save
     monkeypatch.setattr(Checkpoint, "save", lambda self, *a: (saved.append(self.path.name), save(self, *a)))
-    make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    made = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     policies = sorted(p.name for p in (data_dir / "policies").glob("*.msgpack"))
     assert sorted(set(saved)) == [f"{name}.partial" for name in policies]  # both trainings saved themselves
-    assert not list((data_dir / "policies").glob("*.partial"))  # and their checkpoints went with the policies
+    assert made.source.metadata["behavior"]["in_band"] is made.target.metadata["behavior"]["in_band"] is False
+    # both missed their bands: their trainings stay, for a continuation to go on from
+    assert sorted(p.name for p in (data_dir / "policies").glob("*.partial")) == sorted(set(saved))
+    make_datasets(TASK, preset="tiny", seed=0, config=TINY)  # a rerun loads them and keeps them too
+    assert len(list((data_dir / "policies").glob("*.partial"))) == 2
+    wide = dataclasses.replace(TINY, source_band=1_000.0, target_band=1_000.0)  # any return is in
+    make_datasets(TASK, preset="tiny", seed=0, config=wide)
+    in_band = {p.name for p in (data_dir / "policies").glob("*.msgpack")} - set(policies)
+    assert len(in_band) == 2 and not {f"{n}.partial" for n in in_band} & {
+        p.name for p in (data_dir / "policies").glob("*.partial")
+    }  # theirs went with the policies
 
 
 def test_a_policy_in_its_band_is_not_continued(data_dir):
@@ -400,8 +455,6 @@ def test_the_demo_preset_shares_the_medium_policies_and_ships_them_for_the_demo_
 
 
 def test_cli_make_continue_options(data_dir, capsys):
-    assert main(["data", "make", TASK, "--preset", "smoke", "--continue-segment", "10"]) == 2
-    assert "needs --source-continue-steps" in capsys.readouterr().err
     assert main(["data", "make", TASK, "--preset", "smoke", "--target-continue-steps", "0"]) == 2
     assert "--target-continue-steps 0" in capsys.readouterr().err
     assert main(["data", "make", TASK, "--target-eval-every", "1500"]) == 2  # not a multiple of the chunk
@@ -429,7 +482,7 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     # 300 SAC steps cannot reach the medium band: said loudly, with the band and the budget
     err = " ".join(captured.err.split())
     assert "warning: the source data's behaviour policy at normalized" in err and "MISSED its band" in err
-    assert "--source-continue-steps N trains this policy on toward the band (resumable" in err
+    assert "--source-continue-steps N trains this policy on toward the band, from its training's" in err
     assert "source: 500 transitions" in out and "target: 200 transitions" in out
     # not the quick preset's own sizes and budgets: a name of its own, printed for --data
     name = re.search(r"dataset pair (quick-s0-[0-9a-f]{8})", out).group(1)

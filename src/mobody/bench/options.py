@@ -24,7 +24,9 @@ class GridOptions:
     data_preset: str = "medium"
     """Datasets built for a task that has none (medium, quick or smoke)."""
     data: str | None = None
-    """Dataset pair in the store for every task (default: imported if present, else data_preset's)."""
+    """Dataset pair in the store: `NAME` for every task, or `TASK=NAME` items (and at most one
+    bare `NAME` for the other tasks), comma-separated (`data_for`); a task with none reads its
+    imported pair if present, else data_preset's. Kept in a canonical spelling."""
     settings: tuple[str, ...] = ()
     """`algo.option=value` items for that algorithm's cells (`parse_settings`)."""
     per_seed_models: bool = False
@@ -48,6 +50,44 @@ class GridOptions:
             raise MobodyError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}")
         PRESETS[self.preset].train_config(**given)  # its checks, once for every cell
         object.__setattr__(self, "train", tuple(sorted(given.items())))
+        if self.data is not None:
+            object.__setattr__(self, "data", _canonical_data(self.data))
+
+    def data_for(self, task: str) -> str | None:
+        """The dataset pair name `data` gives `task` (None: the default pair)."""
+        default, named = _parse_data(self.data) if self.data is not None else (None, {})
+        return named.get(task, default)
+
+
+def _parse_data(data: str) -> tuple[str | None, dict[str, str]]:
+    """(the name for every other task, {task: name}) of a `--data` value, each checked."""
+    from mobody.data.store import check_name
+    from mobody.envs import get_task
+
+    default, named = None, {}
+    items = [item.strip() for item in data.split(",")]
+    if not all(items):
+        raise MobodyError(f"--data {data!r}: an empty item; give NAME or TASK=NAME items, comma-separated")
+    for item in items:
+        task, _, name = item.rpartition("=")
+        if not task:
+            if default is not None:
+                raise MobodyError(f"--data {data!r}: two names for every task ({default}, {name}); give one")
+            default = check_name(name)
+            continue
+        task = get_task(task).name
+        if task in named:
+            raise MobodyError(f"--data {data!r}: two names for {task}")
+        named[task] = check_name(name)
+    return default, named
+
+
+def _canonical_data(data: str) -> str:
+    """One spelling per meaning (a single name stays as given): the bare name first, then the
+    tasks' in task order."""
+    default, named = _parse_data(data)
+    items = ([default] if default is not None else []) + [f"{t}={n}" for t, n in sorted(named.items())]
+    return ",".join(items)
 
 
 CELL_TRAIN_FIELDS = ("seed", "target_rows")

@@ -121,7 +121,9 @@ def prepare(
         bars = phase_bars(console) if console is not None else contextlib.nullcontext(None)
         with bars as reporter:
             reporter = headed(reporter, task, console)
-            datasets = training_pair(task, options.data_preset, name=options.data, reporter=reporter)
+            datasets = training_pair(
+                task, options.data_preset, name=options.data_for(task), reporter=reporter
+            )
         names[task] = pair_name(datasets["target"].metadata["path"])
         datasets_of[task] = datasets
         task_cells = [c for c in cells if c.task == task]

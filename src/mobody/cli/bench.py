@@ -88,7 +88,8 @@ class BenchRunOptions:
     data_preset: Literal[tuple(DATA_PRESETS)] | None = None
     """Datasets built for tasks that have none (default: medium; smoke with --preset smoke)."""
     data: str | None = None
-    """Dataset pair in the store for every task (default: imported if present, else data-preset's)."""
+    """Dataset pair in the store: NAME for every task, or TASK=NAME items (and one NAME for the
+    other tasks), comma-separated (default: imported if present, else data-preset's)."""
     settings: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
     """ALGO.OPTION=VALUE items for that algorithm's cells, e.g. mobody.dynamics.max-epochs=2."""
     sweep: tuple[str, ...] = ()

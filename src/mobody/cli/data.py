@@ -38,11 +38,11 @@ class DataMake:
     """Step budget of the target behaviour policy's training (default: the preset's)."""
     source_continue_steps: int | None = None
     """Train a source behaviour policy that ended its budget outside its band on for up to this
-    many more env steps toward the band (in saved segments: a rerun resumes)."""
+    many more env steps toward the band: its training goes on from the checkpoint kept beside
+    it, as if its budget had been that much larger (resumable; the policy and data get names of
+    their own)."""
     target_continue_steps: int | None = None
     """The same for the target behaviour policy."""
-    continue_segment: int | None = None
-    """Env steps per saved segment of a continuation (default 50,000)."""
     source_eval_every: int | None = None
     """Evaluate the source behaviour policy every this many env steps, a multiple of 1,000
     (default: the preset's, 5,000): more often catches a policy that jumps across its band
@@ -62,7 +62,7 @@ class DataMake:
         if self.preset not in PRESETS:
             raise MobodyError(f"unknown preset {self.preset!r}; choose from {', '.join(PRESETS)}")
         config = PRESETS[self.preset]
-        counts = ("source_size", "target_size", "source_steps", "target_steps", "continue_segment")
+        counts = ("source_size", "target_size", "source_steps", "target_steps")
         counts += ("source_continue_steps", "target_continue_steps", "source_eval_every", "target_eval_every")
         given = {name: getattr(self, name) for name in counts if getattr(self, name) is not None}
         bad = [f"--{name.replace('_', '-')} {value}" for name, value in given.items() if value < 1]
@@ -74,9 +74,6 @@ class DataMake:
                 raise MobodyError(
                     f"--{domain}-eval-every {every}: give a multiple of {chunk} (an update chunk's steps)"
                 )
-        continuing = self.source_continue_steps or self.target_continue_steps
-        if self.continue_segment is not None and not continuing:
-            raise MobodyError("--continue-segment needs --source-continue-steps or --target-continue-steps")
         overrides = {}
         for name in ("source_size", "target_size"):
             if getattr(self, name) is not None:
@@ -86,8 +83,6 @@ class DataMake:
             changes = {"max_env_steps": getattr(self, f"{domain}_steps")}
             changes["eval_every"] = getattr(self, f"{domain}_eval_every")
             changes["continue_steps"] = getattr(self, f"{domain}_continue_steps")
-            if changes["continue_steps"] is not None:
-                changes["continue_segment"] = self.continue_segment
             changes = {key: value for key, value in changes.items() if value is not None}
             if changes:
                 overrides[f"{domain}_training"] = dataclasses.replace(training, **changes)
@@ -127,8 +122,8 @@ class DataMake:
                 err_console.print(
                     f"[bold yellow]warning:[/] the {domain} data's {behaviour_level(dataset.metadata)};"
                     " it is not the level asked for (the closest checkpoint was kept)."
-                    f" --{domain}-continue-steps N trains this policy on toward the band (resumable;"
-                    " the data gets a name of its own).",
+                    f" --{domain}-continue-steps N trains this policy on toward the band, from its"
+                    " training's checkpoint kept beside it (resumable; the data gets a name of its own).",
                     highlight=False,
                     markup=True,
                 )

@@ -27,6 +27,7 @@ import numpy as np
 from mobody import sac
 from mobody.checks import Checked
 from mobody.envs import get_task, make
+from mobody.errors import MobodyError
 from mobody.evaluate import VectorRollout
 from mobody.model_files import Checkpoint
 
@@ -50,18 +51,25 @@ class BehaviorConfig(Checked):
     sac: sac.Config = dataclasses.field(default_factory=sac.Config)
     """SAC hyperparameters."""
     continue_steps: int = 0
-    """Further env steps for a policy that ended its budget outside its band: trained on from it
-    (warm start, fresh replay buffer) toward the band, in segments of `continue_segment` steps,
-    each saved, so a rerun resumes from the last finished one (`mobody data make --continue-steps`)."""
-    continue_segment: int = 50_000
-    """Env steps per saved segment of a continuation."""
+    """Further env steps for a policy that ended its budget outside its band
+    (`mobody data make --source-continue-steps`): its training goes on, from the checkpoint kept
+    beside a policy outside its band, as if its budget had been this much larger (from its policy
+    with a fresh replay buffer when no checkpoint is left)."""
 
     def identity(self) -> dict:
         """What determines the policy this trains: every field, the continuation only when asked
         for (so names of policies trained before it existed do not change)."""
         fields = dataclasses.asdict(self)
         if self.continue_steps == 0:
-            del fields["continue_steps"], fields["continue_segment"]
+            del fields["continue_steps"]
+        return fields
+
+    def training_identity(self) -> dict:
+        """What determines the training up to any env step: every field but the budget's, so that
+        a longer budget goes on from a shorter one's checkpoint and ends where one training of the
+        longer budget ends (with budgets that are multiples of `eval_every`)."""
+        fields = dataclasses.asdict(self)
+        del fields["max_env_steps"], fields["continue_steps"]
         return fields
 
 
@@ -116,7 +124,10 @@ def train_behavior(
     state closest to the target so far, the replay buffer, keys, the numpy generator, the
     evaluations and where the env's episode began), and a call with the same arguments resumes
     from it: it replays the current episode's actions from its reset to put the env back
-    exactly, so the result is the one an uninterrupted training gives."""
+    exactly, so the result is the one an uninterrupted training gives. The budget is not part of
+    what must match: a call with a larger `max_env_steps` goes on from the checkpoint of a smaller
+    one, and ends where one training of the larger budget ends (`BehaviorConfig.training_identity`);
+    one saved past this call's budget is refused (MobodyError), never trained over."""
     start = time.perf_counter()
     env = make(task, domain, **env_kwargs)
     episode_limit = get_task(task).robot_spec.episode_steps
@@ -151,9 +162,9 @@ def train_behavior(
     episode = _Episode(env, seed)
     steps, metrics, seconds_before = 0, {}, 0.0
     identity = _identity(task, domain, level, config, seed, warm_start, env_kwargs)
-    resumed = (
-        None if checkpoint is None else _resume(checkpoint, identity, state, buffer, episode, level, rng)
-    )
+    resumed = None
+    if checkpoint is not None:
+        resumed = _resume(checkpoint, identity, config.max_env_steps, state, buffer, episode, level, rng)
     if resumed is not None:
         state, closest, buffer, key, steps, evaluations, obs, seconds_before = resumed
     else:
@@ -291,8 +302,9 @@ def _identity(task, domain, level, config, seed, warm_start, env_kwargs) -> dict
             digest.update(np.asarray(leaf).tobytes())
         warm = digest.hexdigest()
     return json.loads(json.dumps({
-        "task": task, "domain": domain, "level": dataclasses.asdict(level), "config": config.identity(),
-        "seed": seed, "warm_start": warm, "env_kwargs": {k: repr(v) for k, v in sorted(env_kwargs.items())},
+        "task": task, "domain": domain, "level": dataclasses.asdict(level),
+        "config": config.training_identity(), "seed": seed, "warm_start": warm,
+        "env_kwargs": {k: repr(v) for k, v in sorted(env_kwargs.items())},
     }))  # fmt: skip
 
 
@@ -327,8 +339,9 @@ def _save(checkpoint, identity, state, closest, buffer, key, rng, steps, evaluat
 
 
 def _resume(
-    checkpoint, identity: dict, state, buffer, episode: _Episode, level: Level, rng: np.random.Generator
-):
+    checkpoint, identity: dict, budget: int, state, buffer, episode: _Episode, level: Level,
+    rng: np.random.Generator,
+):  # fmt: skip
     """(state, closest, buffer, key, steps, evaluations, obs, seconds so far) of the training
     saved in `checkpoint`, with the env put back where it was and `rng` where it was; None (the
     training starts over, with a warning) when there is none or it was saved by another call."""
@@ -346,6 +359,12 @@ def _resume(
     if not legacy and info["identity"] != identity:
         return refuse("saved by a training with other arguments")
     steps, saved_episode = int(info["steps"]), info["episode"]
+    if steps > budget:  # a longer training went on in it: not to be trained over
+        raise MobodyError(
+            f"{checkpoint.label}: {checkpoint.path} holds this training at env step {steps}, past this"
+            f" budget of {budget} env steps: ask for a budget of at least {steps} (a longer"
+            " --*-continue-steps), or --force to start over"
+        )
     template = {
         "state": state,
         "closest": state,

@@ -17,8 +17,9 @@ same machine -> the same dataset (checksum).
 A few behaviour policies ship with mobody (`mobody.data.policy_files`, the demo task's
 medium-level pair): a build that finds no policy in the store copies the shipped one in and only
 collects. They are what `mobody data make TASK --force` would train (`scripts/ship_policies.py`
-rebuilds them). A policy that ends its budget outside its band can be trained on toward it with
-`BehaviorConfig.continue_steps` (resumable, see `_Build.policy`).
+rebuilds them). A policy that ends its budget outside its band keeps its training's checkpoint
+beside it, and `BehaviorConfig.continue_steps` trains it on from there toward the band
+(`_Build.policy`).
 
 Which pair a training run reads (and builds when missing) is `mobody.data.pairs`'s rule.
 """
@@ -293,70 +294,73 @@ class _Build:
         """The behaviour policy of one domain: loaded from the store, copied from the shipped ones,
         or trained and saved (under the policy file's lock, so two builds train it once).
 
-        With `continue_steps` > 0 it is the policy of the same training without them, trained on
-        toward its band when it missed it: segment after segment of `continue_segment` env steps,
-        each warm-started from the one before and saved under its own name (the continuation so
-        far), so a rerun after a kill resumes from the last saved segment and ends where an
-        uninterrupted run ends. It stops at the first segment that reaches the band.
+        With `continue_steps` > 0 it is the policy of the same training without them when that one
+        is in its band. Else its training goes on for `continue_steps` more env steps toward the
+        band, from the checkpoint kept beside a policy outside its band: as if its budget had been
+        that much larger (one training, resumable at each evaluation). With no checkpoint left (a
+        shipped policy, or one trained before mobody kept them) it goes on from the policy with a
+        fresh replay buffer. The continued policy is saved under a name of its own.
         """
-        training = self._training(domain)
-        if training.continue_steps == 0:
+        if self._training(domain).continue_steps == 0:
             with store.entry_lock(self._policy_path(domain)):
                 return self._policy(domain, warm_start)
-        base = self._with_continuation(domain, 0)
-        state, behavior = dataclasses.replace(self, config=base).policy(domain, warm_start)
-        previous = self._policy_path(domain, base)
-        segment, total = training.continue_segment, training.continue_steps
-        for done in range(segment, total + segment, segment):
-            if behavior["in_band"]:
-                break
-            path = self._policy_path(domain, self._with_continuation(domain, min(done, total)))
-            with store.entry_lock(path):
-                state, behavior = self._continued(domain, path, previous, state, behavior)
-            previous = path
-        return state, behavior
+        base = dataclasses.replace(self, config=self._with_continuation(domain, 0))
+        state, behavior = base.policy(domain, warm_start)
+        if behavior.get("in_band", True):
+            return state, behavior
+        with store.entry_lock(base._policy_path(domain)), store.entry_lock(self._policy_path(domain)):
+            return self._continued(domain, base, warm_start, state, behavior)
 
     def _with_continuation(self, domain: str, steps: int) -> MakeConfig:
         field = "source_training" if domain == "source" else "target_training"
         training = dataclasses.replace(self._training(domain), continue_steps=steps)
         return dataclasses.replace(self.config, **{field: training})
 
-    def _continued(self, domain, path, previous, state, behavior) -> tuple[sac.State, dict]:
-        """One saved segment of a continuation, trained on from the policy saved at `previous`
-        (loaded instead when a run before this one finished it)."""
+    def _continued(self, domain, base: _Build, warm_start, state, behavior) -> tuple[sac.State, dict]:
+        """The continuation of `base`'s policy (`state`, `behavior`, outside its band), loaded when
+        a run before this one finished it (see `policy`)."""
         spec = get_task(self.task)
-        training = self._training(domain)
-        agent = self.agent(domain)
+        training, agent, path = self._training(domain), self.agent(domain), self._policy_path(domain)
         if path.exists() and not self.force:
-            self._checkpoint(domain, path).remove()  # a kill between the save and the removal
             return load_policy(agent, path)
+        # the base's training, just trained or found: never started over here (--force did that)
+        kept = Checkpoint(Checkpoint.beside(base._policy_path(domain)), label=f"{domain} policy")
+        extend = kept.path.exists()
         level = self._level(domain)
-        done = behavior.get("continued_env_steps", 0)
-        steps = min(training.continue_segment, training.continue_steps - done)
         progress = self._report(f"{domain} policy (continued)")
+        if extend:  # the same training, on a larger budget
+            budget = training.max_env_steps + training.continue_steps
+            seed, start, checkpoint = self._seed(domain), warm_start, kept
+        else:  # from the policy, a fresh replay buffer and noise of its own
+            budget = training.continue_steps
+            seed, start, checkpoint = self._seed(domain) + 1, state, self._checkpoint(domain, path)
         result = train_behavior(
             spec.name,
             domain,
             level,
-            dataclasses.replace(training, max_env_steps=steps, continue_steps=0),
-            self._seed(domain) + done + steps,  # each segment its own noise
-            warm_start=state,
-            progress=None if progress is None else _training_progress(progress, steps),
-            checkpoint=self._checkpoint(domain, path),
+            dataclasses.replace(training, max_env_steps=budget, continue_steps=0),
+            seed,
+            warm_start=start,
+            progress=None if progress is None else _training_progress(progress, budget),
+            checkpoint=checkpoint,
         )
-        done += steps
-        continued = _behavior_metadata(result, level, spec.name, domain, True)
+        before = 0 if extend else behavior.get("trained_env_steps", 0)
+        warm = behavior.get("warm_started_from_source", False)
+        continued = _behavior_metadata(result, level, spec.name, domain, warm)
         continued |= {
-            "warm_started_from_source": behavior.get("warm_started_from_source", False),
-            "continued_from": previous.name,
-            "continued_env_steps": done,
-            "trained_env_steps": behavior.get("trained_env_steps", 0) + result.env_steps,
-            "training_seconds": behavior.get("training_seconds", 0.0) + result.seconds,
-            "checkpoint_env_steps": behavior.get("trained_env_steps", 0) + result.chosen.env_steps,
+            "continued_from": base._policy_path(domain).name,
+            "continued_env_steps": result.env_steps - (behavior.get("trained_env_steps", 0) if extend else 0),
+            "continued_with": "the training's checkpoint" if extend else "a fresh replay buffer",
+            "trained_env_steps": before + result.env_steps,
+            "training_seconds": (0.0 if extend else behavior.get("training_seconds", 0.0)) + result.seconds,
+            "checkpoint_env_steps": before + result.chosen.env_steps,
         }
         written = save_policy(result.state, continued, path)
-        self._checkpoint(domain, path).remove()
-        self.built.append(f"{domain} policy (continued, {done} more env steps)")
+        if result.in_band:  # else the training stays, for a longer continuation to go on from
+            checkpoint.remove()
+            kept.remove()
+        n = continued["continued_env_steps"]
+        self.built.append(f"{domain} policy (continued, {n} more env steps)")
         return result.state, with_file(continued, path, written)
 
     def _level(self, domain: str) -> Level:
@@ -371,8 +375,10 @@ class _Build:
         agent = self.agent(domain)
         path = self._policy_path(domain)
         if self.has_policy(domain):
-            self._checkpoint(domain, path).remove()  # a kill between the save and the removal
-            return load_policy(agent, path)
+            state, behavior = load_policy(agent, path)
+            if behavior.get("in_band", True):  # a kill between the save and the removal
+                self._checkpoint(domain, path).remove()
+            return state, behavior
         shipped = None if self.force else shipped_policy(path)
         if shipped is not None:
             with store.atomic_path(path) as tmp:
@@ -394,7 +400,8 @@ class _Build:
         )
         behavior = _behavior_metadata(result, level, spec.name, domain, warm_start is not None)
         written = save_policy(result.state, behavior, path)
-        self._checkpoint(domain, path).remove()
+        if result.in_band:  # else it stays, for a continuation to go on from (`policy`)
+            self._checkpoint(domain, path).remove()
         self.built.append(f"{domain} policy")
         return result.state, with_file(behavior, path, written)
 
