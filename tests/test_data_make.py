@@ -482,7 +482,10 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     # 300 SAC steps cannot reach the medium band: said loudly, with the band and the budget
     err = " ".join(captured.err.split())
     assert "warning: the source data's behaviour policy at normalized" in err and "MISSED its band" in err
-    assert "--source-continue-steps N trains this policy on toward the band, from its training's" in err
+    assert "--source-continue-steps N trains this policy on toward the band (resumable" in err
+    unwrapped = "".join(captured.err.split())  # a long path is wrapped anywhere
+    kept = re.search(r"fromitstrainingkeptat(\S+?\.msgpack\.partial)\((\d+)MB:deleteit", unwrapped)
+    assert kept and Path(kept.group(1)).parent == data_dir / "policies" and Path(kept.group(1)).is_file()
     assert "source: 500 transitions" in out and "target: 200 transitions" in out
     # not the quick preset's own sizes and budgets: a name of its own, printed for --data
     name = re.search(r"dataset pair (quick-s0-[0-9a-f]{8})", out).group(1)

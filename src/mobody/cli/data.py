@@ -122,8 +122,8 @@ class DataMake:
                 err_console.print(
                     f"[bold yellow]warning:[/] the {domain} data's {behaviour_level(dataset.metadata)};"
                     " it is not the level asked for (the closest checkpoint was kept)."
-                    f" --{domain}-continue-steps N trains this policy on toward the band, from its"
-                    " training's checkpoint kept beside it (resumable; the data gets a name of its own).",
+                    f" --{domain}-continue-steps N trains this policy on toward the band (resumable; the"
+                    f" data gets a name of its own), from its training{_kept_training(behavior)}.",
                     highlight=False,
                     markup=True,
                 )
@@ -135,6 +135,19 @@ class DataMake:
                 highlight=False,
             )
         return 0
+
+
+def _kept_training(behavior: dict) -> str:
+    """Where the SAC training of a policy outside its band is kept, and its size (a continued
+    policy's may be the one of the policy it continues); '' when none is."""
+    from mobody.data.store import data_dir
+    from mobody.model_files import Checkpoint
+
+    for name in (behavior.get("policy_file"), behavior.get("continued_from")):
+        kept = Checkpoint.beside(data_dir() / "policies" / name) if name else None
+        if kept is not None and kept.is_file():
+            return f" kept at {kept} ({kept.stat().st_size / 1e6:.0f} MB: delete it to free the space)"
+    return ": none is kept, so from the policy with a fresh replay buffer"
 
 
 @dataclasses.dataclass(frozen=True)
