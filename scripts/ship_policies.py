@@ -2,9 +2,10 @@
 
     python scripts/ship_policies.py halfcheetah-gravity-5.0 [--train] [--seed 0]
 
-`--preset medium --target-eval-every 1000` ships the policy a `data make` with those options
-built (its name has their hash). With --train it first builds the task's `demo` datasets with
-`mobody data make --preset demo --force` semantics (SAC trained anew, about an hour per task on
+`--preset medium --target-eval-every 1000` (or `--source-continue-steps N`) ships the policy a
+`data make` with those options built (its name has their hash; with a continuation, the policy
+it continued when that one was already in its band). With --train it first builds the task's
+`demo` datasets with `mobody data make --preset demo --force` semantics (SAC trained anew, about an hour per task on
 2 cores); without it the policies must already be in the store (`mobody data make TASK --preset
 demo`). The copies are actor-only (what collects data) and land in `src/mobody/data/policies/`,
 named like their store files, so the next build of that task on any machine collects instead of
@@ -43,6 +44,10 @@ def main(argv: list[str] | None = None) -> int:
             f"--{domain}-eval-every", type=int, default=None,
             help=f"the {domain} policy was built with `data make --{domain}-eval-every N` (its own name)",
         )  # fmt: skip
+        parser.add_argument(
+            f"--{domain}-continue-steps", type=int, default=None,
+            help=f"the {domain} policy was built with `data make --{domain}-continue-steps N` (its own name)",
+        )  # fmt: skip
     parser.add_argument(
         "--outside-band", metavar="REASON", default=None,
         help="ship a policy that missed its band, recording why (its metadata still says MISSED)",
@@ -52,8 +57,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--outside-band needs a reason (it is recorded in the shipped policy)")
     task = get_task(args.task).name
     try:
-        every = {"source_eval_every": args.source_eval_every, "target_eval_every": args.target_eval_every}
-        config = DataMake(task, preset=args.preset, **every).make_config()
+        built_with = {
+            f"{domain}_{option}": getattr(args, f"{domain}_{option}")
+            for domain in ("source", "target")
+            for option in ("eval_every", "continue_steps")
+        }
+        config = DataMake(task, preset=args.preset, **built_with).make_config()
     except MobodyError as error:
         parser.error(str(error))
     if args.train:
@@ -62,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     policy_files.SHIPPED_POLICIES.mkdir(exist_ok=True)
     for domain in ("source", "target") if args.domain == "both" else (args.domain,):
         stored = build._policy_path(domain)
+        continued = build._training(domain).continue_steps
+        if continued and not stored.exists():  # the policy was in its band before any continuation
+            stored = build._policy_path(domain, build._with_continuation(domain, 0))
         if not stored.exists():
             print(f"no {domain} policy in the store ({stored}); run with --train", file=sys.stderr)
             return 2

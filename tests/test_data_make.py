@@ -440,6 +440,35 @@ def test_a_shipped_policy_is_copied_into_the_store_and_collects_the_same(data_di
     assert forced.built == ["source policy", "source data", "target policy", "target data"]
 
 
+def test_a_shipped_continued_policy_is_used_without_training_the_one_it_continued(
+    data_dir, tmp_path, monkeypatch
+):
+    from mobody.data import make, policy_files
+
+    config = _continued(100)
+    first = make_datasets(TASK, preset="tiny", seed=0, config=config)
+    assert first.built[:2] == ["source policy", "source policy (continued, 100 more env steps)"]
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    for domain in ("source", "target"):
+        stored = make._Build(TASK, "tiny", 0, config, False, None)._policy_path(domain)
+        (shipped / stored.name).write_bytes(policy_files.actor_only(stored))
+    monkeypatch.setattr(policy_files, "SHIPPED_POLICIES", shipped)
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "fresh-store"))
+    copied = make_datasets(TASK, preset="tiny", seed=0, config=config)
+    assert copied.built == [
+        "source policy (copied from the shipped one)",
+        "source data",
+        "target policy (copied from the shipped one)",
+        "target data",
+    ]  # the 400-step policy it continued is neither trained nor stored
+    assert copied.source.checksum() == first.source.checksum()
+    assert copied.target.checksum() == first.target.checksum()
+    assert sorted(p.name for p in (tmp_path / "fresh-store" / "policies").glob("*.msgpack")) == sorted(
+        p.name for p in shipped.iterdir()
+    )
+
+
 def test_the_demo_preset_shares_the_medium_policies_and_ships_them_for_the_demo_task():
     from mobody.cli.demo import DEMO_TASK
     from mobody.data import make, policy_files

@@ -301,8 +301,10 @@ class _Build:
         shipped policy, or one trained before mobody kept them) it goes on from the policy with a
         fresh replay buffer. The continued policy is saved under a name of its own.
         """
-        if self._training(domain).continue_steps == 0:
-            with store.entry_lock(self._policy_path(domain)):
+        path = self._policy_path(domain)
+        done = not self.force and (path.exists() or shipped_policy(path) is not None)
+        if self._training(domain).continue_steps == 0 or done:  # a continued one stored or shipped
+            with store.entry_lock(path):
                 return self._policy(domain, warm_start)
         base = dataclasses.replace(self, config=self._with_continuation(domain, 0))
         state, behavior = base.policy(domain, warm_start)
