@@ -5,14 +5,15 @@
 `--preset medium --target-eval-every 1000` (or `--source-continue-steps N`) ships the policy a
 `data make` with those options built (its name has their hash; with a continuation, the policy
 it continued when that one was already in its band). With --train it first builds the task's
-`demo` datasets with `mobody data make --preset demo --force` semantics (SAC trained anew, about an hour per task on
-2 cores); without it the policies must already be in the store (`mobody data make TASK --preset
-demo`). The copies are actor-only (what collects data) and land in `src/mobody/data/policies/`,
-named like their store files, so the next build of that task on any machine collects instead of
-training. Refuses a policy that missed its band: a shipped policy has to be at the level it
-claims. `--outside-band REASON` ships one anyway where data was already built from it (the CPU
-campaign's hopper target): its metadata keeps `in_band: false` and its level, so `data list`
-says MISSED for every rebuild, and records REASON as `shipped_outside_band`.
+`demo` datasets with `mobody data make --preset demo --force` semantics (SAC trained anew, about
+an hour per task on 2 cores); without it the policies must already be in the store (`mobody data
+make TASK --preset demo`). The copies are actor-only (what collects data) and land in
+`src/mobody/data/policies/`, named like their store files, so the next build of that task on any
+machine collects instead of training. Refuses a policy that missed its band: a shipped policy
+has to be at the level it claims. `--outside-band REASON` ships one anyway where data was
+already built from it (the CPU campaign's hopper target): its metadata keeps `in_band: false`
+and its level, so `data list` says MISSED for every rebuild, and records REASON as
+`shipped_outside_band`.
 """
 
 from __future__ import annotations
