@@ -42,14 +42,15 @@ def _policy_state(path: Path, shipped_policy) -> str:
     where = ["shipped"] if shipped_policy(path) is not None else []
     if path.exists():
         where.append("stored")
-    partial = path.with_name(path.name + ".partial")
-    if partial.exists():
-        info = _partial_info(partial)
-        evaluations = info.get("evaluations") or [{}]
-        where.append(
-            f"training: env step {info.get('steps', '?')}, last return"
-            f" {evaluations[-1].get('mean_return', float('nan')):.1f}"
-        )
+    for kind, suffix in (("training", ".partial"), ("training on with a fresh buffer", ".fresh.partial")):
+        partial = path.with_name(path.name + suffix)
+        if partial.exists():
+            info = _partial_info(partial)
+            evaluations = info.get("evaluations") or [{}]
+            where.append(
+                f"{kind}: env step {info.get('steps', '?')}, last return"
+                f" {evaluations[-1].get('mean_return', float('nan')):.1f}"
+            )
     return ", ".join(where) or "not started"
 
 

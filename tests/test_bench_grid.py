@@ -455,7 +455,12 @@ def test_data_names_a_pair_for_every_task_or_per_task(store, capsys):
     )
     assert GridOptions(data=f"{TASK}=a").data_for(other) is None  # the default pair
     refused = [("a,b", "two names for every task"), (f"{TASK}=a,{TASK}=b", f"two names for {TASK}")]
-    refused += [("a,,b", "an empty item"), ("x/y", "bad dataset name"), ("hopper-gravity-9=a", "gravity-9")]
+    refused += [
+        ("a,,b", "an empty item"),
+        ("x/y", "bad dataset name"),
+        ("hopper-gravity-9=a", "gravity-9"),
+        ("=a", "names no task"),
+    ]
     for bad, why in refused:
         with pytest.raises(MobodyError, match=why):
             GridOptions(data=bad)

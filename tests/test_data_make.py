@@ -233,7 +233,7 @@ def test_a_policy_that_missed_its_band_trains_on_from_its_checkpoint_as_one_long
     assert (base.source.checksum() == whole.source.checksum()) is chosen_before
 
     # no checkpoint left (a shipped policy, or one trained before they were kept): from the policy
-    # with a fresh replay buffer, its own training, whose checkpoint stays while it is outside
+    # with a fresh replay buffer, a training of its own, kept (one per base policy) while outside
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "c"))
     make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     for kept in (tmp_path / "c" / "policies").glob("*.partial"):
@@ -242,12 +242,19 @@ def test_a_policy_that_missed_its_band_trains_on_from_its_checkpoint_as_one_long
     behavior = fresh.source.metadata["behavior"]
     assert behavior["continued_with"] == "a fresh replay buffer" and behavior["continued_env_steps"] == 200
     assert behavior["trained_env_steps"] == 600
-    # another training: it evaluates the policy it starts from (env step 0), then every eval_every steps
+    # another training: it evaluates the policy it starts from, then every eval_every steps (env
+    # steps counted from the base training's start, as the extended training's are)
     evaluated = [step for step, _ in behavior["evaluations"]]
     assert (
-        evaluated == [0, 200] and behavior["evaluations"] != whole.source.metadata["behavior"]["evaluations"]
+        evaluated == [400, 600]
+        and behavior["evaluations"] != whole.source.metadata["behavior"]["evaluations"]
     )
-    assert (tmp_path / "c" / "policies" / f"{Path(behavior['policy_file']).name}.partial").exists()
+    fresh_kept = tmp_path / "c" / "policies" / f"{behavior['continued_from']}.fresh.partial"
+    assert fresh_kept.exists()
+    # a longer one goes on in the same training: its first evaluations are the shorter one's
+    longer = make_datasets(TASK, preset="tiny", seed=0, config=_continued(400)).source.metadata["behavior"]
+    assert longer["evaluations"][:2] == behavior["evaluations"] and len(longer["evaluations"]) == 3
+    assert longer["continued_env_steps"] == 400 and longer["trained_env_steps"] == 800
 
 
 class Killed(Exception):
@@ -331,6 +338,40 @@ def test_a_checkpoint_of_the_older_format_resumes_after_the_random_phase(tmp_pat
     assert "older format" in caplog.text and seen == [500, 600]  # resumed, not started over
     for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_checkpoint_whose_identity_keeps_the_budget_resumes(tmp_path, caplog):
+    # checkpoints saved before d18fa91 kept max_env_steps (and continuation fields) in their identity
+    from mobody.data.behavior import train_behavior
+    from mobody.model_files import Checkpoint, read_model, write_model
+
+    config = dataclasses.replace(TINY.source_training, max_env_steps=600, eval_every=200)
+    whole = train_behavior(TASK, "source", NEVER, config, seed=3)
+    checkpoint = Checkpoint(tmp_path / "policy.msgpack.partial", label="source policy")
+    with pytest.raises(Killed):
+        train_behavior(TASK, "source", NEVER, config, seed=3, progress=_kill_at(400), checkpoint=checkpoint)
+    info, arrays = read_model(checkpoint.path, 1)
+    info["identity"]["config"] |= {"max_env_steps": 600, "continue_steps": 0, "continue_segment": 50_000}
+    write_model(checkpoint.path, 1, info, arrays)
+    seen = []
+    progress = lambda s, e, m: seen.append(s)  # noqa: E731
+    resumed = train_behavior(TASK, "source", NEVER, config, seed=3, progress=progress, checkpoint=checkpoint)
+    assert seen == [500, 600] and "starting over" not in caplog.text
+    _params_equal(resumed.state, whole.state)
+    # a resume that must happen (a continuation's) refuses a checkpoint of another training
+    info["identity"]["seed"] = 4
+    write_model(checkpoint.path, 1, info, arrays)
+    with pytest.raises(MobodyError, match="could not be resumed"):
+        train_behavior(TASK, "source", NEVER, config, seed=3, checkpoint=checkpoint, resume_only=True)
+
+
+def test_a_policy_that_overshot_its_band_is_not_continued(data_dir, caplog):
+    # a target at normalized -1000: any return overshoots the band; training on cannot bring it down
+    training = dataclasses.replace(TINY.target_training, continue_steps=100)
+    config = dataclasses.replace(TINY, target_score=-1000.0, target_training=training)
+    made = make_datasets(TASK, preset="tiny", seed=0, config=config)
+    assert "target policy" in made.built and not any("continued" in step for step in made.built)
+    assert "overshot its band" in caplog.text and made.target.metadata["behavior"]["in_band"] is False
 
 
 def test_a_checkpoint_of_another_call_or_that_does_not_replay_is_not_resumed_from(tmp_path, caplog):

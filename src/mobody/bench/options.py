@@ -26,7 +26,8 @@ class GridOptions:
     data: str | None = None
     """Dataset pair in the store: `NAME` for every task, or `TASK=NAME` items (and at most one
     bare `NAME` for the other tasks), comma-separated (`data_for`); a task with none reads its
-    imported pair if present, else data_preset's. Kept in a canonical spelling."""
+    imported pair if present, else data_preset's. Kept in a canonical spelling. A task the grid
+    does not run may be named (a campaign runs one task at a time with one grid's options)."""
     settings: tuple[str, ...] = ()
     """`algo.option=value` items for that algorithm's cells (`parse_settings`)."""
     per_seed_models: bool = False
@@ -69,22 +70,24 @@ def _parse_data(data: str) -> tuple[str | None, dict[str, str]]:
     if not all(items):
         raise MobodyError(f"--data {data!r}: an empty item; give NAME or TASK=NAME items, comma-separated")
     for item in items:
-        task, _, name = item.rpartition("=")
-        if not task:
+        task, equals, name = item.rpartition("=")
+        if equals and not task.strip():
+            raise MobodyError(f"--data {data!r}: {item!r} names no task; give TASK=NAME")
+        if not equals:
             if default is not None:
                 raise MobodyError(f"--data {data!r}: two names for every task ({default}, {name}); give one")
             default = check_name(name)
             continue
-        task = get_task(task).name
+        task = get_task(task.strip()).name
         if task in named:
             raise MobodyError(f"--data {data!r}: two names for {task}")
-        named[task] = check_name(name)
+        named[task] = check_name(name.strip())
     return default, named
 
 
 def _canonical_data(data: str) -> str:
     """One spelling per meaning (a single name stays as given): the bare name first, then the
-    tasks' in task order."""
+    tasks' sorted by task name."""
     default, named = _parse_data(data)
     items = ([default] if default is not None else []) + [f"{t}={n}" for t, n in sorted(named.items())]
     return ",".join(items)

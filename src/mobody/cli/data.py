@@ -143,10 +143,11 @@ def _kept_training(behavior: dict) -> str:
     from mobody.data.store import data_dir
     from mobody.model_files import Checkpoint
 
+    policies = data_dir() / "policies"
     for name in (behavior.get("policy_file"), behavior.get("continued_from")):
-        kept = Checkpoint.beside(data_dir() / "policies" / name) if name else None
-        if kept is not None and kept.is_file():
-            return f" kept at {kept} ({kept.stat().st_size / 1e6:.0f} MB: delete it to free the space)"
+        for kept in (Checkpoint.beside(policies / name), policies / f"{name}.fresh.partial") if name else ():
+            if kept.is_file():
+                return f" kept at {kept} ({kept.stat().st_size / 1e6:.0f} MB: delete it to free the space)"
     return ": none is kept, so from the policy with a fresh replay buffer"
 
 

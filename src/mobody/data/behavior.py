@@ -116,6 +116,7 @@ def train_behavior(
     warm_start: sac.State | None = None,
     progress: Callable[[int, Evaluation | None, dict], None] | None = None,
     checkpoint: Checkpoint | None = None,
+    resume_only: bool = False,
     **env_kwargs,
 ) -> BehaviorResult:
     """Online SAC in one domain of a task until `level` is reached (see module doc).
@@ -127,7 +128,8 @@ def train_behavior(
     exactly, so the result is the one an uninterrupted training gives. The budget is not part of
     what must match: a call with a larger `max_env_steps` goes on from the checkpoint of a smaller
     one, and ends where one training of the larger budget ends (`BehaviorConfig.training_identity`);
-    one saved past this call's budget is refused (MobodyError), never trained over."""
+    one saved past this call's budget is refused (MobodyError), never trained over. With
+    `resume_only`, a checkpoint that cannot be resumed is a MobodyError too (never started over)."""
     start = time.perf_counter()
     env = make(task, domain, **env_kwargs)
     episode_limit = get_task(task).robot_spec.episode_steps
@@ -165,6 +167,11 @@ def train_behavior(
     resumed = None
     if checkpoint is not None:
         resumed = _resume(checkpoint, identity, config.max_env_steps, state, buffer, episode, level, rng)
+        if resumed is None and resume_only:
+            raise MobodyError(
+                f"{checkpoint.label}: {checkpoint.path} could not be resumed (see the warning above):"
+                " delete it to go on from the policy with a fresh replay buffer, or --force to start over"
+            )
     if resumed is not None:
         state, closest, buffer, key, steps, evaluations, obs, seconds_before = resumed
     else:
@@ -308,6 +315,16 @@ def _identity(task, domain, level, config, seed, warm_start, env_kwargs) -> dict
     }))  # fmt: skip
 
 
+_BUDGET_FIELDS = ("max_env_steps", "continue_steps", "continue_segment")
+"""Fields of a BehaviorConfig that identities saved before d18fa91 kept (`training_identity`
+leaves them out: a checkpoint of a smaller budget is the same training)."""
+
+
+def _without_budget(identity: dict) -> dict:
+    config = {k: v for k, v in identity.get("config", {}).items() if k not in _BUDGET_FIELDS}
+    return identity | {"config": config}
+
+
 def _save(checkpoint, identity, state, closest, buffer, key, rng, steps, evaluations, episode, obs, seconds):
     arrays = {
         "state": state,
@@ -356,7 +373,7 @@ def _resume(
     # a checkpoint of mobody before 9bcafc5 keeps no identity (its file name, a hash of the build,
     # is it) and no episode actions (the buffer's are those stepped after the random phase)
     legacy = "identity" not in info
-    if not legacy and info["identity"] != identity:
+    if not legacy and _without_budget(info["identity"]) != identity:
         return refuse("saved by a training with other arguments")
     steps, saved_episode = int(info["steps"]), info["episode"]
     if steps > budget:  # a longer training went on in it: not to be trained over

@@ -27,11 +27,13 @@ Which pair a training run reads (and builds when missing) is `mobody.data.pairs`
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from mobody import sac
 from mobody.checks import Checked
@@ -46,6 +48,8 @@ from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS, DEFAUL
 from mobody.errors import MobodyError
 from mobody.model_files import Checkpoint
 from mobody.versions import machine, package_versions
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -302,15 +306,27 @@ class _Build:
         fresh replay buffer. The continued policy is saved under a name of its own.
         """
         path = self._policy_path(domain)
-        done = not self.force and (path.exists() or shipped_policy(path) is not None)
-        if self._training(domain).continue_steps == 0 or done:  # a continued one stored or shipped
+        if self._training(domain).continue_steps == 0:
             with store.entry_lock(path):
                 return self._policy(domain, warm_start)
         base = dataclasses.replace(self, config=self._with_continuation(domain, 0))
+        if not self.force and (path.exists() or shipped_policy(path) is not None):
+            with store.entry_lock(path):  # a continued one stored or shipped: the base not needed
+                state, behavior = self._policy(domain, warm_start)
+            if behavior.get("in_band", True):  # a kill between its save and the removals
+                self._kept_trainings(domain, base, remove=True)
+            return state, behavior
         state, behavior = base.policy(domain, warm_start)
         if behavior.get("in_band", True):
             return state, behavior
-        with store.entry_lock(base._policy_path(domain)), store.entry_lock(self._policy_path(domain)):
+        if behavior.get("return", -np.inf) > behavior.get("accepted_returns", [0, np.inf])[1]:
+            log.warning(
+                "%s policy: %s overshot its band (return %.1f): training on would not bring it down;"
+                " it is used as it is (a smaller --%s-eval-every catches a policy inside its band)",
+                domain, base._policy_path(domain).name, behavior["return"], domain,
+            )  # fmt: skip
+            return state, behavior
+        with store.entry_lock(base._policy_path(domain)), store.entry_lock(path):
             return self._continued(domain, base, warm_start, state, behavior)
 
     def _with_continuation(self, domain: str, steps: int) -> MakeConfig:
@@ -318,24 +334,38 @@ class _Build:
         training = dataclasses.replace(self._training(domain), continue_steps=steps)
         return dataclasses.replace(self.config, **{field: training})
 
+    def _kept_trainings(
+        self, domain: str, base: _Build, remove: bool = False
+    ) -> tuple[Checkpoint, Checkpoint]:
+        """The trainings a continuation of `base`'s policy goes on from: the base's own, kept beside
+        it while it is outside its band, and the one from its policy with a fresh replay buffer
+        (one per base policy, whatever the continuation's length: the budget is not part of what a
+        checkpoint must match); removed once a continued policy is in its band."""
+        policy = base._policy_path(domain)
+        own = Checkpoint(Checkpoint.beside(policy), label=f"{domain} policy")
+        fresh = Checkpoint(
+            policy.with_name(policy.name + ".fresh.partial"), fresh=self.force, label=f"{domain} policy"
+        )
+        if remove:
+            own.remove()
+            fresh.remove()
+        return own, fresh
+
     def _continued(self, domain, base: _Build, warm_start, state, behavior) -> tuple[sac.State, dict]:
-        """The continuation of `base`'s policy (`state`, `behavior`, outside its band), loaded when
-        a run before this one finished it (see `policy`)."""
+        """The continuation of `base`'s policy (`state`, `behavior`, outside its band): see `policy`."""
         spec = get_task(self.task)
-        training, agent, path = self._training(domain), self.agent(domain), self._policy_path(domain)
-        if path.exists() and not self.force:
-            return load_policy(agent, path)
+        training, path = self._training(domain), self._policy_path(domain)
         # the base's training, just trained or found: never started over here (--force did that)
-        kept = Checkpoint(Checkpoint.beside(base._policy_path(domain)), label=f"{domain} policy")
-        extend = kept.path.exists()
+        own, fresh = self._kept_trainings(domain, base)
+        extend = own.path.exists()
         level = self._level(domain)
         progress = self._report(f"{domain} policy (continued)")
         if extend:  # the same training, on a larger budget
             budget = training.max_env_steps + training.continue_steps
-            seed, start, checkpoint = self._seed(domain), warm_start, kept
+            seed, start, checkpoint = self._seed(domain), warm_start, own
         else:  # from the policy, a fresh replay buffer and noise of its own
             budget = training.continue_steps
-            seed, start, checkpoint = self._seed(domain) + 1, state, self._checkpoint(domain, path)
+            seed, start, checkpoint = self._seed(domain) + 1, state, fresh
         result = train_behavior(
             spec.name,
             domain,
@@ -345,22 +375,25 @@ class _Build:
             warm_start=start,
             progress=None if progress is None else _training_progress(progress, budget),
             checkpoint=checkpoint,
+            resume_only=extend,
         )
-        before = 0 if extend else behavior.get("trained_env_steps", 0)
+        before = (
+            0 if extend else behavior.get("trained_env_steps", 0)
+        )  # env steps count from the base's start
         warm = behavior.get("warm_started_from_source", False)
         continued = _behavior_metadata(result, level, spec.name, domain, warm)
         continued |= {
             "continued_from": base._policy_path(domain).name,
-            "continued_env_steps": result.env_steps - (behavior.get("trained_env_steps", 0) if extend else 0),
+            "continued_env_steps": before + result.env_steps - behavior.get("trained_env_steps", 0),
             "continued_with": "the training's checkpoint" if extend else "a fresh replay buffer",
             "trained_env_steps": before + result.env_steps,
             "training_seconds": (0.0 if extend else behavior.get("training_seconds", 0.0)) + result.seconds,
             "checkpoint_env_steps": before + result.chosen.env_steps,
+            "evaluations": [[before + e.env_steps, e.mean_return] for e in result.evaluations],
         }
         written = save_policy(result.state, continued, path)
-        if result.in_band:  # else the training stays, for a longer continuation to go on from
-            checkpoint.remove()
-            kept.remove()
+        if result.in_band:  # else the trainings stay, for a longer continuation to go on from
+            self._kept_trainings(domain, base, remove=True)
         n = continued["continued_env_steps"]
         self.built.append(f"{domain} policy (continued, {n} more env steps)")
         return result.state, with_file(continued, path, written)
