@@ -257,7 +257,8 @@ def test_a_minari_recording_of_a_pen_task_imports_back_exactly(data_dir, tmp_pat
 
 
 def test_the_adroit_source_level_is_half_of_odrls_expert_on_the_unchanged_hand():
-    from mobody.data.make import PRESETS, source_level, target_level
+    from mobody.data.levels import source_level, target_level
+    from mobody.data.make import PRESETS
     from mobody.envs.scores import reference_returns
 
     random, expert = reference_returns("pen", "kinematic", "hard")

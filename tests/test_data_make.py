@@ -17,7 +17,8 @@ from mobody.cli import main
 from mobody.data import load_hdf5, summary, validate
 from mobody.data.behavior import BehaviorConfig, Level, _choose, sampling_policy
 from mobody.data.collect import collect
-from mobody.data.make import MakeConfig, make_datasets, source_level, target_level
+from mobody.data.levels import source_level, target_level
+from mobody.data.make import MakeConfig, make_datasets
 from mobody.errors import MobodyError
 from mobody.nets import sample_tanh_gaussian
 

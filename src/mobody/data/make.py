@@ -38,13 +38,13 @@ import numpy as np
 from mobody import sac
 from mobody.checks import Checked
 from mobody.data import store
-from mobody.data.behavior import BehaviorConfig, BehaviorResult, Level, sampling_policy, train_behavior
+from mobody.data.behavior import BehaviorConfig, Level, sampling_policy, train_behavior
 from mobody.data.collect import collect
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5, save_hdf5
+from mobody.data.levels import behavior_metadata, source_level, target_level
 from mobody.data.policy_files import load_policy, save_policy, shipped_policy, with_file
 from mobody.envs import get_task
-from mobody.envs.scores import D4RL_MEDIUM_SCORE, D4RL_REFERENCE_RETURNS, DEFAULT_EXPERT_RETURN, RANDOM_RETURN
 from mobody.errors import MobodyError
 from mobody.model_files import Checkpoint
 from mobody.versions import machine, package_versions
@@ -104,48 +104,6 @@ PRESETS = {
 
 if not all(store.MADE_NAME_PATTERN.fullmatch(f"{name}-s0") for name in PRESETS):
     raise RuntimeError("store.MADE_NAME_PATTERN must reserve the name of every data-make preset")
-
-
-def source_reference(robot: str) -> tuple[float, float]:
-    """(random, expert) returns the source level is measured in: D4RL's for the locomotion robots,
-    ODRL's for Adroit (D4RL has no medium-level Adroit data to match)."""
-    if robot in D4RL_REFERENCE_RETURNS:
-        return D4RL_REFERENCE_RETURNS[robot]
-    return RANDOM_RETURN[robot], DEFAULT_EXPERT_RETURN[robot]
-
-
-def source_level(robot: str, config: MakeConfig) -> Level:
-    random, expert = source_reference(robot)
-    if robot in D4RL_MEDIUM_SCORE:
-        score, band = D4RL_MEDIUM_SCORE[robot], config.source_band
-        definition = f"D4RL medium-v2 level of {robot}: normalized {score} +- {band} (D4RL reference returns)"
-    else:  # Adroit: the paper's "about 50% of expert" on the unchanged hand, ODRL's references
-        score, band = config.target_score, config.target_band
-        definition = f"ODRL normalized {score} +- {band} on the unchanged {robot} hand (no D4RL medium level)"
-
-    def to_return(s: float) -> float:
-        return random + s / 100.0 * (expert - random)
-
-    return Level(
-        target_return=to_return(score),
-        low=to_return(score - band),
-        high=to_return(score + band),
-        definition=definition,
-    )
-
-
-def target_level(task: str, config: MakeConfig) -> Level:
-    spec = get_task(task)
-
-    def to_return(s: float) -> float:
-        return spec.ref_random + s / 100.0 * (spec.ref_expert - spec.ref_random)
-
-    return Level(
-        target_return=to_return(config.target_score),
-        low=to_return(config.target_score - config.target_band),
-        high=to_return(config.target_score + config.target_band),
-        definition=f"ODRL normalized {config.target_score} +- {config.target_band} on {task}",
-    )
 
 
 @dataclasses.dataclass
@@ -381,7 +339,7 @@ class _Build:
             0 if extend else behavior.get("trained_env_steps", 0)
         )  # env steps count from the base's start
         warm = behavior.get("warm_started_from_source", False)
-        continued = _behavior_metadata(result, level, spec.name, domain, warm)
+        continued = behavior_metadata(result, level, spec.name, domain, warm)
         continued |= {
             "continued_from": base._policy_path(domain).name,
             "continued_env_steps": before + result.env_steps - behavior.get("trained_env_steps", 0),
@@ -433,7 +391,7 @@ class _Build:
             progress=None if progress is None else _training_progress(progress, training.max_env_steps),
             checkpoint=self._checkpoint(domain, path),
         )
-        behavior = _behavior_metadata(result, level, spec.name, domain, warm_start is not None)
+        behavior = behavior_metadata(result, level, spec.name, domain, warm_start is not None)
         written = save_policy(result.state, behavior, path)
         if result.in_band:  # else it stays, for a continuation to go on from (`policy`)
             self._checkpoint(domain, path).remove()
@@ -470,29 +428,6 @@ def _training_progress(progress, total):
         progress(steps, total, info)
 
     return on_step
-
-
-def _behavior_metadata(result: BehaviorResult, level: Level, task: str, domain: str, warm: bool) -> dict:
-    spec = get_task(task)
-    if domain == "source":
-        random, expert = source_reference(spec.robot)
-    else:
-        random, expert = spec.ref_random, spec.ref_expert
-    return {
-        "algorithm": "sac",
-        "level_definition": level.definition,
-        "target_return": level.target_return,
-        "accepted_returns": [level.low, level.high],
-        "return": result.chosen.mean_return,
-        "normalized_score": 100.0 * (result.chosen.mean_return - random) / (expert - random),
-        "reference_returns": [random, expert],
-        "in_band": result.in_band,
-        "checkpoint_env_steps": result.chosen.env_steps,
-        "trained_env_steps": result.env_steps,
-        "training_seconds": result.seconds,
-        "evaluations": [[e.env_steps, e.mean_return] for e in result.evaluations],
-        "warm_started_from_source": warm,
-    }
 
 
 def _collect(task, domain, state, training, size, num_envs, seed, behavior, progress) -> Dataset:
