@@ -319,30 +319,23 @@ def test_a_killed_behaviour_training_resumes_where_it_stopped_and_ends_as_an_uni
     assert seen[0] == 100
 
 
-def test_a_checkpoint_of_the_older_format_resumes_after_the_random_phase(tmp_path, caplog):
-    from mobody.data.behavior import train_behavior
-    from mobody.model_files import Checkpoint, read_model, write_model
-
-    config = dataclasses.replace(TINY.source_training, max_env_steps=600, eval_every=200)
-    whole = train_behavior(TASK, "source", NEVER, config, seed=3)
-    checkpoint = Checkpoint(tmp_path / "policy.msgpack.partial", label="source policy")
-    with pytest.raises(Killed):
-        train_behavior(TASK, "source", NEVER, config, seed=3, progress=_kill_at(400), checkpoint=checkpoint)
-    info, arrays = read_model(checkpoint.path, 1)  # as mobody wrote it before 9bcafc5
-    del info["identity"]
-    info["episode"]["steps"] = len(info["episode"].pop("actions"))
-    info["closest"] = info["closest"][:2]
-    write_model(checkpoint.path, 1, info, arrays)
-    seen = []
-    progress = lambda s, e, m: seen.append(s)  # noqa: E731
-    resumed = train_behavior(TASK, "source", NEVER, config, seed=3, progress=progress, checkpoint=checkpoint)
-    assert "older format" in caplog.text and seen == [500, 600]  # resumed, not started over
-    for a, b in zip(jax.tree.leaves(resumed.state), jax.tree.leaves(whole.state), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+@dataclasses.dataclass
+class _Rewritten:
+    config: BehaviorConfig
+    whole: object
+    """The uninterrupted 600-step training."""
+    resumed: object
+    """The training killed at 400, its checkpoint rewritten, then run again."""
+    seen: list[int]
+    """The env steps the run again trained."""
+    checkpoint: object
+    info: dict
+    arrays: object
 
 
-def test_a_checkpoint_whose_identity_keeps_the_budget_resumes(tmp_path, caplog):
-    # checkpoints saved before d18fa91 kept max_env_steps (and continuation fields) in their identity
+def _killed_at_400_and_rewritten(tmp_path, rewrite) -> _Rewritten:
+    """A training killed after its evaluation at 400 whose checkpoint's info `rewrite` changes
+    (into what an older mobody wrote), resumed, beside the uninterrupted one."""
     from mobody.data.behavior import train_behavior
     from mobody.model_files import Checkpoint, read_model, write_model
 
@@ -352,18 +345,42 @@ def test_a_checkpoint_whose_identity_keeps_the_budget_resumes(tmp_path, caplog):
     with pytest.raises(Killed):
         train_behavior(TASK, "source", NEVER, config, seed=3, progress=_kill_at(400), checkpoint=checkpoint)
     info, arrays = read_model(checkpoint.path, 1)
-    info["identity"]["config"] |= {"max_env_steps": 600, "continue_steps": 0, "continue_segment": 50_000}
+    rewrite(info)
     write_model(checkpoint.path, 1, info, arrays)
     seen = []
     progress = lambda s, e, m: seen.append(s)  # noqa: E731
     resumed = train_behavior(TASK, "source", NEVER, config, seed=3, progress=progress, checkpoint=checkpoint)
-    assert seen == [500, 600] and "starting over" not in caplog.text
-    _params_equal(resumed.state, whole.state)
+    return _Rewritten(config, whole, resumed, seen, checkpoint, info, arrays)
+
+
+def test_a_checkpoint_of_the_older_format_resumes_after_the_random_phase(tmp_path, caplog):
+    def before_9bcafc5(info):  # as mobody wrote it before 9bcafc5
+        del info["identity"]
+        info["episode"]["steps"] = len(info["episode"].pop("actions"))
+        info["closest"] = info["closest"][:2]
+
+    run = _killed_at_400_and_rewritten(tmp_path, before_9bcafc5)
+    assert "older format" in caplog.text and run.seen == [500, 600]  # resumed, not started over
+    for a, b in zip(jax.tree.leaves(run.resumed.state), jax.tree.leaves(run.whole.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_a_checkpoint_whose_identity_keeps_the_budget_resumes(tmp_path, caplog):
+    # checkpoints saved before d18fa91 kept max_env_steps (and continuation fields) in their identity
+    from mobody.data.behavior import train_behavior
+    from mobody.model_files import write_model
+
+    def before_d18fa91(info):
+        info["identity"]["config"] |= {"max_env_steps": 600, "continue_steps": 0, "continue_segment": 50_000}
+
+    run = _killed_at_400_and_rewritten(tmp_path, before_d18fa91)
+    assert run.seen == [500, 600] and "starting over" not in caplog.text
+    _params_equal(run.resumed.state, run.whole.state)
     # a resume that must happen (a continuation's) refuses a checkpoint of another training
-    info["identity"]["seed"] = 4
-    write_model(checkpoint.path, 1, info, arrays)
+    run.info["identity"]["seed"] = 4
+    write_model(run.checkpoint.path, 1, run.info, run.arrays)
     with pytest.raises(MobodyError, match="could not be resumed"):
-        train_behavior(TASK, "source", NEVER, config, seed=3, checkpoint=checkpoint, resume_only=True)
+        train_behavior(TASK, "source", NEVER, run.config, seed=3, checkpoint=run.checkpoint, resume_only=True)
 
 
 def test_a_policy_that_overshot_its_band_is_not_continued(data_dir, caplog):

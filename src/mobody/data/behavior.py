@@ -34,6 +34,11 @@ from mobody.model_files import Checkpoint
 log = logging.getLogger(__name__)
 
 
+_BUDGET_FIELDS = ("max_env_steps", "continue_steps", "continue_segment")
+"""What `BehaviorConfig.training_identity` leaves out: a checkpoint of a smaller budget is the same
+training (`continue_segment` is a field identities saved before d18fa91 kept)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class BehaviorConfig(Checked):
     max_env_steps: int = 300_000
@@ -68,9 +73,7 @@ class BehaviorConfig(Checked):
         """What determines the training up to any env step: every field but the budget's, so that
         a longer budget goes on from a shorter one's checkpoint and ends where one training of the
         longer budget ends (with budgets that are multiples of `eval_every`)."""
-        fields = dataclasses.asdict(self)
-        del fields["max_env_steps"], fields["continue_steps"]
-        return fields
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in _BUDGET_FIELDS}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -313,11 +316,6 @@ def _identity(task, domain, level, config, seed, warm_start, env_kwargs) -> dict
         "config": config.training_identity(), "seed": seed, "warm_start": warm,
         "env_kwargs": {k: repr(v) for k, v in sorted(env_kwargs.items())},
     }))  # fmt: skip
-
-
-_BUDGET_FIELDS = ("max_env_steps", "continue_steps", "continue_segment")
-"""Fields of a BehaviorConfig that identities saved before d18fa91 kept (`training_identity`
-leaves them out: a checkpoint of a smaller budget is the same training)."""
 
 
 def _without_budget(identity: dict) -> dict:

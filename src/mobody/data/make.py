@@ -28,12 +28,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import numpy as np
 
 from mobody import sac
 from mobody.checks import Checked
@@ -277,7 +277,7 @@ class _Build:
         state, behavior = base.policy(domain, warm_start)
         if behavior.get("in_band", True):
             return state, behavior
-        if behavior.get("return", -np.inf) > behavior.get("accepted_returns", [0, np.inf])[1]:
+        if behavior.get("return", -math.inf) > behavior.get("accepted_returns", [0, math.inf])[1]:
             log.warning(
                 "%s policy: %s overshot its band (return %.1f): training on would not bring it down;"
                 " it is used as it is (a smaller --%s-eval-every catches a policy inside its band)",
@@ -335,14 +335,14 @@ class _Build:
             checkpoint=checkpoint,
             resume_only=extend,
         )
-        before = (
-            0 if extend else behavior.get("trained_env_steps", 0)
-        )  # env steps count from the base's start
+        # env steps count from the base training's start: the extended training's do already
+        base_steps = behavior.get("trained_env_steps", 0)
+        before = 0 if extend else base_steps
         warm = behavior.get("warm_started_from_source", False)
         continued = behavior_metadata(result, level, spec.name, domain, warm)
         continued |= {
             "continued_from": base._policy_path(domain).name,
-            "continued_env_steps": before + result.env_steps - behavior.get("trained_env_steps", 0),
+            "continued_env_steps": before + result.env_steps - base_steps,
             "continued_with": "the training's checkpoint" if extend else "a fresh replay buffer",
             "trained_env_steps": before + result.env_steps,
             "training_seconds": (0.0 if extend else behavior.get("training_seconds", 0.0)) + result.seconds,
