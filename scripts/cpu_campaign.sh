@@ -7,13 +7,18 @@
 #   bash scripts/cpu_campaign.sh            # resumable: rerun after any stop, it goes on
 #
 # It runs the grid one (task, seed) block at a time, so whole blocks finish first (a task's data
-# before its blocks, a block's three dynamics models just before its six cells), all into one results directory
-# (`bench run` skips finished cells and resumes interrupted ones), and rewrites the report after
-# each block. Settings: CAMPAIGN_OUT (results, default campaign-results), MOBODY_DATA (the store),
-# CAMPAIGN_NICE (default 19: the campaign yields the CPU to anything else), CAMPAIGN_KEEP (a
-# results directory in a checkout, e.g. docs/results-cpu/results: the finished cells are merged
-# into it after each block, `mobody bench merge`, so that committing it keeps them when the
-# machine goes; nothing else of the campaign outlives the machine but the shipped policies).
+# before its blocks, a block's three dynamics models just before its six cells). Each block is a
+# results directory of its own, CAMPAIGN_OUT/blocks/TASK-sSEED (`bench run` skips its finished
+# cells and resumes interrupted ones), claimed while it runs: a second copy of this loop (one per
+# core) takes the next block nobody holds, and at the end waits for and reruns (a quick check if
+# finished) each block another copy held, so a finished loop means a finished campaign. After each
+# block its cells are merged (`mobody bench merge`) into CAMPAIGN_OUT/all and the report rewritten.
+# Settings: CAMPAIGN_OUT (default campaign-results), MOBODY_DATA (the store), CAMPAIGN_NICE
+# (default 19: the campaign yields the CPU to anything else), CAMPAIGN_KEEP (a results directory in
+# a checkout, e.g. docs/results-cpu/results: each block's cells are merged into it too, so that
+# committing it keeps them when the machine goes, and on a fresh machine they are merged back into
+# their block before it runs; nothing else of the campaign outlives the machine but the shipped
+# policies).
 set -euo pipefail
 
 OUT=${CAMPAIGN_OUT:-campaign-results}
@@ -21,6 +26,9 @@ NICE=${CAMPAIGN_NICE:-19}
 TASKS=(hopper-friction-0.1 walker2d-gravity-0.1 ant-gravity-5.0)
 SEEDS=(0 1 2)
 SUBSET=100000
+# CAMPAIGN_TRIAL=1: the same loop on the smoke data and budget, one task and two seeds, in
+# minutes (a rehearsal of its commands, e.g. after changing it; give it a CAMPAIGN_OUT of its own)
+TRIAL=${CAMPAIGN_TRIAL:-0}
 # Each task's `data make` options (scripts/cpu_campaign_status.py keeps the same). The target
 # behaviour policies are evaluated every 1,000 env steps, not the preset's 5,000: hopper's jumped
 # from a normalized 21 to 60.9, past its 40-60 band, within one 5,000-step interval. walker2d's
@@ -33,29 +41,80 @@ declare -A MAKE=(
 )
 # the pair each task's options make (a hash of the options), for `bench run --data`
 DATA=hopper-friction-0.1=medium-s0-9668c302,walker2d-gravity-0.1=medium-s0-289635c9,ant-gravity-5.0=medium-s0-289635c9
+BUDGET=(--steps 100000)
+if [[ $TRIAL == 1 ]]; then
+  TASKS=(hopper-friction-0.1) SEEDS=(0 1) MAKE[hopper-friction-0.1]="--preset smoke" DATA=smoke-s0
+  BUDGET=(--preset smoke --steps 400 --eval-every 200)
+fi
 
+mkdir -p "$OUT/blocks"
+MERGING="$OUT/.merge.lock"  # one merge or report at a time, over every copy of this loop
+
+# the finished cells of results directory $1 into $2, if it has any
+merge() { if compgen -G "$1/records/*.json" > /dev/null; then mobody bench merge "$1" "$2"; fi; }
+
+# every summary directory's report: the final evaluation and the last evaluations of training
+report() {
+  local dir
+  for dir in "$OUT/all" ${CAMPAIGN_KEEP:+"$CAMPAIGN_KEEP"}; do
+    [[ -f $dir/grid.json ]] || continue
+    nice -n "$NICE" mobody bench report "$dir"
+    # (beside the results directory: a grid's directory holds only what `bench run` writes)
+    nice -n "$NICE" mobody bench report "$dir" --metric last5 --out "${dir%/}-report-last5"
+  done
+}
+
+# run "$@" holding the merge lock (waiting for it)
+merging() { local fd; exec {fd}> "$MERGING"; flock "$fd"; "$@"; exec {fd}>&-; }
+
+finish_block() {  # $1: a block's directory
+  merge "$1" "$OUT/all"
+  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then merge "$1" "$CAMPAIGN_KEEP"; fi
+  report
+}
+
+# block TASK SEED: its cells (on a fresh machine the kept ones merged in first, to be skipped),
+# then merged out, and the reports
+block() {
+  local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2"
+  echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
+  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then merging merge "$CAMPAIGN_KEEP" "$dir"; fi
+  # one --set for both calls (grid.json keeps it; the second's names mopo, which it does not run)
+  local common=(--tasks "$task" --seeds "$seed" "${BUDGET[@]}" --per-seed-models True
+                --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET
+                --data "$DATA" --out "$dir" --no-report)
+  # the five algorithms at their defaults, then MOBODY with the 2025 code's encoder loss (a
+  # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
+  nice -n "$NICE" mobody bench run --algos iql,td3bc,dara,mopo,mobody "${common[@]}"
+  nice -n "$NICE" mobody bench run --algos mobody --sweep mobody.dynamics-variant=encoder_2025 "${common[@]}"
+  merging finish_block "$dir"
+}
+
+held=()  # blocks another copy of this loop was running when this one came to them
 for task in "${TASKS[@]}"; do
   # a task's data just before its blocks (its behaviour policies' SAC trainings resume from their
-  # last evaluation, the dynamics models and cells per epoch and per evaluation)
+  # last evaluation, the dynamics models and cells per epoch and per evaluation; a second copy of
+  # this loop waits for the first's build)
   echo "=== data for $task ($(date -u +%FT%TZ))"
   # shellcheck disable=SC2086  # the options are words
   nice -n "$NICE" mobody data make "$task" ${MAKE[$task]}
   for seed in "${SEEDS[@]}"; do
-    echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
-    common=(--tasks "$task" --seeds "$seed" --steps 100000 --per-seed-models True
-            --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET
-            --data "$DATA" --out "$OUT" --no-report)
-    # the five algorithms at their defaults, then MOBODY with the 2025 code's encoder loss (a
-    # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
-    nice -n "$NICE" mobody bench run --algos iql,td3bc,dara,mopo,mobody "${common[@]}"
-    nice -n "$NICE" mobody bench run --algos mobody --sweep mobody.dynamics-variant=encoder_2025 "${common[@]}"
-    for dir in "$OUT" ${CAMPAIGN_KEEP:+"$CAMPAIGN_KEEP"}; do
-      if [[ $dir != "$OUT" ]]; then mobody bench merge "$OUT" "$dir"; fi
-      # both scores the issue asks for: the final evaluation and the last evaluations of training
-      nice -n "$NICE" mobody bench report "$dir"
-      # (beside the results directory: a grid's directory holds only what `bench run` writes)
-      nice -n "$NICE" mobody bench report "$dir" --metric last5 --out "${dir%/}-report-last5"
-    done
+    exec {claim}>> "$OUT/blocks/$task-s$seed.claim"
+    if flock -n "$claim"; then
+      block "$task" "$seed"
+    else
+      echo "=== block $task seed $seed: another copy of this loop runs it, on to the next"
+      held+=("$task $seed")
+    fi
+    exec {claim}>&-
   done
+done
+for item in "${held[@]}"; do
+  read -r task seed <<< "$item"
+  echo "=== waiting for block $task seed $seed ($(date -u +%FT%TZ))"
+  exec {claim}>> "$OUT/blocks/$task-s$seed.claim"
+  flock "$claim"
+  block "$task" "$seed"  # finished by the other copy: each cell is skipped
+  exec {claim}>&-
 done
 echo "=== campaign done ($(date -u +%FT%TZ))"

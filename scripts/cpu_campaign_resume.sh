@@ -3,7 +3,10 @@
 #   bash scripts/cpu_campaign_resume.sh PIN        # copy it to CAMPAIGN_ROOT as run.sh, or run it from here
 # CAMPAIGN_ROOT (default /work/campaign) holds venv-PIN (a non-editable install of commit PIN),
 # cpu_campaign.sh (the loop), store/ (MOBODY_DATA), results/ and pins.log. CAMPAIGN_KEEP (e.g.
-# /work/main/docs/results-cpu/results) is where the loop keeps the finished cells for a commit.
+# /work/main/docs/results-cpu/results) is where the loop keeps the finished cells for a commit
+# (on a fresh machine it merges them back into their block before running it). A second copy,
+# on the other core, takes the blocks the first does not hold:
+#   taskset -c 0 ./run.sh PIN > campaign.log 2>&1 &  taskset -c 1 ./run.sh PIN > campaign-2.log 2>&1 &
 set -u
 PIN=${1:?usage: cpu_campaign_resume.sh PIN}
 ROOT=${CAMPAIGN_ROOT:-/work/campaign}
@@ -11,9 +14,4 @@ ROOT=${CAMPAIGN_ROOT:-/work/campaign}
 export MOBODY_DATA="$ROOT/store" CAMPAIGN_OUT="$ROOT/results"
 cd "$ROOT"
 echo "=== pin $PIN $(date -u +%FT%TZ)" >> "$ROOT/pins.log"
-# a fresh machine: the finished cells kept in a checkout (CAMPAIGN_KEEP) come back first, so that
-# `bench run` skips them (`mobody bench merge` refuses, writing nothing, if they would mix)
-if [[ -n ${CAMPAIGN_KEEP:-} && -f $CAMPAIGN_KEEP/grid.json ]]; then
-  mobody bench merge "$CAMPAIGN_KEEP" "$CAMPAIGN_OUT" || exit 1
-fi
 exec bash "$ROOT/cpu_campaign.sh"  # the loop; the code it runs is the venv's, pinned

@@ -2,8 +2,9 @@
 
     python scripts/cpu_campaign_status.py [--root /work/campaign] [--keep docs/results-cpu/results]
 
-Reads only: the finished cells (records) of the campaign's results directory and of the copy kept
-in the checkout, the dynamics models in its store (finished, or the epoch a `.partial` reached),
+Reads only: the finished cells (records) of the campaign's blocks (results/blocks/TASK-sSEED, one
+results directory each), of their merge (results/all) and of the copy kept in the checkout, the
+dynamics models in its store (finished, or the epoch a `.partial` reached),
 the behaviour policies (stored, shipped with mobody, or the env step their SAC training's
 `.partial` reached) of the campaign's three tasks.
 """
@@ -24,7 +25,7 @@ MAKE = {
 """Each task's `data make` options in the campaign (scripts/cpu_campaign.sh), which name its
 policies (a test checks that the two say the same)."""
 TASKS = tuple(MAKE)
-CELLS, MODELS = 54, 27
+CELLS, MODELS, BLOCK_CELLS = 54, 27, 6
 
 
 def _partial_info(path: Path) -> dict:
@@ -59,9 +60,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", type=Path, default=Path("/work/campaign"))
     parser.add_argument("--keep", type=Path, default=Path(__file__).parents[1] / "docs/results-cpu/results")
     args = parser.parse_args(argv)
-    for name, directory in (("results", args.root / "results"), ("kept", args.keep)):
-        records = sorted((directory / "records").glob("*.json")) if directory.is_dir() else []
-        print(f"cells ({name}, {directory}): {len(records)} / {CELLS}")
+
+    def cells(directory: Path) -> int:
+        return len(list((directory / "records").glob("*.json"))) if directory.is_dir() else 0
+
+    for name, directory in (("results", args.root / "results" / "all"), ("kept", args.keep)):
+        print(f"cells ({name}, {directory}): {cells(directory)} / {CELLS}")
+    blocks = args.root / "results" / "blocks"
+    for block in sorted(p for p in blocks.glob("*") if p.is_dir()) if blocks.is_dir() else []:
+        # a block's directory also holds the kept cells merged into it on a fresh machine
+        done = {r.stem for r in (block / "records").glob(f"*-{block.name}.json")}
+        started = sorted(p.name for p in (block / "runs").glob("*") if p.name not in done)
+        print(
+            f"  block {block.name}: {len(done)} / {BLOCK_CELLS} cells finished"
+            + (f", under way: {', '.join(started)}" if started else "")
+        )
     store = args.root / "store"
     models = sorted((store / "dynamics").glob("*.msgpack")) if (store / "dynamics").is_dir() else []
     print(f"dynamics models finished: {len(models)} / {MODELS}")

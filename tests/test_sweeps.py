@@ -58,6 +58,17 @@ def test_every_point_is_validated_and_seeds_its_own_models_when_asked():
     from mobody.algos import reag
 
     assert model_seeded(reag.Config(), 7).returns_seed == 7
+    # a --set item of an algorithm the grid does not run is checked and unused (a campaign runs
+    # its algorithms in several calls with one grid's options)
+    both = GridOptions(settings=("mobody.bc-coef=0.5", "mopo.dynamics.max-source-rows=7"))
+    assert configs_of(cells, both)(cells[0]).bc_coef == 0.5
+    for bad, message in [
+        (("mopo.no-such-option=1",), "no-such-option"),
+        (("nosuchalgo.penalty=1",), "ALGO an algorithm"),
+        (("mopo.dynamics.max-source-rows=-1",), "max-source-rows must be at least 1"),
+    ]:
+        with pytest.raises(MobodyError, match=message):
+            configs_of(cells, GridOptions(settings=bad))
     with pytest.raises(MobodyError, match="both give mobody.penalty"):
         configs_of(cells, GridOptions(settings=("mobody.penalty=3",)))
     bad = expand(["mobody"], [TASK], [0], parse_sweeps(("mobody.penalty=1,-2",), ["mobody"]))

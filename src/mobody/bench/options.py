@@ -98,6 +98,9 @@ CELL_TRAIN_FIELDS = ("seed", "target_rows")
 
 
 def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
+    """Refuse an item given twice, or naming no algorithm, or an option its algorithm's Config
+    lacks. An algorithm the grid does not run may be named: its items are checked and unused (a
+    campaign runs its algorithms in several calls with one grid's options, which grid.json keeps)."""
     seen: dict[str, str] = {}
     for item in settings:
         key = item.partition("=")[0]
@@ -106,11 +109,14 @@ def check_settings(settings: tuple[str, ...], algos: list[str]) -> None:
             raise MobodyError(f"--set gives {key} twice ({seen[option]!r} and {item!r}): keep one")
         seen[option] = item
         head = key.split(".", 1)[0]
-        if "." not in key or head not in algos:
+        if "." not in key or head not in ALGORITHMS:
             raise MobodyError(
-                f"--set {item!r}: expected ALGO.OPTION=VALUE with ALGO one of the grid's algorithms"
-                f" ({', '.join(algos)}), e.g. mobody.dynamics.max-epochs=2"
+                f"--set {item!r}: expected ALGO.OPTION=VALUE with ALGO an algorithm (this grid runs"
+                f" {', '.join(algos)}), e.g. mobody.dynamics.max-epochs=2"
             )
+    for head in dict.fromkeys(item.split(".", 1)[0] for item in settings):
+        if head not in algos:  # the grid's own are parsed where their configs are resolved
+            parse_settings(head, settings)
 
 
 def cell_configs(algos: list[str], options: GridOptions) -> dict[str, object]:

@@ -91,7 +91,8 @@ class BenchRunOptions:
     """Dataset pair in the store: NAME for every task, or TASK=NAME items (and one NAME for the
     other tasks), comma-separated (default: imported if present, else data-preset's)."""
     settings: Annotated[tuple[str, ...], tyro.conf.arg(name="set")] = ()
-    """ALGO.OPTION=VALUE items for that algorithm's cells, e.g. mobody.dynamics.max-epochs=2."""
+    """ALGO.OPTION=VALUE items for that algorithm's cells, e.g. mobody.dynamics.max-epochs=2 (an
+    algorithm the grid does not run may be named: checked, unused)."""
     sweep: tuple[str, ...] = ()
     """ALGO.OPTION=V1,V2,... items: that algorithm runs at every combination of its swept values
     (e.g. mobody.penalty=1,5,10 mobody.bc-coef=0.05,0.1), or a named sweep: paper-tuning (the

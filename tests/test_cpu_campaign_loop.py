@@ -1,0 +1,115 @@
+"""scripts/cpu_campaign.sh with a stand-in `mobody`: two copies of the loop share the blocks
+(each block runs in one copy at a time, every block finishes, every cell is merged and kept), and
+a fresh machine's loop merges the kept cells back into their blocks before running them."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+LOOP = Path(__file__).resolve().parent.parent / "scripts" / "cpu_campaign.sh"
+TASKS = ("hopper-friction-0.1", "walker2d-gravity-0.1", "ant-gravity-5.0")
+BLOCKS = [f"{task}-s{seed}" for task in TASKS for seed in (0, 1, 2)]
+
+# `bench run` writes a record per algorithm (and sweep point) for its task and seed, noting a
+# second driver in the same block; `merge` copies records; everything else succeeds silently
+STAND_IN = textwrap.dedent(
+    """\
+    #!PYTHON
+    import shutil, sys, time
+    from pathlib import Path
+    args = sys.argv[1:]
+    log = Path(sys.argv[0]).with_name("calls.log")
+    def value(flag):
+        return args[args.index(flag) + 1]
+    if args[:2] == ["bench", "run"]:
+        out = Path(value("--out"))
+        out.mkdir(parents=True, exist_ok=True)
+        busy = out / ".busy"
+        if busy.exists():
+            with open(log, "a") as f:
+                f.write(f"OVERLAP {out.name}\\n")
+        busy.touch()
+        time.sleep(0.2)
+        algos = value("--algos").split(",")
+        if "--sweep" in args:
+            algos = [a + "_dynamics-variant=encoder_2025" for a in algos]
+        (out / "records").mkdir(exist_ok=True)
+        (out / "grid.json").write_text("{}")
+        for algo in algos:
+            name = f"{algo}-{value('--tasks')}-s{value('--seeds')}"
+            record = out / "records" / f"{name}.json"
+            if not record.exists():
+                record.write_text("{}")
+                with open(log, "a") as f:
+                    f.write(f"ran {name}\\n")
+        busy.unlink()
+    elif args[:2] == ["bench", "merge"]:
+        source, into = Path(args[2]), Path(args[3])
+        (into / "records").mkdir(parents=True, exist_ok=True)
+        (into / "grid.json").write_text("{}")
+        for record in (source / "records").glob("*.json"):
+            if not (into / "records" / record.name).exists():
+                shutil.copy(record, into / "records" / record.name)
+    """
+).replace("PYTHON", sys.executable)
+
+
+@pytest.fixture()
+def stand_in(tmp_path):
+    if shutil.which("flock") is None:
+        pytest.skip("no flock(1) on this machine")
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    mobody = bin_dir / "mobody"
+    mobody.write_text(STAND_IN)
+    mobody.chmod(0o755)
+    env = dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}", CAMPAIGN_OUT=str(tmp_path / "out"))
+    env["CAMPAIGN_KEEP"] = str(tmp_path / "keep")
+    return tmp_path, env
+
+
+def _start(env):
+    pipes = {"stdout": subprocess.PIPE, "stderr": subprocess.STDOUT, "text": True}
+    return subprocess.Popen(["bash", str(LOOP)], env=env, **pipes)
+
+
+def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
+    root, env = stand_in
+    first, second = _start(env), _start(env)
+    outputs = [p.communicate(timeout=120)[0] for p in (first, second)]
+    assert [first.returncode, second.returncode] == [0, 0], outputs
+    calls = (root / "bin" / "calls.log").read_text().splitlines()
+    assert not [c for c in calls if c.startswith("OVERLAP")], calls
+    ran = [c.split()[1] for c in calls if c.startswith("ran ")]
+    assert len(ran) == len(set(ran)) == 54  # every cell once
+    for block in BLOCKS:  # (a block's directory may also hold the kept cells merged into it)
+        assert len(list((root / "out" / "blocks" / block / "records").glob(f"*-{block}.json"))) == 6
+    for summary in (root / "out" / "all", root / "keep"):
+        assert len(list((summary / "records").glob("*.json"))) == 54
+    # each copy skipped what the other held, then waited for it
+    for output in outputs:
+        assert "another copy of this loop runs it" in output and "=== waiting for block" in output
+        assert output.rstrip().splitlines()[-1].startswith("=== campaign done")
+    held = sum(o.count("another copy of this loop runs it") for o in outputs)
+    started = sum(o.count("=== block ") for o in outputs) - held
+    assert started == len(BLOCKS) + held  # each block once in a first pass, once more per waiter
+
+
+def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in):
+    root, env = stand_in
+    loop = _start(env)
+    assert loop.communicate(timeout=120)[0] and loop.returncode == 0
+    shutil.rmtree(root / "out")  # the machine is gone; the kept cells remain
+    (root / "bin" / "calls.log").unlink()
+    again = _start(env)
+    output = again.communicate(timeout=120)[0]
+    assert again.returncode == 0, output
+    assert not (root / "bin" / "calls.log").exists()  # no cell ran (nor two drivers met)
+    assert len(list((root / "out" / "all" / "records").glob("*.json"))) == 54
