@@ -132,6 +132,13 @@ def test_the_oracle_and_offline_choices_and_the_regret():
     assert sweep.rows[1][1] == "35.00 (model, start states: -1.0)"
     assert choice.rows == [[TASK, "penalty=5", "35.00", "penalty=5", "35.00", "0.00"]]
     assert "--model-value-horizon" in sweep_tables(records, selector="model_start")[1].rows[0][3]
+    # the swept algorithm's cells at its defaults are a point of the sweep too (as in Table 1's
+    # oracle choice): a row of their own, first, and chosen when best
+    with_defaults = records + [record("mopo", (), 0, 60.0, 0.5), record("mopo", (), 1, 70.0, 0.5)]
+    sweep, choice, _ = sweep_tables(with_defaults, selector="fqe")
+    assert [row[0] for row in sweep.rows] == ["(defaults)", "penalty=1", "penalty=5", "penalty=10"]
+    assert sweep.marks[0][1] == "best" and sweep.rows[0][1] == "65.00 (FQE, all states: 0.5)"
+    assert choice.rows == [[TASK, "(defaults)", "65.00", "penalty=1", "15.00", "50.00"]]
 
 
 def test_records_without_a_variant_still_read(tmp_path):
@@ -231,6 +238,10 @@ def test_the_beyond_paper_report_has_a_column_per_method():
     assert "paper" not in table.rows[0][3] and "beyond-paper" in table.note
     # the title is the description's headline, never cut mid-word
     assert table.title.endswith("beside the newer IGDF, OTDF and LoDADA")
+    # Table 1's algorithms alone (a campaign's IQL, DARA and MOBODY): nothing beyond the main table
+    table1_only = [record(a, (), 0, 10.0) | {"cell": {"algo": a, "task": task, "seed": 0, "variant": []}}
+                   for a in ("iql", "dara", "mobody")]  # fmt: skip
+    assert experiment_tables(table1_only) == []
 
 
 def test_a_long_title_is_cut_at_a_word_boundary():

@@ -50,6 +50,10 @@ def test_table_1_three_ways_beside_the_paper_with_its_totals():
     assert totals["Total (paper, these 2 tasks)"][column] == f"{same_tasks:.2f}"
     assert totals["Total (paper, printed, 32 tasks)"][column] == "1427.26"
     assert tuned_tables([record("mobody", HOPPER, (), 1.0)]) == []  # no sweep: nothing three ways
+    # no offline values at all (no --fqe-steps): no offline table, the sweep tables say why
+    no_fqe = [r | {"offline_value": None} for r in sweep_records()]
+    titles = [t.title.split(" (")[0] for t in tuned_tables(no_fqe)]
+    assert titles == ["Table 1, default choice", "Table 1, oracle choice"]
 
 
 def test_figure_3_sums_the_kinematic_morphology_and_manipulation_tasks():

@@ -21,13 +21,17 @@ def sweep_tables(records: list[dict], metric: str = "final", selector: str | Non
     label = SELECTORS[selector]
     field = "final_score" if metric == "final" else "last5_score"
     runs: dict[str, dict[tuple[str, tuple], list[dict]]] = {}
+    defaults: dict[str, dict[tuple[str, tuple], list[dict]]] = {}
     for record in records:
         cell = Cell(**record["cell"])
         if cell.variant:
             runs.setdefault(cell.algo, {}).setdefault((cell.task, cell.variant), []).append(record)
+        elif not cell.target_rows:  # its default setting, a point of the choice too (`choices`)
+            defaults.setdefault(cell.algo, {}).setdefault((cell.task, ()), []).append(record)
     tables = []
-    for algo, groups in sorted(runs.items()):
-        tasks = sorted({task for task, _ in groups})
+    for algo, swept in sorted(runs.items()):
+        tasks = sorted({task for task, _ in swept})
+        groups = {k: g for k, g in defaults.get(algo, {}).items() if k[0] in tasks} | swept
         variants = sorted({v for _, v in groups}, key=lambda v: [_sort_key(item) for item in v])
         score = {k: float(np.mean([r[field] for r in g])) for k, g in groups.items()}
         value = {k: v for k, g in groups.items() if (v := group_value(g, selector)) is not None}
@@ -37,7 +41,7 @@ def sweep_tables(records: list[dict], metric: str = "final", selector: str | Non
         }
         rows, marks, choices = [], [], []
         for variant in variants:
-            row, mark = [",".join(variant)], [""]
+            row, mark = [_point_name(variant)], [""]
             for task in tasks:
                 if (task, variant) not in score:
                     row.append("–")
@@ -53,12 +57,12 @@ def sweep_tables(records: list[dict], metric: str = "final", selector: str | Non
         for task in tasks:
             points = [v for v in variants if (task, v) in score]
             best = oracle[task]
-            line = [task, ",".join(best), f"{score[(task, best)]:.2f}"]
+            line = [task, _point_name(best), f"{score[(task, best)]:.2f}"]
             offline_points = [v for v in points if (task, v) in value]
             if len(offline_points) == len(points):
                 offline = max(points, key=lambda v: value[(task, v)])
                 regret = score[(task, best)] - score[(task, offline)]
-                line += [",".join(offline), f"{score[(task, offline)]:.2f}", f"{regret:.2f}"]
+                line += [_point_name(offline), f"{score[(task, offline)]:.2f}", f"{regret:.2f}"]
             else:
                 line += [f"– (no {label} values: {SELECTOR_OPTIONS[selector]})", "", ""]
             choices.append(line)
@@ -89,6 +93,11 @@ def sweep_tables(records: list[dict], metric: str = "final", selector: str | Non
         if selection is not None:
             tables.append(selection)
     return tables
+
+
+def _point_name(variant: tuple) -> str:
+    """A sweep point as the report names it; `()` is the algorithm at its defaults."""
+    return ",".join(variant) or "(defaults)"
 
 
 SELECTORS = {
@@ -192,9 +201,10 @@ def headline(text: str, limit: int = 100) -> str:
 
 def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:
     """For each paper experiment (`mobody.bench.experiments`) of which the records hold cells of at
-    least two columns: ours (mean ± std over seeds) beside the paper's, per task and column; for
-    an experiment with model MSE rows (Table 3), also each cell's model MSE along its final
-    policy's target trajectories, one row per horizon (one step, and each rollout length)."""
+    least two columns, one of them not a Table 1 algorithm at its defaults: ours (mean ± std over
+    seeds) beside the paper's, per task and column; for an experiment with model MSE rows (Table
+    3), also each cell's model MSE along its final policy's target trajectories, one row per
+    horizon (one step, and each rollout length)."""
     from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, TABLE1
 
     field = "final_score" if metric == "final" else "last5_score"
@@ -209,6 +219,9 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         wall = record.get("timings", {}).get("cell_wall_seconds")
         if wall is not None:
             walls.setdefault((cell.task, cell.label), []).append(wall)
+    # Table 1's algorithms at their defaults: an experiment whose present columns are all among
+    # them (the beyond-paper table's IQL, DARA and MOBODY) adds nothing to the main comparison
+    table1 = {c.cell("", 0).label for e in EXPERIMENTS.values() if e.table == TABLE1 for c in e.columns}
     tables = []
     for name, experiment in EXPERIMENTS.items():
         if experiment.table == TABLE1:  # the report's main comparison (`tables.paper_comparison_table`)
@@ -221,7 +234,7 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         tasks = experiment.task_names()
         labels = {column.cell("", 0).label: column.id for column in experiment.columns}
         present = {label for label in labels for task in tasks if (task, label) in scores}
-        if len(present) < 2:
+        if len(present) < 2 or not present - table1:
             continue
         table = experiment.paper_table()
         names = table.get("column_names") or {c.id: display_name(c.algo) for c in experiment.columns}

@@ -72,7 +72,8 @@ def tuned_tables(records: list[dict], metric: str = "final") -> list[Table]:
             continue
         algos = [c.algo for c in experiment.columns]
         for mode in MODES:
-            tables.append(_paper_table(number, experiment, mode, chosen[mode], tasks, algos))
+            if chosen[mode]:  # (no offline values at all: the sweep tables say which option makes them)
+                tables.append(_paper_table(number, experiment, mode, chosen[mode], tasks, algos))
     return tables
 
 
