@@ -242,6 +242,11 @@ def test_the_beyond_paper_report_has_a_column_per_method():
     table1_only = [record(a, (), 0, 10.0) | {"cell": {"algo": a, "task": task, "seed": 0, "variant": []}}
                    for a in ("iql", "dara", "mobody")]  # fmt: skip
     assert experiment_tables(table1_only) == []
+    # ... but on other tasks (Table 4's) the same algorithms are that experiment's comparison
+    kinematic = EXPERIMENTS["paper-kinematic-morph"].task_names()[0]
+    elsewhere = [r | {"cell": r["cell"] | {"task": kinematic}} for r in table1_only]
+    (table,) = experiment_tables(elsewhere)
+    assert "kinematic" in table.note
 
 
 def test_a_long_title_is_cut_at_a_word_boundary():

@@ -201,10 +201,10 @@ def headline(text: str, limit: int = 100) -> str:
 
 def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]:
     """For each paper experiment (`mobody.bench.experiments`) of which the records hold cells of at
-    least two columns, one of them not a Table 1 algorithm at its defaults: ours (mean ± std over
-    seeds) beside the paper's, per task and column; for an experiment with model MSE rows (Table
-    3), also each cell's model MSE along its final policy's target trajectories, one row per
-    horizon (one step, and each rollout length)."""
+    least two columns (on Table 1's tasks, one of them not a Table 1 algorithm at its defaults):
+    ours (mean ± std over seeds) beside the paper's, per task and column; for an experiment with
+    model MSE rows (Table 3), also each cell's model MSE along its final policy's target
+    trajectories, one row per horizon (one step, and each rollout length)."""
     from mobody.bench.experiments import EXPERIMENTS, MSE_ROW, TABLE1
 
     field = "final_score" if metric == "final" else "last5_score"
@@ -219,9 +219,12 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         wall = record.get("timings", {}).get("cell_wall_seconds")
         if wall is not None:
             walls.setdefault((cell.task, cell.label), []).append(wall)
-    # Table 1's algorithms at their defaults: an experiment whose present columns are all among
-    # them (the beyond-paper table's IQL, DARA and MOBODY) adds nothing to the main comparison
-    table1 = {c.cell("", 0).label for e in EXPERIMENTS.values() if e.table == TABLE1 for c in e.columns}
+    # Table 1's algorithms at their defaults on its tasks: an experiment on those tasks whose
+    # present columns are all among them (the beyond-paper table's IQL, DARA and MOBODY) adds
+    # nothing to the main comparison (`tables.paper_comparison_table`)
+    table1 = [e for e in EXPERIMENTS.values() if e.table == TABLE1]
+    table1_labels = {c.cell("", 0).label for e in table1 for c in e.columns}
+    table1_tasks = {t for e in table1 for t in e.task_names()}
     tables = []
     for name, experiment in EXPERIMENTS.items():
         if experiment.table == TABLE1:  # the report's main comparison (`tables.paper_comparison_table`)
@@ -234,7 +237,7 @@ def experiment_tables(records: list[dict], metric: str = "final") -> list[Table]
         tasks = experiment.task_names()
         labels = {column.cell("", 0).label: column.id for column in experiment.columns}
         present = {label for label in labels for task in tasks if (task, label) in scores}
-        if len(present) < 2 or not present - table1:
+        if len(present) < 2 or (set(tasks) <= table1_tasks and present <= table1_labels):
             continue
         table = experiment.paper_table()
         names = table.get("column_names") or {c.id: display_name(c.algo) for c in experiment.columns}
