@@ -118,6 +118,30 @@ def test_choose_prefers_the_first_checkpoint_in_band_else_the_closest():
     assert _choose(evals, level) == (1, False)
 
 
+def test_a_build_logged_to_a_file_says_each_evaluation_and_each_tenth_of_a_collection():
+    import io
+
+    from rich.console import Console
+
+    from mobody.progress import phase_bars
+
+    log = io.StringIO()
+    with phase_bars(Console(file=log, force_terminal=False, width=120)) as reporter:
+        for done in range(0, 1_000_001, 1000):  # a collection: no info, a call per chunk
+            reporter("source data", done, 1_000_000)
+        for done in (1000, 2000, 2000, 3000):
+            reporter("target policy", done, 3000, f"eval return {done // 100}")
+    lines = [line for line in log.getvalue().splitlines() if ": " in line and "━" not in line]
+    collected = [line for line in lines if line.startswith("source data")]
+    assert [line.split()[2] for line in collected] == [f"{k * 100_000}/1000000" for k in range(11)]
+    assert all(line.endswith(" s)") for line in lines)
+    assert [line.split(" (")[0] for line in lines if line.startswith("target")] == [
+        "target policy: 1000/3000 eval return 10",
+        "target policy: 2000/3000 eval return 20",
+        "target policy: 3000/3000 eval return 30",
+    ]
+
+
 def test_levels_follow_the_documented_definitions():
     level = source_level("hopper", MakeConfig())
     assert level.target_return == pytest.approx(-20.272305 + 0.443 * (3234.3 + 20.272305))

@@ -4,6 +4,7 @@ one line per update in a log file)."""
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Callable, Iterator
 
 
@@ -21,16 +22,22 @@ def phase_bars(console) -> Iterator[Callable[[str, int, int, str], None]]:
         TextColumn("{task.fields[info]}"),
     )
     with Progress(*columns, console=console) as progress:
-        bars, last_info = {}, {}
+        bars, last_info, last_tenth, started = {}, {}, {}, {}
 
         def reporter(phase: str, done: int, total: int, info: str = "") -> None:
             if phase not in bars:
                 bars[phase] = progress.add_task(phase, total=total, info="")
+                started[phase] = time.monotonic()
             progress.update(bars[phase], completed=done, info=info)
-            # without a terminal (a log file) the bar is not drawn: log each new evaluation
-            if not console.is_terminal and (info != last_info.get(phase) or done == total):
-                last_info[phase] = info
-                console.print(f"{phase}: {done}/{total} {info}", highlight=False)
+            # without a terminal (a log file) the bar is not drawn: log each new evaluation, and
+            # each tenth of the way (a collection of 1M rows says nothing else for minutes)
+            tenth = done * 10 // total if total else 10
+            changed, advanced = info != last_info.get(phase), tenth > last_tenth.get(phase, -1)
+            if console.is_terminal or not (changed or advanced):
+                return
+            last_info[phase], last_tenth[phase] = info, tenth
+            elapsed = time.monotonic() - started[phase]
+            console.print(f"{phase}: {done}/{total} {info}".rstrip() + f" ({elapsed:.0f} s)", highlight=False)
 
         yield reporter
 
