@@ -432,14 +432,16 @@ def test_grouped_seeds_train_as_one_program_each_with_its_own_record(store):
 def test_bench_run_cli_errors(store, capsys):
     assert main(["bench", "run", "--algos", "td3bc", "--tasks", "hopper-gravity-9"]) == 2
     assert main(["bench", "run", "--algos", "nosuchalgo", "--tasks", TASK]) == 2
-    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "iql.expectile=0.9"]) == 2
+    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "nosuchalgo.expectile=0.9"]) == 2
+    # an algorithm the grid does not run may be named, but its items are still checked
+    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "iql.no-such-option=1"]) == 2
     out = str(store / "r")
     assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--out", out,
                  "--set", "td3bc.no-such-option=1", "--preset", "smoke"]) == 2  # fmt: skip
     assert main(["bench", "report", str(store / "nowhere")]) == 2
     err = capsys.readouterr().err
-    assert err.count("mobody: error:") == 5
-    assert "no-such-option" in err
+    assert err.count("mobody: error:") == 6
+    assert "no-such-option" in err and "ALGO an algorithm" in err
 
 
 def test_data_names_a_pair_for_every_task_or_per_task(store, capsys):
