@@ -432,7 +432,7 @@ def test_grouped_seeds_train_as_one_program_each_with_its_own_record(store):
 def test_bench_run_cli_errors(store, capsys):
     assert main(["bench", "run", "--algos", "td3bc", "--tasks", "hopper-gravity-9"]) == 2
     assert main(["bench", "run", "--algos", "nosuchalgo", "--tasks", TASK]) == 2
-    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "nosuchalgo.expectile=0.9"]) == 2
+    assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "nosuch.expectile=0.9"]) == 2
     # an algorithm the grid does not run may be named, but its items are still checked
     assert main(["bench", "run", "--algos", "td3bc", "--tasks", TASK, "--set", "iql.no-such-option=1"]) == 2
     out = str(store / "r")
