@@ -520,8 +520,9 @@ def test_settings_are_parsed_once_on_the_algorithms_own_config():
     configs = cell_configs(["mobody", "iql"], options)
     assert configs["mobody"].dynamics.max_epochs == 3 and configs["mobody"].penalty == 1.0
     assert configs["iql"].expectile == 0.9
+    assert set(cell_configs(["td3bc"], options)) == {"td3bc"}  # others' items: checked, unused
     with pytest.raises(MobodyError, match="ALGO.OPTION"):
-        cell_configs(["td3bc"], options)  # items for algorithms outside the grid are refused
+        cell_configs(["td3bc"], GridOptions(settings=("nosuch.penalty=1",)))  # no such algorithm
     with pytest.raises(MobodyError, match="twice"):
         cell_configs(["td3bc"], GridOptions(settings=("td3bc.discount=0.9", "td3bc.discount=0.8")))
 

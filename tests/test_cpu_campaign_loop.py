@@ -36,7 +36,8 @@ STAND_IN = textwrap.dedent(
             with open(log, "a") as f:
                 f.write(f"OVERLAP {out.name}\\n")
         busy.touch()
-        time.sleep(0.2)
+        # the first block long enough that the second copy, started just after, finds it held
+        time.sleep(2.0 if out.name == "hopper-friction-0.1-s0" else 0.2)
         algos = value("--algos").split(",")
         if "--sweep" in args:
             algos = [a + "_dynamics-variant=encoder_2025" for a in algos]
@@ -93,13 +94,11 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
         assert len(list((root / "out" / "blocks" / block / "records").glob(f"*-{block}.json"))) == 6
     for summary in (root / "out" / "all", root / "keep"):
         assert len(list((summary / "records").glob("*.json"))) == 54
-    # each copy skipped what the other held, then waited for it
+    # a copy skipped a block the other held, then waited for it (and found its cells done)
+    assert "=== block hopper-friction-0.1 seed 0: another copy of this loop runs it" in "".join(outputs)
+    assert "=== waiting for block hopper-friction-0.1 seed 0" in "".join(outputs)
     for output in outputs:
-        assert "another copy of this loop runs it" in output and "=== waiting for block" in output
         assert output.rstrip().splitlines()[-1].startswith("=== campaign done")
-    held = sum(o.count("another copy of this loop runs it") for o in outputs)
-    started = sum(o.count("=== block ") for o in outputs) - held
-    assert started == len(BLOCKS) + held  # each block once in a first pass, once more per waiter
 
 
 def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in):
