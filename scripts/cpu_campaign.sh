@@ -90,6 +90,9 @@ block() {
   merging finish_block "$dir"
 }
 
+# open block TASK SEED's claim file as fd $claim (`flock` on it holds the block)
+open_claim() { exec {claim}>> "$OUT/blocks/$1-s$2.claim"; }
+
 held=()  # blocks another copy of this loop was running when this one came to them
 for task in "${TASKS[@]}"; do
   # a task's data just before its blocks (its behaviour policies' SAC trainings resume from their
@@ -99,7 +102,7 @@ for task in "${TASKS[@]}"; do
   # shellcheck disable=SC2086  # the options are words
   nice -n "$NICE" mobody data make "$task" ${MAKE[$task]}
   for seed in "${SEEDS[@]}"; do
-    exec {claim}>> "$OUT/blocks/$task-s$seed.claim"
+    open_claim "$task" "$seed"
     if flock -n "$claim"; then
       block "$task" "$seed"
     else
@@ -112,7 +115,7 @@ done
 for item in "${held[@]}"; do
   read -r task seed <<< "$item"
   echo "=== waiting for block $task seed $seed ($(date -u +%FT%TZ))"
-  exec {claim}>> "$OUT/blocks/$task-s$seed.claim"
+  open_claim "$task" "$seed"
   flock "$claim"
   block "$task" "$seed"  # finished by the other copy: each cell is skipped
   exec {claim}>&-
