@@ -371,6 +371,7 @@ def test_grid_runs_resumes_and_reports(store):
     assert f"| {TASK} |" in markdown and "| Total |" in markdown
     assert "TD3-BC" in markdown and "MOBODY" in markdown and "IQM" in markdown
     assert "P(row > column)" in markdown and "(ours" in markdown
+    assert "### Does MOBODY lead?" in markdown and f"| {TASK} | MOBODY |" in markdown
     assert (
         "### Dynamics models the runs trained on" in markdown and "### Data the runs trained on" in markdown
     )

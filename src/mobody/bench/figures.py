@@ -1,5 +1,6 @@
-"""The report's figures (matplotlib, written as PNG and SVG): learning curves, the IQM with its
-CIs, and the per-shift-level sums of the paper's Figure 5.
+"""The report's figures (matplotlib, written as PNG and SVG): learning curves, the model
+rollouts beside them, the IQM with its CIs, and the per-shift-level sums of the paper's Figure 5.
+Each algorithm keeps one colour and line style across a report's figures (`algo_styles`).
 """
 
 from __future__ import annotations
@@ -12,43 +13,72 @@ import numpy as np
 from mobody.bench.tables import Results, display_name, level_sums
 
 
+def algo_styles(algos: list[str]) -> dict[str, dict]:
+    """One colour and line style per algorithm, the same in every figure of a report (a line
+    style too, so that two algorithms drawn on top of each other both stay visible)."""
+    import matplotlib
+
+    palette = matplotlib.colormaps["tab10" if len(algos) <= 10 else "tab20"].colors
+    dashes = ("-", "--", "-.", ":")
+    return {a: {"color": palette[i % len(palette)], "linestyle": dashes[i % 4]} for i, a in enumerate(algos)}
+
+
+def _draw_curves(ax, results: Results, task: str, styles: dict) -> None:
+    """Each algorithm's learning curve on `task`: mean ± std over seeds."""
+    for algo in results.algos:
+        runs = results.curves[algo].get(task)
+        if not runs:
+            continue
+        length = min(len(r) for r in runs)
+        steps = np.array([p[0] for p in runs[0][:length]])
+        values = np.array([[p[1] for p in r[:length]] for r in runs])
+        mean, std = values.mean(0), values.std(0)
+        ax.plot(steps, mean, label=display_name(algo), **styles[algo])
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.15, color=styles[algo]["color"])
+    ax.set_xlabel("gradient steps", fontsize=8)
+    ax.set_ylabel("normalized score", fontsize=8)
+    ax.tick_params(labelsize=7)
+
+
+def _legend(fig, axes, width: float, height: float) -> None:
+    """One legend for the figure, above its panels, in as many rows as its width needs."""
+    found = {}
+    for ax in np.ravel(axes):
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            found.setdefault(label, handle)
+    if not found:
+        return
+    column = 0.7 + 0.07 * max(map(len, found))  # inches a legend entry takes at fontsize 8
+    ncol = max(1, min(len(found), int(width // column)))
+    lines = math.ceil(len(found) / ncol)
+    fig.legend(list(found.values()), list(found), loc="upper center", ncol=ncol, frameon=False, fontsize=8)
+    fig.tight_layout(rect=(0, 0, 1, 1 - (0.1 + 0.19 * lines) / height))  # room for the legend
+
+
 def plot_curves(results: Results, out: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tasks = results.tasks
+    tasks, styles = results.tasks, algo_styles(results.algos)
     cols = min(4, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3 * rows), squeeze=False)
+    width, height = max(4.0 * cols, 7.0), 3.0 * rows + 0.6
+    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
     for ax, task in zip(axes.ravel(), tasks, strict=False):
-        for algo in results.algos:
-            runs = results.curves[algo].get(task)
-            if not runs:
-                continue
-            length = min(len(r) for r in runs)
-            steps = np.array([p[0] for p in runs[0][:length]])
-            values = np.array([[p[1] for p in r[:length]] for r in runs])
-            mean, std = values.mean(0), values.std(0)
-            (line,) = ax.plot(steps, mean, label=display_name(algo))
-            ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=line.get_color())
+        _draw_curves(ax, results, task, styles)
         ax.set_title(task, fontsize=9)
-        ax.set_xlabel("gradient steps", fontsize=8)
-        ax.set_ylabel("normalized score", fontsize=8)
-        ax.tick_params(labelsize=7)
     for ax in axes.ravel()[len(tasks) :]:
         ax.axis("off")
-    handles, labels = axes.ravel()[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=len(labels), frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / (3 * rows)))  # room for the legend
+    _legend(fig, axes, width, height)
     return _save(fig, out / "curves")
 
 
 def plot_rollouts(results: Results, out: Path) -> list[Path]:
-    """Per task, the model rollouts' mean uncertainty, reward penalty and kept share at each
-    evaluation (mean over seeds) of the cells that log them: beside the learning curves, what
-    the policy trained on."""
+    """Per task, beside its learning curves, the model rollouts' mean uncertainty, reward
+    penalty and kept share at each evaluation (mean over seeds) of the cells that log them: how
+    the policy scored next to what it trained on."""
     algos = [a for a in results.algos if a in results.rollouts]
     if not algos:
         return []
@@ -57,10 +87,14 @@ def plot_rollouts(results: Results, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    styles = algo_styles(results.algos)
     tasks = [t for t in results.tasks if any(t in results.rollouts[a] for a in algos)]
     names = ("mean uncertainty u (kept rows)", "mean penalty beta*u", "share of rows kept")
-    fig, axes = plt.subplots(len(tasks), 3, figsize=(12, 2.8 * len(tasks)), squeeze=False)
+    width, height = 16.0, 2.9 * len(tasks) + 0.6
+    fig, axes = plt.subplots(len(tasks), 1 + len(names), figsize=(width, height), squeeze=False)
     for row, task in zip(axes, tasks, strict=True):
+        _draw_curves(row[0], results, task, styles)
+        row[0].set_title(f"{task}: learning curves", fontsize=8)
         for algo in algos:
             runs = results.rollouts[algo].get(task)
             if not runs:
@@ -68,17 +102,16 @@ def plot_rollouts(results: Results, out: Path) -> list[Path]:
             length = min(len(r) for r in runs)
             points = [[p[: 1 + len(names)] for p in r[:length]] for r in runs]
             values = np.array([[[np.nan if v is None else v for v in p] for p in r] for r in points], float)
-            for i, ax in enumerate(row):
+            for i, ax in enumerate(row[1:]):
                 if np.isfinite(values[:, :, i + 1]).all():
                     mean = values[:, :, i + 1].mean(0)  # a marker per evaluation: one is a point
-                    ax.plot(values[0, :, 0], mean, marker="o", markersize=3, label=display_name(algo))
-        for ax, name in zip(row, names, strict=True):
+                    label = display_name(algo)
+                    ax.plot(values[0, :, 0], mean, marker="o", markersize=3, label=label, **styles[algo])
+        for ax, name in zip(row[1:], names, strict=True):
             ax.set_title(f"{task}: {name}", fontsize=8)
             ax.set_xlabel("gradient steps", fontsize=8)
             ax.tick_params(labelsize=7)
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=max(len(labels), 1), frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 1 - 0.4 / (2.8 * len(tasks))))
+    _legend(fig, axes, width, height)
     return _save(fig, out / "rollouts")
 
 
@@ -88,11 +121,11 @@ def plot_aggregate(results: Results, intervals: dict, out: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    algos = results.algos
+    algos, styles = results.algos, algo_styles(results.algos)
     fig, ax = plt.subplots(figsize=(5, 0.5 * len(algos) + 1))
     for i, algo in enumerate(algos):
         value, low, high = intervals[algo]
-        ax.plot([low, high], [i, i], linewidth=6, alpha=0.5)
+        ax.plot([low, high], [i, i], linewidth=6, alpha=0.5, color=styles[algo]["color"])
         ax.plot([value], [i], "k|", markersize=14)
     ax.set_yticks(range(len(algos)), [display_name(a) for a in algos])
     ax.set_xlabel("IQM normalized score (95% CI)")

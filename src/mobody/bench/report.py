@@ -2,7 +2,8 @@
 
 Writes `report.md`, a self-contained `report.html` (figures inlined) and the figures as PNG and
 SVG: the per-task table (normalized target score, mean ± std over seeds, best and second best
-marked, column totals), the same cells as the paper reports them (Table 1, shipped in
+marked, column totals), whether MOBODY leads the best other algorithm per task
+(`mobody.bench.margin`), the same cells as the paper reports them (Table 1, shipped in
 `paper_table1.json`), the dynamics models and the data the runs trained on, the per-shift-level
 sums of the paper's Figure 5, learning curves, and the IQM with stratified-bootstrap 95% CIs and
 the probability of improvement. The tables are `mobody.bench.tables`,
@@ -18,6 +19,7 @@ from pathlib import Path
 
 from mobody.bench.experiment_tables import experiment_tables, sweep_tables
 from mobody.bench.figures import plot_aggregate, plot_curves, plot_figure3, plot_levels, plot_rollouts
+from mobody.bench.margin import margin_table
 from mobody.bench.provenance_tables import data_table, model_table
 from mobody.bench.tables import (
     ALGO_ORDER,
@@ -79,6 +81,11 @@ td.best{background:#00bcd4;font-weight:bold}td.second{background:#b2ebf2;font-we
 .note{color:#555;font-size:12px}img{max-width:100%}"""
 
 
+ROLLOUTS_CAPTION = (
+    "Learning curves beside the model rollouts of each refresh (mean over seeds): uncertainty, penalty,"
+    " kept share"
+)
+
 REPORT_MARK = ".mobody-report"
 """The file that marks a directory as one `write_report` made (so it may write there again)."""
 
@@ -114,18 +121,17 @@ def write_report(
         )
     results = collect(records, metric)
     out = report_dir(Path(out) if out is not None else root / "report", default=out is None)
-    tables = [score_table(results), paper_comparison_table(results), level_table(results)]
-    tables += per_task_tables(records) + [model_table(records), data_table(records)]
     intervals = iqm_intervals(results, reps)
+    tables = [score_table(results), margin_table(results, reps)]
+    tables += [paper_comparison_table(results), level_table(results)]
+    tables += per_task_tables(records) + [model_table(records), data_table(records)]
     tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
     tables += sweep_tables(records, metric) + experiment_tables(records, metric)
     tables += tuned_tables(records, metric) + [figure3_table(records, metric)]
     tables = [t for t in tables if t is not None]
     figures = {
         "Learning curves (target-domain evaluations, mean ± std over seeds)": plot_curves(results, out),
-        "Model rollouts of each refresh (mean over seeds): uncertainty, penalty, kept share": plot_rollouts(
-            results, out
-        ),
+        ROLLOUTS_CAPTION: plot_rollouts(results, out),
         "IQM with 95% stratified-bootstrap CIs": plot_aggregate(results, intervals, out),
         "Sum over robots per shift level": plot_levels(results, out),
         "Sums over the kinematic, morphology and manipulation tasks (Figure 3)": plot_figure3(

@@ -101,7 +101,7 @@ def score_table(results: Results) -> Table:
         row, mark = [task], [""]
         for algo in algos:
             if task in results.scores[algo]:
-                row.append(score_text(results.scores[algo][task], _mode_n(results)))
+                row.append(score_text(results.scores[algo][task], usual_seed_count(results)))
             else:
                 row.append("–")
             mark.append(rank.get(algo, ""))
@@ -132,7 +132,7 @@ def score_text(values: np.ndarray, usual_n: int, digits: int = 2) -> str:
     )
 
 
-def _mode_n(results: Results) -> int:
+def usual_seed_count(results: Results) -> int:
     sizes = [v.size for per_task in results.scores.values() for v in per_task.values()]
     return max(set(sizes), key=sizes.count)
 
@@ -347,7 +347,7 @@ def per_task_tables(records: list[dict]) -> list[Table]:
     final, last5 = collect(records, "final"), collect(records, "last5")
     if len(final.tasks) > PER_TASK_TABLES_UP_TO:
         return []
-    paper, usual_n = paper_table(), _mode_n(final)
+    paper, usual_n = paper_table(), usual_seed_count(final)
     tables = []
     for task in final.tasks:
         algos = [a for a in final.algos if task in final.scores[a]]

@@ -1,0 +1,92 @@
+"""The report's headline comparison (`mobody.bench.margin`) against hand-computed values."""
+
+import pytest
+
+from mobody.bench.margin import is_mobody, margin_table
+from mobody.bench.tables import collect
+
+
+def _records(scores: dict[tuple[str, str], list[float]]) -> list[dict]:
+    """Finished-cell records: (label, task) -> a score per seed 0, 1, ...; a label `algo[k=v]`
+    is that algorithm's sweep point."""
+    records = []
+    for (label, task), values in scores.items():
+        algo, _, items = label.partition("[")
+        variant = items.rstrip("]").split(",") if items else []
+        for seed, value in enumerate(values):
+            cell = {"algo": algo, "task": task, "seed": seed, "variant": variant}
+            records.append(
+                {"cell": cell, "final_score": value, "last5_score": value, "curve": [[0, value]], "steps": 10}
+                | {"timings": {}}
+            )
+    return records
+
+
+HOPPER, WALKER = "hopper-friction-0.1", "walker2d-gravity-0.1"
+VARIANT = "mobody[dynamics-variant=encoder_2025]"
+
+
+def test_each_form_against_the_best_other_algorithm_by_hand():
+    results = collect(
+        _records(
+            {
+                ("iql", HOPPER): [10.0, 12.0, 14.0],
+                ("td3bc", HOPPER): [20.0, 22.0, 24.0],  # hopper's best other (mean 22)
+                ("mobody", HOPPER): [25.0, 21.0, 30.0],
+                (VARIANT, HOPPER): [26.0, 23.0, 27.0],
+                ("iql", WALKER): [5.0, 5.0, 5.0],
+                ("mobody", WALKER): [3.0, 3.0, 3.0],
+            }
+        )
+    )
+    assert VARIANT in results.algos  # the sweep point's label, as the report names it
+    table = margin_table(results, reps=50)
+    rows = {(row[0], row[1]): row for row in table.rows}
+    hopper = rows[(HOPPER, "MOBODY")]
+    assert hopper[3].startswith("TD3-BC 22.00")
+    assert hopper[4] == "+3.33"  # 25.33 - 22
+    assert hopper[5] == "+27.03 (over IQL)"  # the paper: 51.19 - 24.16, over the same algorithms
+    assert hopper[6] == "2 / 3"  # 25 > 20, 21 < 22, 30 > 24: the same seed's runs
+    assert hopper[7].startswith(f"{7 / 9:.2f} [")  # 7 of the 9 seed pairs
+    walker = rows[(WALKER, "MOBODY")]
+    assert walker[4] == "-2.00" and walker[6] == "0 / 3" and walker[7].startswith("0.00")
+    assert walker[5] == "+49.81 (over IQL)"  # walker2d-gravity-0.1: 65.85 - 16.04
+    pooled = rows[("all 2 tasks", "MOBODY")]
+    assert pooled[2] == "leads on 1 of 2" and pooled[4] == "+0.67 (mean)" and pooled[6] == "2 / 6"
+    assert pooled[5] == f"{(27.03 + 49.81) / 2:+.2f} (mean)"
+    variant = rows[(HOPPER, VARIANT)]
+    assert variant[8] == "+0.00 ± 2.16 (better on 2 / 3 seeds)"  # +1, +2, -3 against the default
+    assert rows[(HOPPER, "MOBODY")][8] == "–"
+    assert ("all 1 tasks", VARIANT) not in rows  # one task: its row says it all
+    # the margin is marked where the form leads, and the note says it in words
+    marks = {row[0] + row[1]: mark for row, mark in zip(table.rows, table.marks, strict=True)}
+    assert marks[HOPPER + "MOBODY"][4] == "best" and marks[WALKER + "MOBODY"][4] == ""
+    assert table.note.startswith("MOBODY leads on 1 of 2 tasks (mean margin +0.67, largest +3.33).")
+    assert "leads on 1 of 1 tasks" in table.note
+
+
+def test_no_table_without_both_sides_and_unknown_tasks_have_no_paper_margin():
+    assert margin_table(collect(_records({("iql", HOPPER): [1.0]}))) is None
+    assert margin_table(collect(_records({("mobody", HOPPER): [1.0]}))) is None
+    # a task only MOBODY ran is left out; one the paper lacks has no paper margin
+    results = collect(
+        _records(
+            {
+                ("mobody", "hopper-gravity-0.5"): [1.0],
+                ("mobody", "ant-morph-x"): [4.0],
+                ("dara", "ant-morph-x"): [2.0],
+                ("dara", "walker2d-gravity-0.1"): [2.0],
+            }
+        )  # fmt: skip
+    )
+    table = margin_table(results, reps=20)
+    assert [row[0] for row in table.rows] == ["ant-morph-x"]
+    assert table.rows[0][5] == "–" and table.rows[0][7] == "1.00 (1 seed)"
+    assert "against MOBODY's default form" not in table.header
+
+
+@pytest.mark.parametrize(
+    "label, expected", [("mobody", True), ("mobody[penalty=5]", True), ("mopo", False), ("mobodyx", False)]
+)
+def test_which_labels_are_mobody_forms(label, expected):
+    assert is_mobody(label) is expected
