@@ -10,9 +10,10 @@
 # before its blocks, a block's three dynamics models just before its six cells). Each block is a
 # results directory of its own, CAMPAIGN_OUT/blocks/TASK-sSEED (`bench run` skips its finished
 # cells and resumes interrupted ones), claimed while it runs: a second copy of this loop (one per
-# core) takes the next block nobody holds, and at the end waits for and reruns (a quick check if
-# finished) each block another copy held, so a finished loop means a finished campaign. After each
-# block its cells are merged (`mobody bench merge`) into CAMPAIGN_OUT/all and the report rewritten.
+# core) takes the next block nobody holds, and at the end waits for and runs (skipped if
+# finished: its .done file) each block another copy held, so a finished loop means a finished
+# campaign. After each block its cells are merged (`mobody bench merge`) into CAMPAIGN_OUT/all and
+# the report rewritten.
 # Settings: CAMPAIGN_OUT (default campaign-results), MOBODY_DATA (the store), CAMPAIGN_NICE
 # (default 19: the campaign yields the CPU to anything else), CAMPAIGN_KEEP (a results directory in
 # a checkout, e.g. docs/results-cpu/results: each block's cells are merged into it too, so that
@@ -74,20 +75,32 @@ finish_block() {  # $1: a block's directory
 }
 
 # block TASK SEED: its cells (on a fresh machine the kept ones merged in first, to be skipped),
-# then merged out, and the reports
+# then merged out, and the reports; then its .done file, which holds its commands: a block whose
+# .done holds the same commands is finished, and is not checked again (a check is two `bench run`
+# calls of a few minutes that skip every cell)
 block() {
   local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2"
-  echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
-  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then merging merge "$CAMPAIGN_KEEP" "$dir"; fi
   # one --set for both calls (grid.json keeps it; the second's names mopo, which it does not run)
   local common=(--tasks "$task" --seeds "$seed" "${BUDGET[@]}" --per-seed-models True
                 --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET
                 --data "$DATA" --out "$dir" --no-report)
   # the five algorithms at their defaults, then MOBODY with the 2025 code's encoder loss (a
   # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
-  nice -n "$NICE" mobody bench run --algos iql,td3bc,dara,mopo,mobody "${common[@]}"
-  nice -n "$NICE" mobody bench run --algos mobody --sweep mobody.dynamics-variant=encoder_2025 "${common[@]}"
+  local runs=("--algos iql,td3bc,dara,mopo,mobody" "--algos mobody --sweep mobody.dynamics-variant=encoder_2025")
+  local commands; commands=$(printf '%s\n' "${common[*]}" "${runs[@]}")
+  if [[ -f $dir.done && $(< "$dir.done") == "$commands" ]]; then
+    echo "=== block $task seed $seed: finished ($dir.done)"
+    return
+  fi
+  echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
+  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then merging merge "$CAMPAIGN_KEEP" "$dir"; fi
+  local run
+  for run in "${runs[@]}"; do
+    # shellcheck disable=SC2086  # a run's options are words
+    nice -n "$NICE" mobody bench run $run "${common[@]}"
+  done
   merging finish_block "$dir"
+  printf '%s\n' "$commands" > "$dir.done.partial" && mv "$dir.done.partial" "$dir.done"
 }
 
 # open block TASK SEED's claim file as fd $claim (`flock` on it holds the block)

@@ -30,6 +30,8 @@ STAND_IN = textwrap.dedent(
         return args[args.index(flag) + 1]
     if args[:2] == ["bench", "run"]:
         out = Path(value("--out"))
+        with open(log, "a") as f:
+            f.write(f"bench run {out.name}\\n")
         out.mkdir(parents=True, exist_ok=True)
         busy = out / ".busy"
         if busy.exists():
@@ -94,11 +96,26 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
         assert len(list((root / "out" / "blocks" / block / "records").glob(f"*-{block}.json"))) == 6
     for summary in (root / "out" / "all", root / "keep"):
         assert len(list((summary / "records").glob("*.json"))) == 54
-    # a copy skipped a block the other held, then waited for it (and found its cells done)
+    # a copy skipped a block the other held, then waited for it and found it finished: its
+    # .done file holds its commands, so it was not checked again (two `bench run` calls a block)
     assert "=== block hopper-friction-0.1 seed 0: another copy of this loop runs it" in "".join(outputs)
     assert "=== waiting for block hopper-friction-0.1 seed 0" in "".join(outputs)
+    assert "=== block hopper-friction-0.1 seed 0: finished" in "".join(outputs)
+    runs = [c for c in calls if c.startswith("bench run ")]
+    assert sorted(runs) == sorted(f"bench run {block}" for block in BLOCKS for _ in range(2))
     for output in outputs:
         assert output.rstrip().splitlines()[-1].startswith("=== campaign done")
+    # the loop again on this machine: every block finished, no `bench run` at all
+    again = _start(env)
+    assert again.communicate(timeout=120)[0] and again.returncode == 0
+    assert (root / "bin" / "calls.log").read_text().splitlines() == calls
+    # a block whose commands changed (here: its .done no longer matches) is run again
+    done = root / "out" / "blocks" / "ant-gravity-5.0-s2.done"
+    done.write_text(done.read_text().replace("--steps 100000", "--steps 200000"))
+    again = _start(env)
+    assert again.communicate(timeout=120)[0] and again.returncode == 0
+    added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
+    assert added == ["bench run ant-gravity-5.0-s2"] * 2
 
 
 def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in):
@@ -110,5 +127,7 @@ def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in
     again = _start(env)
     output = again.communicate(timeout=120)[0]
     assert again.returncode == 0, output
-    assert not (root / "bin" / "calls.log").exists()  # no cell ran (nor two drivers met)
+    calls = (root / "bin" / "calls.log").read_text().splitlines()
+    assert not [c for c in calls if not c.startswith("bench run ")], calls  # no cell ran, no overlap
+    assert len(calls) == 2 * len(BLOCKS)  # each block checked once: no .done on a fresh machine
     assert len(list((root / "out" / "all" / "records").glob("*.json"))) == 54

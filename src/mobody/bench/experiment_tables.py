@@ -74,8 +74,12 @@ def sweep_tables(records: list[dict], metric: str = "final", selector: str | Non
                 ["setting", *tasks],
                 rows,
                 marks,
-                f"best per task marked; in brackets the final policy's offline value ({label}), from"
-                " the target data alone",
+                "best per task marked"
+                + (
+                    f"; in brackets the final policy's offline value ({label}), from the target data alone"
+                    if value
+                    else ""
+                ),
             )
         )
         tables.append(
