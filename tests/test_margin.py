@@ -62,7 +62,7 @@ def test_each_form_against_the_best_other_algorithm_by_hand():
     marks = {row[0] + row[1]: mark for row, mark in zip(table.rows, table.marks, strict=True)}
     assert marks[HOPPER + "MOBODY"][4] == "best" and marks[WALKER + "MOBODY"][4] == ""
     assert table.note.startswith("MOBODY leads on 1 of 2 tasks (mean margin +0.67, largest +3.33).")
-    assert "leads on 1 of 1 tasks" in table.note
+    assert f"{VARIANT} leads on its one task (margin +3.33)." in table.note  # 25.33 - 22
 
 
 def test_no_table_without_both_sides_and_unknown_tasks_have_no_paper_margin():

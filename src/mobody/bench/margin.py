@@ -155,8 +155,11 @@ def _against_default(results: Results, form: str, task: str | None) -> str:
 
 
 def _sentence(form: str, margins: list[float], lead: int) -> str:
-    name, mean = display_name(form), _signed(float(np.mean(margins)))
+    name, n = display_name(form), len(margins)
+    if n == 1:
+        verb = "leads" if lead else "does not lead"
+        return f"{name} {verb} on its one task (margin {_signed(margins[0])})."
+    mean = _signed(float(np.mean(margins)))
     if lead == 0:
-        return f"{name} leads on none of its {len(margins)} tasks (mean margin {mean})."
-    largest = _signed(max(margins))
-    return f"{name} leads on {lead} of {len(margins)} tasks (mean margin {mean}, largest {largest})."
+        return f"{name} leads on none of its {n} tasks (mean margin {mean})."
+    return f"{name} leads on {lead} of {n} tasks (mean margin {mean}, largest {_signed(max(margins))})."
