@@ -167,9 +167,12 @@ def test_a_report_plots_the_model_rollouts_of_the_cells_that_log_them(tmp_path):
 def test_provenance_tables_show_each_seeds_model_and_each_dataset():
     from mobody.bench.provenance_tables import data_table, model_table
 
-    def record(algo, seed, mse=None, checksum="abc"):
-        found = {"cell": {"algo": algo, "task": TASK, "seed": seed}, "config": {"data": {}}}
+    def record(algo, seed, mse=None, checksum="abc", target_rows=0):
+        cell = {"algo": algo, "task": TASK, "seed": seed, "target_rows": target_rows}
+        found = {"cell": cell, "config": {"data": {}}}
         found["config"]["data"]["target"] = {"checksum": checksum, "size": 500}
+        found["config"]["data"]["source"] = {"checksum": "src", "size": 1_000_000}
+        found["config"]["algo_config"] = {"dynamics": {"max_source_rows": 100_000}}
         level = {"episodes": 4, "mean_return": 10.0, "behaviour_normalized": 52.0, "in_band": True}
         found["data_levels"] = {"target": level | {"band": [40.0, 60.0], "normalized": 48.5}}
         if mse is not None:
@@ -180,8 +183,16 @@ def test_provenance_tables_show_each_seeds_model_and_each_dataset():
     records = [record("mobody", 0, 0.5), record("mobody", 2, 1.5, "def"), record("td3bc", 0)]
     table = model_table(records)
     assert table.header[-3:] == ["seed 0", "seed 2", "mean"]
-    assert table.rows == [[TASK, "MOBODY", "latent dynamics", "target rows", "0.5 (30 ep, early stop)",
+    rows = "100,000 of 1,000,000 source + 500 target rows"  # the subset each model drew, said
+    assert table.rows == [[TASK, "MOBODY", "latent dynamics", rows, "target rows", "0.5 (30 ep, early stop)",
                            "1.5 (30 ep, early stop)", "1"]]  # fmt: skip
+    fewer = record("mobody", 0, 0.7, target_rows=200)  # the target-data-size experiment's cell
+    fewer["config"]["algo_config"] = {"dynamics": {"max_source_rows": None}}  # every source row
+    (row,) = model_table([fewer]).rows
+    assert row[1] == "mobody[target-rows=200]"
+    assert row[3] == "1,000,000 source + the first 200 of 500 target rows"
+    del fewer["config"]["data"]["source"]  # a record without its data's sizes
+    assert model_table([fewer]).rows[0][3] == "–"
     rows = data_table(records).rows  # one row per dataset: two target datasets here
     assert [(row[2], row[-1]) for row in rows] == [("abc", "2"), ("def", "1")]
     assert rows[0][5:9] == ["52.0", "[40.0, 60.0]", "in", "48.5"]

@@ -15,18 +15,21 @@ def model_table(records: list[dict]) -> Table | None:
     """One row per (task, algorithm, model): each seed's model (the elites' mean best holdout
     MSE, its epochs and whether early stopping ended it) and the mean over seeds."""
     found: dict[tuple[str, str, str, str], dict[int, dict]] = {}
+    trained_on: dict[tuple[str, str, str, str], set[str]] = {}
     for record in records:
         cell = Cell(**record["cell"])
-        for model in (record.get("models") or {}).values():
+        for name, model in (record.get("models") or {}).items():
             if isinstance(model, dict) and isinstance(model.get("holdout_mse"), int | float):
                 key = (cell.task, cell.label, model.get("label", "?"), model.get("holdout", ""))
                 found.setdefault(key, {})[cell.seed] = model
+                trained_on.setdefault(key, set()).add(_model_rows(record, name))
     if not found:
         return None
     seeds = sorted({seed for per_seed in found.values() for seed in per_seed})
     rows = []
-    for (task, algo, label, holdout), per_seed in sorted(found.items()):
-        row = [task, display_name(algo), label, holdout]
+    for key, per_seed in sorted(found.items()):
+        task, algo, label, holdout = key
+        row = [task, display_name(algo), label, " / ".join(sorted(trained_on[key])), holdout]
         for seed in seeds:
             model = per_seed.get(seed)
             if model is None:
@@ -36,14 +39,34 @@ def model_table(records: list[dict]) -> Table | None:
             row.append(f"{model['holdout_mse']:.4g} ({model.get('epochs', '?')} ep, {stop})")
         row.append(f"{np.mean([m['holdout_mse'] for m in per_seed.values()]):.4g}")
         rows.append(row)
-    header = ["task", "algorithm", "model", "holdout", *(f"seed {s}" for s in seeds), "mean"]
+    header = ["task", "algorithm", "model", "trained on", "holdout", *(f"seed {s}" for s in seeds), "mean"]
     note = (
         "The elites' mean best holdout MSE of the model each run trained on (lower is better),"
-        " its epochs and why its training stopped. MOBODY's latent model is scored on target rows"
+        " its epochs and why its training stopped; trained on: the source rows it drew (a random"
+        " subset where its `dynamics.max-source-rows` caps them, each model its own) and the target"
+        " rows, before its holdout split. MOBODY's latent model is scored on target rows"
         " (next state), MOPO's Gaussian one on pooled source and target rows ([s' - s, r]): rows of"
         " the two kinds do not compare."
     )
     return Table("Dynamics models the runs trained on", header, rows, [[""] * len(header)] * len(rows), note)
+
+
+def _model_rows(record: dict, name: str) -> str:
+    """The rows the record's model `name` trained on: its source subset (`max_source_rows` of its
+    algorithm's `name` options) of the source data's rows, and the target rows (the cell's
+    `target_rows` first ones, if it has them)."""
+    config = record.get("config") or {}
+    sizes = {d: (config.get("data") or {}).get(d, {}).get("size") for d in ("source", "target")}
+    if not all(isinstance(v, int) for v in sizes.values()):
+        return "–"
+    cap = ((config.get("algo_config") or {}).get(name) or {}).get("max_source_rows")
+    source, target = f"{sizes['source']:,}", f"{sizes['target']:,}"
+    if isinstance(cap, int) and 0 < cap < sizes["source"]:
+        source = f"{cap:,} of {source}"
+    first = record["cell"].get("target_rows") or 0  # a cell of the target-data-size experiment
+    if 0 < first < sizes["target"]:
+        target = f"the first {first:,} of {target}"
+    return f"{source} source + {target} target rows"
 
 
 def data_table(records: list[dict]) -> Table | None:
