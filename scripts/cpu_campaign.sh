@@ -13,7 +13,9 @@
 # core) takes the next block nobody holds, and at the end waits for and runs (skipped if
 # finished: its .done file) each block another copy held, so a finished loop means a finished
 # campaign. After each block its cells are merged (`mobody bench merge`) into CAMPAIGN_OUT/all and
-# the report rewritten.
+# the report rewritten. A block with a failed cell does not stop the loop: the other blocks run,
+# and the loop ends with exit 1 naming it (run the loop again to retry it); a kill or a refused
+# command stops the loop where it is.
 # Settings: CAMPAIGN_OUT (default campaign-results), MOBODY_DATA (the store), CAMPAIGN_NICE
 # (default 19: the campaign yields the CPU to anything else), CAMPAIGN_KEEP (a results directory in
 # a checkout, e.g. docs/results-cpu/results: each block's cells are merged into it too, so that
@@ -59,25 +61,41 @@ report() {
   local dir
   for dir in "$OUT/all" ${CAMPAIGN_KEEP:+"$CAMPAIGN_KEEP"}; do
     [[ -f $dir/grid.json ]] || continue
-    nice -n "$NICE" mobody bench report "$dir"
+    nice -n "$NICE" mobody bench report "$dir" || return
     # (beside the results directory: a grid's directory holds only what `bench run` writes)
-    nice -n "$NICE" mobody bench report "$dir" --metric last5 --out "${dir%/}-report-last5"
+    nice -n "$NICE" mobody bench report "$dir" --metric last5 --out "${dir%/}-report-last5" || return
   done
 }
 
-# run "$@" holding the merge lock (waiting for it)
-merging() { local fd; exec {fd}> "$MERGING"; flock "$fd"; "$@"; exec {fd}>&-; }
+# run "$@" holding the merge lock (waiting for it); its exit status
+merging() { local fd rc=0; exec {fd}> "$MERGING"; flock "$fd"; "$@" || rc=$?; exec {fd}>&-; return "$rc"; }
 
 finish_block() {  # $1: a block's directory
-  merge "$1" "$OUT/all"
-  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then merge "$1" "$CAMPAIGN_KEEP"; fi
-  report
+  merge "$1" "$OUT/all" && { [[ -z ${CAMPAIGN_KEEP:-} ]] || merge "$1" "$CAMPAIGN_KEEP"; } && report
+}
+
+# block() runs where `set -e` does not reach (its caller goes on when it fails), so each of its
+# steps goes through one of these two:
+# "$@", which must succeed: a failure ends the loop (a merge or report would fail for every block)
+must() { "$@" || { local rc=$?; echo "=== stopped: \`$*\` exited $rc ($(date -u +%FT%TZ))"; exit "$rc"; }; }
+# a block's `bench run "$@"`: its exit status 1 (a cell failed) is the block's own trouble,
+# returned so that the loop goes on with the other blocks; anything else (a signal such as a
+# kill, 2: a refused command) ends the loop
+grid_run() {
+  local rc=0
+  nice -n "$NICE" mobody bench run "$@" || rc=$?
+  if ((rc > 1)); then
+    echo "=== stopped: \`mobody bench run $*\` exited $rc ($(date -u +%FT%TZ))"
+    exit "$rc"
+  fi
+  return "$rc"
 }
 
 # block TASK SEED: its cells (on a fresh machine the kept ones merged in first, to be skipped),
 # then merged out, and the reports; then its .done file, which holds its commands: a block whose
 # .done holds the same commands is finished, and is not checked again (a check is two `bench run`
-# calls of a few minutes that skip every cell)
+# calls of a few minutes that skip every cell). A block with a failed cell still merges the
+# cells that finished, gets no .done, and returns 1 (the next run of the loop tries it again)
 block() {
   local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2"
   # one --set for both calls (grid.json keeps it; the second's names mopo, which it does not run)
@@ -93,20 +111,27 @@ block() {
     return
   fi
   echo "=== block $task seed $seed ($(date -u +%FT%TZ))"
-  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then merging merge "$CAMPAIGN_KEEP" "$dir"; fi
-  local run
+  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then must merging merge "$CAMPAIGN_KEEP" "$dir"; fi
+  local run failed=0
   for run in "${runs[@]}"; do
     # shellcheck disable=SC2086  # a run's options are words
-    nice -n "$NICE" mobody bench run $run "${common[@]}"
+    grid_run $run "${common[@]}" || failed=1
   done
-  merging finish_block "$dir"
-  printf '%s\n' "$commands" > "$dir.done.partial" && mv "$dir.done.partial" "$dir.done"
+  must merging finish_block "$dir"
+  if ((failed)); then
+    echo "=== block $task seed $seed: a cell failed (its log's end is above); its finished cells are merged"
+    return 1
+  fi
+  must write_done "$dir.done" "$commands"
 }
+
+write_done() { printf '%s\n' "$2" > "$1.partial" && mv "$1.partial" "$1"; }
 
 # open block TASK SEED's claim file as fd $claim (`flock` on it holds the block)
 open_claim() { exec {claim}>> "$OUT/blocks/$1-s$2.claim"; }
 
 held=()  # blocks another copy of this loop was running when this one came to them
+failed=()  # blocks with a failed cell
 for task in "${TASKS[@]}"; do
   # a task's data just before its blocks (its behaviour policies' SAC trainings resume from their
   # last evaluation, the dynamics models and cells per epoch and per evaluation; a second copy of
@@ -117,7 +142,7 @@ for task in "${TASKS[@]}"; do
   for seed in "${SEEDS[@]}"; do
     open_claim "$task" "$seed"
     if flock -n "$claim"; then
-      block "$task" "$seed"
+      block "$task" "$seed" || failed+=("$task seed $seed")
     else
       echo "=== block $task seed $seed: another copy of this loop runs it, on to the next"
       held+=("$task $seed")
@@ -130,7 +155,12 @@ for item in "${held[@]}"; do
   echo "=== waiting for block $task seed $seed ($(date -u +%FT%TZ))"
   open_claim "$task" "$seed"
   flock "$claim"
-  block "$task" "$seed"  # finished by the other copy: each cell is skipped
+  block "$task" "$seed" || failed+=("$task seed $seed")  # finished by the other copy: skipped
   exec {claim}>&-
 done
+if ((${#failed[@]})); then
+  printf '=== campaign not done: a cell failed in block %s\n' "${failed[@]}"
+  echo "=== (the other blocks ran; run this loop again to retry those, their finished cells skipped)"
+  exit 1
+fi
 echo "=== campaign done ($(date -u +%FT%TZ))"

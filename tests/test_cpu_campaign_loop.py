@@ -22,7 +22,7 @@ BLOCKS = [f"{task}-s{seed}" for task in TASKS for seed in (0, 1, 2)]
 STAND_IN = textwrap.dedent(
     """\
     #!PYTHON
-    import shutil, sys, time
+    import os, shutil, sys, time
     from pathlib import Path
     args = sys.argv[1:]
     log = Path(sys.argv[0]).with_name("calls.log")
@@ -43,6 +43,12 @@ STAND_IN = textwrap.dedent(
         algos = value("--algos").split(",")
         if "--sweep" in args:
             algos = [a + "_dynamics-variant=encoder_2025" for a in algos]
+        failing = os.environ.get("FAIL_BLOCK") == out.name  # its MOPO cell fails (exit 1)
+        if failing and os.environ.get("FAIL_CODE", "1") != "1":  # killed, or refused: no cell ran
+            busy.unlink()
+            sys.exit(int(os.environ["FAIL_CODE"]))
+        if failing:
+            algos = [a for a in algos if a != "mopo"]
         (out / "records").mkdir(exist_ok=True)
         (out / "grid.json").write_text("{}")
         for algo in algos:
@@ -53,6 +59,8 @@ STAND_IN = textwrap.dedent(
                 with open(log, "a") as f:
                     f.write(f"ran {name}\\n")
         busy.unlink()
+        if failing and "mopo" in value("--algos"):
+            sys.exit(1)
     elif args[:2] == ["bench", "merge"]:
         source, into = Path(args[2]), Path(args[3])
         (into / "records").mkdir(parents=True, exist_ok=True)
@@ -131,3 +139,41 @@ def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in
     assert not [c for c in calls if not c.startswith("bench run ")], calls  # no cell ran, no overlap
     assert len(calls) == 2 * len(BLOCKS)  # each block checked once: no .done on a fresh machine
     assert len(list((root / "out" / "all" / "records").glob("*.json"))) == 54
+
+
+def test_a_block_with_a_failed_cell_lets_the_others_run_and_is_tried_again(stand_in):
+    """A failed cell (`bench run` exits 1) is its block's trouble: the loop merges the block's
+    finished cells, goes on with the other blocks, and ends with exit 1 naming the block, which
+    has no .done; the next run of the loop runs that block only."""
+    root, env = stand_in
+    loop = _start(env | {"FAIL_BLOCK": "walker2d-gravity-0.1-s1"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 1, output
+    assert "=== campaign not done: a cell failed in block walker2d-gravity-0.1 seed 1" in output
+    assert "=== block ant-gravity-5.0 seed 2 (" in output  # the blocks after it ran
+    kept = {p.name for p in (root / "keep" / "records").glob("*.json")}
+    assert len(kept) == 53 and "mopo-walker2d-gravity-0.1-s1.json" not in kept  # its 5 others kept
+    assert not (root / "out" / "blocks" / "walker2d-gravity-0.1-s1.done").exists()
+    assert len(list((root / "out" / "blocks").glob("*.done"))) == 8
+    before = (root / "bin" / "calls.log").read_text().splitlines()
+    again = _start(env)
+    output = again.communicate(timeout=120)[0]
+    assert again.returncode == 0, output
+    added = (root / "bin" / "calls.log").read_text().splitlines()[len(before) :]
+    block = "bench run walker2d-gravity-0.1-s1"
+    assert added == [block, "ran mopo-walker2d-gravity-0.1-s1", block]  # its two calls, one cell
+    assert len(list((root / "keep" / "records").glob("*.json"))) == 54
+
+
+@pytest.mark.parametrize("code", [2, 143])
+def test_a_kill_or_a_refused_command_ends_the_loop(stand_in, code):
+    """Any other exit status of `bench run` (143: killed by SIGTERM; 2: a refused command) would
+    hit every block, or means someone stopped it: the loop stops there, with that status."""
+    root, env = stand_in
+    loop = _start(env | {"FAIL_BLOCK": "hopper-friction-0.1-s1", "FAIL_CODE": str(code)})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == code, output
+    command = "mobody bench run --algos iql,td3bc,dara,mopo,mobody --tasks hopper-friction-0.1 --seeds 1"
+    assert f"=== stopped: `{command}" in output
+    runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
+    assert runs[-1] == "bench run hopper-friction-0.1-s1" and len(runs) == 3  # block s0's two, then this
