@@ -4,7 +4,8 @@
 
 Reads only: the finished cells (records) of the campaign's blocks (results/blocks/TASK-sSEED, one
 results directory each), of their merge (results/all) and of the copy kept in the checkout, the
-dynamics models in its store (finished, or the epoch a `.partial` reached),
+blocks held by a copy of the loop (/proc/locks), the dynamics models in its store (finished, or
+the epoch, best holdout MSE and early-stopping count a `.partial` reached),
 the behaviour policies (stored, shipped with mobody, or the env step their SAC training's
 `.partial` reached) of the campaign's three tasks.
 """
@@ -38,6 +39,52 @@ def _partial_info(path: Path) -> dict:
         return {"unreadable": f"{type(error).__name__}"}
 
 
+def _model_progress(partial: Path) -> str:
+    """A dynamics model's `.partial`: its kind, epoch, the elites' best holdout MSE so far, and
+    how many epochs have gone without a 1% gain (the authors' early stopping ends it at 5)."""
+    info = _partial_info(partial)
+    kind = "MOPO's Gaussian ensemble" if partial.name.startswith("gaussian-") else "MOBODY's latent model"
+    stopping = info.get("stopping") or {}
+    history = info.get("val_history") or info.get("target_val_history") or []
+    text = f"{kind} {partial.name[:20]}…, epoch {stopping.get('epochs', len(history))}"
+    best = stopping.get("best")
+    if isinstance(best, list) and best:
+        elites = sorted(best)[: min(5, len(best))]  # the 5 lowest of the 7 members are the elites
+        text += f", best holdout MSE {sum(elites) / len(elites):.4g} (elites' mean)"
+    if isinstance(stopping.get("since_update"), int):
+        text += f", {stopping['since_update']} epoch(s) without a 1% gain (5 end it)"
+    return text
+
+
+def _locked_files() -> set[tuple[int, int, int]]:
+    """(major, minor, inode) of each file some process holds a lock on, from /proc/locks: read,
+    never taken, so that this script cannot make a copy of the loop find a free block held."""
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:
+        return set()
+    found = set()
+    for line in lines:
+        for field in line.split():
+            parts = field.split(":")  # MAJOR:MINOR:INODE, the device numbers in hex
+            if len(parts) == 3 and parts[2].isdigit():
+                try:
+                    found.add((int(parts[0], 16), int(parts[1], 16), int(parts[2])))
+                except ValueError:
+                    continue
+    return found
+
+
+def _held(path: Path, locked: set[tuple[int, int, int]]) -> bool:
+    import os
+
+    try:
+        info = path.stat()
+    except OSError:
+        return False
+    return (os.major(info.st_dev), os.minor(info.st_dev), info.st_ino) in locked
+
+
 def _policy_state(path: Path, shipped_policy) -> str:
     """Shipped, stored, and where its SAC training's checkpoint (`.partial`) is."""
     where = ["shipped"] if shipped_policy(path) is not None else []
@@ -67,21 +114,28 @@ def main(argv: list[str] | None = None) -> int:
     for name, directory in (("results", args.root / "results" / "all"), ("kept", args.keep)):
         print(f"cells ({name}, {directory}): {cells(directory)} / {CELLS}")
     blocks = args.root / "results" / "blocks"
-    for block in sorted(p for p in blocks.glob("*") if p.is_dir()) if blocks.is_dir() else []:
+    locked = _locked_files()
+    names = {p.name.removesuffix(".claim") for p in blocks.glob("*.claim")} if blocks.is_dir() else set()
+    names |= {p.name for p in blocks.glob("*") if p.is_dir()} if blocks.is_dir() else set()
+    for name in sorted(names):
+        block = blocks / name
         # a block's directory also holds the kept cells merged into it on a fresh machine
-        done = {r.stem for r in (block / "records").glob(f"*-{block.name}.json")}
+        done = {r.stem for r in (block / "records").glob(f"*-{name}.json")}
         started = sorted(p.name for p in (block / "runs").glob("*") if p.name not in done)
+        claim = blocks / f"{name}.claim"
+        state = "finished (.done)" if (blocks / f"{name}.done").exists() else ""
+        if _held(claim, locked):
+            state = "held by a copy of the loop" + ("" if done or started else ": its dynamics models first")
         print(
-            f"  block {block.name}: {len(done)} / {BLOCK_CELLS} cells finished"
+            f"  block {name}: {len(done)} / {BLOCK_CELLS} cells finished"
             + (f", under way: {', '.join(started)}" if started else "")
+            + (f"; {state}" if state else "")
         )
     store = args.root / "store"
     models = sorted((store / "dynamics").glob("*.msgpack")) if (store / "dynamics").is_dir() else []
     print(f"dynamics models finished: {len(models)} / {MODELS}")
     for partial in sorted((store / "dynamics").glob("*.partial")) if (store / "dynamics").is_dir() else []:
-        info = _partial_info(partial)
-        history = info.get("val_history") or info.get("target_val_history") or []
-        print(f"  training: {partial.name[:24]}… epoch {info.get('epoch', len(history))}")
+        print(f"  training: {_model_progress(partial)}")
     import os
 
     os.environ["MOBODY_DATA"] = str(store)  # where the policy paths below point

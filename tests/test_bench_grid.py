@@ -308,6 +308,31 @@ def test_the_campaign_status_script_counts_cells_and_names_the_campaigns_policie
         in out
     )
     assert not (tmp_path / "campaign").exists()  # it only reads
+    # a block a copy of the loop holds (its claim file locked), one finished, a model training
+    import fcntl
+
+    import flax.serialization
+
+    blocks = tmp_path / "campaign" / "results" / "blocks"
+    blocks.mkdir(parents=True)
+    (blocks / "ant-gravity-5.0-s0.done").write_text("commands\n")
+    (blocks / "ant-gravity-5.0-s0.claim").touch()
+    stopping = {"best": [0.5, 0.1, 0.2, 0.3, 0.4, 0.9, 0.8], "since_update": 2, "epochs": 40}
+    info = json.dumps({"stopping": stopping, "val_history": [[1.0]] * 40})
+    (tmp_path / "campaign" / "store" / "dynamics").mkdir(parents=True)
+    partial = tmp_path / "campaign" / "store" / "dynamics" / "gaussian-abc.msgpack.partial"
+    partial.write_bytes(flax.serialization.msgpack_serialize({"info": info}))
+    with open(blocks / "hopper-friction-0.1-s1.claim", "a") as claim:
+        fcntl.flock(claim, fcntl.LOCK_EX)
+        assert status.main(["--root", str(tmp_path / "campaign"), "--keep", str(kept)]) == 0
+    out = capsys.readouterr().out
+    assert "block hopper-friction-0.1-s1: 0 / 6 cells finished; held by a copy of the loop" in out
+    assert "block ant-gravity-5.0-s0: 0 / 6 cells finished; finished (.done)" in out
+    assert (
+        "training: MOPO's Gaussian ensemble gaussian-abc.msgpack…, epoch 40, best holdout MSE 0.3"
+        " (elites' mean), 2 epoch(s) without a 1% gain (5 end it)" in out
+    )
+    assert "ant-gravity-5.0-s0: 0 / 6 cells finished; held" not in out  # its claim is free
     # the campaign's own script: the same data make options per task, and the pairs they name
     from mobody.cli.data import DataMake
     from mobody.data.make import dataset_name
