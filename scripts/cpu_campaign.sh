@@ -14,8 +14,8 @@
 # finished: its .done file) each block another copy held, so a finished loop means a finished
 # campaign. After each block its cells are merged (`mobody bench merge`) into CAMPAIGN_OUT/all and
 # the report rewritten. A block with a failed cell does not stop the loop: the other blocks run,
-# and the loop ends with exit 1 naming it (run the loop again to retry it); a kill or a refused
-# command stops the loop where it is.
+# and the loop ends with exit 1 naming it (run the loop again to retry it); killing the loop or
+# its `bench run` driver, a refused command or a failed merge stops the loop where it is.
 # Settings: CAMPAIGN_OUT (default campaign-results), MOBODY_DATA (the store), CAMPAIGN_NICE
 # (default 19: the campaign yields the CPU to anything else), CAMPAIGN_KEEP (a results directory in
 # a checkout, e.g. docs/results-cpu/results: each block's cells are merged into it too, so that
@@ -68,7 +68,14 @@ report() {
 }
 
 # run "$@" holding the merge lock (waiting for it); its exit status
-merging() { local fd rc=0; exec {fd}> "$MERGING"; flock "$fd"; "$@" || rc=$?; exec {fd}>&-; return "$rc"; }
+merging() {
+  local fd rc=0
+  exec {fd}> "$MERGING" || return
+  flock "$fd" || { rc=$?; exec {fd}>&-; return "$rc"; }
+  "$@" || rc=$?
+  exec {fd}>&-
+  return "$rc"
+}
 
 finish_block() {  # $1: a block's directory
   merge "$1" "$OUT/all" && { [[ -z ${CAMPAIGN_KEEP:-} ]] || merge "$1" "$CAMPAIGN_KEEP"; } && report
@@ -78,9 +85,10 @@ finish_block() {  # $1: a block's directory
 # steps goes through one of these two:
 # "$@", which must succeed: a failure ends the loop (a merge or report would fail for every block)
 must() { "$@" || { local rc=$?; echo "=== stopped: \`$*\` exited $rc ($(date -u +%FT%TZ))"; exit "$rc"; }; }
-# a block's `bench run "$@"`: its exit status 1 (a cell failed) is the block's own trouble,
-# returned so that the loop goes on with the other blocks; anything else (a signal such as a
-# kill, 2: a refused command) ends the loop
+# a block's `bench run "$@"`: its exit status 1 (a cell failed, a cell's process killed, or an
+# error of the driver's own that a message would have said is 2) is the block's trouble, returned
+# so that the loop goes on with the other blocks; anything else (the driver killed, 2: a refused
+# command) ends the loop
 grid_run() {
   local rc=0
   nice -n "$NICE" mobody bench run "$@" || rc=$?
@@ -92,10 +100,11 @@ grid_run() {
 }
 
 # block TASK SEED: its cells (on a fresh machine the kept ones merged in first, to be skipped),
-# then merged out, and the reports; then its .done file, which holds its commands: a block whose
-# .done holds the same commands is finished, and is not checked again (a check is two `bench run`
-# calls of a few minutes that skip every cell). A block with a failed cell still merges the
-# cells that finished, gets no .done, and returns 1 (the next run of the loop tries it again)
+# then merged out, and the reports; then its .done file, which holds its commands and its
+# records: a block whose .done holds the same commands, and whose records are all still there,
+# is finished and not checked again (a check is two `bench run` calls of a few minutes that skip
+# every cell). A block with a failed cell still merges the cells that finished, gets no .done,
+# and returns 1 (the next run of the loop tries it again)
 block() {
   local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2"
   # one --set for both calls (grid.json keeps it; the second's names mopo, which it does not run)
@@ -106,7 +115,7 @@ block() {
   # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
   local runs=("--algos iql,td3bc,dara,mopo,mobody" "--algos mobody --sweep mobody.dynamics-variant=encoder_2025")
   local commands; commands=$(printf '%s\n' "${common[*]}" "${runs[@]}")
-  if [[ -f $dir.done && $(< "$dir.done") == "$commands" ]]; then
+  if finished "$dir" "$commands"; then
     echo "=== block $task seed $seed: finished ($dir.done)"
     return
   fi
@@ -119,13 +128,29 @@ block() {
   done
   must merging finish_block "$dir"
   if ((failed)); then
-    echo "=== block $task seed $seed: a cell failed (its log's end is above); its finished cells are merged"
+    echo "=== block $task seed $seed: bench run exited 1, a cell or the driver failed (above);" \
+      "its finished cells are merged"
     return 1
   fi
-  must write_done "$dir.done" "$commands"
+  must write_done "$dir" "$commands"
 }
 
-write_done() { printf '%s\n' "$2" > "$1.partial" && mv "$1.partial" "$1"; }
+# DIR.done: the commands ($2), then the name of each record of block DIR
+write_done() {
+  { printf '%s\n' "$2"; (cd "$1/records" && printf '%s\n' *.json); } > "$1.done.partial" \
+    && mv "$1.done.partial" "$1.done"
+}
+
+# whether block DIR's .done holds the commands $2 and every record it lists is still there
+finished() {
+  [[ -f $1.done ]] || return 1
+  local lines n record
+  n=$(printf '%s\n' "$2" | wc -l)
+  mapfile -t lines < "$1.done"
+  [[ $(printf '%s\n' "${lines[@]:0:n}") == "$2" ]] || return 1
+  ((${#lines[@]} > n)) || return 1
+  for record in "${lines[@]:n}"; do [[ -f $1/records/$record ]] || return 1; done
+}
 
 # open block TASK SEED's claim file as fd $claim (`flock` on it holds the block)
 open_claim() { exec {claim}>> "$OUT/blocks/$1-s$2.claim"; }

@@ -186,7 +186,8 @@ def test_provenance_tables_show_each_seeds_model_and_each_dataset():
     rows = "100,000 of 1,000,000 source + 500 target rows"  # the subset each model drew, said
     assert table.rows == [[TASK, "MOBODY", "latent dynamics", rows, "target rows", "0.5 (30 ep, early stop)",
                            "1.5 (30 ep, early stop)", "1"]]  # fmt: skip
-    fewer = record("mobody", 0, 0.7, target_rows=200)  # the target-data-size experiment's cell
+    fewer = record("mobody", 0, 0.7, target_rows=200)  # the target-data-size experiment's cell:
+    fewer["config"]["data"]["target"] |= {"size": 200, "first_rows_of": 500}  # as the runner records it
     fewer["config"]["algo_config"] = {"dynamics": {"max_source_rows": None}}  # every source row
     (row,) = model_table([fewer]).rows
     assert row[1] == "mobody[target-rows=200]"

@@ -62,6 +62,8 @@ STAND_IN = textwrap.dedent(
         if failing and "mopo" in value("--algos"):
             sys.exit(1)
     elif args[:2] == ["bench", "merge"]:
+        if os.environ.get("FAIL_MERGE"):
+            sys.exit(1)
         source, into = Path(args[2]), Path(args[3])
         (into / "records").mkdir(parents=True, exist_ok=True)
         (into / "grid.json").write_text("{}")
@@ -124,6 +126,15 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     assert again.communicate(timeout=120)[0] and again.returncode == 0
     added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
     assert added == ["bench run ant-gravity-5.0-s2"] * 2
+    # so is a block whose .done lists a record that is gone (here the kept copy has it back)
+    records = root / "out" / "blocks" / "hopper-friction-0.1-s1" / "records"
+    (records / "iql-hopper-friction-0.1-s1.json").unlink()
+    calls = (root / "bin" / "calls.log").read_text().splitlines()
+    again = _start(env)
+    assert again.communicate(timeout=120)[0] and again.returncode == 0
+    added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
+    assert added == ["bench run hopper-friction-0.1-s1"] * 2
+    assert (records / "iql-hopper-friction-0.1-s1.json").exists()
 
 
 def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in):
@@ -177,3 +188,16 @@ def test_a_kill_or_a_refused_command_ends_the_loop(stand_in, code):
     assert f"=== stopped: `{command}" in output
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
     assert runs[-1] == "bench run hopper-friction-0.1-s1" and len(runs) == 3  # block s0's two, then this
+
+
+def test_a_failed_merge_stops_the_loop_and_writes_no_done(stand_in):
+    """A merge (or report) that fails would fail for every block: the loop stops at the first,
+    with its status, and that block gets no .done (the next run of the loop does it again)."""
+    root, env = stand_in
+    loop = _start(env | {"FAIL_MERGE": "1"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 1, output
+    assert "=== stopped: `merging finish_block" in output  # the first block's cells, merged out
+    assert not list((root / "out" / "blocks").glob("*.done"))
+    runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
+    assert runs == ["bench run hopper-friction-0.1-s0"] * 2  # no block after it

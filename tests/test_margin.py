@@ -58,9 +58,8 @@ def test_each_form_against_the_best_other_algorithm_by_hand():
     assert variant[8] == "+0.00 ± 2.16 (better on 2 / 3 seeds)"  # +1, +2, -3 against the default
     assert rows[(HOPPER, "MOBODY")][8] == "–"
     assert ("all 1 tasks", VARIANT) not in rows  # one task: its row says it all
-    # the margin is marked where the form leads, and the note says it in words
-    marks = {row[0] + row[1]: mark for row, mark in zip(table.rows, table.marks, strict=True)}
-    assert marks[HOPPER + "MOBODY"][4] == "best" and marks[WALKER + "MOBODY"][4] == ""
+    # the note says it in words (no cell is marked: the margin's sign says who leads)
+    assert all(mark == "" for marks in table.marks for mark in marks)
     assert table.note.startswith("MOBODY leads on 1 of 2 tasks (mean margin +0.67, largest +3.33).")
     assert f"{VARIANT} leads on its one task (margin +3.33)." in table.note  # 25.33 - 22
 
@@ -90,3 +89,34 @@ def test_no_table_without_both_sides_and_unknown_tasks_have_no_paper_margin():
 )
 def test_which_labels_are_mobody_forms(label, expected):
     assert is_mobody(label) is expected
+
+
+def test_diverged_runs_fewer_target_rows_and_swept_rivals():
+    """A rival whose mean is not a number cannot be the best (nor hide the real best); a form's
+    own NaN mean shows no margin and no sum counts it; a form on fewer target rows meets only
+    rivals with as many; a swept rival's paper margin is its algorithm's."""
+    nan = float("nan")
+    results = collect(
+        _records(
+            {
+                ("bosa", HOPPER): [nan, 1.0, 2.0],  # first in the table's order, diverged
+                ("td3bc", HOPPER): [50.0, 50.0, 50.0],
+                ("mobody", HOPPER): [40.0, 41.0, 42.0],
+                ("mobody", WALKER): [nan, 1.0, 1.0],
+                ("iql", WALKER): [2.0, 2.0, 2.0],
+                ("mobody[target-rows=500]", HOPPER): [30.0, 30.0, 30.0],
+                ("iql[target-rows=500]", HOPPER): [10.0, 10.0, 10.0],
+                ("mopo[penalty=5]", WALKER): [3.0, 3.0, 3.0],
+            }
+        )
+    )
+    rows = {(row[0], row[1]): row for row in margin_table(results, reps=20).rows}
+    hopper = rows[(HOPPER, "MOBODY")]
+    assert hopper[3].startswith("TD3-BC 50.00") and hopper[4] == "-9.00"
+    walker = rows[(WALKER, "MOBODY")]
+    assert walker[3].startswith("mopo[penalty=5] 3.00") and walker[4] == "–"
+    assert walker[5] == "+23.87 (over MOPO)"  # a swept rival counts as its algorithm: 65.85 - 41.98
+    assert ("all 2 tasks", "MOBODY") not in rows  # the walker margin is not a number: one task counts
+    fewer = rows[(HOPPER, "mobody[target-rows=500]")]
+    assert fewer[3].startswith("iql[target-rows=500] 10.00") and fewer[4] == "+20.00"
+    assert fewer[8] == "–"  # no default form on 500 target rows to compare with

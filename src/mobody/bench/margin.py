@@ -5,15 +5,32 @@ beside the paper's margin over the same algorithms, and the forms against the de
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from mobody.bench import stats
 from mobody.bench.tables import Results, Table, display_name, paper_table, score_text, usual_seed_count
 
+SENTENCES_UP_TO = 4
+"""The note says in words how this many forms fare at most (a wide sweep's rows say the rest)."""
+
 
 def is_mobody(label: str) -> bool:
     """MOBODY's default cells (`mobody`) or one of its sweep points (`mobody[...]`)."""
     return label == "mobody" or label.startswith("mobody[")
+
+
+def _base(label: str) -> str:
+    """The algorithm of a label: `mopo` for `mopo[penalty=5]`."""
+    return label.partition("[")[0]
+
+
+def _target_rows(label: str) -> str:
+    """The label's `target-rows=N` item ("" for cells on all the target data): a form is only
+    compared with algorithms that had as many target rows."""
+    items = label.partition("[")[2].rstrip("]").split(",")
+    return next((item for item in items if item.startswith("target-rows=")), "")
 
 
 def _paired(results: Results, x: str, y: str, task: str) -> tuple[np.ndarray, np.ndarray]:
@@ -24,18 +41,21 @@ def _paired(results: Results, x: str, y: str, task: str) -> tuple[np.ndarray, np
     return pick(x, seeds_x), pick(y, seeds_y)
 
 
-def _rivals(results: Results, task: str) -> dict[str, float]:
-    return {
+def _rivals(results: Results, task: str, form: str) -> dict[str, float]:
+    """The other algorithms' mean scores on `task` (with as many target rows as `form`); a mean
+    that is not a number (a diverged run) cannot be the best, and is left out."""
+    means = {
         a: float(results.scores[a][task].mean())
         for a in results.algos
-        if not is_mobody(a) and task in results.scores[a]
+        if not is_mobody(a) and task in results.scores[a] and _target_rows(a) == _target_rows(form)
     }
+    return {a: m for a, m in means.items() if math.isfinite(m)}
 
 
 def _paper_margin(task: str, rivals: list[str]) -> tuple[float, str] | None:
     """The paper's MOBODY minus its best of the same algorithms on `task` (and that algorithm)."""
     cells = paper_table()["cells"].get(task, {})
-    listed = [a for a in rivals if a in cells]
+    listed = sorted({_base(a) for a in rivals} & set(cells) - {"mobody"})
     if "mobody" not in cells or not listed:
         return None
     best = max(listed, key=lambda a: cells[a][0])
@@ -43,7 +63,7 @@ def _paper_margin(task: str, rivals: list[str]) -> tuple[float, str] | None:
 
 
 def _signed(value: float) -> str:
-    return f"{value:+.2f}"
+    return f"{value:+.2f}" if math.isfinite(value) else "–"
 
 
 def margin_table(results: Results, reps: int = 2000) -> Table | None:
@@ -58,11 +78,11 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
         return None
     usual_n = usual_seed_count(results)
     variants = len(forms) > 1
-    rows, marks, summary = [], [], []
+    rows, summary = [], []
     for form in forms:
         margins, paper_margins, ahead, shared_seeds, ours, best_of = [], [], 0, 0, {}, {}
         for task in results.tasks:
-            rivals = _rivals(results, task)
+            rivals = _rivals(results, task, form)
             if task not in results.scores[form] or not rivals:
                 continue
             best = max(rivals, key=rivals.get)
@@ -70,11 +90,12 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
             x, y = _paired(results, form, best, task)
             ahead += int((x > y).sum())
             shared_seeds += x.size
-            ours[task], best_of[task] = results.scores[form][task], results.scores[best][task]
             paper = _paper_margin(task, list(rivals))
-            margins.append(margin)
-            if paper is not None:
-                paper_margins.append(paper[0])
+            if math.isfinite(margin):  # (a form's diverged run: its row shows it, no sum counts it)
+                margins.append(margin)
+                ours[task], best_of[task] = results.scores[form][task], results.scores[best][task]
+                if paper is not None:
+                    paper_margins.append(paper[0])
             row = [
                 task,
                 display_name(form),
@@ -82,13 +103,12 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
                 f"{display_name(best)} {score_text(results.scores[best][task], usual_n)}",
                 _signed(margin),
                 "–" if paper is None else f"{_signed(paper[0])} (over {display_name(paper[1])})",
-                f"{int((x > y).sum())} / {x.size}",
-                _improvement(results, {task: ours[task]}, {task: best_of[task]}, reps),
+                f"{int((x > y).sum())} / {x.size}" if x.size else "– (no seed in common)",
+                _improvement({task: results.scores[form][task]}, {task: results.scores[best][task]}, reps),
             ]
             if variants:
                 row.append(_against_default(results, form, task))
             rows.append(row)
-            marks.append(["", "", "", "", "best" if margin > 0 else "", "", "", ""] + [""] * variants)
         if not margins:
             continue
         lead = sum(m > 0 for m in margins)
@@ -103,33 +123,35 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
             f"{_signed(float(np.mean(margins)))} (mean)",
             f"{_signed(float(np.mean(paper_margins)))} (mean)" if len(paper_margins) == len(margins) else "–",
             f"{ahead} / {shared_seeds}",
-            _improvement(results, ours, best_of, reps),
+            _improvement(ours, best_of, reps),
         ]
         if variants:
             row.append(_against_default(results, form, None))
         rows.append(row)
-        marks.append([""] * len(row))
     if not rows:
         return None
     header = ["task", "MOBODY form", "score", "best other (by mean)", "margin", "paper's margin",
               "seeds ahead", "P(form > best other)"]  # fmt: skip
     if variants:
         header.append("against MOBODY's default form")
+    said = summary[:SENTENCES_UP_TO]
+    if len(summary) > len(said):
+        said.append(f"({len(summary) - len(said)} more forms in the table.)")
     note = (
-        " ".join(summary)
-        + " Margin: the form's mean minus the best other algorithm's mean on that task, chosen"
-        " after the fact (which favours it); the paper's: its MOBODY minus its best of the same"
-        " algorithms (Table 1, 1M steps). Seeds ahead: seeds on which the form's run beat that"
-        " algorithm's run on the same seed. P: over all seed pairs, 95% stratified-bootstrap CI"
-        " in brackets"
+        " ".join(said) + " Margin: the form's mean minus the best other algorithm's mean on that task, chosen"
+        " after the fact (which favours it), among the algorithms with as many target rows; the"
+        " paper's: its MOBODY minus its best of the same algorithms (Table 1, 1M steps). Seeds"
+        " ahead: seeds on which the form's run beat that algorithm's run on the same seed. P: over"
+        " all seed pairs, 95% stratified-bootstrap CI in brackets"
     )
     if variants:
         note += "; against the default form: the mean ± std of the paired differences on shared seeds"
     note += "."
+    marks = [[""] * len(row) for row in rows]  # (the margin's sign says who leads)
     return Table("Does MOBODY lead? Each form against the best other algorithm", header, rows, marks, note)
 
 
-def _improvement(results: Results, x: dict, y: dict, reps: int) -> str:
+def _improvement(x: dict, y: dict, reps: int) -> str:
     p = stats.probability_of_improvement(x, y)
     if all(v.size == 1 for v in x.values()) and all(v.size == 1 for v in y.values()):
         return f"{p:.2f} (1 seed)"
@@ -139,8 +161,8 @@ def _improvement(results: Results, x: dict, y: dict, reps: int) -> str:
 
 def _against_default(results: Results, form: str, task: str | None) -> str:
     """The form minus the default form on shared seeds, for one task or pooled over tasks."""
-    if form == "mobody" or "mobody" not in results.scores:
-        return "–"
+    if form == "mobody" or "mobody" not in results.scores or _target_rows(form):
+        return "–"  # (a form on fewer target rows has no default form on as many)
     tasks = [task] if task else [t for t in results.tasks if t in results.scores[form]]
     diffs = []
     for t in tasks:
@@ -151,7 +173,8 @@ def _against_default(results: Results, form: str, task: str | None) -> str:
         return "–"
     diffs = np.array(diffs)
     better = int((diffs > 0).sum())
-    return f"{diffs.mean():+.2f} ± {diffs.std():.2f} (better on {better} / {diffs.size} seeds)"
+    spread = f" ± {diffs.std():.2f}" if diffs.size > 1 else ""
+    return f"{diffs.mean():+.2f}{spread} (better on {better} / {diffs.size} seeds)"
 
 
 def _sentence(form: str, margins: list[float], lead: int) -> str:

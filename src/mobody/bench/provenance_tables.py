@@ -53,8 +53,8 @@ def model_table(records: list[dict]) -> Table | None:
 
 def _model_rows(record: dict, name: str) -> str:
     """The rows the record's model `name` trained on: its source subset (`max_source_rows` of its
-    algorithm's `name` options) of the source data's rows, and the target rows (the cell's
-    `target_rows` first ones, if it has them)."""
+    algorithm's `name` options) of the source data's rows, and the target rows (a cut's size is
+    recorded as it trained, with the file's whole size in `first_rows_of`)."""
     config = record.get("config") or {}
     sizes = {d: (config.get("data") or {}).get(d, {}).get("size") for d in ("source", "target")}
     if not all(isinstance(v, int) for v in sizes.values()):
@@ -63,9 +63,9 @@ def _model_rows(record: dict, name: str) -> str:
     source, target = f"{sizes['source']:,}", f"{sizes['target']:,}"
     if isinstance(cap, int) and 0 < cap < sizes["source"]:
         source = f"{cap:,} of {source}"
-    first = record["cell"].get("target_rows") or 0  # a cell of the target-data-size experiment
-    if 0 < first < sizes["target"]:
-        target = f"the first {first:,} of {target}"
+    whole = config["data"]["target"].get("first_rows_of")  # `--target-rows`: the file's first rows
+    if isinstance(whole, int) and sizes["target"] < whole:
+        target = f"the first {target} of {whole:,}"
     return f"{source} source + {target} target rows"
 
 
