@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+import mobody
 from mobody.data.dataset import Dataset
 from mobody.data.validate import (
     DatasetError,
@@ -208,6 +209,7 @@ def save_minari(dataset: Dataset, dataset_id: str, task: str, domain: str, descr
             algorithm_name=str(dataset.metadata.get("behavior", {}).get("algorithm", "unknown")),
             author="mobody",
             author_email="none",
+            code_permalink=f"mobody {mobody.__version__}",  # the code that made the rows (no URL to give)
             description=description or f"{spec.name} {domain} data exported by mobody",
         )
     except ValueError as error:
