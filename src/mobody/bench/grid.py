@@ -35,6 +35,16 @@ GRIDS: dict[str, tuple[str, ...]] = {
 }
 
 
+TARGET_ROWS_ITEM = "target-rows="
+"""How a cell's label names its `target_rows` (`mobody[target-rows=500]`)."""
+
+
+def target_rows_item(label: str) -> str:
+    """A label's `target-rows=N` item, "" for cells on all the target data."""
+    items = label.partition("[")[2].rstrip("]").split(",")
+    return next((item for item in items if item.startswith(TARGET_ROWS_ITEM)), "")
+
+
 @dataclasses.dataclass(frozen=True, order=True)
 class Cell:
     """One training run of a grid: an algorithm (with the option values of one point of a
@@ -52,7 +62,7 @@ class Cell:
         object.__setattr__(self, "variant", tuple(self.variant))  # a record's JSON list
 
     def _items(self) -> tuple[str, ...]:
-        rows = (f"target-rows={self.target_rows}",) if self.target_rows else ()
+        rows = (f"{TARGET_ROWS_ITEM}{self.target_rows}",) if self.target_rows else ()
         return (*self.variant, *rows)
 
     @property

@@ -9,8 +9,16 @@ import math
 
 import numpy as np
 
-from mobody.bench import stats
-from mobody.bench.tables import Results, Table, display_name, paper_table, score_text, usual_seed_count
+from mobody.bench.grid import target_rows_item
+from mobody.bench.tables import (
+    Results,
+    Table,
+    display_name,
+    improvement_text,
+    paper_table,
+    score_text,
+    usual_seed_count,
+)
 
 SENTENCES_UP_TO = 4
 """The note says in words how this many forms fare at most (a wide sweep's rows say the rest)."""
@@ -24,13 +32,6 @@ def is_mobody(label: str) -> bool:
 def _base(label: str) -> str:
     """The algorithm of a label: `mopo` for `mopo[penalty=5]`."""
     return label.partition("[")[0]
-
-
-def _target_rows(label: str) -> str:
-    """The label's `target-rows=N` item ("" for cells on all the target data): a form is only
-    compared with algorithms that had as many target rows."""
-    items = label.partition("[")[2].rstrip("]").split(",")
-    return next((item for item in items if item.startswith("target-rows=")), "")
 
 
 def _paired(results: Results, x: str, y: str, task: str) -> tuple[np.ndarray, np.ndarray]:
@@ -47,7 +48,7 @@ def _rivals(results: Results, task: str, form: str) -> dict[str, float]:
     means = {
         a: float(results.scores[a][task].mean())
         for a in results.algos
-        if not is_mobody(a) and task in results.scores[a] and _target_rows(a) == _target_rows(form)
+        if not is_mobody(a) and task in results.scores[a] and target_rows_item(a) == target_rows_item(form)
     }
     return {a: m for a, m in means.items() if math.isfinite(m)}
 
@@ -86,7 +87,8 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
             if task not in results.scores[form] or not rivals:
                 continue
             best = max(rivals, key=rivals.get)
-            margin = float(results.scores[form][task].mean()) - rivals[best]
+            ours_here = results.scores[form][task]
+            margin = float(ours_here.mean()) - rivals[best]
             x, y = _paired(results, form, best, task)
             ahead += int((x > y).sum())
             shared_seeds += x.size
@@ -104,7 +106,7 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
                 _signed(margin),
                 "–" if paper is None else f"{_signed(paper[0])} (over {display_name(paper[1])})",
                 f"{int((x > y).sum())} / {x.size}" if x.size else "– (no seed in common)",
-                _improvement({task: results.scores[form][task]}, {task: results.scores[best][task]}, reps),
+                improvement_text({task: ours_here}, {task: results.scores[best][task]}, reps),
             ]
             if variants:
                 row.append(_against_default(results, form, task))
@@ -123,7 +125,7 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
             f"{_signed(float(np.mean(margins)))} (mean)",
             f"{_signed(float(np.mean(paper_margins)))} (mean)" if len(paper_margins) == len(margins) else "–",
             f"{ahead} / {shared_seeds}",
-            _improvement(ours, best_of, reps),
+            improvement_text(ours, best_of, reps),
         ]
         if variants:
             row.append(_against_default(results, form, None))
@@ -151,17 +153,9 @@ def margin_table(results: Results, reps: int = 2000) -> Table | None:
     return Table("Does MOBODY lead? Each form against the best other algorithm", header, rows, marks, note)
 
 
-def _improvement(x: dict, y: dict, reps: int) -> str:
-    p = stats.probability_of_improvement(x, y)
-    if all(v.size == 1 for v in x.values()) and all(v.size == 1 for v in y.values()):
-        return f"{p:.2f} (1 seed)"
-    low, high = stats.probability_of_improvement_ci(x, y, reps=reps)
-    return f"{p:.2f} [{low:.2f}, {high:.2f}]"
-
-
 def _against_default(results: Results, form: str, task: str | None) -> str:
     """The form minus the default form on shared seeds, for one task or pooled over tasks."""
-    if form == "mobody" or "mobody" not in results.scores or _target_rows(form):
+    if form == "mobody" or "mobody" not in results.scores or target_rows_item(form):
         return "–"  # (a form on fewer target rows has no default form on as many)
     tasks = [task] if task else [t for t in results.tasks if t in results.scores[form]]
     diffs = []

@@ -276,12 +276,7 @@ def improvement_table(results: Results, reps: int = 2000) -> Table | None:
             if x == y or not set(results.scores[x]) & set(results.scores[y]):
                 row.append("–")
                 continue
-            p = stats.probability_of_improvement(results.scores[x], results.scores[y])
-            if _one_seed_each(results.scores[x]) and _one_seed_each(results.scores[y]):
-                row.append(f"{p:.2f} (1 seed)")
-                continue
-            low, high = stats.probability_of_improvement_ci(results.scores[x], results.scores[y], reps=reps)
-            row.append(f"{p:.2f} [{low:.2f}, {high:.2f}]")
+            row.append(improvement_text(results.scores[x], results.scores[y], reps))
         rows.append(row)
     return Table(
         "Probability of improvement P(row > column)",
@@ -290,6 +285,16 @@ def improvement_table(results: Results, reps: int = 2000) -> Table | None:
         [[""] * (len(algos) + 1) for _ in rows],
         "Averaged over the tasks both have; 95% stratified-bootstrap CIs in brackets.",
     )
+
+
+def improvement_text(x: dict, y: dict, reps: int) -> str:
+    """P(X > Y) over the tasks both have ({task: scores over seeds}), with its stratified-bootstrap
+    95% CI; one seed each has no interval to resample."""
+    p = stats.probability_of_improvement(x, y)
+    if _one_seed_each(x) and _one_seed_each(y):
+        return f"{p:.2f} (1 seed)"
+    low, high = stats.probability_of_improvement_ci(x, y, reps=reps)
+    return f"{p:.2f} [{low:.2f}, {high:.2f}]"
 
 
 def _one_seed_each(per_task: dict) -> bool:
