@@ -6,8 +6,9 @@
 #
 #   bash scripts/cpu_campaign.sh            # resumable: rerun after any stop, it goes on
 #
-# It runs the grid one (task, seed) block at a time, so whole blocks finish first (a task's data
-# before its blocks, a block's three dynamics models just before its six cells). Each block is a
+# It runs the grid one (task, seed) block at a time, so whole blocks finish first, seed-major (each
+# task's seed 0, then each task's seed 1, ...; a task's data before its first block, a block's
+# three dynamics models just before its six cells). Each block is a
 # results directory of its own, CAMPAIGN_OUT/blocks/TASK-sSEED (`bench run` skips its finished
 # cells and resumes interrupted ones), claimed while it runs: a second copy of this loop (one per
 # core) takes the next block nobody holds, and at the end waits for and runs (skipped if
@@ -157,14 +158,20 @@ open_claim() { exec {claim}>> "$OUT/blocks/$1-s$2.claim"; }
 
 held=()  # blocks another copy of this loop was running when this one came to them
 failed=()  # blocks with a failed cell
-for task in "${TASKS[@]}"; do
-  # a task's data just before its blocks (its behaviour policies' SAC trainings resume from their
-  # last evaluation, the dynamics models and cells per epoch and per evaluation; a second copy of
-  # this loop waits for the first's build)
-  echo "=== data for $task ($(date -u +%FT%TZ))"
-  # shellcheck disable=SC2086  # the options are words
-  nice -n "$NICE" mobody data make "$task" ${MAKE[$task]}
-  for seed in "${SEEDS[@]}"; do
+declare -A made=()  # tasks whose data this copy has made (or found made)
+# seed-major: every task's seed 0 before any task's seed 1, so that a first look at all three
+# tasks comes after three blocks, not seven
+for seed in "${SEEDS[@]}"; do
+  for task in "${TASKS[@]}"; do
+    if [[ -z ${made[$task]:-} ]]; then
+      # a task's data just before its first block (its behaviour policies' SAC trainings resume
+      # from their last evaluation, the dynamics models and cells per epoch and per evaluation; a
+      # second copy of this loop waits for the first's build)
+      echo "=== data for $task ($(date -u +%FT%TZ))"
+      # shellcheck disable=SC2086  # the options are words
+      nice -n "$NICE" mobody data make "$task" ${MAKE[$task]}
+      made[$task]=1
+    fi
     open_claim "$task" "$seed"
     if flock -n "$claim"; then
       block "$task" "$seed" || failed+=("$task seed $seed")

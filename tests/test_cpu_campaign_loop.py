@@ -15,7 +15,7 @@ import pytest
 
 LOOP = Path(__file__).resolve().parent.parent / "scripts" / "cpu_campaign.sh"
 TASKS = ("hopper-friction-0.1", "walker2d-gravity-0.1", "ant-gravity-5.0")
-BLOCKS = [f"{task}-s{seed}" for task in TASKS for seed in (0, 1, 2)]
+BLOCKS = [f"{task}-s{seed}" for seed in (0, 1, 2) for task in TASKS]  # the loop's order: seed-major
 
 # `bench run` writes a record per algorithm (and sweep point) for its task and seed, noting a
 # second driver in the same block; `merge` copies records; everything else succeeds silently
@@ -149,6 +149,7 @@ def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in
     calls = (root / "bin" / "calls.log").read_text().splitlines()
     assert not [c for c in calls if not c.startswith("bench run ")], calls  # no cell ran, no overlap
     assert len(calls) == 2 * len(BLOCKS)  # each block checked once: no .done on a fresh machine
+    assert calls == [f"bench run {block}" for block in BLOCKS for _ in range(2)]  # seed-major
     assert len(list((root / "out" / "all" / "records").glob("*.json"))) == 54
 
 
@@ -181,13 +182,13 @@ def test_a_kill_or_a_refused_command_ends_the_loop(stand_in, code):
     """Any other exit status of `bench run` (143: killed by SIGTERM; 2: a refused command) would
     hit every block, or means someone stopped it: the loop stops there, with that status."""
     root, env = stand_in
-    loop = _start(env | {"FAIL_BLOCK": "hopper-friction-0.1-s1", "FAIL_CODE": str(code)})
+    loop = _start(env | {"FAIL_BLOCK": "walker2d-gravity-0.1-s0", "FAIL_CODE": str(code)})
     output = loop.communicate(timeout=120)[0]
     assert loop.returncode == code, output
-    command = "mobody bench run --algos iql,td3bc,dara,mopo,mobody --tasks hopper-friction-0.1 --seeds 1"
+    command = "mobody bench run --algos iql,td3bc,dara,mopo,mobody --tasks walker2d-gravity-0.1 --seeds 0"
     assert f"=== stopped: `{command}" in output
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
-    assert runs[-1] == "bench run hopper-friction-0.1-s1" and len(runs) == 3  # block s0's two, then this
+    assert runs == ["bench run hopper-friction-0.1-s0"] * 2 + ["bench run walker2d-gravity-0.1-s0"]
 
 
 def test_a_failed_merge_stops_the_loop_and_writes_no_done(stand_in):
