@@ -30,10 +30,7 @@ from mobody.dynamics.latent import (
     load_or_train,
     loss_terms,
     make_dynamics,
-    one_step_mse,
     pairwise_diff_uncertainty,
-    rollout_mse,
-    rollout_starts,
     step,
     step_actions,
     step_details,
@@ -47,6 +44,7 @@ from mobody.dynamics.latent.training import (
     pass_model,
     train_passes,
 )
+from mobody.dynamics.scoring import one_step_mse, rollout_mse, rollout_starts
 from mobody.errors import MobodyError
 
 OBS, ACT = 3, 2

@@ -193,7 +193,52 @@ def test_dynamics_eval_along_the_trajectories_of_a_runs_own_policy(tmp_path, mon
     assert result["policy_one_step_mse"] != result["one_step_mse_holdout"]  # other transitions
     (model,) = (tmp_path / "store" / "dynamics").glob("*.msgpack")
     assert main(["dynamics", "eval", str(model), "--task", TASK, "--policy-transitions", "10"]) == 2
-    assert "needs a MOBODY run directory" in capsys.readouterr().err
+    assert "needs a run directory" in capsys.readouterr().err
+
+
+def test_mobodys_and_mopos_models_are_scored_on_the_same_new_behaviour_rows(tmp_path, monkeypatch, capsys):
+    """`--behaviour-transitions`: new target transitions of the policy that collected the target
+    data, the same rows for every model at one seed, whichever its kind (a MOPO run's Gaussian
+    model by its run directory or its file); data without such a policy is refused clearly."""
+    from mobody.cli import main
+
+    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
+    for algo in ("mobody", "mopo"):
+        argv = ["train", "--algo", algo, "--task", TASK, "--preset", "smoke", "--out", str(tmp_path / algo)]
+        assert main(argv) == 0
+    capsys.readouterr()
+    results = {}
+    for name in ("mobody", "mopo"):
+        argv = ["dynamics", "eval", str(tmp_path / name), "--preset", "smoke", "--horizon", "3"]
+        assert main([*argv, "--behaviour-transitions", "200", "--json"]) == 0
+        results[name] = json.loads(capsys.readouterr().out.strip())
+    latent_result, gaussian_result = results["mobody"], results["mopo"]
+    assert (latent_result["kind"], gaussian_result["kind"]) == ("latent", "gaussian")
+    assert latent_result["behaviour_transitions"] == gaussian_result["behaviour_transitions"] == 200
+    checksum = latent_result["behaviour_transitions_checksum"]
+    assert gaussian_result["behaviour_transitions_checksum"] == checksum  # the same rows
+    for result in results.values():
+        assert result["behaviour_one_step_mse"] > 0 and result["behaviour_rollout_mse"] > 0
+        assert result["behaviour_one_step_mse"] != result["one_step_mse_holdout"]  # other rows
+        assert result["holdout_rows"] > 0 and result["behaviour_policy"].endswith(".msgpack")
+    assert latent_result["behaviour_one_step_mse"] != gaussian_result["behaviour_one_step_mse"]
+    (model,) = (tmp_path / "store" / "dynamics").glob("gaussian-*.msgpack")
+    argv = ["dynamics", "eval", str(model), "--task", TASK, "--preset", "smoke", "--horizon", "3"]
+    assert main([*argv, "--behaviour-transitions", "200", "--json"]) == 0
+    by_file = json.loads(capsys.readouterr().out.strip())
+    assert by_file["behaviour_transitions_checksum"] == checksum
+    assert by_file["one_step_mse_holdout"] == gaussian_result["one_step_mse_holdout"]
+    assert main([*argv, "--mode", "elite_mean", "--json"]) == 0  # the elites' mean, no sampling
+    mean = json.loads(capsys.readouterr().out.strip())
+    assert mean["mode"] == "elite_mean" and mean["one_step_mse_holdout"] != by_file["one_step_mse_holdout"]
+    friction = [*argv[:3], "--task", "hopper-friction-0.5", "--preset", "smoke"]
+    assert main(friction) == 2  # another task's data: not this model's cache key
+    assert "was not trained on hopper-friction-0.5's smoke data" in capsys.readouterr().err
+    # the policy that collected the target data, gone: named, not a traceback
+    for policy in (tmp_path / "store" / "policies").glob(f"{TASK}-target-*.msgpack"):
+        policy.write_bytes(b"other bytes")
+    assert main([*argv, "--behaviour-transitions", "50"]) == 2
+    assert "which is gone" in capsys.readouterr().err
 
 
 def test_awr_variant_trains_value_and_every_parameter():

@@ -184,6 +184,30 @@ def test_step_samples_an_elite_and_penalises_by_the_largest_member_std():
     assert float(uncertainty.max()) > 0
 
 
+def test_the_elite_mean_mse_is_the_elites_mean_next_state_and_a_sample_is_steps_own():
+    """`mobody.dynamics.scoring` scores a Gaussian model on its next state only (the reward column
+    left out), so its MSE compares with the latent model's."""
+    from mobody.dynamics import scoring
+
+    model = gaussian.GaussianModel(TINY, obs_dim=11, act_dim=3)
+    params = perturbed_params(model, seed=5)
+    identity = {"mean": jnp.zeros(14), "std": jnp.ones(14)}
+    dynamics = gaussian.GaussianDynamics(params, identity, jnp.asarray([1, 2], jnp.int32), model)
+    data = synthetic(40, 4)
+    mean, _ = np_forward(model, params, np.concatenate([data.observations, data.actions], 1))
+    expected = data.observations + mean[[1, 2], :, :-1].mean(axis=0)
+    error = np.mean((expected - data.next_observations) ** 2)
+    key = jax.random.PRNGKey(0)
+    assert scoring.one_step_mse(dynamics, data, key, mode="elite_mean") == pytest.approx(error, rel=1e-4)
+    obs, act = jnp.asarray(data.observations), jnp.asarray(data.actions)
+    sampled = gaussian.step(dynamics, obs, act, key, penalty=0.0)[0]
+    np.testing.assert_array_equal(np.asarray(scoring.predict(dynamics, obs, act, key, "sample")), sampled)
+    one = scoring.rollout_mse(dynamics, data, 1, key, mode="elite_mean")
+    assert one["mse"] == pytest.approx(error, rel=1e-4)
+    with pytest.raises(ValueError, match="mode must be one of"):
+        scoring.one_step_mse(dynamics, data, key, mode="mean")
+
+
 # --- training: early stopping, elites, snapshots, determinism, cache ---
 
 

@@ -93,12 +93,18 @@ class DynamicsTrain:
         return 0
 
 
+BEHAVIOUR_SEED_OFFSET = 1_000_000
+"""Added to `--seed` for the behaviour policy's new episodes, away from the seeds that collected
+the data (so the rows are new)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class DynamicsEval:
-    """One-step MSE on the held-out target rows and open-loop rollout MSE along target episodes."""
+    """A dynamics model's next-state MSE on target data: MOBODY's latent model or MOPO's Gaussian one."""
 
     model: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="MODEL_OR_RUN")]
-    """A cached model file (`mobody dynamics train` prints it) or a MOBODY run directory."""
+    """A cached model file (`mobody dynamics train`, or a run's `models` in its config.json), or
+    the directory of a run that trained one (MOBODY, MOPO)."""
     task: str | None = None
     """Task of the model (read from the run directory when given one)."""
     horizon: int = 5
@@ -108,53 +114,35 @@ class DynamicsEval:
     data: str | None = None
     """Dataset pair in the store."""
     seed: int = 0
-    """Seed of the model's sampling noise."""
+    """Seed of the model's sampling noise (and of the new episodes below)."""
     policy_transitions: int = 0
-    """With a MOBODY run directory: also collect this many target-domain transitions with the
-    run's final policy and report the model's MSE along them (the paper's Table 3 measure)."""
+    """With a run directory: also collect this many target-domain transitions with the run's final
+    policy and report the model's MSE along them (the paper's Table 3 measure)."""
+    behaviour_transitions: int = 0
+    """Also collect this many new target-domain transitions with the policy that collected the
+    target data (no model trained on them) and report the model's MSE along them: at one --seed
+    every model of a task is scored on the same rows (their checksum is printed), so MOBODY's and
+    MOPO's models compare."""
+    mode: Literal["sample", "elite_mean"] = "sample"
+    """What is scored: sample, the next state the model's rollouts use (a noisy elite sample);
+    elite_mean, the mean of its elites' predictions."""
     json: bool = False
     """Print one JSON line."""
 
     def run(self) -> int:
-
         import jax
 
-        from mobody.dynamics import latent
+        from mobody.dynamics import scoring
 
-        path = Path(self.model)
-        task, datasets = self.task, None
         check_seed(self.seed)
         if self.horizon < 1:
             raise MobodyError("--horizon must be at least 1")
-        if self.policy_transitions < 0:
-            raise MobodyError("--policy-transitions must not be negative")
-        if self.policy_transitions and not path.is_dir():
-            raise MobodyError("--policy-transitions needs a MOBODY run directory (its policy collects them)")
-        if path.is_dir():
-            from mobody.algos import mobody as mobody_algo
-            from mobody.train import TrainConfig, from_dict, read_run_config, run_datasets
-
-            saved = read_run_config(self.model)
-            if saved["algo"] != "mobody":
-                raise MobodyError(f"{self.model}: a {saved['algo']} run has no dynamics model")
-            task = saved["task"]
-            config = from_dict(mobody_algo.Config, saved["algo_config"])
-            # the rows the run trained on (and its model with them): `--target-rows` cuts the target
-            train = from_dict(TrainConfig, saved["train"])
-            datasets = run_datasets(_dynamics_datasets(task, self.preset, self.data), train)
-            path = latent.LatentArtifact(
-                mobody_algo.dynamics_config(config), config.dynamics_seed
-            ).cache_path(datasets)
-        if task is None:
-            raise MobodyError("--task is required with a model file")
-        if not path.exists():
-            raise MobodyError(f"{path}: no such dynamics model (train it with `mobody dynamics train`)")
-        if self.horizon < 1:
-            raise MobodyError("--horizon must be at least 1")
-        try:
-            params, info = latent.load(path)
-        except Exception as error:
-            raise MobodyError(f"{path}: not a dynamics model ({error})") from None
+        if self.policy_transitions < 0 or self.behaviour_transitions < 0:
+            raise MobodyError("--policy-transitions and --behaviour-transitions must not be negative")
+        if self.policy_transitions and not Path(self.model).is_dir():
+            raise MobodyError("--policy-transitions needs a run directory (its policy collects them)")
+        path, task, datasets = self._model_file()
+        kind, dynamics, info = _load_model(path)
         from mobody import envs
 
         robot = envs.get_task(task).robot_spec
@@ -165,62 +153,145 @@ class DynamicsEval:
             )  # checked before any data is built for the task
         if datasets is None:
             datasets = _dynamics_datasets(task, self.preset, self.data)
-        target = info.trained_target(datasets["target"])  # a --target-rows model: its rows only
-        if target is None:
-            raise MobodyError(f"{path} was trained on other target data than {task}'s {self.preset} data")
-        dynamics = latent.make_dynamics(params, info)
+        target, holdout = _target_holdout(kind, info, path, datasets, task, self.preset)
         key = jax.random.PRNGKey(self.seed)
-        holdout = target.select(np.asarray(info.target_holdout, dtype=np.int64))
         result = {
             "model": str(path),
+            "kind": kind,
             "task": task,
-            "one_step_mse_holdout": latent.one_step_mse(dynamics, holdout, key),
+            "holdout_rows": len(holdout),
+            "mode": self.mode,
+            "one_step_mse_holdout": scoring.one_step_mse(dynamics, holdout, key, self.mode),
             "rollout_horizon": self.horizon,
         }
-        rollout = latent.rollout_mse(dynamics, target, self.horizon, jax.random.fold_in(key, 1))
+        rollout = scoring.rollout_mse(dynamics, target, self.horizon, jax.random.fold_in(key, 1), self.mode)
         result["rollout_mse"] = float(rollout["mse"])
         result["rollout_starts"] = int(rollout["num_starts"])
+        lines = [
+            f"{task} ({kind} model, {self.mode}): one-step MSE on {len(holdout)} held-out target rows"
+            f" {result['one_step_mse_holdout']:.4g}; {self.horizon}-step rollout MSE along target"
+            f" episodes {result['rollout_mse']:.4g} ({result['rollout_starts']} starts)"
+        ]
         if self.policy_transitions:
-            along = self._along_policy(datasets, dynamics, jax.random.fold_in(key, 2))
-            result["policy_transitions"] = along["transitions"]
-            result["policy_one_step_mse"] = along["one_step"]
-            result["policy_rollout_mse"] = along["rollout"]
-            result["policy_rollout_starts"] = along["rollout_starts"]
+            along = self._along(dynamics, task, self._run_policy(datasets), self.policy_transitions,
+                                jax.random.fold_in(key, 2), self.seed + 7)  # fmt: skip
+            result |= {f"policy_{k}": v for k, v in along.items()}
+            lines.append(self._line("the run's policy", along))
+        if self.behaviour_transitions:
+            from mobody.data.policy_files import collecting_policy
+
+            seed = BEHAVIOUR_SEED_OFFSET + self.seed
+            policy, policy_file = collecting_policy(datasets["target"], seed)
+            transitions, along_key = self.behaviour_transitions, jax.random.fold_in(key, 3)
+            along = self._along(dynamics, task, policy, transitions, along_key, seed)
+            result |= {f"behaviour_{k}": v for k, v in along.items()} | {"behaviour_policy": policy_file.name}
+            lines.append(self._line(f"the target data's behaviour policy ({policy_file.name})", along))
         if self.json:
             print(json.dumps(result))
             return 0
-        console.print(
-            f"{task}: one-step MSE on {len(holdout)} held-out target rows"
-            f" {result['one_step_mse_holdout']:.4g};"
-            f" {self.horizon}-step rollout MSE along target episodes {result['rollout_mse']:.4g}"
-            f" ({result['rollout_starts']} starts)",
-            highlight=False,
-        )
-        if self.policy_transitions:
-            console.print(
-                f"along {result['policy_transitions']} target transitions of the run's policy: one-step MSE"
-                f" {result['policy_one_step_mse']:.4g}; {self.horizon}-step rollout MSE"
-                f" {result['policy_rollout_mse']:.4g} ({result['policy_rollout_starts']} starts)",
-                highlight=False,
-            )
+        for line in lines:
+            console.print(line, highlight=False, soft_wrap=True)
         return 0
 
-    def _along_policy(self, datasets, dynamics, key) -> dict:
-        """The model's MSE along target-domain transitions of the run's final policy
-        (deterministic actions)."""
+    def _model_file(self):
+        """(model file, task, the run's datasets or None) for the positional argument."""
+        path, task = Path(self.model), self.task
+        if not path.is_dir():
+            if task is None:
+                raise MobodyError("--task is required with a model file")
+            if not path.exists():
+                raise MobodyError(f"{path}: no such dynamics model (train it with `mobody dynamics train`)")
+            return path, task, None
+        from mobody.algos.registry import ALGORITHMS
+        from mobody.dynamics import gaussian, latent
+        from mobody.train import TrainConfig, from_dict, read_run_config, run_datasets
+
+        saved = read_run_config(self.model)
+        algo = ALGORITHMS.get(saved["algo"])
+        task = saved["task"]
+        config = None if algo is None else from_dict(algo.Config, saved["algo_config"])
+        found = [] if algo is None else list(algo.artifacts(config).values())
+        found = [a for a in found if isinstance(a, latent.LatentArtifact | gaussian.GaussianArtifact)]
+        if not found:
+            raise MobodyError(f"{self.model}: a {saved['algo']} run has no dynamics model")
+        # the rows the run trained on (and its model with them): `--target-rows` cuts the target
+        train = from_dict(TrainConfig, saved["train"])
+        datasets = run_datasets(_dynamics_datasets(task, self.preset, self.data), train)
+        path = found[0].cache_path(datasets)
+        if not path.exists():
+            raise MobodyError(f"{path}: the run's dynamics model is not in this store")
+        return path, task, datasets
+
+    def _run_policy(self, datasets):
+        """The run's final policy, deterministic actions, as a host function."""
         import jax
         import jax.numpy as jnp
 
-        from mobody.dynamics import latent
         from mobody.train import Run
 
         run = Run.resume(Path(self.model), datasets)
         state, _ = run.trained_state()
         act = jax.jit(lambda obs: run.algo.act(run.config, run.spec, state, obs))
-        policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
-        return latent.policy_mse(
-            dynamics, run.task, policy, self.policy_transitions, self.horizon, key, seed=self.seed + 7
+        return lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))
+
+    def _along(self, dynamics, task, policy, transitions, key, seed) -> dict:
+        from mobody.dynamics import scoring
+
+        along = scoring.policy_mse(dynamics, task, policy, transitions, self.horizon, key, seed, self.mode)
+        return {
+            "transitions": along["transitions"],
+            "transitions_checksum": along["transitions_checksum"],
+            "one_step_mse": along["one_step"],
+            "rollout_mse": along["rollout"],
+            "rollout_starts": along["rollout_starts"],
+        }
+
+    def _line(self, whose: str, along: dict) -> str:
+        return (
+            f"along {along['transitions']} new target transitions of {whose}: one-step MSE"
+            f" {along['one_step_mse']:.4g}; {self.horizon}-step rollout MSE {along['rollout_mse']:.4g}"
+            f" ({along['rollout_starts']} starts; rows {along['transitions_checksum'][:12]})"
         )
+
+
+def _load_model(path: Path):
+    """(kind, dynamics, info) of a cached model file of either kind."""
+    from mobody.dynamics import gaussian, latent
+
+    try:
+        params, info = latent.load(path)
+        return "latent", latent.make_dynamics(params, info), info
+    except Exception as latent_error:
+        try:
+            dynamics, info = gaussian.load(path)
+            return "gaussian", dynamics, info
+        except Exception:
+            raise MobodyError(f"{path}: not a dynamics model ({latent_error})") from None
+
+
+def _target_holdout(kind, info, path, datasets, task, preset):
+    """(the target rows the model trained on, its held-out target rows): a latent model's target
+    holdout; the target rows of a Gaussian model's pooled holdout."""
+    from mobody.dynamics import gaussian
+    from mobody.dynamics.fitting import usable_rows
+
+    source, target = datasets.get("source"), datasets["target"]
+    if kind == "latent":
+        trained = info.trained_target(target)  # a --target-rows model: its rows only
+        if trained is None:
+            raise MobodyError(f"{path} was trained on other target data than {task}'s {preset} data")
+        return trained, trained.select(np.asarray(info.target_holdout, dtype=np.int64))
+    keys = {gaussian.cache_key(info.config, d, target, info.seed) for d in (source, None)}
+    if path.name.removeprefix("gaussian-").removesuffix(".msgpack") not in keys:
+        raise MobodyError(
+            f"{path} was not trained on {task}'s {preset} data (its name is not this data's cache"
+            " key; give the directory of the run that trained it)"
+        )
+    pooled = np.asarray(info.holdout, dtype=np.int64)
+    rows = usable_rows(target)[pooled[pooled >= info.source_rows] - info.source_rows]
+    if len(rows) == 0:
+        raise MobodyError(f"{path} holds out no target rows (its holdout is pooled with the source)")
+    return target, target.select(rows)
 
 
 @dataclasses.dataclass(frozen=True)

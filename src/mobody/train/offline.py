@@ -15,7 +15,7 @@ import numpy as np
 
 from mobody.chunks import buffers_from
 from mobody.data.dataset import Dataset
-from mobody.dynamics import latent
+from mobody.dynamics import latent, scoring
 from mobody.envs import termination_fn
 from mobody.offline_eval import FQEConfig, fqe_value
 
@@ -76,7 +76,7 @@ def policy_model_mse(act, models: dict, task: str, train) -> dict:
     dynamics = next(m for m in models.values() if isinstance(m, latent.LatentDynamics))
     policy = lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))  # noqa: E731
     key = jax.random.PRNGKey(train.seed + 2_000_000)
-    along = latent.policy_mse(
+    along = scoring.policy_mse(
         dynamics, task, policy, train.model_mse_transitions, train.model_mse_horizon, key,
         seed=train.seed + 2_000_000,
     )  # fmt: skip

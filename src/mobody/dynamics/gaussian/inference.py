@@ -94,3 +94,15 @@ def step(
     """
     details = step_details(dynamics, obs, act, key, penalty=penalty)
     return details.next_obs, details.reward, details.uncertainty
+
+
+def predict(dynamics: GaussianDynamics, obs, act, key, mode: str) -> jax.Array:
+    """Next states (B, obs): `sample`, what `step` returns (an elite's Gaussian sample);
+    `elite_mean`, the mean of the elites' predicted means. For `mobody.dynamics.scoring`'s MSEs."""
+    if mode == "sample":
+        return step(dynamics, obs, act, key, penalty=0.0)[0]
+    if mode == "elite_mean":
+        inputs = standardise(dynamics.scaler, jnp.concatenate([obs, act], axis=-1))
+        mean, _ = dynamics.model.forward(dynamics.params, inputs)
+        return obs + jnp.mean(mean[dynamics.elites, :, :-1], axis=0)
+    raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")

@@ -1,4 +1,5 @@
-"""Using a trained model (spec §5): the jittable `step` and model MSEs (termination is a shared module).
+"""Using a trained model (spec §5): the jittable `step` and `predict` (termination is a shared module;
+the model MSEs are `mobody.dynamics.scoring`).
 
 `step(dynamics, obs, act, key)` for B rows, inference mode (z = mu), the target model by default:
 
@@ -22,18 +23,14 @@ Deliberate deviations from the authors' code (DYN:193-265):
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from mobody.data.dataset import Dataset
 from mobody.dynamics.latent.config import LatentInfo
 from mobody.dynamics.latent.model import LatentModel, Params
-from mobody.errors import MobodyError
 
 
 class LatentDynamics(flax.struct.PyTreeNode):
@@ -196,142 +193,16 @@ def step(
     return result
 
 
-def _predict(dynamics: LatentDynamics, obs, act, key, mode: str) -> jax.Array:
+def predict(dynamics: LatentDynamics, obs, act, key, mode: str) -> jax.Array:
+    """Next states (B, obs): `sample`, what `step` returns (a noisy elite sample, as the authors'
+    eval diagnostics); `elite_mean`, the mean of the elites' predictions. For
+    `mobody.dynamics.scoring`'s MSEs."""
     if mode == "sample":
         return step(dynamics, obs, act, key, penalty=0.0)[0]
     if mode == "elite_mean":
         means = dynamics.model.predict(dynamics.params, obs, act)
         return jnp.mean(means[dynamics.elites], axis=0)
     raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")
-
-
-@functools.partial(jax.jit, static_argnames="mode")
-def _one_step_chunk(dynamics: LatentDynamics, obs, act, next_obs, key, mode: str):
-    return jnp.sum((_predict(dynamics, obs, act, key, mode) - next_obs) ** 2)
-
-
-def one_step_mse(
-    dynamics: LatentDynamics,
-    dataset: Dataset,
-    key: jax.Array,
-    mode: str = "sample",
-    chunk: int = 8192,
-) -> float:
-    """Next-state MSE (mean over rows and dims) on a dataset's rows with a next observation.
-
-    `mode="sample"` scores what `step` returns (a noisy elite sample, as the authors' eval
-    diagnostics); `"elite_mean"` the mean of the elites' predictions.
-    """
-    if mode not in ("sample", "elite_mean"):
-        raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")
-    rows = np.flatnonzero(~dataset.next_observation_missing)
-    total = 0.0
-    for i, start in enumerate(range(0, len(rows), chunk)):
-        part = rows[start : start + chunk]
-        total += float(
-            _one_step_chunk(
-                dynamics,
-                jnp.asarray(dataset.observations[part]),
-                jnp.asarray(dataset.actions[part]),
-                jnp.asarray(dataset.next_observations[part]),
-                jax.random.fold_in(key, i),
-                mode,
-            )
-        )
-    return total / (len(rows) * dataset.obs_dim)
-
-
-def rollout_starts(dataset: Dataset, horizon: int) -> np.ndarray:
-    """Rows i whose next `horizon` transitions i..i+h-1 stay in one episode, all with a next state."""
-    n = len(dataset)
-    if horizon < 1 or n < horizon:
-        return np.zeros(0, dtype=np.int64)
-    bad_next = np.concatenate([[0], np.cumsum(dataset.next_observation_missing)])
-    ends = np.concatenate([[0], np.cumsum(dataset.terminals | dataset.timeouts)])
-    starts = np.arange(n - horizon + 1)
-    no_missing = bad_next[starts + horizon] - bad_next[starts] == 0
-    # an episode end may only be at the window's last row
-    no_end_inside = ends[starts + horizon - 1] - ends[starts] == 0
-    return starts[no_missing & no_end_inside]
-
-
-@functools.partial(jax.jit, static_argnames="mode")
-def _rollout_chunk(dynamics: LatentDynamics, obs0, actions, true_next, key, mode: str):
-    """Open-loop rollout of the dataset's actions; squared error summed over (rows, dims) per step."""
-
-    def body(state, xs):
-        act, target, k = xs
-        nxt = _predict(dynamics, state, act, k, mode)
-        return nxt, jnp.sum((nxt - target) ** 2)
-
-    keys = jax.random.split(key, actions.shape[0])
-    _, errors = jax.lax.scan(body, obs0, (actions, true_next, keys))
-    return errors
-
-
-def rollout_mse(
-    dynamics: LatentDynamics,
-    dataset: Dataset,
-    horizon: int,
-    key: jax.Array,
-    mode: str = "sample",
-    max_starts: int | None = None,
-    chunk: int = 4096,
-) -> dict[str, np.ndarray | float | int]:
-    """Model rollouts along the dataset's own trajectories (its actions, open loop) vs its states.
-
-    From every start whose next `horizon` transitions stay in one episode (or `max_starts` of them
-    at random), the model is stepped with the logged actions; returns `mse` (mean over steps, starts
-    and dims), `per_step` (h,) and `num_starts`. Termination is ignored: the data says where the
-    real episode went. For the paper's Table 3 MSE on held-out target data.
-    """
-    if mode not in ("sample", "elite_mean"):
-        raise ValueError(f"mode must be 'sample' or 'elite_mean', got {mode!r}")
-    starts = rollout_starts(dataset, horizon)
-    if len(starts) == 0:
-        raise MobodyError(
-            f"no {horizon} consecutive transitions lie inside one episode of the data:"
-            " use a shorter --horizon"
-        )
-    key, pick_key = jax.random.split(key)
-    if max_starts is not None and len(starts) > max_starts:
-        picked = np.asarray(jax.random.choice(pick_key, len(starts), (max_starts,), replace=False))
-        starts = np.sort(starts[picked])
-    offsets = np.arange(horizon)
-    per_step = np.zeros(horizon)
-    for i, begin in enumerate(range(0, len(starts), chunk)):
-        part = starts[begin : begin + chunk]
-        window = part[None, :] + offsets[:, None]  # (h, M)
-        errors = _rollout_chunk(
-            dynamics,
-            jnp.asarray(dataset.observations[part]),
-            jnp.asarray(dataset.actions[window]),
-            jnp.asarray(dataset.next_observations[window]),
-            jax.random.fold_in(key, i),
-            mode,
-        )
-        per_step += np.asarray(errors, dtype=np.float64)
-    per_step /= len(starts) * dataset.obs_dim
-    return {"mse": float(per_step.mean()), "per_step": per_step, "num_starts": len(starts)}
-
-
-def policy_mse(
-    dynamics: LatentDynamics, task: str, policy, transitions: int, horizon: int, key: jax.Array, seed: int = 0
-) -> dict:
-    """The model's MSE along the policy's own target-domain trajectories (the paper's Table 3
-    measure): `transitions` rows collected with `policy` (obs -> actions, NumPy) on 10 target
-    envs, then the one-step MSE on them and the `horizon`-step open-loop rollout MSE along them."""
-    from mobody.data.collect import collect
-
-    own = collect(task, "target", policy, transitions, num_envs=min(10, transitions), seed=seed)
-    along = rollout_mse(dynamics, own, horizon, jax.random.fold_in(key, 1))
-    return {
-        "transitions": len(own),
-        "one_step": one_step_mse(dynamics, own, key),
-        "rollout": float(along["mse"]),
-        "horizon": horizon,
-        "rollout_starts": int(along["num_starts"]),
-    }
 
 
 def policy_value(
