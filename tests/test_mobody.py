@@ -234,11 +234,51 @@ def test_mobodys_and_mopos_models_are_scored_on_the_same_new_behaviour_rows(tmp_
     friction = [*argv[:3], "--task", "hopper-friction-0.5", "--preset", "smoke"]
     assert main(friction) == 2  # another task's data: not this model's cache key
     assert "was not trained on hopper-friction-0.5's smoke data" in capsys.readouterr().err
+    # a pooled holdout with no target row: no holdout MSE (null), the rest still scored
+    from mobody.cli.dynamics import _dynamics_datasets, _load_model, _target_holdout
+
+    _, _, info = _load_model(model)
+    source_only = dataclasses.replace(info, holdout=tuple(i for i in info.holdout if i < info.source_rows))
+    datasets = _dynamics_datasets(TASK, "smoke", None)
+    assert _target_holdout("gaussian", source_only, model, datasets, TASK, "smoke")[1] is None
+    # a run directory with another pair than the one it trained on: refused by its checksums
+    assert main(["data", "make", TASK, "--preset", "smoke", "--seed", "1"]) == 0
+    capsys.readouterr()
+    other = ["dynamics", "eval", str(tmp_path / "mopo"), "--preset", "smoke", "--data", "smoke-s1"]
+    assert main(other) == 2
+    assert "the source dataset is not the one the run trained on" in capsys.readouterr().err
+    garbage = tmp_path / "garbage.msgpack"
+    garbage.write_bytes(b"not a model")
+    assert main(["dynamics", "eval", str(garbage), "--task", TASK, "--preset", "smoke"]) == 2
+    error = capsys.readouterr().err
+    assert "not a dynamics model (as a latent model:" in error and "as a gaussian model:" in error
     # the policy that collected the target data, gone: named, not a traceback
     for policy in (tmp_path / "store" / "policies").glob(f"{TASK}-target-*.msgpack"):
         policy.write_bytes(b"other bytes")
     assert main([*argv, "--behaviour-transitions", "50"]) == 2
     assert "which is gone" in capsys.readouterr().err
+
+
+def test_data_without_a_recorded_behaviour_policy_is_refused_in_one_line():
+    from mobody.data.policy_files import collecting_policy
+    from mobody.errors import MobodyError
+
+    data = synthetic(20, 0)
+    with pytest.raises(MobodyError, match="names no behaviour policy of `mobody data make`"):
+        collecting_policy(data, 0)  # imported data: no metadata of a build
+    data.metadata = {
+        "domain": "target",
+        "behavior": {"policy_file": "x.msgpack", "policy_sha256": "0" * 64},
+        "make": {"config": {"target_training": {"sac": "not a config"}}},
+    }
+    with pytest.raises(MobodyError, match="recorded training is damaged"):
+        collecting_policy(data, 0)
+    data.metadata["make"]["config"]["target_training"] = {}
+    with pytest.raises(MobodyError, match="which is gone: neither stored nor shipped"):
+        collecting_policy(data, 0)
+    data.metadata["behavior"]["policy_file"] = "../escape.msgpack"
+    with pytest.raises(MobodyError, match="not a policy file name"):
+        collecting_policy(data, 0)
 
 
 def test_awr_variant_trains_value_and_every_parameter():

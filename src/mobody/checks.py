@@ -166,3 +166,22 @@ class Checked:
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+def from_dict(cls, values: dict):
+    """Rebuild a (nested) frozen config dataclass from `dataclasses.asdict` output (TypeError for
+    a value that is not a mapping where a config is)."""
+    if not isinstance(values, dict):
+        raise TypeError(f"{cls.__name__}: expected a mapping, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for field in dataclasses.fields(cls):
+        if field.name not in values:
+            continue
+        value, hint = values[field.name], hints[field.name]
+        if dataclasses.is_dataclass(hint):
+            value = from_dict(hint, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[field.name] = value
+    return cls(**kwargs)

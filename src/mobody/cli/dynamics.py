@@ -103,8 +103,8 @@ class DynamicsEval:
     """A dynamics model's next-state MSE on target data: MOBODY's latent model or MOPO's Gaussian one."""
 
     model: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="MODEL_OR_RUN")]
-    """A cached model file (`mobody dynamics train`, or a run's `models` in its config.json), or
-    the directory of a run that trained one (MOBODY, MOPO)."""
+    """A cached model file (`mobody dynamics train` prints it; a run's result.json names its
+    models), or the directory of a run that trained one (MOBODY, MOPO)."""
     task: str | None = None
     """Task of the model (read from the run directory when given one)."""
     horizon: int = 5
@@ -154,34 +154,39 @@ class DynamicsEval:
         if datasets is None:
             datasets = _dynamics_datasets(task, self.preset, self.data)
         target, holdout = _target_holdout(kind, info, path, datasets, task, self.preset)
+        behaviour = None
+        if self.behaviour_transitions:  # found (or refused) before any scoring
+            from mobody.data.policy_files import collecting_policy
+
+            behaviour = collecting_policy(datasets["target"], BEHAVIOUR_SEED_OFFSET + self.seed)
         key = jax.random.PRNGKey(self.seed)
+        # a Gaussian model's holdout is pooled with the source: it may hold few target rows, or none
+        held = None if holdout is None else scoring.one_step_mse(dynamics, holdout, key, self.mode)
         result = {
             "model": str(path),
             "kind": kind,
             "task": task,
-            "holdout_rows": len(holdout),
+            "holdout_rows": 0 if holdout is None else len(holdout),
             "mode": self.mode,
-            "one_step_mse_holdout": scoring.one_step_mse(dynamics, holdout, key, self.mode),
+            "one_step_mse_holdout": held,
             "rollout_horizon": self.horizon,
         }
         rollout = scoring.rollout_mse(dynamics, target, self.horizon, jax.random.fold_in(key, 1), self.mode)
         result["rollout_mse"] = float(rollout["mse"])
         result["rollout_starts"] = int(rollout["num_starts"])
+        one_step = "no held-out target rows" if held is None else (
+            f"one-step MSE on {result['holdout_rows']} held-out target rows {held:.4g}")  # fmt: skip
         lines = [
-            f"{task} ({kind} model, {self.mode}): one-step MSE on {len(holdout)} held-out target rows"
-            f" {result['one_step_mse_holdout']:.4g}; {self.horizon}-step rollout MSE along target"
-            f" episodes {result['rollout_mse']:.4g} ({result['rollout_starts']} starts)"
+            f"{task} ({kind} model, {self.mode}): {one_step}; {self.horizon}-step rollout MSE along"
+            f" target episodes {result['rollout_mse']:.4g} ({result['rollout_starts']} starts)"
         ]
         if self.policy_transitions:
             along = self._along(dynamics, task, self._run_policy(datasets), self.policy_transitions,
                                 jax.random.fold_in(key, 2), self.seed + 7)  # fmt: skip
             result |= {f"policy_{k}": v for k, v in along.items()}
             lines.append(self._line("the run's policy", along))
-        if self.behaviour_transitions:
-            from mobody.data.policy_files import collecting_policy
-
-            seed = BEHAVIOUR_SEED_OFFSET + self.seed
-            policy, policy_file = collecting_policy(datasets["target"], seed)
+        if behaviour is not None:
+            (policy, policy_file), seed = behaviour, BEHAVIOUR_SEED_OFFSET + self.seed
             transitions, along_key = self.behaviour_transitions, jax.random.fold_in(key, 3)
             along = self._along(dynamics, task, policy, transitions, along_key, seed)
             result |= {f"behaviour_{k}": v for k, v in along.items()} | {"behaviour_policy": policy_file.name}
@@ -204,19 +209,16 @@ class DynamicsEval:
             return path, task, None
         from mobody.algos.registry import ALGORITHMS
         from mobody.dynamics import gaussian, latent
-        from mobody.train import TrainConfig, from_dict, read_run_config, run_datasets
+        from mobody.train import read_run_config, saved_run
 
-        saved = read_run_config(self.model)
-        algo = ALGORITHMS.get(saved["algo"])
-        task = saved["task"]
-        config = None if algo is None else from_dict(algo.Config, saved["algo_config"])
-        found = [] if algo is None else list(algo.artifacts(config).values())
+        task = read_run_config(self.model)["task"]
+        # the rows the run trained on (and its model with them: `--target-rows` cuts the target),
+        # checked against the run's checksums
+        saved, config, _, datasets = saved_run(path, _dynamics_datasets(task, self.preset, self.data))
+        found = list(ALGORITHMS[saved["algo"]].artifacts(config).values())
         found = [a for a in found if isinstance(a, latent.LatentArtifact | gaussian.GaussianArtifact)]
         if not found:
             raise MobodyError(f"{self.model}: a {saved['algo']} run has no dynamics model")
-        # the rows the run trained on (and its model with them): `--target-rows` cuts the target
-        train = from_dict(TrainConfig, saved["train"])
-        datasets = run_datasets(_dynamics_datasets(task, self.preset, self.data), train)
         path = found[0].cache_path(datasets)
         if not path.exists():
             raise MobodyError(f"{path}: the run's dynamics model is not in this store")
@@ -258,20 +260,20 @@ def _load_model(path: Path):
     """(kind, dynamics, info) of a cached model file of either kind."""
     from mobody.dynamics import gaussian, latent
 
-    try:
-        params, info = latent.load(path)
-        return "latent", latent.make_dynamics(params, info), info
-    except Exception as latent_error:
+    errors = []
+    for kind, load in (("latent", latent.load), ("gaussian", gaussian.load)):
         try:
-            dynamics, info = gaussian.load(path)
-            return "gaussian", dynamics, info
-        except Exception:
-            raise MobodyError(f"{path}: not a dynamics model ({latent_error})") from None
+            loaded, info = load(path)
+        except Exception as error:  # a file of the other kind, or not a model at all
+            errors.append(f"as a {kind} model: {error}")
+            continue
+        return kind, (latent.make_dynamics(loaded, info) if kind == "latent" else loaded), info
+    raise MobodyError(f"{path}: not a dynamics model ({'; '.join(errors)})")
 
 
 def _target_holdout(kind, info, path, datasets, task, preset):
     """(the target rows the model trained on, its held-out target rows): a latent model's target
-    holdout; the target rows of a Gaussian model's pooled holdout."""
+    holdout; the target rows of a Gaussian model's pooled holdout (None if it holds none)."""
     from mobody.dynamics import gaussian
     from mobody.dynamics.fitting import usable_rows
 
@@ -289,9 +291,7 @@ def _target_holdout(kind, info, path, datasets, task, preset):
         )
     pooled = np.asarray(info.holdout, dtype=np.int64)
     rows = usable_rows(target)[pooled[pooled >= info.source_rows] - info.source_rows]
-    if len(rows) == 0:
-        raise MobodyError(f"{path} holds out no target rows (its holdout is pooled with the source)")
-    return target, target.select(rows)
+    return target, (target.select(rows) if len(rows) else None)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,6 +17,7 @@ import flax.serialization
 import jax
 
 from mobody import sac
+from mobody.checks import from_dict
 from mobody.data import store
 from mobody.errors import MobodyError
 
@@ -80,35 +81,31 @@ def collecting_policy(dataset, seed: int):
     The file is the one the data's metadata names, in the store or shipped with mobody, and only
     if its sha256 is the one the metadata recorded (the policy that really collected the rows).
     MobodyError for data that names no such policy (imported data) or whose policy is gone."""
-    import dataclasses
-
-    from mobody.data.behavior import sampling_policy
+    from mobody.data.behavior import BehaviorConfig, sampling_policy
 
     metadata = dataset.metadata
-    behavior = metadata.get("behavior") or {}
-    name, digest = behavior.get("policy_file"), behavior.get("policy_sha256")
-    make = (metadata.get("make") or {}).get("config") or {}
-    domain = metadata.get("domain", "target")
-    training = make.get(f"{domain}_training") if isinstance(make, dict) else None
     label = metadata.get("dataset_name", "the dataset")
+    behavior, make = metadata.get("behavior"), metadata.get("make")
+    config = make.get("config") if isinstance(make, dict) else None
+    domain = metadata.get("domain", "target")
+    training = config.get(f"{domain}_training") if isinstance(config, dict) else None
+    name = behavior.get("policy_file") if isinstance(behavior, dict) else None
+    digest = behavior.get("policy_sha256") if isinstance(behavior, dict) else None
     if not (isinstance(name, str) and isinstance(digest, str) and isinstance(training, dict)):
         raise MobodyError(
             f"{label} names no behaviour policy of `mobody data make` (imported data?):"
             " its collecting policy cannot be run"
         )
-    fields = {f.name for f in dataclasses.fields(sac.Config)}
-    sac_values = {k: tuple(v) if isinstance(v, list) else v for k, v in (training.get("sac") or {}).items()}
-    agent = sac.SAC(
-        sac.Config(**{k: v for k, v in sac_values.items() if k in fields}), dataset.obs_dim, dataset.act_dim
-    )
-    candidates = [store.data_dir() / "policies" / name, SHIPPED_POLICIES / name]
-    found = [p for p in candidates if p.is_file()]
+    try:
+        sac_config = from_dict(BehaviorConfig, training).sac
+    except (TypeError, ValueError, AttributeError, MobodyError) as error:
+        raise MobodyError(f"{label}: its behaviour policy's recorded training is damaged ({error})") from None
+    stored = store.policy_file(name)
+    found = [p for p in (stored, shipped_policy(stored)) if p is not None and p.is_file()]
     for path in found:
         if hashlib.sha256(path.read_bytes()).hexdigest() == digest:
+            agent = sac.SAC(sac_config, dataset.obs_dim, dataset.act_dim)
             state, _ = load_policy(agent, path)
             return sampling_policy(agent, state.actor_params, jax.random.PRNGKey(seed)), path
-    where = ", ".join(str(p) for p in found) or "neither in the store nor shipped"
-    raise MobodyError(
-        f"{label} was collected by {name} (sha256 {digest[:12]}…), which is gone: {where}"
-        + (" (other bytes)" if found else "")
-    )
+    where = ", ".join(str(p) for p in found) + " (other bytes)" if found else "neither stored nor shipped"
+    raise MobodyError(f"{label} was collected by {name} (sha256 {digest[:12]}…), which is gone: {where}")

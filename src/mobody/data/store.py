@@ -67,7 +67,14 @@ def pair_name(target_path: str | os.PathLike) -> str:
 def policy_path(task: str, robot: str, domain: str, name: str) -> Path:
     check_name(name)
     owner = robot if domain == "source" else task
-    return data_dir() / "policies" / f"{owner}-{domain}-{name}.msgpack"
+    return policy_file(f"{owner}-{domain}-{name}.msgpack")
+
+
+def policy_file(file_name: str) -> Path:
+    """Store path of the behaviour-policy file `file_name` (what a dataset's metadata records)."""
+    if Path(file_name).name != file_name or file_name in ("", ".", ".."):
+        raise MobodyError(f"{file_name!r} is not a policy file name")
+    return data_dir() / "policies" / file_name
 
 
 @contextlib.contextmanager

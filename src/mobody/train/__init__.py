@@ -17,6 +17,7 @@ Modules, each with one job:
 - `group`: `SeedGroup`, runs that differ in their seed as one vmapped program.
 """
 
+from mobody.checks import from_dict  # its home is mobody.checks (layer 0); here for the run engine's users
 from mobody.chunks import (
     BUFFER_FIELDS,
     all_finite,
@@ -27,7 +28,7 @@ from mobody.chunks import (
     periodic_in_blocks,
     windows_at,
 )
-from mobody.train.config import PRESETS, Preset, TrainConfig, from_dict, given_over, to_jsonable
+from mobody.train.config import PRESETS, Preset, TrainConfig, given_over, to_jsonable
 from mobody.train.datasets import describe_datasets, has_latent_model, run_datasets
 from mobody.train.group import SeedGroup
 from mobody.train.loggers import check_logger
@@ -39,6 +40,7 @@ from mobody.train.rundir import (
     fresh_run_dir,
     read_metrics,
     read_run_config,
+    saved_run,
 )
 
 __all__ = [
@@ -68,6 +70,7 @@ __all__ = [
     "read_metrics",
     "read_run_config",
     "run_datasets",
+    "saved_run",
     "to_jsonable",
     "windows_at",
 ]

@@ -112,19 +112,3 @@ PRESETS: dict[str, Preset] = {
 
 def to_jsonable(config) -> dict:
     return dataclasses.asdict(config)
-
-
-def from_dict(cls, values: dict):
-    """Rebuild a (nested) frozen config dataclass from `dataclasses.asdict` output."""
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for field in dataclasses.fields(cls):
-        if field.name not in values:
-            continue
-        value, hint = values[field.name], hints[field.name]
-        if dataclasses.is_dataclass(hint):
-            value = from_dict(hint, value)
-        elif isinstance(value, list):
-            value = tuple(value)
-        kwargs[field.name] = value
-    return cls(**kwargs)

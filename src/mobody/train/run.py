@@ -35,7 +35,7 @@ from mobody.evaluate import VectorRollout
 from mobody.locks import exclusive_lock, open_append
 from mobody.offline_eval import FQEConfig
 from mobody.train.checkpoints import check_resumable, restore_newest, save, saved_timings
-from mobody.train.config import TrainConfig, from_dict, to_jsonable
+from mobody.train.config import TrainConfig, to_jsonable
 from mobody.train.datasets import check_batches, describe_datasets, has_latent_model, run_datasets
 from mobody.train.loggers import external_logger
 from mobody.train.memory import check_fits
@@ -48,6 +48,7 @@ from mobody.train.rundir import (
     git_revision,
     read_metrics,
     read_run_config,
+    saved_run,
 )
 from mobody.versions import machine, package_versions
 
@@ -179,18 +180,7 @@ class Run:
 
     @classmethod
     def resume(cls, run_dir: Path, datasets: dict[str, Dataset], artifact_progress=None) -> Run:
-        saved = read_run_config(run_dir)
-        config_path = Path(run_dir) / "config.json"
-        algo = ALGORITHMS[saved["algo"]]
-        try:
-            algo_config = from_dict(algo.Config, saved["algo_config"])
-            train_config = from_dict(TrainConfig, saved["train"])
-        except (TypeError, ValueError, AttributeError, MobodyError) as error:
-            raise MobodyError(f"{config_path}: damaged configs ({error})") from None
-        datasets = run_datasets(datasets, train_config)
-        for name, dataset in datasets.items():
-            if dataset.checksum() != saved["data"].get(name, {}).get("checksum"):
-                raise MobodyError(f"{run_dir}: the {name} dataset changed since the run started (checksum)")
+        saved, algo_config, train_config, datasets = saved_run(run_dir, datasets)
         run = cls(
             run_dir,
             saved["algo"],

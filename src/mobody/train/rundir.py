@@ -12,12 +12,17 @@ import subprocess
 import sys
 import tempfile
 import threading
+import typing
 from pathlib import Path
 
 from mobody.algos.registry import ALGORITHMS
+from mobody.checks import from_dict
+from mobody.data.dataset import Dataset
 from mobody.data.store import read_json_object
 from mobody.errors import MobodyError
 from mobody.locks import check_lock, exclusive_lock
+from mobody.train.config import TrainConfig
+from mobody.train.datasets import run_datasets
 from mobody.train.owned import remove_owned, survey
 
 log = logging.getLogger(__name__)
@@ -159,3 +164,24 @@ def fresh_run_dir(path: Path, overwrite: bool) -> Path:
             remove_owned(path, keep=(RUN_LOCK,))  # only what a run wrote, checked at every depth
     path.mkdir(parents=True, exist_ok=True)  # `check_run_dir` probed that it can be made
     return path
+
+
+def saved_run(run_dir: Path, datasets: dict[str, Dataset]) -> tuple[dict, typing.Any, TrainConfig, dict]:
+    """A run directory's (config.json, algorithm config, TrainConfig, the datasets it trained on:
+    `datasets` cut as it cut them), checked: one-line MobodyErrors for damaged configs and for
+    datasets other than the run's (their checksums)."""
+    saved = read_run_config(run_dir)
+    config_path = Path(run_dir) / "config.json"
+    try:
+        algo_config = from_dict(ALGORITHMS[saved["algo"]].Config, saved["algo_config"])
+        train_config = from_dict(TrainConfig, saved["train"])
+    except (TypeError, ValueError, AttributeError, MobodyError) as error:
+        raise MobodyError(f"{config_path}: damaged configs ({error})") from None
+    datasets = run_datasets(datasets, train_config)
+    for name, dataset in datasets.items():
+        if dataset.checksum() != saved["data"].get(name, {}).get("checksum"):
+            raise MobodyError(
+                f"{run_dir}: the {name} dataset is not the one the run trained on (checksum): it"
+                " changed since, or it is another pair (--data, --preset)"
+            )
+    return saved, algo_config, train_config, datasets
