@@ -177,29 +177,11 @@ def test_dynamics_cli_train_then_eval(tmp_path, monkeypatch, capsys):
     assert "shorter --horizon" in capsys.readouterr().err
 
 
-def test_dynamics_eval_along_the_trajectories_of_a_runs_own_policy(tmp_path, monkeypatch, capsys):
-    from mobody.cli import main
-
-    monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
-    run_dir = tmp_path / "run"
-    argv = ["train", "--algo", "mobody", "--task", TASK, "--preset", "smoke", "--out", str(run_dir)]
-    assert main(argv) == 0
-    capsys.readouterr()
-    argv = ["dynamics", "eval", str(run_dir), "--preset", "smoke", "--horizon", "3"]
-    assert main(argv + ["--policy-transitions", "300", "--json"]) == 0
-    result = json.loads(capsys.readouterr().out.strip())
-    assert result["policy_transitions"] == 300 and result["policy_rollout_starts"] > 0
-    assert result["policy_one_step_mse"] > 0 and result["policy_rollout_mse"] > 0
-    assert result["policy_one_step_mse"] != result["one_step_mse_holdout"]  # other transitions
-    (model,) = (tmp_path / "store" / "dynamics").glob("*.msgpack")
-    assert main(["dynamics", "eval", str(model), "--task", TASK, "--policy-transitions", "10"]) == 2
-    assert "needs a run directory" in capsys.readouterr().err
-
-
 def test_mobodys_and_mopos_models_are_scored_on_the_same_new_behaviour_rows(tmp_path, monkeypatch, capsys):
     """`--behaviour-transitions`: new target transitions of the policy that collected the target
     data, the same rows for every model at one seed, whichever its kind (a MOPO run's Gaussian
-    model by its run directory or its file); data without such a policy is refused clearly."""
+    model by its run directory or its file); `--policy-transitions`: along the run's own policy;
+    data without such a policy, or other data than the run's, is refused clearly."""
     from mobody.cli import main
 
     monkeypatch.setenv("MOBODY_DATA", str(tmp_path / "store"))
@@ -213,6 +195,17 @@ def test_mobodys_and_mopos_models_are_scored_on_the_same_new_behaviour_rows(tmp_
         assert main([*argv, "--behaviour-transitions", "200", "--json"]) == 0
         results[name] = json.loads(capsys.readouterr().out.strip())
     latent_result, gaussian_result = results["mobody"], results["mopo"]
+    # along the run's own policy (the paper's Table 3 measure): other rows again
+    argv = ["dynamics", "eval", str(tmp_path / "mobody"), "--preset", "smoke", "--horizon", "3"]
+    assert main([*argv, "--policy-transitions", "300", "--json"]) == 0
+    own = json.loads(capsys.readouterr().out.strip())
+    assert own["policy_transitions"] == 300 and own["policy_rollout_starts"] > 0
+    assert own["policy_one_step_mse"] > 0 and own["policy_rollout_mse"] > 0
+    assert own["policy_one_step_mse"] != own["one_step_mse_holdout"]
+    assert own["policy_transitions_checksum"] != latent_result["behaviour_transitions_checksum"]
+    (latent_model,) = (tmp_path / "store" / "dynamics").glob("[0-9a-f]*.msgpack")
+    assert main(["dynamics", "eval", str(latent_model), "--task", TASK, "--policy-transitions", "10"]) == 2
+    assert "needs a run directory" in capsys.readouterr().err
     assert (latent_result["kind"], gaussian_result["kind"]) == ("latent", "gaussian")
     assert latent_result["behaviour_transitions"] == gaussian_result["behaviour_transitions"] == 200
     checksum = latent_result["behaviour_transitions_checksum"]
@@ -231,22 +224,23 @@ def test_mobodys_and_mopos_models_are_scored_on_the_same_new_behaviour_rows(tmp_
     assert main([*argv, "--mode", "elite_mean", "--json"]) == 0  # the elites' mean, no sampling
     mean = json.loads(capsys.readouterr().out.strip())
     assert mean["mode"] == "elite_mean" and mean["one_step_mse_holdout"] != by_file["one_step_mse_holdout"]
-    friction = [*argv[:3], "--task", "hopper-friction-0.5", "--preset", "smoke"]
-    assert main(friction) == 2  # another task's data: not this model's cache key
-    assert "was not trained on hopper-friction-0.5's smoke data" in capsys.readouterr().err
-    # a pooled holdout with no target row: no holdout MSE (null), the rest still scored
     from mobody.cli.dynamics import _dynamics_datasets, _load_model, _target_holdout
+    from mobody.errors import MobodyError
+    from mobody.train import saved_run
 
     _, _, info = _load_model(model)
-    source_only = dataclasses.replace(info, holdout=tuple(i for i in info.holdout if i < info.source_rows))
     datasets = _dynamics_datasets(TASK, "smoke", None)
+    source = datasets["source"]
+    other = dict(datasets, source=dataclasses.replace(source, rewards=source.rewards + 1))
+    # a model file and other data (another task's, say): not this model's cache key
+    with pytest.raises(MobodyError, match=f"was not trained on {TASK}'s smoke data"):
+        _target_holdout("gaussian", info, model, other, TASK, "smoke")
+    # a run directory with other data than it trained on: refused by its checksums
+    with pytest.raises(MobodyError, match="the source dataset is not the one the run trained on"):
+        saved_run(tmp_path / "mopo", other)
+    # a pooled holdout with no target row: no holdout MSE (null), the rest still scored
+    source_only = dataclasses.replace(info, holdout=tuple(i for i in info.holdout if i < info.source_rows))
     assert _target_holdout("gaussian", source_only, model, datasets, TASK, "smoke")[1] is None
-    # a run directory with another pair than the one it trained on: refused by its checksums
-    assert main(["data", "make", TASK, "--preset", "smoke", "--seed", "1"]) == 0
-    capsys.readouterr()
-    other = ["dynamics", "eval", str(tmp_path / "mopo"), "--preset", "smoke", "--data", "smoke-s1"]
-    assert main(other) == 2
-    assert "the source dataset is not the one the run trained on" in capsys.readouterr().err
     garbage = tmp_path / "garbage.msgpack"
     garbage.write_bytes(b"not a model")
     assert main(["dynamics", "eval", str(garbage), "--task", TASK, "--preset", "smoke"]) == 2
