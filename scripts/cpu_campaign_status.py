@@ -53,6 +53,10 @@ def _model_progress(partial: Path) -> str:
         text += f", best holdout MSE {sum(elites) / len(elites):.4g} (elites' mean)"
     if isinstance(stopping.get("since_update"), int):
         text += f", {stopping['since_update']} epoch(s) without a 1% gain (5 end it)"
+    seconds, epochs = info.get("train_seconds"), stopping.get("epochs", len(history))
+    if isinstance(seconds, int | float) and isinstance(epochs, int) and epochs > 0:
+        # wall time while the machine was shared: a planning figure, not a speed
+        text += f"; {seconds / 3600:.1f} h of training so far, {seconds / epochs:.0f} s an epoch"
     return text
 
 
