@@ -13,8 +13,9 @@
 # cells and resumes interrupted ones), claimed while it runs: a second copy of this loop (one per
 # core) takes the next block nobody holds, and at the end waits for and runs (skipped if
 # finished: its .done file) each block another copy held, so a finished loop means a finished
-# campaign. After each block its cells are merged (`mobody bench merge`) into CAMPAIGN_OUT/all and
-# the report rewritten. A block with a failed cell does not stop the loop: the other blocks run,
+# campaign. After each block its dynamics models are scored on the same new target rows (`mobody
+# bench models`), its cells and scores merged (`mobody bench merge`) into CAMPAIGN_OUT/all and the
+# report rewritten. A block with a failed cell does not stop the loop: the other blocks run,
 # and the loop ends with exit 1 naming it (run the loop again to retry it); killing the loop or
 # its `bench run` driver, a refused command or a failed merge stops the loop where it is.
 # Settings: CAMPAIGN_OUT (default campaign-results), MOBODY_DATA (the store), CAMPAIGN_NICE
@@ -127,6 +128,10 @@ block() {
     # shellcheck disable=SC2086  # a run's options are words
     grid_run $run "${common[@]}" || failed=1
   done
+  # its dynamics models on the same new target rows (the report's comparable model errors), while
+  # they are in this machine's store; a diagnostic, so its failure does not stop the campaign
+  nice -n "$NICE" mobody bench models "$dir" \
+    || echo "=== block $task seed $seed: scoring its dynamics models failed (above); \`mobody bench models $dir\` retries"
   must merging finish_block "$dir"
   if ((failed)); then
     echo "=== block $task seed $seed: bench run exited 1, a cell or the driver failed (above);" \

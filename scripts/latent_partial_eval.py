@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mobody.cli.dynamics import BEHAVIOUR_SEED_OFFSET
 from mobody.data.pairs import training_pair
 from mobody.data.policy_files import collecting_policy
 from mobody.dynamics import latent, scoring
@@ -65,7 +64,7 @@ def main(argv: list[str]) -> int:
             "epochs": len(record.get("val_history", [])),
             "elites_best_holdout_mse": float(best[elites].mean()),
         }
-        seed = BEHAVIOUR_SEED_OFFSET + args.seed
+        seed = scoring.BEHAVIOUR_SEED_OFFSET + args.seed
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 3)
         for mode in scoring.MODES:
             policy, _ = collecting_policy(target, seed)  # a fresh policy: the same noise, the same rows

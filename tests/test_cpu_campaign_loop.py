@@ -61,6 +61,10 @@ STAND_IN = textwrap.dedent(
         busy.unlink()
         if failing and "mopo" in value("--algos"):
             sys.exit(1)
+    elif args[:2] == ["bench", "models"]:  # the block's models scored (FAIL_MODELS: it fails)
+        if os.environ.get("FAIL_MODELS"):
+            sys.exit(1)
+        (Path(args[2]) / "model-scores.json").write_text("{}")
     elif args[:2] == ["bench", "merge"]:
         if os.environ.get("FAIL_MERGE"):
             sys.exit(1)
@@ -104,6 +108,7 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     assert len(ran) == len(set(ran)) == 54  # every cell once
     for block in BLOCKS:  # (a block's directory may also hold the kept cells merged into it)
         assert len(list((root / "out" / "blocks" / block / "records").glob(f"*-{block}.json"))) == 6
+        assert (root / "out" / "blocks" / block / "model-scores.json").is_file()  # its models scored
     for summary in (root / "out" / "all", root / "keep"):
         assert len(list((summary / "records").glob("*.json"))) == 54
     # a copy skipped a block the other held, then waited for it and found it finished: its
@@ -202,3 +207,15 @@ def test_a_failed_merge_stops_the_loop_and_writes_no_done(stand_in):
     assert not list((root / "out" / "blocks").glob("*.done"))
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
     assert runs == ["bench run hopper-friction-0.1-s0"] * 2  # no block after it
+
+
+def test_a_failed_scoring_of_the_models_is_reported_and_the_campaign_goes_on(stand_in):
+    """The models' scores are a diagnostic: when `bench models` fails, the loop says so and goes
+    on; every block still finishes, is merged and gets its .done."""
+    root, env = stand_in
+    loop = _start(env | {"FAIL_MODELS": "1"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 0, output
+    assert "=== block hopper-friction-0.1 seed 0: scoring its dynamics models failed (above)" in output
+    assert len(list((root / "out" / "blocks").glob("*.done"))) == 9
+    assert len(list((root / "keep" / "records").glob("*.json"))) == 54

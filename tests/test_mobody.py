@@ -224,11 +224,12 @@ def test_mobodys_and_mopos_models_are_scored_on_the_same_new_behaviour_rows(tmp_
     assert main([*argv, "--mode", "elite_mean", "--json"]) == 0  # the elites' mean, no sampling
     mean = json.loads(capsys.readouterr().out.strip())
     assert mean["mode"] == "elite_mean" and mean["one_step_mse_holdout"] != by_file["one_step_mse_holdout"]
-    from mobody.cli.dynamics import _dynamics_datasets, _load_model, _target_holdout
+    from mobody.cli.dynamics import _dynamics_datasets, _target_holdout
+    from mobody.dynamics.scoring import load_model
     from mobody.errors import MobodyError
     from mobody.train import saved_run
 
-    _, _, info = _load_model(model)
+    _, _, info = load_model(model)
     datasets = _dynamics_datasets(TASK, "smoke", None)
     source = datasets["source"]
     other = dict(datasets, source=dataclasses.replace(source, rewards=source.rewards + 1))

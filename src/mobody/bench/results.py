@@ -26,7 +26,9 @@ from mobody.errors import MobodyError
 GRID_FORMAT = 1
 
 
-RESULTS_ENTRIES = re.compile(r"grid\.json|\.lock|runs|logs|records|report|\.grid\.json\.[^/]*\.tmp")
+RESULTS_ENTRIES = re.compile(
+    r"grid\.json|\.lock|runs|logs|records|report|model-scores\.json|\.(grid|model-scores)\.json\.[^/]*\.tmp"
+)
 """The names a grid writes at the top of its results directory."""
 
 
@@ -217,7 +219,8 @@ def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[i
     """Copy the finished cells (grid.json and records/) of the results directory `source` into
     `into`, a new or empty directory or one of the same grid: a grid run on another machine comes
     home, or a grid's results outlive the machine they ran on, and `bench run --out INTO` then
-    skips those cells. Everything is checked before anything is written: both directories, the
+    skips those cells. The models' scores (`model-scores.json`) come too, for models `into` has
+    not scored. Everything is checked before anything is written: both directories, the
     grid options (the same, or none yet in `into`), every record (a damaged one is refused by
     name) and every cell `into` has finished already (the same record, or refused). Run
     directories, logs and reports stay where they are. Returns (records copied, already there)."""
@@ -258,7 +261,11 @@ def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[i
             )
         return [name for name, path in there.items() if not path.exists()]
 
+    from mobody.bench.model_scores import merged_scores, read_scores, write_scores
+
+    scores = read_scores(source.root)  # the models' scores travel with the records
     fresh = fresh_records()  # before anything is written
+    read_scores(into.root)
     with into.lock():  # no driver writes `into` meanwhile
         fresh = fresh_records()  # again: one may have started since
         if not (into.root / "grid.json").exists():
@@ -266,4 +273,7 @@ def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[i
                 tmp.write_text(json.dumps(options, indent=1))
         for name in fresh:  # what was checked, in the form `write_record` writes
             into.write_record(incoming[name])
+        theirs = read_scores(into.root)
+        if set(scores["models"]) - set(theirs["models"]):
+            write_scores(into.root, merged_scores(theirs, scores))
     return len(fresh), len(incoming) - len(fresh)

@@ -248,6 +248,39 @@ class BenchMerge:
 
 
 @dataclasses.dataclass(frozen=True)
+class BenchModels:
+    """Score every dynamics model a results directory's runs trained on, on the same new target rows.
+
+    Per task, new target-domain transitions of the policy that collected its target data (no
+    model trained on them); each model in this store that is not yet scored at these settings gets
+    its next-state MSE one step ahead and along open-loop rollouts (sampled, and the elites' mean)
+    in DIR/model-scores.json, which `bench report` shows beside the model table and `bench merge`
+    carries. So MOBODY's latent models and MOPO's Gaussian ones compare, which their holdout MSEs
+    do not."""
+
+    results: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="DIR")]
+    """Results directory of a `mobody bench run`."""
+    transitions: int = 5000
+    """New target transitions per task."""
+    seed: int = 0
+    """Seed of the new episodes (and of the models' sampling noise)."""
+    horizon: int = 5
+    """Rollout length of the rollout MSE."""
+
+    def run(self) -> int:
+        from mobody.bench.model_scores import SCORES_FILE, score_models
+        from mobody.checks import check_seed
+
+        check_seed(self.seed)
+        report = lambda line: console.print(line, highlight=False, soft_wrap=True)  # noqa: E731
+        scores, fresh = score_models(self.results, self.transitions, self.seed, self.horizon, report)
+        kept = len(scores["models"]) - fresh
+        line = f"{self.results}/{SCORES_FILE}: {fresh} models scored now, {kept} before"
+        console.print(line, highlight=False)
+        return 0
+
+
+@dataclasses.dataclass(frozen=True)
 class Bench:
     """Benchmarks: grids of runs and their report, throughput, cost."""
 
@@ -255,6 +288,7 @@ class Bench:
         subcommand(BenchRun, "run"),
         subcommand(BenchReport, "report"),
         subcommand(BenchMerge, "merge"),
+        subcommand(BenchModels, "models"),
         subcommand(BenchSpeed, "speed"),
         subcommand(BenchDynamics, "dynamics"),
         subcommand(BenchCost, "cost"),

@@ -93,11 +93,6 @@ class DynamicsTrain:
         return 0
 
 
-BEHAVIOUR_SEED_OFFSET = 1_000_000
-"""Added to `--seed` for the behaviour policy's new episodes, away from the seeds that collected
-the data (so the rows are new)."""
-
-
 @dataclasses.dataclass(frozen=True)
 class DynamicsEval:
     """A dynamics model's next-state MSE on target data: MOBODY's latent model or MOPO's Gaussian one."""
@@ -142,7 +137,7 @@ class DynamicsEval:
         if self.policy_transitions and not Path(self.model).is_dir():
             raise MobodyError("--policy-transitions needs a run directory (its policy collects them)")
         path, task, datasets = self._model_file()
-        kind, dynamics, info = _load_model(path)
+        kind, dynamics, info = scoring.load_model(path)
         from mobody import envs
 
         robot = envs.get_task(task).robot_spec
@@ -158,7 +153,7 @@ class DynamicsEval:
         if self.behaviour_transitions:  # found (or refused) before any scoring
             from mobody.data.policy_files import collecting_policy
 
-            behaviour = collecting_policy(datasets["target"], BEHAVIOUR_SEED_OFFSET + self.seed)
+            behaviour = collecting_policy(datasets["target"], scoring.BEHAVIOUR_SEED_OFFSET + self.seed)
         key = jax.random.PRNGKey(self.seed)
         # a Gaussian model's holdout is pooled with the source: it may hold few target rows, or none
         held = None if holdout is None else scoring.one_step_mse(dynamics, holdout, key, self.mode)
@@ -186,7 +181,7 @@ class DynamicsEval:
             result |= {f"policy_{k}": v for k, v in along.items()}
             lines.append(self._line("the run's policy", along))
         if behaviour is not None:
-            (policy, policy_file), seed = behaviour, BEHAVIOUR_SEED_OFFSET + self.seed
+            (policy, policy_file), seed = behaviour, scoring.BEHAVIOUR_SEED_OFFSET + self.seed
             transitions, along_key = self.behaviour_transitions, jax.random.fold_in(key, 3)
             along = self._along(dynamics, task, policy, transitions, along_key, seed)
             result |= {f"behaviour_{k}": v for k, v in along.items()} | {"behaviour_policy": policy_file.name}
@@ -254,21 +249,6 @@ class DynamicsEval:
             f" {along['one_step_mse']:.4g}; {self.horizon}-step rollout MSE {along['rollout_mse']:.4g}"
             f" ({along['rollout_starts']} starts; rows {along['transitions_checksum'][:12]})"
         )
-
-
-def _load_model(path: Path):
-    """(kind, dynamics, info) of a cached model file of either kind."""
-    from mobody.dynamics import gaussian, latent
-
-    errors = []
-    for kind, load in (("latent", latent.load), ("gaussian", gaussian.load)):
-        try:
-            loaded, info = load(path)
-        except Exception as error:  # a file of the other kind, or not a model at all
-            errors.append(f"as a {kind} model: {error}")
-            continue
-        return kind, (latent.make_dynamics(loaded, info) if kind == "latent" else loaded), info
-    raise MobodyError(f"{path}: not a dynamics model ({'; '.join(errors)})")
 
 
 def _target_holdout(kind, info, path, datasets, task, preset):

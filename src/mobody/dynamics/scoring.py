@@ -16,13 +16,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from mobody.data.dataset import Dataset
+from mobody.dynamics.gaussian import cache as gaussian_files
 from mobody.dynamics.gaussian import inference as gaussian
+from mobody.dynamics.latent import cache as latent_files
 from mobody.dynamics.latent import inference as latent
 from mobody.errors import MobodyError
 
 Dynamics = latent.LatentDynamics | gaussian.GaussianDynamics
 
 MODES = ("sample", "elite_mean")
+
+BEHAVIOUR_SEED_OFFSET = 1_000_000
+"""Added to a seed for new episodes of the policy that collected a task's target data, away from
+the seeds that collected the data (so the rows are new): `mobody dynamics eval
+--behaviour-transitions` and `mobody bench models`."""
 
 
 def _check_mode(mode: str) -> None:
@@ -148,6 +155,30 @@ def rollout_mse(
     return {"mse": float(per_step.mean()), "per_step": per_step, "num_starts": len(starts)}
 
 
+def dataset_scores(
+    dynamics: Dynamics, dataset: Dataset, horizon: int, key: jax.Array, mode: str = "sample"
+) -> dict:
+    """The one-step MSE on a dataset's rows and the `horizon`-step open-loop rollout MSE along
+    them (`key` as `policy_mse` uses it)."""
+    along = rollout_mse(dynamics, dataset, horizon, jax.random.fold_in(key, 1), mode)
+    return {
+        "transitions": len(dataset),
+        "transitions_checksum": dataset.checksum(),
+        "one_step": one_step_mse(dynamics, dataset, key, mode),
+        "rollout": float(along["mse"]),
+        "horizon": horizon,
+        "rollout_starts": int(along["num_starts"]),
+    }
+
+
+def new_transitions(task: str, policy, transitions: int, seed: int) -> Dataset:
+    """`transitions` new target-domain rows of `policy` (obs -> actions, NumPy) on 10 envs from
+    `seed`: the rows depend only on the task, the policy and the seed."""
+    from mobody.data.collect import collect
+
+    return collect(task, "target", policy, transitions, num_envs=min(10, transitions), seed=seed)
+
+
 def policy_mse(
     dynamics: Dynamics,
     task: str,
@@ -158,20 +189,21 @@ def policy_mse(
     seed: int = 0,
     mode: str = "sample",
 ) -> dict:
-    """The model's MSE along new target-domain transitions of `policy` (obs -> actions, NumPy):
-    `transitions` rows collected on 10 target envs from `seed`, then the one-step MSE on them and
-    the `horizon`-step open-loop rollout MSE along them. With a run's own policy it is the paper's
-    Table 3 measure. The rows depend only on the task, policy and seed (their checksum is
-    returned), so models scored with the same three are scored on the same rows."""
-    from mobody.data.collect import collect
+    """The model's MSE along new target-domain transitions of `policy` (`new_transitions`), then
+    `dataset_scores` on them. With a run's own policy it is the paper's Table 3 measure. Models
+    scored with the same task, policy and seed are scored on the same rows (their checksum is
+    returned)."""
+    return dataset_scores(dynamics, new_transitions(task, policy, transitions, seed), horizon, key, mode)
 
-    own = collect(task, "target", policy, transitions, num_envs=min(10, transitions), seed=seed)
-    along = rollout_mse(dynamics, own, horizon, jax.random.fold_in(key, 1), mode)
-    return {
-        "transitions": len(own),
-        "transitions_checksum": own.checksum(),
-        "one_step": one_step_mse(dynamics, own, key, mode),
-        "rollout": float(along["mse"]),
-        "horizon": horizon,
-        "rollout_starts": int(along["num_starts"]),
-    }
+
+def load_model(path) -> tuple[str, Dynamics, object]:
+    """(kind, dynamics, info) of a cached model file of either kind: latent or gaussian."""
+    errors = []
+    for kind, module in (("latent", latent_files), ("gaussian", gaussian_files)):
+        try:
+            loaded, info = module.load(path)
+        except Exception as error:  # a file of the other kind, or not a model at all
+            errors.append(f"as a {kind} model: {error}")
+            continue
+        return kind, (latent.make_dynamics(loaded, info) if kind == "latent" else loaded), info
+    raise MobodyError(f"{path}: not a dynamics model ({'; '.join(errors)})")

@@ -1,0 +1,190 @@
+"""Every dynamics model a grid's runs trained on, scored on the same new target rows.
+
+A model's holdout MSE (the report's model table) is on its own held-out rows: MOBODY's latent
+model holds out 500 target rows, MOPO's Gaussian one pools its holdout with the source rows, so
+the two numbers do not compare. `score_models(results_dir)` collects, once per task, new
+target-domain transitions with the policy that collected the target data (`collecting_policy`;
+seeds away from the data's own), and scores every model the directory's records name that is in
+this machine's store on them: the next-state MSE one step ahead and along 5-step open-loop
+rollouts, as the rollouts sample (`sample`) and as the elites' mean (`elite_mean`), the numbers
+`mobody dynamics eval MODEL --behaviour-transitions N --seed S` prints. They are kept in the
+results directory's `model-scores.json` (a model is scored once per transitions and seed; the
+entries of models that are not in this store, scored on another machine, stay), `bench merge`
+carries them with the records, and the report shows them per seed.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from mobody.bench.grid import Cell
+from mobody.bench.tables import Table, display_name
+from mobody.data.store import atomic_path
+from mobody.errors import MobodyError
+
+SCORES_FILE = "model-scores.json"
+SCORES_FORMAT = 1
+SCORED = ("sample", "elite_mean")
+
+
+def read_scores(root: Path) -> dict:
+    """The directory's `model-scores.json` ({"format", "models": {file: entry}}; empty if none),
+    checked: a damaged one is refused by name."""
+    path = Path(root) / SCORES_FILE
+    if not path.exists():
+        return {"format": SCORES_FORMAT, "models": {}}
+    try:
+        scores = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise MobodyError(f"{path}: damaged ({error}); remove it to score the models again") from None
+    models = scores.get("models") if isinstance(scores, dict) else None
+    if not isinstance(models, dict) or scores.get("format") != SCORES_FORMAT:
+        raise MobodyError(
+            f"{path}: not a model-scores file of this mobody; remove it to score the models again"
+        )
+    for name, entry in models.items():
+        if not (isinstance(entry, dict) and all(isinstance(entry.get(m), dict) for m in SCORED)):
+            raise MobodyError(f"{path}: damaged entry {name!r}; remove the file to score the models again")
+    return scores
+
+
+def write_scores(root: Path, scores: dict) -> None:
+    with atomic_path(Path(root) / SCORES_FILE) as tmp:
+        tmp.write_text(json.dumps(scores, indent=1, sort_keys=True))
+
+
+def merged_scores(into: dict, incoming: dict) -> dict:
+    """`into`'s entries, with `incoming`'s for models `into` has not scored."""
+    return {"format": SCORES_FORMAT, "models": incoming["models"] | into["models"]}
+
+
+def _wanted(records: list[dict]) -> dict[str, dict]:
+    """Model file -> {task, target data (path, checksum)} of every model the records name."""
+    wanted: dict[str, dict] = {}
+    for record in records:
+        target = ((record.get("config") or {}).get("data") or {}).get("target") or {}
+        for model in (record.get("models") or {}).values():
+            if isinstance(model, dict) and isinstance(model.get("file"), str):
+                wanted.setdefault(model["file"], {"task": record["cell"]["task"], "target": target})
+    return wanted
+
+
+def score_models(
+    root: str | Path,
+    transitions: int = 5000,
+    seed: int = 0,
+    horizon: int = 5,
+    report: Callable[[str], None] = print,
+) -> tuple[dict, int]:
+    """Score the models of results directory `root` that are in this store and not yet scored at
+    these settings (see the module doc); write `model-scores.json`; return what it holds and how
+    many models were scored now."""
+    import jax
+
+    from mobody.bench.results import ResultsDir, check_results_dir
+    from mobody.data.hdf5 import load_hdf5
+    from mobody.data.policy_files import collecting_policy
+    from mobody.dynamics import scoring
+    from mobody.model_files import model_path
+
+    if transitions < horizon or horizon < 1:
+        raise MobodyError(f"--transitions must be at least --horizon ({horizon}), and --horizon at least 1")
+    root = Path(root)
+    check_results_dir(root)
+    results = ResultsDir(root)
+    records = results.records()
+    if not records:
+        raise MobodyError(f"{root}: no finished runs (records/*.json) whose models to score")
+    scores = read_scores(root)
+    settings = {"transitions": transitions, "seed": seed, "horizon": horizon}
+    todo: dict[str, list[tuple[str, dict]]] = {}
+    for name, want in sorted(_wanted(records).items()):
+        entry = scores["models"].get(name)
+        if entry is not None and all(entry.get(k) == v for k, v in settings.items()):
+            continue
+        if not model_path(name).is_file():
+            report(f"{name}: not in this store ({model_path(name).parent}); not scored")
+            continue
+        todo.setdefault(want["task"], []).append((name, want["target"]))
+    fresh = {}
+    for task, models in sorted(todo.items()):
+        target_info = models[0][1]
+        path = target_info.get("path")
+        if not (isinstance(path, str) and Path(path).is_file()):
+            report(f"{task}: its target data ({path}) is not on this machine; its models are not scored")
+            continue
+        target = load_hdf5(path)
+        if target.checksum() != target_info.get("checksum"):
+            report(f"{task}: {path} is not the target data the runs trained on (checksum); not scored")
+            continue
+        policy, policy_file = collecting_policy(target, scoring.BEHAVIOUR_SEED_OFFSET + seed)
+        rows = scoring.new_transitions(task, policy, transitions, scoring.BEHAVIOUR_SEED_OFFSET + seed)
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), 3)  # as `dynamics eval`
+        for name, _ in models:
+            kind, dynamics, _ = scoring.load_model(model_path(name))
+            entry = {"task": task, "kind": kind, "policy_file": policy_file.name, **settings}
+            entry["rows_checksum"] = rows.checksum()
+            for mode in SCORED:
+                scored = scoring.dataset_scores(dynamics, rows, horizon, key, mode)
+                entry[mode] = {"one_step": scored["one_step"], "rollout": scored["rollout"]}
+            fresh[name] = entry
+            mse = entry["elite_mean"]
+            report(
+                f"{task} {kind} {name[:24]}…: one-step {mse['one_step']:.4g},"
+                f" {horizon}-step {mse['rollout']:.4g} (elites' mean)"
+            )
+    if fresh:
+        with results.lock():  # no grid driver writes the directory meanwhile
+            scores = read_scores(root)
+            scores["models"] |= fresh
+            write_scores(root, scores)
+    return scores, len(fresh)
+
+
+def model_scores_table(records: list[dict], scores: dict) -> Table | None:
+    """One row per (task, algorithm, model): each seed's model's next-state MSE on the task's new
+    behaviour rows (one step and 5-step rollouts, the elites' mean), and the means over seeds."""
+    models = scores.get("models") or {}
+    found: dict[tuple[str, str, str], dict[int, dict]] = {}
+    for record in records:
+        cell = Cell(**record["cell"])
+        for model in (record.get("models") or {}).values():
+            entry = models.get(model.get("file")) if isinstance(model, dict) else None
+            if entry is not None:
+                found.setdefault((cell.task, cell.label, model.get("label", "?")), {})[cell.seed] = entry
+    if not found:
+        return None
+    seeds = sorted({seed for per_seed in found.values() for seed in per_seed})
+    rows = []
+    for (task, algo, label), per_seed in sorted(found.items()):
+        row = [task, display_name(algo), label]
+        for seed in seeds:
+            entry = per_seed.get(seed)
+            mse = None if entry is None else entry["elite_mean"]
+            row.append("" if mse is None else f"{mse['one_step']:.4g} / {mse['rollout']:.4g}")
+        one_step = [e["elite_mean"]["one_step"] for e in per_seed.values()]
+        rollout = [e["elite_mean"]["rollout"] for e in per_seed.values()]
+        row.append(f"{np.mean(one_step):.4g} / {np.mean(rollout):.4g}")
+        rows.append(row)
+    settings = sorted(
+        {(e["transitions"], e["seed"], e["horizon"]) for d in found.values() for e in d.values()}
+    )
+    n, seed, horizon = settings[0]
+    note = (
+        f"Next-state MSE of each model, one step ahead / along {horizon}-step open-loop rollouts (the"
+        " elites' mean prediction), on the same new target-domain rows for every model of a task:"
+        f" {n} transitions of the policy that collected the task's target data (seed {seed}), rows"
+        " no model trained on, so MOBODY's latent model and MOPO's Gaussian one compare (their"
+        " holdout MSEs above do not). `mobody bench models DIR` scores them; `mobody dynamics eval"
+        f" MODEL --behaviour-transitions {n} --seed {seed}` gives one model's, sampled too."
+    )
+    if len(settings) > 1:
+        note += " Some models were scored at other settings: compare within one setting."
+    header = ["task", "algorithm", "model", *(f"seed {s}" for s in seeds), "mean"]
+    return Table(
+        "Dynamics models on the same new target rows", header, rows, [[""] * len(header)] * len(rows), note
+    )
