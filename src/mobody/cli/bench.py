@@ -276,7 +276,7 @@ class BenchModels:
         scores, fresh = score_models(self.results, self.transitions, self.seed, self.horizon, report)
         kept = len(scores["models"]) - fresh
         line = f"{self.results}/{SCORES_FILE}: {fresh} models scored now, {kept} before"
-        console.print(line, highlight=False)
+        console.print(line, highlight=False, soft_wrap=True)
         return 0
 
 
