@@ -9,7 +9,7 @@ import json
 import pytest
 
 from mobody.bench.grid import Cell
-from mobody.bench.model_scores import SCORES_FILE
+from mobody.bench.results import SCORES_FILE
 from mobody.bench.runner import GridOptions, run_grid
 from mobody.cli import main
 

@@ -614,9 +614,11 @@ def test_two_makes_into_one_store_build_once(data_dir):
     answers = [queue.get(timeout=600) for _ in workers]
     for worker in workers:
         worker.join()
-    built = sorted(answer[0] for answer in answers)
-    # one process trained and collected everything; the other waited and loaded it
-    assert built == [[], ["source policy", "source data", "target policy", "target data"]]
+    # each policy and dataset was trained or collected once, by one of them, and the other waited
+    # for it and loaded it (usually one process builds all four; under load the other may take
+    # the target's lock first and build those two); both end with the same datasets
+    built = sorted(item for answer in answers for item in answer[0])
+    assert built == sorted(["source policy", "source data", "target policy", "target data"])
     assert answers[0][1:] == answers[1][1:]
 
 

@@ -15,51 +15,15 @@ carries them with the records, and the report shows them per seed.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from mobody.bench.grid import Cell
+from mobody.bench.results import SCORED, ResultsDir, check_results_dir, read_scores, write_scores
 from mobody.bench.tables import Table, display_name
-from mobody.data.store import atomic_path
 from mobody.errors import MobodyError
-
-SCORES_FILE = "model-scores.json"
-SCORES_FORMAT = 1
-SCORED = ("sample", "elite_mean")
-
-
-def read_scores(root: Path) -> dict:
-    """The directory's `model-scores.json` ({"format", "models": {file: entry}}; empty if none),
-    checked: a damaged one is refused by name."""
-    path = Path(root) / SCORES_FILE
-    if not path.exists():
-        return {"format": SCORES_FORMAT, "models": {}}
-    try:
-        scores = json.loads(path.read_text())
-    except (OSError, ValueError) as error:
-        raise MobodyError(f"{path}: damaged ({error}); remove it to score the models again") from None
-    models = scores.get("models") if isinstance(scores, dict) else None
-    if not isinstance(models, dict) or scores.get("format") != SCORES_FORMAT:
-        raise MobodyError(
-            f"{path}: not a model-scores file of this mobody; remove it to score the models again"
-        )
-    for name, entry in models.items():
-        if not (isinstance(entry, dict) and all(isinstance(entry.get(m), dict) for m in SCORED)):
-            raise MobodyError(f"{path}: damaged entry {name!r}; remove the file to score the models again")
-    return scores
-
-
-def write_scores(root: Path, scores: dict) -> None:
-    with atomic_path(Path(root) / SCORES_FILE) as tmp:
-        tmp.write_text(json.dumps(scores, indent=1, sort_keys=True))
-
-
-def merged_scores(into: dict, incoming: dict) -> dict:
-    """`into`'s entries, with `incoming`'s for models `into` has not scored."""
-    return {"format": SCORES_FORMAT, "models": incoming["models"] | into["models"]}
 
 
 def _wanted(records: list[dict]) -> dict[str, dict]:
@@ -85,7 +49,6 @@ def score_models(
     many models were scored now."""
     import jax
 
-    from mobody.bench.results import ResultsDir, check_results_dir
     from mobody.data.hdf5 import load_hdf5
     from mobody.data.policy_files import collecting_policy
     from mobody.dynamics import scoring

@@ -20,8 +20,9 @@ from pathlib import Path
 from mobody.bench.experiment_tables import experiment_tables, sweep_tables
 from mobody.bench.figures import plot_aggregate, plot_curves, plot_figure3, plot_levels, plot_rollouts
 from mobody.bench.margin import margin_table
-from mobody.bench.model_scores import model_scores_table, read_scores
+from mobody.bench.model_scores import model_scores_table
 from mobody.bench.provenance_tables import data_table, model_table
+from mobody.bench.results import read_scores
 from mobody.bench.tables import (
     ALGO_ORDER,
     Results,

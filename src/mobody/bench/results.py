@@ -53,6 +53,43 @@ def check_results_dir(root: Path) -> None:
         )
 
 
+SCORES_FILE = "model-scores.json"
+"""The dynamics models' scores on the same new target rows (`mobody.bench.model_scores`)."""
+SCORES_FORMAT = 1
+SCORED = ("sample", "elite_mean")
+
+
+def read_scores(root: Path) -> dict:
+    """The directory's `model-scores.json` ({"format", "models": {file: entry}}; empty if none),
+    checked: a damaged one is refused by name."""
+    path = Path(root) / SCORES_FILE
+    if not path.exists():
+        return {"format": SCORES_FORMAT, "models": {}}
+    try:
+        scores = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise MobodyError(f"{path}: damaged ({error}); remove it to score the models again") from None
+    models = scores.get("models") if isinstance(scores, dict) else None
+    if not isinstance(models, dict) or scores.get("format") != SCORES_FORMAT:
+        raise MobodyError(
+            f"{path}: not a model-scores file of this mobody; remove it to score the models again"
+        )
+    for name, entry in models.items():
+        if not (isinstance(entry, dict) and all(isinstance(entry.get(m), dict) for m in SCORED)):
+            raise MobodyError(f"{path}: damaged entry {name!r}; remove the file to score the models again")
+    return scores
+
+
+def write_scores(root: Path, scores: dict) -> None:
+    with atomic_path(Path(root) / SCORES_FILE) as tmp:
+        tmp.write_text(json.dumps(scores, indent=1, sort_keys=True))
+
+
+def merged_scores(into: dict, incoming: dict) -> dict:
+    """`into`'s entries, with `incoming`'s for models `into` has not scored."""
+    return {"format": SCORES_FORMAT, "models": incoming["models"] | into["models"]}
+
+
 class ResultsDir:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
@@ -260,8 +297,6 @@ def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[i
                 f" {there[clashes[0]]}); merge into another directory"
             )
         return [name for name, path in there.items() if not path.exists()]
-
-    from mobody.bench.model_scores import merged_scores, read_scores, write_scores
 
     scores = read_scores(source.root)  # the models' scores travel with the records
     fresh = fresh_records()  # before anything is written

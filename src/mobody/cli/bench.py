@@ -268,7 +268,8 @@ class BenchModels:
     """Rollout length of the rollout MSE."""
 
     def run(self) -> int:
-        from mobody.bench.model_scores import SCORES_FILE, score_models
+        from mobody.bench.model_scores import score_models
+        from mobody.bench.results import SCORES_FILE
         from mobody.checks import check_seed
 
         check_seed(self.seed)
