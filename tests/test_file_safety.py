@@ -244,8 +244,13 @@ def test_a_results_directory_of_a_users_is_refused(tmp_path):
 
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "paper.tex").write_text("mine")
-    with pytest.raises(MobodyError, match="paper.tex"):
+    with pytest.raises(MobodyError, match="paper.tex.*choose another --out"):
         check_results_dir(tmp_path / "mine")
+    # the message names what the user gave it as (`bench models DIR`, `bench merge FROM INTO`)
+    with pytest.raises(MobodyError, match="choose another DIR"):
+        check_results_dir(tmp_path / "mine", given_as="DIR")
+    with pytest.raises(MobodyError, match="a file, not a results directory: choose another FROM"):
+        check_results_dir(tmp_path / "mine" / "paper.tex", given_as="FROM")
     (tmp_path / "runs-only" / "runs").mkdir(parents=True)  # a grid's name but no grid.json: not ours
     with pytest.raises(MobodyError, match="not a mobody results directory"):
         check_results_dir(tmp_path / "runs-only")

@@ -57,7 +57,7 @@ def score_models(
     if transitions < horizon or horizon < 1:
         raise MobodyError(f"--transitions must be at least --horizon ({horizon}), and --horizon at least 1")
     root = Path(root)
-    check_results_dir(root)
+    check_results_dir(root, given_as="DIR")
     results = ResultsDir(root)
     records = results.records()
     if not records:

@@ -32,14 +32,15 @@ RESULTS_ENTRIES = re.compile(
 """The names a grid writes at the top of its results directory."""
 
 
-def check_results_dir(root: Path) -> None:
+def check_results_dir(root: Path, given_as: str = "--out") -> None:
     """Refuse `root` as a results directory when it is a file or a link, or holds what a grid
     does not write (the user's: a grid never writes among a user's files, as `train --out`),
-    or a grid's names without its grid.json; reads only."""
+    or a grid's names without its grid.json; reads only. `given_as` names the option or
+    argument the user gave it as, for the message."""
     if root.is_symlink():
-        raise MobodyError(f"{root} is a symbolic link; give the directory it points to as --out")
+        raise MobodyError(f"{root} is a symbolic link; give the directory it points to as {given_as}")
     if root.exists() and not root.is_dir():
-        raise MobodyError(f"{root} is a file, not a results directory: choose another --out")
+        raise MobodyError(f"{root} is a file, not a results directory: choose another {given_as}")
     if not root.is_dir():
         return
     names = sorted(entry.name for entry in root.iterdir())
@@ -49,7 +50,7 @@ def check_results_dir(root: Path) -> None:
     if foreign:
         raise MobodyError(
             f"{root} is not a mobody results directory (first: {root / foreign[0]}); a grid writes only"
-            " into a new or empty directory or its own: choose another --out"
+            f" into a new or empty directory or its own: choose another {given_as}"
         )
 
 
@@ -262,7 +263,7 @@ def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[i
     name) and every cell `into` has finished already (the same record, or refused). Run
     directories, logs and reports stay where they are. Returns (records copied, already there)."""
     source, into = ResultsDir(source), ResultsDir(into)
-    check_results_dir(source.root)
+    check_results_dir(source.root, given_as="FROM")
     if into.root.exists() and source.root.resolve() == into.root.resolve():
         raise MobodyError(f"{source.root} and {into.root} are one directory")
     options_path = source.root / "grid.json"
@@ -282,7 +283,7 @@ def merge_results(source: str | os.PathLike, into: str | os.PathLike) -> tuple[i
 
     def fresh_records() -> list[str]:
         """The records `into` lacks, after refusing an `into` that would mix."""
-        check_results_dir(into.root)
+        check_results_dir(into.root, given_as="INTO")
         theirs = into.root / "grid.json"
         if theirs.exists() and read_json_object(theirs, "grid.json") != options:
             raise MobodyError(
