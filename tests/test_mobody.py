@@ -195,6 +195,34 @@ def test_mobodys_and_mopos_models_are_scored_on_the_same_new_behaviour_rows(tmp_
         assert main([*argv, "--behaviour-transitions", "200", "--json"]) == 0
         results[name] = json.loads(capsys.readouterr().out.strip())
     latent_result, gaussian_result = results["mobody"], results["mopo"]
+    # --breakdown: where the one-step error is, on those rows and on new source-domain rows
+    parts = {}
+    for name in ("mobody", "mopo"):
+        argv = ["dynamics", "eval", str(tmp_path / name), "--preset", "smoke", "--horizon", "3"]
+        assert (
+            main([*argv, "--behaviour-transitions", "200", "--mode", "elite_mean", "--breakdown", "--json"])
+            == 0
+        )
+        scored = json.loads(capsys.readouterr().out.strip())
+        parts[name] = scored["breakdown"]
+        target = parts[name]["target"]
+        assert target["rows_checksum"] == results[name]["behaviour_transitions_checksum"]  # the same rows
+        assert target["model"] == pytest.approx(scored["behaviour_one_step_mse"], rel=1e-5)  # elites' mean
+        for part in parts[name].values():
+            assert len(part["per_dim"]) == 11 and np.mean(part["per_dim"]) == pytest.approx(part["model"])
+            assert part["no_change"] > 0 and part["policy"].endswith(".msgpack")
+    assert parts["mobody"]["source"]["rows_checksum"] == parts["mopo"]["source"]["rows_checksum"]
+    assert parts["mobody"]["source"]["policy"] != parts["mobody"]["target"]["policy"]
+    assert parts["mobody"]["source"]["no_change"] == parts["mopo"]["source"]["no_change"]
+    latent_parts = parts["mobody"]["target"]
+    assert (
+        latent_parts["source_action_encoder"] != latent_parts["model"] and latent_parts["reconstruction"] > 0
+    )
+    assert "reconstruction" not in parts["mopo"]["target"]
+    assert main([*argv, "--breakdown"]) == 2
+    assert "--breakdown needs --behaviour-transitions" in capsys.readouterr().err
+    assert main([*argv, "--behaviour-transitions", "200", "--breakdown"]) == 0  # the table
+    assert "Where the one-step error is" in capsys.readouterr().out
     # along the run's own policy (the paper's Table 3 measure): other rows again
     argv = ["dynamics", "eval", str(tmp_path / "mobody"), "--preset", "smoke", "--horizon", "3"]
     assert main([*argv, "--policy-transitions", "300", "--json"]) == 0

@@ -121,6 +121,12 @@ class DynamicsEval:
     mode: Literal["sample", "elite_mean"] = "sample"
     """What is scored: sample, the next state the model's rollouts use (a noisy elite sample);
     elite_mean, the mean of its elites' predictions."""
+    breakdown: bool = False
+    """With --behaviour-transitions N: also say where the model's one-step error comes from, on
+    those N new target rows and on N new source-domain rows of the policy that collected the
+    source data (elites' means): beside predicting no change, the worst state dims, and for a
+    latent model its source action encoder and the floor its latent's reconstruction puts under
+    any prediction."""
     json: bool = False
     """Print one JSON line."""
 
@@ -136,6 +142,8 @@ class DynamicsEval:
             raise MobodyError("--policy-transitions and --behaviour-transitions must not be negative")
         if self.policy_transitions and not Path(self.model).is_dir():
             raise MobodyError("--policy-transitions needs a run directory (its policy collects them)")
+        if self.breakdown and not self.behaviour_transitions:
+            raise MobodyError("--breakdown needs --behaviour-transitions N (the new rows it is measured on)")
         path, task, datasets = self._model_file()
         kind, dynamics, info = scoring.load_model(path)
         from mobody import envs
@@ -149,11 +157,17 @@ class DynamicsEval:
         if datasets is None:
             datasets = _dynamics_datasets(task, self.preset, self.data)
         target, holdout = _target_holdout(kind, info, path, datasets, task, self.preset)
-        behaviour = None
+        behaviour = source_behaviour = None
         if self.behaviour_transitions:  # found (or refused) before any scoring
             from mobody.data.policy_files import collecting_policy
 
             behaviour = collecting_policy(datasets["target"], scoring.BEHAVIOUR_SEED_OFFSET + self.seed)
+            if self.breakdown:
+                if datasets.get("source") is None:
+                    raise MobodyError("--breakdown needs the source data (its behaviour policy's new rows)")
+                source_behaviour = collecting_policy(
+                    datasets["source"], scoring.BEHAVIOUR_SEED_OFFSET + self.seed
+                )
         key = jax.random.PRNGKey(self.seed)
         # a Gaussian model's holdout is pooled with the source: it may hold few target rows, or none
         held = None if holdout is None else scoring.one_step_mse(dynamics, holdout, key, self.mode)
@@ -176,21 +190,38 @@ class DynamicsEval:
             f" target episodes {result['rollout_mse']:.4g} ({result['rollout_starts']} starts)"
         ]
         if self.policy_transitions:
-            along = self._along(dynamics, task, self._run_policy(datasets), self.policy_transitions,
-                                jax.random.fold_in(key, 2), self.seed + 7)  # fmt: skip
+            rows = scoring.new_transitions(
+                task, self._run_policy(datasets), self.policy_transitions, self.seed + 7
+            )
+            along = self._along(dynamics, rows, jax.random.fold_in(key, 2))
             result |= {f"policy_{k}": v for k, v in along.items()}
             lines.append(self._line("the run's policy", along))
+        table = None
         if behaviour is not None:
             (policy, policy_file), seed = behaviour, scoring.BEHAVIOUR_SEED_OFFSET + self.seed
-            transitions, along_key = self.behaviour_transitions, jax.random.fold_in(key, 3)
-            along = self._along(dynamics, task, policy, transitions, along_key, seed)
+            rows = scoring.new_transitions(task, policy, self.behaviour_transitions, seed)
+            along = self._along(dynamics, rows, jax.random.fold_in(key, 3))
             result |= {f"behaviour_{k}": v for k, v in along.items()} | {"behaviour_policy": policy_file.name}
             lines.append(self._line(f"the target data's behaviour policy ({policy_file.name})", along))
+            if source_behaviour is not None:
+                source_policy, source_file = source_behaviour
+                source_rows = scoring.new_transitions(
+                    task, source_policy, self.behaviour_transitions, seed, "source"
+                )
+                parts = {
+                    "target": scoring.error_parts(dynamics, rows),
+                    "source": scoring.error_parts(dynamics, source_rows),
+                }
+                parts["target"]["policy"], parts["source"]["policy"] = policy_file.name, source_file.name
+                result["breakdown"] = parts
+                table = _breakdown_table(kind, parts)
         if self.json:
             print(json.dumps(result))
             return 0
         for line in lines:
             console.print(line, highlight=False, soft_wrap=True)
+        if table is not None:
+            console.print(table)
         return 0
 
     def _model_file(self):
@@ -231,10 +262,10 @@ class DynamicsEval:
         act = jax.jit(lambda obs: run.algo.act(run.config, run.spec, state, obs))
         return lambda obs: np.asarray(act(jnp.asarray(obs, jnp.float32)))
 
-    def _along(self, dynamics, task, policy, transitions, key, seed) -> dict:
+    def _along(self, dynamics, rows, key) -> dict:
         from mobody.dynamics import scoring
 
-        along = scoring.policy_mse(dynamics, task, policy, transitions, self.horizon, key, seed, self.mode)
+        along = scoring.dataset_scores(dynamics, rows, self.horizon, key, self.mode)
         return {
             "transitions": along["transitions"],
             "transitions_checksum": along["transitions_checksum"],
@@ -249,6 +280,36 @@ class DynamicsEval:
             f" {along['one_step_mse']:.4g}; {self.horizon}-step rollout MSE {along['rollout_mse']:.4g}"
             f" ({along['rollout_starts']} starts; rows {along['transitions_checksum'][:12]})"
         )
+
+
+def _breakdown_table(kind: str, parts: dict):
+    """`dynamics eval --breakdown`'s table: a row per domain's new rows."""
+    from rich.table import Table
+
+    latent_columns = ("source action encoder", "reconstruction") if kind == "latent" else ()
+    caption = "; ".join(
+        f"{domain}: {part['rows']} rows of {part['policy']} ({part['rows_checksum'][:12]})"
+        for domain, part in parts.items()
+    )
+    table = Table(
+        title="Where the one-step error is: next-state MSE, elites' means, on new rows",
+        title_justify="left",
+        caption=caption,
+        caption_justify="left",
+    )
+    table.add_column("new rows")
+    for column in ("model", *latent_columns, "no change"):
+        table.add_column(column, justify="right")
+    table.add_column("worst dims (MSE)")
+    for domain, part in parts.items():
+        worst = np.argsort(part["per_dim"])[::-1][:3]
+        values = [part["model"], *(part[c.replace(" ", "_")] for c in latent_columns), part["no_change"]]
+        table.add_row(
+            domain,
+            *(f"{value:.4g}" for value in values),
+            ", ".join(f"{i} ({part['per_dim'][i]:.3g})" for i in worst),
+        )
+    return table
 
 
 def _target_holdout(kind, info, path, datasets, task, preset):

@@ -171,12 +171,53 @@ def dataset_scores(
     }
 
 
-def new_transitions(task: str, policy, transitions: int, seed: int) -> Dataset:
-    """`transitions` new target-domain rows of `policy` (obs -> actions, NumPy) on 10 envs from
-    `seed`: the rows depend only on the task, the policy and the seed."""
+def new_transitions(task: str, policy, transitions: int, seed: int, domain: str = "target") -> Dataset:
+    """`transitions` new rows of `policy` (obs -> actions, NumPy) in one domain of the task, on 10
+    envs from `seed`: the rows depend only on the task, the domain, the policy and the seed."""
     from mobody.data.collect import collect
 
-    return collect(task, "target", policy, transitions, num_envs=min(10, transitions), seed=seed)
+    return collect(task, domain, policy, transitions, num_envs=min(10, transitions), seed=seed)
+
+
+@jax.jit
+def _squared_errors(prediction, truth):
+    """Per-dim squared error summed over rows, (obs,)."""
+    return jnp.sum((prediction - truth) ** 2, axis=0)
+
+
+def error_parts(dynamics: Dynamics, dataset: Dataset, chunk: int = 8192) -> dict:
+    """Where a model's one-step next-state error comes from, on a dataset's rows with a next
+    observation (every number an MSE over rows and dims, of elites' means: no sampling noise):
+    `model`, the prediction the model's rollouts are centred on; `no_change`, predicting s' = s
+    (the scale of the task's motion); `per_dim`, the model's MSE per state dim. A latent model
+    also gives `source_action_encoder` (the same latent transition with the source domain's
+    action encoder, which its rollouts never use) and `reconstruction` (phi_T(phi_E(s')) against
+    s', the floor its 16-dim latent puts under any prediction)."""
+    latent_model = isinstance(dynamics, latent.LatentDynamics)
+    names = ["model", "no_change"] + (["source_action_encoder", "reconstruction"] if latent_model else [])
+    sums = {name: np.zeros(dataset.obs_dim) for name in names}
+    rows = np.flatnonzero(~dataset.next_observation_missing)
+    if len(rows) == 0:
+        raise MobodyError("no rows with a next observation to score")
+    key = jax.random.PRNGKey(0)  # elites' means: the key is not used
+    for start in range(0, len(rows), chunk):
+        part = rows[start : start + chunk]
+        obs, act, nxt = (
+            jnp.asarray(getattr(dataset, f)[part]) for f in ("observations", "actions", "next_observations")
+        )
+        predictions = {"model": predict(dynamics, obs, act, key, "elite_mean"), "no_change": obs}
+        if latent_model:
+            model, params, elites = dynamics.model, dynamics.params, dynamics.elites
+            predictions["source_action_encoder"] = jnp.mean(
+                model.predict(params, obs, act, "source")[elites], 0
+            )
+            mu, _ = model.encode(params, nxt)
+            predictions["reconstruction"] = jnp.mean(model.decode(params, mu)[elites], 0)
+        for name, prediction in predictions.items():
+            sums[name] += np.asarray(_squared_errors(prediction, nxt), dtype=np.float64)
+    parts = {name: float(total.sum() / (len(rows) * dataset.obs_dim)) for name, total in sums.items()}
+    parts["per_dim"] = [float(x) for x in sums["model"] / len(rows)]
+    return {"rows": len(rows), "rows_checksum": dataset.checksum(), **parts}
 
 
 def policy_mse(
