@@ -125,7 +125,12 @@ def main(argv: list[str] | None = None) -> int:
         block = blocks / name
         # a block's directory also holds the kept cells merged into it on a fresh machine
         done = {r.stem for r in (block / "records").glob(f"*-{name}.json")}
-        started = sorted(p.name for p in (block / "runs").glob("*") if p.name not in done)
+        # a grid writes every cell's config.json up front: a cell is under way once it trained
+        started = sorted(
+            p.name
+            for p in (block / "runs").glob("*")
+            if p.name not in done and ((p / "metrics.jsonl").exists() or (p / "checkpoints").exists())
+        )
         claim = blocks / f"{name}.claim"
         state = "finished (.done)" if (blocks / f"{name}.done").exists() else ""
         if _held(claim, locked):

@@ -328,6 +328,18 @@ def test_the_campaign_status_script_counts_cells_and_names_the_campaigns_policie
         assert status.main(["--root", str(tmp_path / "campaign"), "--keep", str(kept)]) == 0
     out = capsys.readouterr().out
     assert "block hopper-friction-0.1-s1: 0 / 6 cells finished; held by a copy of the loop" in out
+    # a cell that trained is under way; one with only the config.json the grid writes up front is not
+    runs = blocks / "walker2d-gravity-0.1-s0" / "runs"
+    for cell, files in (("iql-walker2d-gravity-0.1-s0", ("config.json", "metrics.jsonl")),
+                        ("mopo-walker2d-gravity-0.1-s0", ("config.json",))):  # fmt: skip
+        (runs / cell).mkdir(parents=True)
+        for name in files:
+            (runs / cell / name).write_text("{}")
+    assert status.main(["--root", str(tmp_path / "campaign"), "--keep", str(kept)]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "block walker2d-gravity-0.1-s0: 0 / 6 cells finished, under way: iql-walker2d-gravity-0.1-s0\n" in out
+    )
     assert "block ant-gravity-5.0-s0: 0 / 6 cells finished; finished (.done)" in out
     assert (
         "training: MOPO's Gaussian ensemble gaussian-abc.msgpack…, epoch 40, best holdout MSE 0.3"
