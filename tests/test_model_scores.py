@@ -36,6 +36,13 @@ def test_a_grids_models_are_scored_once_on_the_same_rows_kept_merged_and_reporte
         assert (entry["transitions"], entry["seed"], entry["horizon"]) == (200, 0, 3)
         for mode in ("sample", "elite_mean"):
             assert entry[mode]["one_step"] > 0 and entry[mode]["rollout"] > 0
+        # where its error is: on the same target rows (the elites' mean above) and new source rows
+        target, source = entry["parts"]["target"], entry["parts"]["source"]
+        assert target["rows_checksum"] == entry["rows_checksum"]
+        assert target["model"] == pytest.approx(entry["elite_mean"]["one_step"], rel=1e-5)
+        assert source["rows_checksum"] != target["rows_checksum"] and source["no_change"] > 0
+        assert ("reconstruction" in target) == (entry["kind"] == "latent")
+    assert len({e["parts"]["source"]["rows_checksum"] for e in scores.values()}) == 1
     # the numbers `dynamics eval` gives the model file
     latent_file = next(name for name, e in scores.items() if e["kind"] == "latent")
     model = tmp_path / "store" / "dynamics" / latent_file
@@ -46,9 +53,16 @@ def test_a_grids_models_are_scored_once_on_the_same_rows_kept_merged_and_reporte
     assert one["behaviour_one_step_mse"] == pytest.approx(scores[latent_file]["elite_mean"]["one_step"])
     assert one["behaviour_rollout_mse"] == pytest.approx(scores[latent_file]["elite_mean"]["rollout"])
 
-    # scored once per settings: again, nothing to do
+    # scored once per settings: again, nothing to do; an entry without `parts` (scored by an
+    # older mobody) is scored again
     assert main(argv) == 0
     assert "0 models scored now, 2 before" in capsys.readouterr().out
+    older = json.loads((root / SCORES_FILE).read_text())
+    del older["models"][latent_file]["parts"]
+    (root / SCORES_FILE).write_text(json.dumps(older))
+    assert main(argv) == 0
+    assert "1 models scored now, 1 before" in capsys.readouterr().out
+    assert json.loads((root / SCORES_FILE).read_text())["models"] == scores
     # the scores travel with the records, and the report shows them
     assert main(["bench", "merge", str(root), str(tmp_path / "kept")]) == 0
     assert json.loads((tmp_path / "kept" / SCORES_FILE).read_text())["models"] == scores
@@ -57,6 +71,11 @@ def test_a_grids_models_are_scored_once_on_the_same_rows_kept_merged_and_reporte
     assert "### Dynamics models on the same new target rows" in report
     latent_mse = scores[latent_file]["elite_mean"]
     assert f"{latent_mse['one_step']:.4g} / {latent_mse['rollout']:.4g}" in report
+    assert "### Where the dynamics models' error is" in report
+    latent_parts = scores[latent_file]["parts"]
+    reconstruction = latent_parts["target"]["reconstruction"]
+    assert f"| {latent_parts['source']['source_action_encoder']:.4g} |" in report  # its source rows
+    assert f"| {reconstruction:.4g} |" in report
     # a model gone from the store keeps its scores (scored on another machine, say)
     model.unlink()
     assert main([*argv, "--seed", "1"]) == 0

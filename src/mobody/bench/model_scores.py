@@ -7,7 +7,9 @@ target-domain transitions with the policy that collected the target data (`colle
 seeds away from the data's own), and scores every model the directory's records name that is in
 this machine's store on them: the next-state MSE one step ahead and along 5-step open-loop
 rollouts, as the rollouts sample (`sample`) and as the elites' mean (`elite_mean`), the numbers
-`mobody dynamics eval MODEL --behaviour-transitions N --seed S` prints. They are kept in the
+`mobody dynamics eval MODEL --behaviour-transitions N --seed S` prints. Where each model's
+one-step error is (`parts`, as `dynamics eval --breakdown`) is measured on those rows and on as
+many new source-domain rows of the policy that collected the source data. They are kept in the
 results directory's `model-scores.json` (a model is scored once per transitions and seed; the
 entries of models that are not in this store, scored on another machine, stay), `bench merge`
 carries them with the records, and the report shows them per seed.
@@ -27,14 +29,29 @@ from mobody.errors import MobodyError
 
 
 def _wanted(records: list[dict]) -> dict[str, dict]:
-    """Model file -> {task, target data (path, checksum)} of every model the records name."""
+    """Model file -> {task, target and source data (path, checksum)} of every model the records name."""
     wanted: dict[str, dict] = {}
     for record in records:
-        target = ((record.get("config") or {}).get("data") or {}).get("target") or {}
+        data = (record.get("config") or {}).get("data") or {}
         for model in (record.get("models") or {}).values():
             if isinstance(model, dict) and isinstance(model.get("file"), str):
-                wanted.setdefault(model["file"], {"task": record["cell"]["task"], "target": target})
+                want = {"task": record["cell"]["task"], "target": data.get("target") or {}}
+                wanted.setdefault(model["file"], want | {"source": data.get("source") or {}})
     return wanted
+
+
+def _recorded_data(info: dict, domain: str):
+    """(the dataset a record names by path and checksum, or None if it is not on this machine as
+    recorded; why not)."""
+    from mobody.data.hdf5 import load_hdf5
+
+    path = info.get("path")
+    if not (isinstance(path, str) and Path(path).is_file()):
+        return None, f"its {domain} data ({path}) is not on this machine"
+    dataset = load_hdf5(path)
+    if dataset.checksum() != info.get("checksum"):
+        return None, f"{path} is not the {domain} data the runs trained on (checksum)"
+    return dataset, ""
 
 
 def score_models(
@@ -49,7 +66,6 @@ def score_models(
     many models were scored now."""
     import jax
 
-    from mobody.data.hdf5 import load_hdf5
     from mobody.data.policy_files import collecting_policy
     from mobody.dynamics import scoring
     from mobody.model_files import model_path
@@ -67,25 +83,29 @@ def score_models(
     todo: dict[str, list[tuple[str, dict]]] = {}
     for name, want in sorted(_wanted(records).items()):
         entry = scores["models"].get(name)
-        if entry is not None and all(entry.get(k) == v for k, v in settings.items()):
+        if entry is not None and all(entry.get(k) == v for k, v in settings.items()) and "parts" in entry:
             continue
         if not model_path(name).is_file():
             report(f"{name}: not in this store ({model_path(name).parent}); not scored")
             continue
-        todo.setdefault(want["task"], []).append((name, want["target"]))
+        todo.setdefault(want["task"], []).append((name, want))
     fresh = {}
+    behaviour_seed = scoring.BEHAVIOUR_SEED_OFFSET + seed
     for task, models in sorted(todo.items()):
-        target_info = models[0][1]
-        path = target_info.get("path")
-        if not (isinstance(path, str) and Path(path).is_file()):
-            report(f"{task}: its target data ({path}) is not on this machine; its models are not scored")
+        target, why = _recorded_data(models[0][1]["target"], "target")
+        if target is None:
+            report(f"{task}: {why}; its models are not scored")
             continue
-        target = load_hdf5(path)
-        if target.checksum() != target_info.get("checksum"):
-            report(f"{task}: {path} is not the target data the runs trained on (checksum); not scored")
-            continue
-        policy, policy_file = collecting_policy(target, scoring.BEHAVIOUR_SEED_OFFSET + seed)
-        rows = scoring.new_transitions(task, policy, transitions, scoring.BEHAVIOUR_SEED_OFFSET + seed)
+        policy, policy_file = collecting_policy(target, behaviour_seed)
+        rows = scoring.new_transitions(task, policy, transitions, behaviour_seed)
+        # the source rows, for where each model's error is: none (said) without the source data
+        source, why = _recorded_data(models[0][1]["source"], "source")
+        source_rows = source_file = None
+        if source is None:
+            report(f"{task}: {why}; its models' errors on source rows are not measured")
+        else:
+            source_policy, source_file = collecting_policy(source, behaviour_seed)
+            source_rows = scoring.new_transitions(task, source_policy, transitions, behaviour_seed, "source")
         key = jax.random.fold_in(jax.random.PRNGKey(seed), 3)  # as `dynamics eval`
         for name, _ in models:
             kind, dynamics, _ = scoring.load_model(model_path(name))
@@ -94,6 +114,10 @@ def score_models(
             for mode in SCORED:
                 scored = scoring.dataset_scores(dynamics, rows, horizon, key, mode)
                 entry[mode] = {"one_step": scored["one_step"], "rollout": scored["rollout"]}
+            entry["parts"] = {"target": scoring.error_parts(dynamics, rows) | {"policy": policy_file.name}}
+            if source_rows is not None:
+                source_parts = scoring.error_parts(dynamics, source_rows) | {"policy": source_file.name}
+                entry["parts"]["source"] = source_parts
             fresh[name] = entry
             mse = entry["elite_mean"]
             report(
@@ -108,9 +132,9 @@ def score_models(
     return scores, len(fresh)
 
 
-def model_scores_table(records: list[dict], scores: dict) -> Table | None:
-    """One row per (task, algorithm, model): each seed's model's next-state MSE on the task's new
-    behaviour rows (one step and 5-step rollouts, the elites' mean), and the means over seeds."""
+def _scored_models(records: list[dict], scores: dict) -> dict[tuple[str, str, str], dict[int, dict]]:
+    """(task, algorithm label, model label) -> {seed: the model's scores entry}, for the models
+    the records name that `scores` holds."""
     models = scores.get("models") or {}
     found: dict[tuple[str, str, str], dict[int, dict]] = {}
     for record in records:
@@ -119,6 +143,67 @@ def model_scores_table(records: list[dict], scores: dict) -> Table | None:
             entry = models.get(model.get("file")) if isinstance(model, dict) else None
             if entry is not None:
                 found.setdefault((cell.task, cell.label, model.get("label", "?")), {})[cell.seed] = entry
+    return found
+
+
+def _mean_text(values: list[float], digits: str = ".4g") -> str:
+    return f"{np.mean(values):{digits}}" if values else "–"
+
+
+def model_parts_table(records: list[dict], scores: dict) -> Table | None:
+    """Where each model's one-step error is (`parts`, `dynamics eval --breakdown`), means over
+    seeds: on the new target rows and on new source-domain rows, beside predicting no change; a
+    latent model's prediction with each domain's action encoder on the other domain's rows, and
+    its reconstruction floor."""
+    found = {
+        k: {seed: e for seed, e in v.items() if "parts" in e}
+        for k, v in _scored_models(records, scores).items()
+    }
+    found = {k: v for k, v in found.items() if v}
+    if not found:
+        return None
+    rows = []
+    for (task, algo, label), per_seed in sorted(found.items()):
+        parts = [e["parts"] for e in per_seed.values()]
+        target = [p["target"] for p in parts]
+        source = [p["source"] for p in parts if "source" in p]
+        latent = all("reconstruction" in t for t in target)
+
+        def mean(part_list, name):
+            return _mean_text([p[name] for p in part_list if name in p])
+
+        # each domain's rows predicted as the model predicts that domain: a latent model with its
+        # source action encoder on source rows (its rollouts use the target one)
+        own_source = "source_action_encoder" if latent else "model"
+        rows.append([
+            task, display_name(algo), label, str(len(per_seed)),
+            mean(target, "model"),
+            mean(source, own_source),
+            f"{mean(target, 'source_action_encoder')} / {mean(source, 'model')}" if latent else "–",
+            mean(target, "reconstruction") if latent else "–",
+            f"{mean(target, 'no_change')} / {mean(source, 'no_change')}",
+        ])  # fmt: skip
+    header = ["task", "algorithm", "model", "seeds", "target rows", "source rows",
+              "other domain's action encoder (target / source rows)", "reconstruction floor",
+              "no change (target / source rows)"]  # fmt: skip
+    note = (
+        "Where each model's one-step next-state error is, on new rows no model trained on (elites'"
+        " means, mean over seeds): the task's new target rows (as above) and as many new"
+        " source-domain rows of the policy that collected the source data, each predicted as the"
+        " model predicts that domain (MOBODY's latent model with that domain's action encoder,"
+        " MOPO's pooled ensemble as it is); a latent model's prediction with the other domain's"
+        " encoder (its domains told apart if that is worse), and phi_T(phi_E(s')) against s' (the"
+        " floor its latent puts under any prediction); predicting no change (s' = s), the scale of"
+        " the robot's motion. `mobody dynamics eval MODEL --behaviour-transitions N --breakdown`"
+        " gives one model's, with the worst state dims."
+    )
+    return Table("Where the dynamics models' error is", header, rows, [[""] * len(header)] * len(rows), note)
+
+
+def model_scores_table(records: list[dict], scores: dict) -> Table | None:
+    """One row per (task, algorithm, model): each seed's model's next-state MSE on the task's new
+    behaviour rows (one step and 5-step rollouts, the elites' mean), and the means over seeds."""
+    found = _scored_models(records, scores)
     if not found:
         return None
     seeds = sorted({seed for per_seed in found.values() for seed in per_seed})

@@ -20,7 +20,7 @@ from pathlib import Path
 from mobody.bench.experiment_tables import experiment_tables, sweep_tables
 from mobody.bench.figures import plot_aggregate, plot_curves, plot_figure3, plot_levels, plot_rollouts
 from mobody.bench.margin import margin_table
-from mobody.bench.model_scores import model_scores_table
+from mobody.bench.model_scores import model_parts_table, model_scores_table
 from mobody.bench.provenance_tables import data_table, model_table
 from mobody.bench.results import read_scores
 from mobody.bench.tables import (
@@ -126,8 +126,9 @@ def write_report(
     intervals = iqm_intervals(results, reps)
     tables = [score_table(results), margin_table(results, reps)]
     tables += [paper_comparison_table(results), level_table(results)]
-    model_scores = model_scores_table(records, read_scores(root))
-    tables += per_task_tables(records) + [model_table(records), model_scores, data_table(records)]
+    scores = read_scores(root)
+    model_scores = [model_scores_table(records, scores), model_parts_table(records, scores)]
+    tables += per_task_tables(records) + [model_table(records), *model_scores, data_table(records)]
     tables += [aggregate_table(results, intervals, reps), improvement_table(results, reps)]
     tables += sweep_tables(records, metric) + experiment_tables(records, metric)
     tables += tuned_tables(records, metric) + [figure3_table(records, metric)]
