@@ -816,3 +816,39 @@ def test_a_damaged_checkpoint_or_a_retrain_starts_over(tmp_path, monkeypatch, ca
     epochs.clear()  # a retrain does not resume: it trains every epoch, then replaces the checkpoint
     load_or_train(config, SOURCE, TARGET, seed=6, progress=lambda m: epochs.append(m["epoch"]), retrain=True)
     assert epochs == [1, 2] and not partial.exists()
+
+
+def test_error_parts_by_hand_for_both_latent_forms():
+    """`scoring.error_parts` (dynamics eval --breakdown): each part is the MSE of that prediction
+    computed by hand; one action encoder for both domains gives no `source_action_encoder`."""
+    from mobody.dynamics.scoring import error_parts
+
+    data = linear_system(50, seed=3, action_gain=1.0)
+    obs, act, nxt = (jnp.asarray(getattr(data, f)) for f in ("observations", "actions", "next_observations"))
+    for single in (False, True):
+        model = LatentModel(dataclasses.replace(TINY, single_action_encoder=single), OBS, ACT)
+        dynamics = LatentDynamics(
+            params=model.init(jax.random.PRNGKey(1)), elites=jnp.asarray([2, 0]), model=model
+        )
+        parts = error_parts(dynamics, data, chunk=16)  # chunks summed as one pass
+        elites = dynamics.elites
+
+        def mse(prediction):
+            return float(jnp.mean((prediction - nxt) ** 2))
+
+        assert parts["rows"] == 50 and parts["rows_checksum"] == data.checksum()
+        assert parts["model"] == pytest.approx(
+            mse(model.predict(dynamics.params, obs, act)[elites].mean(0)), rel=1e-5
+        )
+        assert parts["no_change"] == pytest.approx(mse(obs), rel=1e-5)
+        mu, _ = model.encode(dynamics.params, nxt)
+        assert parts["reconstruction"] == pytest.approx(
+            mse(model.decode(dynamics.params, mu)[elites].mean(0)), rel=1e-5
+        )
+        assert np.mean(parts["per_dim"]) == pytest.approx(parts["model"]) and len(parts["per_dim"]) == OBS
+        if single:
+            assert "source_action_encoder" not in parts
+        else:
+            source = model.predict(dynamics.params, obs, act, "source")[elites].mean(0)
+            assert parts["source_action_encoder"] == pytest.approx(mse(source), rel=1e-5)
+            assert parts["source_action_encoder"] != parts["model"]

@@ -168,18 +168,19 @@ def model_parts_table(records: list[dict], scores: dict) -> Table | None:
         target = [p["target"] for p in parts]
         source = [p["source"] for p in parts if "source" in p]
         latent = all("reconstruction" in t for t in target)
+        two_encoders = all("source_action_encoder" in t for t in target)
 
         def mean(part_list, name):
             return _mean_text([p[name] for p in part_list if name in p])
 
         # each domain's rows predicted as the model predicts that domain: a latent model with its
         # source action encoder on source rows (its rollouts use the target one)
-        own_source = "source_action_encoder" if latent else "model"
+        own_source = "source_action_encoder" if two_encoders else "model"
         rows.append([
             task, display_name(algo), label, str(len(per_seed)),
             mean(target, "model"),
             mean(source, own_source),
-            f"{mean(target, 'source_action_encoder')} / {mean(source, 'model')}" if latent else "–",
+            f"{mean(target, 'source_action_encoder')} / {mean(source, 'model')}" if two_encoders else "–",
             mean(target, "reconstruction") if latent else "–",
             f"{mean(target, 'no_change')} / {mean(source, 'no_change')}",
         ])  # fmt: skip

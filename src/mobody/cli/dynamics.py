@@ -214,7 +214,7 @@ class DynamicsEval:
                 }
                 parts["target"]["policy"], parts["source"]["policy"] = policy_file.name, source_file.name
                 result["breakdown"] = parts
-                table = _breakdown_table(kind, parts)
+                table = _breakdown_table(parts)
         if self.json:
             print(json.dumps(result))
             return 0
@@ -282,11 +282,13 @@ class DynamicsEval:
         )
 
 
-def _breakdown_table(kind: str, parts: dict):
+def _breakdown_table(parts: dict):
     """`dynamics eval --breakdown`'s table: a row per domain's new rows."""
     from rich.table import Table
 
-    latent_columns = ("source action encoder", "reconstruction") if kind == "latent" else ()
+    latent_columns = tuple(
+        c for c in ("source action encoder", "reconstruction") if c.replace(" ", "_") in parts["target"]
+    )
     caption = "; ".join(
         f"{domain}: {part['rows']} rows of {part['policy']} ({part['rows_checksum'][:12]})"
         for domain, part in parts.items()

@@ -192,9 +192,12 @@ def error_parts(dynamics: Dynamics, dataset: Dataset, chunk: int = 8192) -> dict
     (the scale of the task's motion); `per_dim`, the model's MSE per state dim. A latent model
     also gives `source_action_encoder` (the same latent transition with the source domain's
     action encoder, which its rollouts never use) and `reconstruction` (phi_T(phi_E(s')) against
-    s', the floor its 16-dim latent puts under any prediction)."""
+    s', the floor its 16-dim latent puts under any prediction); a latent model with one action
+    encoder for both domains (the Table-3 variants) gives only `reconstruction`."""
     latent_model = isinstance(dynamics, latent.LatentDynamics)
-    names = ["model", "no_change"] + (["source_action_encoder", "reconstruction"] if latent_model else [])
+    two_encoders = latent_model and not dynamics.model.config.single_action_encoder
+    names = ["model", "no_change"] + (["reconstruction"] if latent_model else [])
+    names += ["source_action_encoder"] if two_encoders else []
     sums = {name: np.zeros(dataset.obs_dim) for name in names}
     rows = np.flatnonzero(~dataset.next_observation_missing)
     if len(rows) == 0:
@@ -208,9 +211,9 @@ def error_parts(dynamics: Dynamics, dataset: Dataset, chunk: int = 8192) -> dict
         predictions = {"model": predict(dynamics, obs, act, key, "elite_mean"), "no_change": obs}
         if latent_model:
             model, params, elites = dynamics.model, dynamics.params, dynamics.elites
-            predictions["source_action_encoder"] = jnp.mean(
-                model.predict(params, obs, act, "source")[elites], 0
-            )
+            if two_encoders:
+                source_encoder = model.predict(params, obs, act, "source")
+                predictions["source_action_encoder"] = jnp.mean(source_encoder[elites], 0)
             mu, _ = model.encode(params, nxt)
             predictions["reconstruction"] = jnp.mean(model.decode(params, mu)[elites], 0)
         for name, prediction in predictions.items():
