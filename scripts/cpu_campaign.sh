@@ -23,7 +23,9 @@
 # a checkout, e.g. docs/results-cpu/results: each block's cells are merged into it too, so that
 # committing it keeps them when the machine goes, and on a fresh machine they are merged back into
 # their block before it runs; nothing else of the campaign outlives the machine but the shipped
-# policies).
+# policies). CAMPAIGN_HOLD: tasks (comma- or space-separated) whose blocks wait, e.g. while their
+# data is rebuilt: neither their data nor their blocks are touched, and the loop ends with exit 1
+# naming them (run it again without them once they may go on).
 set -euo pipefail
 
 OUT=${CAMPAIGN_OUT:-campaign-results}
@@ -161,13 +163,20 @@ finished() {
 # open block TASK SEED's claim file as fd $claim (`flock` on it holds the block)
 open_claim() { exec {claim}>> "$OUT/blocks/$1-s$2.claim"; }
 
+HOLD=" ${CAMPAIGN_HOLD:-} " HOLD=${HOLD//,/ }
 held=()  # blocks another copy of this loop was running when this one came to them
+waiting=()  # blocks of the tasks CAMPAIGN_HOLD holds
 failed=()  # blocks with a failed cell
 declare -A made=()  # tasks whose data this copy has made (or found made)
 # seed-major: every task's seed 0 before any task's seed 1, so that a first look at all three
 # tasks comes after three blocks, not seven
 for seed in "${SEEDS[@]}"; do
   for task in "${TASKS[@]}"; do
+    if [[ $HOLD == *" $task "* ]]; then
+      echo "=== block $task seed $seed: held (CAMPAIGN_HOLD), not run"
+      waiting+=("$task seed $seed")
+      continue
+    fi
     if [[ -z ${made[$task]:-} ]]; then
       # a task's data just before its first block (its behaviour policies' SAC trainings resume
       # from their last evaluation, the dynamics models and cells per epoch and per evaluation; a
@@ -195,9 +204,12 @@ for item in "${held[@]}"; do
   block "$task" "$seed" || failed+=("$task seed $seed")  # finished by the other copy: skipped
   exec {claim}>&-
 done
-if ((${#failed[@]})); then
-  printf '=== campaign not done: a cell failed in block %s\n' "${failed[@]}"
-  echo "=== (the other blocks ran; run this loop again to retry those, their finished cells skipped)"
+if ((${#failed[@]} + ${#waiting[@]})); then
+  if ((${#failed[@]})); then
+    printf '=== campaign not done: a cell failed in block %s\n' "${failed[@]}"
+    echo "=== (the other blocks ran; run this loop again to retry those, their finished cells skipped)"
+  fi
+  if ((${#waiting[@]})); then printf '=== campaign not done: block %s held (CAMPAIGN_HOLD)\n' "${waiting[@]}"; fi
   exit 1
 fi
 echo "=== campaign done ($(date -u +%FT%TZ))"

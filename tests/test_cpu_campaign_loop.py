@@ -219,3 +219,26 @@ def test_a_failed_scoring_of_the_models_is_reported_and_the_campaign_goes_on(sta
     assert "=== block hopper-friction-0.1 seed 0: scoring its dynamics models failed (above)" in output
     assert len(list((root / "out" / "blocks").glob("*.done"))) == 9
     assert len(list((root / "keep" / "records").glob("*.json"))) == 54
+
+
+def test_a_held_task_waits_and_the_others_run(stand_in):
+    """CAMPAIGN_HOLD (e.g. while a task's data is rebuilt): neither its data nor its blocks are
+    touched; the other blocks run and finish, and the loop ends with exit 1 naming the held ones."""
+    root, env = stand_in
+    loop = _start(env | {"CAMPAIGN_HOLD": "walker2d-gravity-0.1,nothing-else"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 1, output
+    for seed in (0, 1, 2):
+        assert f"=== campaign not done: block walker2d-gravity-0.1 seed {seed} held (CAMPAIGN_HOLD)" in output
+    assert "data for walker2d" not in output and "cell failed" not in output
+    calls = (root / "bin" / "calls.log").read_text().splitlines()
+    assert not [c for c in calls if "walker2d" in c]
+    assert len([c for c in calls if c.startswith("ran ")]) == 36
+    assert len(list((root / "out" / "blocks").glob("*.done"))) == 6
+    # without the hold, only its blocks run
+    again = _start(env)
+    assert again.communicate(timeout=120)[0] and again.returncode == 0
+    added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
+    assert sorted({c.split()[-1] for c in added if c.startswith("bench run")}) == [
+        f"walker2d-gravity-0.1-s{seed}" for seed in (0, 1, 2)
+    ]
