@@ -202,6 +202,10 @@ def test_provenance_tables_show_each_seeds_model_and_each_dataset():
     assert data_table([imported]).rows == [
         [TASK, "target", "fff", "500", "4", "–", "–", "", "12.5 (return)", "1"]
     ]
+    # a level with its complete episodes: their mean ± standard error, and whether the band is far
+    low = record("iql", 0, checksum="ggg")
+    low["data_levels"]["target"] |= {"complete_normalized": 14.9, "complete_se": 2.6, "data_at_level": False}
+    assert data_table([low]).rows[0][8] == "14.9 ± 2.6 NOT at level"
     older = [{k: v for k, v in r.items() if k not in ("models", "data_levels")} for r in records]
     assert model_table(older) is None and data_table(older) is None
 

@@ -463,6 +463,39 @@ def test_data_level_of_made_and_of_imported_data():
     assert level["in_band"] is False
 
 
+def test_the_datas_own_level_counts_complete_episodes_and_says_when_the_band_is_far():
+    """A collection's cut-off episode is left out of the data's level (its return is partial);
+    the data is at its level unless the band lies more than LEVEL_SE standard errors away."""
+    from mobody.data.dataset import Dataset
+
+    rows, lengths = [], [30, 40, 50, 10]  # three terminated episodes, then one the collection cut off
+    returns = [60.0, 50.0, 55.0, 2.0]
+    for length, total in zip(lengths, returns, strict=True):
+        rows += [total / length] * length
+    n = len(rows)
+    ends = np.cumsum(lengths) - 1
+    terminals, timeouts = np.zeros(n, bool), np.zeros(n, bool)
+    terminals[ends[:3]], timeouts[ends[3]] = True, True
+    data = Dataset(
+        np.zeros((n, 2)), np.zeros((n, 1)), np.asarray(rows), np.zeros((n, 2)), terminals, timeouts
+    )
+    behavior = {
+        "return": 55.0,
+        "in_band": True,
+        "reference_returns": [0.0, 100.0],
+        "accepted_returns": [40.0, 60.0],
+    }
+    level = summary.data_level(dataclasses.replace(data, metadata={"behavior": behavior, "task": TASK}))
+    assert level["episodes"] == 4 and level["complete_episodes"] == 3
+    assert level["complete_normalized"] == pytest.approx(55.0) and level["normalized"] == pytest.approx(41.75)
+    assert level["complete_se"] == pytest.approx(np.std([60, 50, 55], ddof=1) / np.sqrt(3))
+    assert level["data_at_level"] is True
+    far = dict(behavior, accepted_returns=[80.0, 90.0])  # 25 points away, the standard error ~2.9
+    assert summary.data_level(dataclasses.replace(data, metadata={"behavior": far, "task": TASK}))["data_at_level"] is False
+    near = dict(behavior, accepted_returns=[62.0, 70.0])  # 7 points: within 3 standard errors
+    assert summary.data_level(dataclasses.replace(data, metadata={"behavior": near, "task": TASK}))["data_at_level"] is True
+
+
 def test_a_build_checkpoints_its_policy_trainings_and_keeps_only_those_outside_their_band(
     data_dir, monkeypatch
 ):
@@ -677,3 +710,54 @@ def test_ship_policies_refuses_a_policy_outside_its_band_unless_told_why(tmp_pat
     line = summary.behaviour_level({"behavior": behavior | metadata})
     assert "MISSED its band [40.0, 60.0]" in line
     assert "shipped outside its band: the campaign's data was built from it" in line
+
+
+class _ScriptedRollout:
+    """A stand-in evaluator: every screening's episodes return `screen`, every confirmation's
+    (called with `episodes`) `confirm`; it records the calls."""
+
+    screen, confirm, calls = 100.0, 50.0, []
+
+    def __init__(self, task, domain, num_envs, **env_kwargs):
+        self.num_envs = num_envs
+
+    def returns(self, policy, seed, episodes=None):
+        type(self).calls.append((seed, episodes))
+        value = self.screen if episodes is None else self.confirm
+        return np.full(self.num_envs if episodes is None else episodes, value)
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize(("confirm", "stops_at"), [(50.0, None), (100.0, 200)])
+def test_a_lucky_evaluation_is_confirmed_before_it_stops_the_training(monkeypatch, confirm, stops_at):
+    """An evaluation that reaches the band gets `confirm_episodes` more episodes on other seeds,
+    whose mean decides: a screening at 100 confirmed at 50 (below the band 90-110) does not stop
+    the training, and the policy chosen is judged by the confirmed mean; one confirmed at 100 stops
+    it there. Without confirmation (0) the screening alone decides, as before."""
+    from mobody.data import behavior
+
+    monkeypatch.setattr(behavior, "VectorRollout", _ScriptedRollout)
+    monkeypatch.setattr(_ScriptedRollout, "confirm", confirm)
+    monkeypatch.setattr(_ScriptedRollout, "calls", [])
+    level = Level(target_return=100.0, low=90.0, high=110.0, definition="test")
+    config = dataclasses.replace(TINY.source_training, max_env_steps=600, eval_every=200, confirm_episodes=7)
+    result = behavior.train_behavior(TASK, "source", level, config, seed=3)
+    assert [e.env_steps for e in result.evaluations] == ([200, 400, 600] if stops_at is None else [200])
+    assert all(
+        e.screened == 100.0 and e.mean_return == confirm and len(e.returns) == 7 for e in result.evaluations
+    )
+    assert result.in_band == (stops_at is not None) and result.chosen.mean_return == confirm
+    confirmations = [seed for seed, episodes in _ScriptedRollout.calls if episodes == 7]
+    screenings = [seed for seed, episodes in _ScriptedRollout.calls if episodes is None]
+    assert len(confirmations) == len(screenings) == len(result.evaluations)
+    assert not set(confirmations) & set(screenings)  # other episodes than the screening's
+    unconfirmed = dataclasses.replace(config, confirm_episodes=0)
+    result = behavior.train_behavior(TASK, "source", level, unconfirmed, seed=3)
+    assert [(e.env_steps, e.mean_return, e.screened) for e in result.evaluations] == [(200, 100.0, None)]
+    # the confirmation's default is left out of a policy's identity (the names of policies built
+    # before it stay theirs); any other value names other policies, and checkpoints differ
+    assert "confirm_episodes" not in BehaviorConfig().identity()
+    assert unconfirmed.identity()["confirm_episodes"] == 0
+    assert BehaviorConfig().training_identity()["confirm_episodes"] == 50

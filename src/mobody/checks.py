@@ -24,10 +24,11 @@ class ConfigError(MobodyError):
 
 ZERO_ALLOWED_INTS = (
     "seed", "starts", "random_steps", "dara_steps", "rollout_length", "model_batch", "continue_steps",
-    "fqe_steps", "mse_transitions", "value_horizon", "pretrain_steps",
+    "fqe_steps", "mse_transitions", "value_horizon", "pretrain_steps", "confirm_episodes",
 )  # fmt: skip
 """Integer fields (by name ending) that may be 0 (off: no such rollouts, no model rows, no
-classifier steps, no continuation, no pretraining); every other integer must be at least 1."""
+classifier steps, no continuation, no pretraining, no confirmation); every other integer must be at
+least 1."""
 
 NON_NEGATIVE_FLOATS = ("weight", "coef", "penalty", "clip", "noise", "std", "band", "filter", "eta", "alpha")
 """Float fields (by name ending) that may be 0 but not negative (loss weights, noise, clips)."""

@@ -98,6 +98,9 @@ def data_table(records: list[dict]) -> Table | None:
         band = level.get("band") if isinstance(level.get("band"), list) and len(level["band"]) == 2 else None
         reached = "" if "in_band" not in level else "in" if level["in_band"] else "MISSED"
         mean = number(level.get("normalized"))
+        if "complete_normalized" in level:  # its complete episodes, with their standard error
+            mean = f"{number(level['complete_normalized'])} ± {number(level.get('complete_se'))}"
+            mean += "" if level.get("data_at_level", True) else " NOT at level"
         if "normalized" not in level:  # imported data: no reference returns recorded with it
             mean = f"{number(level.get('mean_return'))} (return)"
         rows.append(
@@ -119,7 +122,9 @@ def data_table(records: list[dict]) -> Table | None:
     note = (
         "Normalized with the reference returns the data was built with (source: D4RL's for the robot;"
         " target: ODRL's for the task). Behaviour policy: its evaluation when it was chosen; data"
-        " mean: the mean episode return of the rows collected with it (sampled actions); data"
-        " without a behaviour record (imported) shows its raw mean episode return."
+        " mean: the mean episode return of the rows collected with it (sampled actions): of its"
+        " complete episodes ± their standard error where the run recorded them (NOT at level: the"
+        " band lies more than 3 standard errors away), else of every episode; data without a"
+        " behaviour record (imported) shows its raw mean episode return."
     )
     return Table("Data the runs trained on", header, rows, [[""] * len(header)] * len(rows), note)

@@ -12,7 +12,7 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from mobody.checks import check_seed
+from mobody.checks import MAX_EPISODES, check_seed
 from mobody.cli.common import console, err_console, fmt, subcommand
 from mobody.errors import MobodyError
 
@@ -49,6 +49,11 @@ class DataMake:
     between two evaluations. The policy and data get names of their own."""
     target_eval_every: int | None = None
     """The same for the target behaviour policy."""
+    confirm_episodes: int | None = None
+    """Episodes of the confirmation that a behaviour policy's evaluation reaching its band gets
+    before it is chosen (both domains; default: the preset's, 50; 0: none, as mobody chose its
+    policies before 2026-12-22, when a lucky 5-episode evaluation of a noisy policy could stop its
+    training far below the band). Another value names other policies and data."""
     warm_start: bool | None = None
     """Start the target behaviour policy from the source one (default: the preset's; medium and
     quick do, smoke does not)."""
@@ -68,6 +73,10 @@ class DataMake:
         bad = [f"--{name.replace('_', '-')} {value}" for name, value in given.items() if value < 1]
         if bad:
             raise MobodyError(f"sizes and step budgets must be at least 1 ({', '.join(bad)})")
+        if self.confirm_episodes is not None and not 0 <= self.confirm_episodes <= MAX_EPISODES:
+            raise MobodyError(
+                f"--confirm-episodes must be in [0, {MAX_EPISODES:,}], not {self.confirm_episodes}"
+            )
         for domain in ("source", "target"):
             every, chunk = getattr(self, f"{domain}_eval_every"), getattr(config, f"{domain}_training").chunk
             if every is not None and every % chunk:
@@ -83,6 +92,7 @@ class DataMake:
             changes = {"max_env_steps": getattr(self, f"{domain}_steps")}
             changes["eval_every"] = getattr(self, f"{domain}_eval_every")
             changes["continue_steps"] = getattr(self, f"{domain}_continue_steps")
+            changes["confirm_episodes"] = self.confirm_episodes
             changes = {key: value for key, value in changes.items() if value is not None}
             if changes:
                 overrides[f"{domain}_training"] = dataclasses.replace(training, **changes)
@@ -94,7 +104,7 @@ class DataMake:
         from mobody import envs
         from mobody.data.make import make_datasets
         from mobody.data.store import pair_name
-        from mobody.data.summary import behaviour_level
+        from mobody.data.summary import LEVEL_SE, behaviour_level, data_level
         from mobody.progress import phase_bars
 
         check_seed(self.seed)
@@ -118,6 +128,25 @@ class DataMake:
                 f" in {behavior.get('training_seconds', 0):.0f} s",
                 highlight=False,
             )
+            level = data_level(dataset)
+            if "data_at_level" in level:
+                console.print(
+                    f"  the data: {level['complete_episodes']} complete episodes at normalized"
+                    f" {level['complete_normalized']:.1f} ± {level['complete_se']:.1f} (standard error)",
+                    highlight=False,
+                )
+                if not level["data_at_level"]:
+                    low, high = level["band"]
+                    err_console.print(
+                        f"[bold yellow]warning:[/] the {domain} data's episodes are not at the level"
+                        f" asked for: normalized {level['complete_normalized']:.1f} ±"
+                        f" {level['complete_se']:.1f}, more than {LEVEL_SE:g} standard errors from the"
+                        f" band [{low:.1f}, {high:.1f}] its behaviour policy was chosen for (an"
+                        " evaluation of a few episodes of a noisy policy can be lucky: a larger"
+                        " --confirm-episodes, or --force to rebuild)",
+                        highlight=False,
+                        markup=True,
+                    )
             if behavior and not behavior.get("in_band", True):
                 err_console.print(
                     f"[bold yellow]warning:[/] the {domain} data's {behaviour_level(dataset.metadata)};"

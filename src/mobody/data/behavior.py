@@ -3,9 +3,12 @@
 The loop alternates host and device: `chunk` env steps with the current policy (host, one
 jitted action call per step), then `chunk` SAC updates in one jitted `lax.scan` that samples
 its batches from a device-resident replay buffer. Every `eval_every` steps the policy is
-evaluated with *sampled* actions (the way it will collect data); the evaluated state closest
-to the target so far is kept, and training stops at the first evaluation inside the target
-band, or when one overshoots it, or at the step budget. The chosen checkpoint is the evaluated
+evaluated with *sampled* actions (the way it will collect data); an evaluation that reaches
+the band (or passes it) is confirmed on `confirm_episodes` more episodes, whose mean is then
+the evaluation's (so a lucky few episodes of a noisy policy do not stop the training: the
+winner's curse of many small evaluations); the evaluated state closest to the target so far
+is kept, and training stops at the first evaluation inside the target band, or when one
+overshoots it, or at the step budget. The chosen checkpoint is the evaluated
 one closest to the target (the first inside the band when there is one). With a `Checkpoint`,
 each evaluation saves the training and a cut-off one resumes exactly (`train_behavior`).
 """
@@ -34,6 +37,9 @@ from mobody.model_files import Checkpoint
 log = logging.getLogger(__name__)
 
 
+CONFIRM_SEEDS = 10_000_000
+"""Added to a confirmation's env seeds, away from every evaluation's own."""
+
 _BUDGET_FIELDS = ("max_env_steps", "continue_steps", "continue_segment")
 """What `BehaviorConfig.training_identity` leaves out: a checkpoint of a smaller budget is the same
 training (`continue_segment` is a field identities saved before d18fa91 kept)."""
@@ -51,6 +57,9 @@ class BehaviorConfig(Checked):
     """Evaluate the policy every this many env steps."""
     eval_episodes: int = 5
     """Episodes per evaluation (sampled actions, run in parallel)."""
+    confirm_episodes: int = 50
+    """Episodes of the confirmation an evaluation that reaches the band gets (its mean replaces
+    the evaluation's); 0: none, as mobody before 2026-12-22 chose its policies."""
     batch_size: int = 256
     """SAC mini-batch."""
     sac: sac.Config = dataclasses.field(default_factory=sac.Config)
@@ -63,10 +72,14 @@ class BehaviorConfig(Checked):
 
     def identity(self) -> dict:
         """What determines the policy this trains: every field, the continuation only when asked
-        for (so names of policies trained before it existed do not change)."""
+        for and the confirmation only when it is not the default's (so names of policies trained
+        before they existed do not change: the shipped ones were checked against a 50-episode
+        confirmation, docs/datasets.md)."""
         fields = dataclasses.asdict(self)
         if self.continue_steps == 0:
             del fields["continue_steps"]
+        if self.confirm_episodes == BehaviorConfig.confirm_episodes:
+            del fields["confirm_episodes"]
         return fields
 
     def training_identity(self) -> dict:
@@ -90,7 +103,10 @@ class Level:
 class Evaluation:
     env_steps: int
     mean_return: float
+    """The mean of `returns`: of the confirmation's episodes when there was one."""
     returns: list[float]
+    screened: float | None = None
+    """With a confirmation: the mean of the `eval_episodes` that called for it."""
 
 
 @dataclasses.dataclass
@@ -160,7 +176,11 @@ def train_behavior(
         key, eval_key = jax.random.split(key)
         policy = sampling_policy(agent, state.actor_params, eval_key)
         returns = evaluator.returns(policy, seed=seed + 10_000 + step)
-        return Evaluation(step, float(np.mean(returns)), [float(r) for r in returns])
+        screened = float(np.mean(returns))
+        if not (config.confirm_episodes and screened >= level.low):
+            return Evaluation(step, screened, [float(r) for r in returns])
+        more = evaluator.returns(policy, seed=seed + CONFIRM_SEEDS + step, episodes=config.confirm_episodes)
+        return Evaluation(step, float(np.mean(more)), [float(r) for r in more], screened)
 
     evaluations: list[Evaluation] = []
     closest: _Closest = _Closest(level)

@@ -90,10 +90,38 @@ def behaviour_level(metadata: dict) -> str | None:
     )
 
 
+def complete_episode_returns(dataset: Dataset) -> np.ndarray:
+    """Returns of the episodes that ran to their end: a termination, or the task's time limit
+    (when the metadata names a task). An episode the collection cut off counts only partly and
+    would pull the mean down, so it is left out."""
+    ends = dataset.episode_ends
+    returns = dataset.episode_returns()[: len(ends)]  # (a trailing episode without an end flag: out)
+    complete = dataset.terminals[ends].astype(bool)
+    task = dataset.metadata.get("task") if isinstance(dataset.metadata, dict) else None
+    if isinstance(task, str):
+        from mobody.envs import get_task
+
+        try:
+            complete |= dataset.episode_lengths() >= get_task(task).robot_spec.episode_steps
+        except Exception:  # an imported dataset of a task this mobody does not know
+            complete |= dataset.timeouts[ends].astype(bool)
+    else:
+        complete |= dataset.timeouts[ends].astype(bool)
+    return returns[complete]
+
+
+LEVEL_SE = 3.0
+"""How many standard errors a dataset's mean episode return may lie from its behaviour policy's
+band before `data_level` says the data is not at that level."""
+
+
 def data_level(dataset: Dataset) -> dict[str, Any]:
     """What a run records of a dataset's level: its episodes and their mean return and, for made
     data, its behaviour policy's evaluated return, whether that was in the band it was built for,
-    and both normalized with the build's reference returns (with the band)."""
+    and both normalized with the build's reference returns (with the band). With a band: the
+    complete episodes' normalized mean and standard error, and `data_at_level`, whether the band
+    lies within `LEVEL_SE` standard errors of it (a data mean is a sample of a noisy policy's
+    episodes, 9-19 of them in a 5,000-row target dataset)."""
     returns = dataset.episode_returns()
     level: dict[str, Any] = {
         "episodes": int(len(returns)),
@@ -111,4 +139,16 @@ def data_level(dataset: Dataset) -> dict[str, Any]:
         low, high = behavior.get("accepted_returns", (None, None))
         if None not in (low, high):
             level["band"] = [normalized(low), normalized(high)]
+            complete = normalized(complete_episode_returns(dataset))
+            if len(complete):
+                mean = float(complete.mean())
+                se = (
+                    float(complete.std(ddof=1) / np.sqrt(len(complete)))
+                    if len(complete) > 1
+                    else float("inf")
+                )
+                level |= {"complete_episodes": int(len(complete)), "complete_normalized": mean}
+                level["complete_se"] = se
+                band_low, band_high = level["band"]
+                level["data_at_level"] = bool(band_low - LEVEL_SE * se <= mean <= band_high + LEVEL_SE * se)
     return level
