@@ -73,8 +73,8 @@ class BehaviorConfig(Checked):
     def identity(self) -> dict:
         """What determines the policy this trains: every field, the continuation only when asked
         for and the confirmation only when it is not the default's (so names of policies trained
-        before they existed do not change: the shipped ones were checked against a 50-episode
-        confirmation, docs/datasets.md)."""
+        before they existed do not change: the shipped ones were checked against 50 new
+        episodes, docs/datasets.md "A lucky evaluation")."""
         fields = dataclasses.asdict(self)
         if self.continue_steps == 0:
             del fields["continue_steps"]
