@@ -491,9 +491,22 @@ def test_the_datas_own_level_counts_complete_episodes_and_says_when_the_band_is_
     assert level["complete_se"] == pytest.approx(np.std([60, 50, 55], ddof=1) / np.sqrt(3))
     assert level["data_at_level"] is True
     far = dict(behavior, accepted_returns=[80.0, 90.0])  # 25 points away, the standard error ~2.9
-    assert summary.data_level(dataclasses.replace(data, metadata={"behavior": far, "task": TASK}))["data_at_level"] is False
+    assert (
+        summary.data_level(dataclasses.replace(data, metadata={"behavior": far, "task": TASK}))[
+            "data_at_level"
+        ]
+        is False
+    )
+    assert summary.level_text(level) == "3 complete episodes at normalized 55.0 ± 2.9 (standard error)"
+    assert summary.level_text(level, short=True) == "55.0 ± 2.9 (3 episodes)"
+    assert summary.level_text(level | {"complete_se": None}, short=True) == "55.0 (3 episodes)"
     near = dict(behavior, accepted_returns=[62.0, 70.0])  # 7 points: within 3 standard errors
-    assert summary.data_level(dataclasses.replace(data, metadata={"behavior": near, "task": TASK}))["data_at_level"] is True
+    assert (
+        summary.data_level(dataclasses.replace(data, metadata={"behavior": near, "task": TASK}))[
+            "data_at_level"
+        ]
+        is True
+    )
 
 
 def test_a_build_checkpoints_its_policy_trainings_and_keeps_only_those_outside_their_band(
@@ -632,6 +645,9 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     kept = re.search(r"fromitstrainingkeptat(\S+?\.msgpack\.partial)\((\d+)MB:deleteit", unwrapped)
     assert kept and Path(kept.group(1)).parent == data_dir / "policies" and Path(kept.group(1)).is_file()
     assert "source: 500 transitions" in out and "target: 200 transitions" in out
+    # the data's own level: its complete episodes, far from a band its 300-step policy missed
+    assert "the data: " in out and "complete episodes at normalized" in out
+    assert "warning: the source data's episodes are not at the level asked for" in err
     # not the quick preset's own sizes and budgets: a name of its own, printed for --data
     name = re.search(r"dataset pair (quick-s0-[0-9a-f]{8})", out).group(1)
     assert f"--data {name}" in out
@@ -640,10 +656,14 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     assert main(["data", "list"]) == 0
     listed = capsys.readouterr().out
     assert f"target-{name}.hdf5" in listed and "MISSED" in listed
+    assert "NOT at level" in " ".join(listed.split())  # the level its build recorded of its rows
+    recorded = load_hdf5(target).metadata["data_level"]
+    assert recorded["data_at_level"] is False and recorded["complete_episodes"] >= 1
     assert main(["data", "inspect", str(target)]) == 0
     out = capsys.readouterr().out
     assert "200 transitions, obs 11, act 3" in out and "terminals" in out
     assert "MISSED its band [40.0, 60.0]" in " ".join(out.split())
+    assert f"the data: {summary.level_text(recorded)}: NOT at that level" in " ".join(out.split())
     assert main(["data", "validate", str(target), "--task", TASK]) == 0
     assert main(["data", "validate", str(target), "--task", "ant-gravity-0.5"]) == 2
     assert "expects" in capsys.readouterr().err

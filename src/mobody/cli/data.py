@@ -104,7 +104,7 @@ class DataMake:
         from mobody import envs
         from mobody.data.make import make_datasets
         from mobody.data.store import pair_name
-        from mobody.data.summary import LEVEL_SE, behaviour_level, data_level
+        from mobody.data.summary import LEVEL_SE, behaviour_level, data_level, level_text
         from mobody.progress import phase_bars
 
         check_seed(self.seed)
@@ -130,17 +130,12 @@ class DataMake:
             )
             level = data_level(dataset)
             if "data_at_level" in level:
-                console.print(
-                    f"  the data: {level['complete_episodes']} complete episodes at normalized"
-                    f" {level['complete_normalized']:.1f} ± {level['complete_se']:.1f} (standard error)",
-                    highlight=False,
-                )
+                console.print(f"  the data: {level_text(level)}", highlight=False)
                 if not level["data_at_level"]:
                     low, high = level["band"]
                     err_console.print(
                         f"[bold yellow]warning:[/] the {domain} data's episodes are not at the level"
-                        f" asked for: normalized {level['complete_normalized']:.1f} ±"
-                        f" {level['complete_se']:.1f}, more than {LEVEL_SE:g} standard errors from the"
+                        f" asked for: {level_text(level)}, more than {LEVEL_SE:g} standard errors from the"
                         f" band [{low:.1f}, {high:.1f}] its behaviour policy was chosen for (an"
                         " evaluation of a few episodes of a noisy policy can be lucky: a larger"
                         " --confirm-episodes, or --force to rebuild)",
@@ -342,8 +337,9 @@ class DataList:
             console.print(f"no datasets in {root}; build some with `mobody data make TASK --preset quick`")
             return 0
         table = Table(title=f"datasets in {root}")
-        for column in ("owner", "file", "size", "origin", "behaviour return", "normalized", "band"):
-            table.add_column(column, no_wrap=True)
+        columns = ("owner", "file", "size", "origin", "behaviour return", "normalized", "band", "the data")
+        for column in columns:
+            table.add_column(column, no_wrap=column != "the data")
         for path in files:
             try:
                 with h5py.File(path, "r") as f:
@@ -359,9 +355,21 @@ class DataList:
                 f"{behavior['return']:.1f}" if "return" in behavior else "-",
                 f"{behavior['normalized_score']:.1f}" if "normalized_score" in behavior else "-",
                 ("in" if behavior["in_band"] else "[bold yellow]MISSED[/]") if "in_band" in behavior else "-",
+                _data_level_cell(meta.get("data_level")),
             )
-        Console(width=max(console.width, 130)).print(table)
+        Console(width=max(console.width, 160)).print(table)
         return 0
+
+
+def _data_level_cell(level) -> str:
+    """`data list`'s cell for the level a build recorded of its own rows ('-' for data made
+    before it was recorded, or imported)."""
+    from mobody.data.summary import level_text
+
+    if not (isinstance(level, dict) and "data_at_level" in level):
+        return "-"
+    text = level_text(level, short=True)
+    return text if level["data_at_level"] else f"[bold yellow]{text}, NOT at level[/]"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -380,7 +388,7 @@ class DataInspect:
 
     def run(self) -> int:
         from mobody.data import load_hdf5, summarize
-        from mobody.data.summary import behaviour_level
+        from mobody.data.summary import LEVEL_SE, behaviour_level, data_level, level_text
 
         dataset = load_hdf5(self.file, self.layout, max_episode_steps=self.max_episode_steps)
         summary = summarize(dataset)
@@ -411,6 +419,11 @@ class DataInspect:
         level = behaviour_level(dataset.metadata)
         if level is not None:
             console.print(level, style=None if "MISSED" not in level else "bold yellow", highlight=False)
+        own = data_level(dataset)
+        if "data_at_level" in own:
+            verdict = "" if own["data_at_level"] else f": NOT at that level ({LEVEL_SE:g} standard errors)"
+            style = None if not verdict else "bold yellow"
+            console.print(f"the data: {level_text(own)}{verdict}", style=style, highlight=False)
         return 0
 
 

@@ -44,6 +44,7 @@ from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5, save_hdf5
 from mobody.data.levels import behavior_metadata, source_level, target_level
 from mobody.data.policy_files import load_policy, save_policy, shipped_policy, with_file
+from mobody.data.summary import data_level
 from mobody.envs import get_task
 from mobody.errors import MobodyError
 from mobody.model_files import Checkpoint
@@ -413,6 +414,7 @@ class _Build:
         )
         dataset.metadata["dataset_name"] = name
         dataset.metadata["make"] = {"preset": self.preset, "config": dataclasses.asdict(self.config)}
+        dataset.metadata["data_level"] = data_level(dataset)  # its own rows' level (`data list`)
         save_hdf5(dataset, path)
         self.built.append(f"{domain} data")
         return dataset

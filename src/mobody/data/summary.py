@@ -121,7 +121,8 @@ def data_level(dataset: Dataset) -> dict[str, Any]:
     and both normalized with the build's reference returns (with the band). With a band: the
     complete episodes' normalized mean and standard error, and `data_at_level`, whether the band
     lies within `LEVEL_SE` standard errors of it (a data mean is a sample of a noisy policy's
-    episodes, 9-19 of them in a 5,000-row target dataset)."""
+    episodes, 9-19 of them in a 5,000-row target dataset; with one complete episode there is no
+    standard error, `None`, and nothing to judge by: at level)."""
     returns = dataset.episode_returns()
     level: dict[str, Any] = {
         "episodes": int(len(returns)),
@@ -148,7 +149,18 @@ def data_level(dataset: Dataset) -> dict[str, Any]:
                     else float("inf")
                 )
                 level |= {"complete_episodes": int(len(complete)), "complete_normalized": mean}
-                level["complete_se"] = se
+                level["complete_se"] = se if np.isfinite(se) else None  # one episode: no spread to judge by
                 band_low, band_high = level["band"]
                 level["data_at_level"] = bool(band_low - LEVEL_SE * se <= mean <= band_high + LEVEL_SE * se)
     return level
+
+
+def level_text(level: dict, short: bool = False) -> str:
+    """The data's own level as `data_level` gives it: '8 complete episodes at normalized 39.9 ±
+    6.4 (standard error)' (short: '39.9 ± 6.4 (8 episodes)')."""
+    se = level.get("complete_se")
+    spread = f" ± {se:.1f}" if isinstance(se, int | float) else ""
+    mean, n = level["complete_normalized"], level["complete_episodes"]
+    if short:
+        return f"{mean:.1f}{spread} ({n} episodes)"
+    return f"{n} complete episodes at normalized {mean:.1f}{spread}" + (" (standard error)" if spread else "")
