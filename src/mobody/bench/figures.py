@@ -95,6 +95,7 @@ def plot_rollouts(results: Results, out: Path) -> list[Path]:
     for row, task in zip(axes, tasks, strict=True):
         _draw_curves(row[0], results, task, styles)
         row[0].set_title(f"{task}: learning curves", fontsize=8)
+        drawn = [False] * len(names)
         for algo in algos:
             runs = results.rollouts[algo].get(task)
             if not runs:
@@ -107,10 +108,18 @@ def plot_rollouts(results: Results, out: Path) -> list[Path]:
                     mean = values[:, :, i + 1].mean(0)  # a marker per evaluation: one is a point
                     label = display_name(algo)
                     ax.plot(values[0, :, 0], mean, marker="o", markersize=3, label=label, **styles[algo])
-        for ax, name in zip(row[1:], names, strict=True):
+                    drawn[i] = True
+        for ax, name, any_line in zip(row[1:], names, drawn, strict=True):
             ax.set_title(f"{task}: {name}", fontsize=8)
             ax.set_xlabel("gradient steps", fontsize=8)
             ax.tick_params(labelsize=7)
+            if not any_line:  # an empty panel would read as a plotting fault
+                note = "no run of this task logs it\n(MOBODY's rollout filter does;\nMOPO keeps every row)"
+                ax.text(
+                    0.5, 0.5, note, ha="center", va="center", transform=ax.transAxes, fontsize=8, color="0.4"
+                )
+                ax.set_xticks([])
+                ax.set_yticks([])
     _legend(fig, axes, width, height)
     return _save(fig, out / "rollouts")
 
