@@ -769,6 +769,10 @@ def test_a_lucky_evaluation_is_confirmed_before_it_stops_the_training(monkeypatc
         e.screened == 100.0 and e.mean_return == confirm and len(e.returns) == 7 for e in result.evaluations
     )
     assert result.in_band == (stops_at is not None) and result.chosen.mean_return == confirm
+    from mobody.data.levels import confirmations as confirmed
+
+    recorded = confirmed(result.evaluations, offset=1000)  # what a policy's metadata keeps of them
+    assert recorded == [[1000 + e.env_steps, 100.0, confirm, 7] for e in result.evaluations]
     confirmations = [seed for seed, episodes in _ScriptedRollout.calls if episodes == 7]
     screenings = [seed for seed, episodes in _ScriptedRollout.calls if episodes is None]
     assert len(confirmations) == len(screenings) == len(result.evaluations)

@@ -82,5 +82,13 @@ def behavior_metadata(result: BehaviorResult, level: Level, task: str, domain: s
         "trained_env_steps": result.env_steps,
         "training_seconds": result.seconds,
         "evaluations": [[e.env_steps, e.mean_return] for e in result.evaluations],
+        "confirmations": confirmations(result.evaluations),
         "warm_started_from_source": warm,
     }
+
+
+def confirmations(evaluations, offset: int = 0) -> list[list]:
+    """[env step, the screening's mean, the confirmed mean, episodes] of each evaluation that
+    reached the band and was confirmed (`BehaviorConfig.confirm_episodes`)."""
+    return [[offset + e.env_steps, e.screened, e.mean_return, len(e.returns)] for e in evaluations
+            if e.screened is not None]  # fmt: skip

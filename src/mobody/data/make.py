@@ -42,7 +42,7 @@ from mobody.data.behavior import BehaviorConfig, Level, sampling_policy, train_b
 from mobody.data.collect import collect
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5, save_hdf5
-from mobody.data.levels import behavior_metadata, source_level, target_level
+from mobody.data.levels import behavior_metadata, confirmations, source_level, target_level
 from mobody.data.policy_files import load_policy, save_policy, shipped_policy, with_file
 from mobody.data.summary import data_level
 from mobody.envs import get_task
@@ -349,6 +349,7 @@ class _Build:
             "training_seconds": (0.0 if extend else behavior.get("training_seconds", 0.0)) + result.seconds,
             "checkpoint_env_steps": before + result.chosen.env_steps,
             "evaluations": [[before + e.env_steps, e.mean_return] for e in result.evaluations],
+            "confirmations": confirmations(result.evaluations, before),
         }
         written = save_policy(result.state, continued, path)
         if result.in_band:  # else the trainings stay, for a longer continuation to go on from
