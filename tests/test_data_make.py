@@ -784,4 +784,4 @@ def test_a_lucky_evaluation_is_confirmed_before_it_stops_the_training(monkeypatc
     # before it stay theirs); any other value names other policies, and checkpoints differ
     assert "confirm_episodes" not in BehaviorConfig().identity()
     assert unconfirmed.identity()["confirm_episodes"] == 0
-    assert BehaviorConfig().training_identity()["confirm_episodes"] == 50
+    assert BehaviorConfig().training_identity()["confirm_episodes"] == 100

@@ -51,7 +51,7 @@ class DataMake:
     """The same for the target behaviour policy."""
     confirm_episodes: int | None = None
     """Episodes of the confirmation that a behaviour policy's evaluation reaching its band gets
-    before it is chosen (both domains; default: the preset's, 50; 0: none, as mobody chose its
+    before it is chosen (both domains; default: the preset's, 100; 0: none, as mobody chose its
     policies before 2026-12-22, when a lucky 5-episode evaluation of a noisy policy could stop its
     training far below the band). Another value names other policies and data."""
     warm_start: bool | None = None

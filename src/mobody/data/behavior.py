@@ -57,7 +57,7 @@ class BehaviorConfig(Checked):
     """Evaluate the policy every this many env steps."""
     eval_episodes: int = 5
     """Episodes per evaluation (sampled actions, run in parallel)."""
-    confirm_episodes: int = 50
+    confirm_episodes: int = 100
     """Episodes of the confirmation an evaluation that reaches the band gets (its mean replaces
     the evaluation's); 0: none, as mobody before 2026-12-22 chose its policies."""
     batch_size: int = 256
