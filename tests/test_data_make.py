@@ -407,6 +407,19 @@ def test_a_checkpoint_whose_identity_keeps_the_budget_resumes(tmp_path, caplog):
         train_behavior(TASK, "source", NEVER, run.config, seed=3, checkpoint=run.checkpoint, resume_only=True)
 
 
+def test_a_checkpoint_saved_before_confirmations_resumes(tmp_path, caplog):
+    # still in progress, none of its evaluations reached the band: the same training under any
+    # confirmation (the upgrade does not throw hours of SAC away)
+    def before_confirmations(info):
+        del info["identity"]["config"]["confirm_episodes"]
+        for evaluation in info["evaluations"]:
+            del evaluation["screened"]
+
+    run = _killed_at_400_and_rewritten(tmp_path, before_confirmations)
+    assert run.seen == [500, 600] and "starting over" not in caplog.text
+    _params_equal(run.resumed.state, run.whole.state)
+
+
 def test_a_policy_that_overshot_its_band_is_not_continued(data_dir, caplog):
     # a target at normalized -1000: any return overshoots the band; training on cannot bring it down
     training = dataclasses.replace(TINY.target_training, continue_steps=100)

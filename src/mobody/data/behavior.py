@@ -391,7 +391,15 @@ def _resume(
     # a checkpoint of mobody before 9bcafc5 keeps no identity (its file name, a hash of the build,
     # is it) and no episode actions (the buffer's are those stepped after the random phase)
     legacy = "identity" not in info
-    if not legacy and _without_budget(info["identity"]) != identity:
+    saved_identity = None if legacy else _without_budget(info["identity"])
+    if saved_identity is not None and "confirm_episodes" not in saved_identity["config"]:
+        # saved before confirmations existed: still in progress, so none of its evaluations
+        # reached the band (one would have stopped it), and none would have been confirmed: the
+        # same training under any confirmation
+        saved_identity["config"] = saved_identity["config"] | {
+            "confirm_episodes": identity["config"]["confirm_episodes"]
+        }
+    if saved_identity is not None and saved_identity != identity:
         return refuse("saved by a training with other arguments")
     steps, saved_episode = int(info["steps"]), info["episode"]
     if steps > budget:  # a longer training went on in it: not to be trained over
