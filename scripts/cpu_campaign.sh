@@ -6,9 +6,10 @@
 #
 #   bash scripts/cpu_campaign.sh            # resumable: rerun after any stop, it goes on
 #
-# It runs the grid one (task, seed) block at a time, so whole blocks finish first, seed-major (each
-# task's seed 0, then each task's seed 1, ...; a task's data before its first block, a block's
-# three dynamics models just before its six cells). Each block is a
+# It runs first, in every block, the cells that need no dynamics model (IQL, TD3-BC, DARA:
+# minutes each, kept once finished), then the grid one (task, seed) block at a time, so whole
+# blocks finish first, seed-major (each task's seed 0, then each task's seed 1, ...; a task's data
+# before its first cell, a block's three dynamics models just before its other cells). Each block is a
 # results directory of its own, CAMPAIGN_OUT/blocks/TASK-sSEED (`bench run` skips its finished
 # cells and resumes interrupted ones), claimed while it runs: a second copy of this loop (one per
 # core) takes the next block nobody holds, and at the end waits for and runs (skipped if
@@ -25,7 +26,9 @@
 # their block before it runs; nothing else of the campaign outlives the machine but the shipped
 # policies). CAMPAIGN_HOLD: tasks (comma- or space-separated) whose blocks wait, e.g. while their
 # data is rebuilt: neither their data nor their blocks are touched, and the loop ends with exit 1
-# naming them (run it again without them once they may go on).
+# naming them (run it again without them once they may go on). CAMPAIGN_FIRST (default
+# iql,td3bc,dara; empty: none): algorithms whose cells run first, in every block, before any
+# block's dynamics models (below).
 set -euo pipefail
 
 OUT=${CAMPAIGN_OUT:-campaign-results}
@@ -33,6 +36,10 @@ NICE=${CAMPAIGN_NICE:-19}
 TASKS=(hopper-friction-0.1 walker2d-gravity-0.1 ant-gravity-5.0)
 SEEDS=(0 1 2)
 SUBSET=100000
+# The cells that need no dynamics model run first, in every block: a model takes hours and lives
+# only on this machine (a fresh machine starts it over), a model-free cell takes minutes and is
+# kept (CAMPAIGN_KEEP) once it finishes, so a session on a fresh machine adds cells that last
+FIRST=${CAMPAIGN_FIRST-iql,td3bc,dara}
 # CAMPAIGN_TRIAL=1: the same loop on the smoke data and budget, one task and two seeds, in
 # minutes (a rehearsal of its commands, e.g. after changing it; give it a CAMPAIGN_OUT of its own)
 TRIAL=${CAMPAIGN_TRIAL:-0}
@@ -109,12 +116,37 @@ grid_run() {
 # is finished and not checked again (a check is two `bench run` calls of a few minutes that skip
 # every cell). A block with a failed cell still merges the cells that finished, gets no .done,
 # and returns 1 (the next run of the loop tries it again)
+# block_options TASK SEED: the options every `bench run` of a block shares, into the array
+# `common` (one --set for every call: grid.json keeps it; a call that runs no mopo still names it)
+block_options() {
+  common=(--tasks "$1" --seeds "$2" "${BUDGET[@]}" --per-seed-models True
+          --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET
+          --data "$DATA" --out "$OUT/blocks/$1-s$2" --no-report)
+}
+
+# first_cells TASK SEED: the block's cells of the CAMPAIGN_FIRST algorithms (no dynamics model),
+# merged out and kept as soon as they finish; nothing to do if the block is finished or every one
+# of them is already kept (a fresh machine). Its trouble is the block's, as in block()
+first_cells() {
+  local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2" algo missing=0 common
+  if [[ -f $dir.done ]]; then return 0; fi
+  for algo in ${FIRST//,/ }; do
+    local name="$algo-$task-s$seed.json"
+    [[ -f $dir/records/$name || -f ${CAMPAIGN_KEEP:-/nonexistent}/records/$name ]] || missing=1
+  done
+  ((missing)) || return 0
+  echo "=== block $task seed $seed: its $FIRST cells first ($(date -u +%FT%TZ))"
+  if [[ -n ${CAMPAIGN_KEEP:-} ]]; then must merging merge "$CAMPAIGN_KEEP" "$dir"; fi
+  block_options "$task" "$seed"
+  local rc=0
+  grid_run --algos "$FIRST" "${common[@]}" || rc=$?
+  must merging finish_block "$dir"
+  return "$rc"
+}
+
 block() {
-  local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2"
-  # one --set for both calls (grid.json keeps it; the second's names mopo, which it does not run)
-  local common=(--tasks "$task" --seeds "$seed" "${BUDGET[@]}" --per-seed-models True
-                --set mobody.dynamics.max-source-rows=$SUBSET mopo.dynamics.max-source-rows=$SUBSET
-                --data "$DATA" --out "$dir" --no-report)
+  local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2" common
+  block_options "$task" "$seed"
   # the five algorithms at their defaults, then MOBODY with the 2025 code's encoder loss (a
   # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
   local runs=("--algos iql,td3bc,dara,mopo,mobody" "--algos mobody --sweep mobody.dynamics-variant=encoder_2025")
@@ -168,24 +200,47 @@ held=()  # blocks another copy of this loop was running when this one came to th
 waiting=()  # blocks of the tasks CAMPAIGN_HOLD holds
 failed=()  # blocks with a failed cell
 declare -A made=()  # tasks whose data this copy has made (or found made)
-# seed-major: every task's seed 0 before any task's seed 1, so that a first look at all three
-# tasks comes after three blocks, not seven
+
+# data_for TASK: the task's data, once per copy of the loop (its behaviour policies' SAC
+# trainings resume from their last evaluation; a second copy of this loop waits for the first's
+# build)
+data_for() {
+  [[ -z ${made[$1]:-} ]] || return 0
+  echo "=== data for $1 ($(date -u +%FT%TZ))"
+  # shellcheck disable=SC2086  # the options are words
+  nice -n "$NICE" mobody data make "$1" ${MAKE[$1]}
+  made[$1]=1
+}
+
+held_task() { [[ $HOLD == *" $1 "* ]]; }
+
+# first, in every block this copy can claim, the cells that need no dynamics model (a block the
+# other copy holds is skipped: that copy runs them, or the whole block); a failed one is tried
+# again with its block
+if [[ -n $FIRST ]]; then
+  for seed in "${SEEDS[@]}"; do
+    for task in "${TASKS[@]}"; do
+      held_task "$task" && continue
+      data_for "$task"
+      open_claim "$task" "$seed"
+      if flock -n "$claim"; then
+        first_cells "$task" "$seed" \
+          || echo "=== block $task seed $seed: a $FIRST cell failed (above); its block tries it again"
+      fi
+      exec {claim}>&-
+    done
+  done
+fi
+# then the blocks whole, seed-major: every task's seed 0 before any task's seed 1, so that a first
+# look at all three tasks comes after three blocks, not seven
 for seed in "${SEEDS[@]}"; do
   for task in "${TASKS[@]}"; do
-    if [[ $HOLD == *" $task "* ]]; then
+    if held_task "$task"; then
       echo "=== block $task seed $seed: held (CAMPAIGN_HOLD), not run"
       waiting+=("$task seed $seed")
       continue
     fi
-    if [[ -z ${made[$task]:-} ]]; then
-      # a task's data just before its first block (its behaviour policies' SAC trainings resume
-      # from their last evaluation, the dynamics models and cells per epoch and per evaluation; a
-      # second copy of this loop waits for the first's build)
-      echo "=== data for $task ($(date -u +%FT%TZ))"
-      # shellcheck disable=SC2086  # the options are words
-      nice -n "$NICE" mobody data make "$task" ${MAKE[$task]}
-      made[$task]=1
-    fi
+    data_for "$task"
     open_claim "$task" "$seed"
     if flock -n "$claim"; then
       block "$task" "$seed" || failed+=("$task seed $seed")

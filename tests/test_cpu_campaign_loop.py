@@ -89,6 +89,8 @@ def stand_in(tmp_path):
     mobody.chmod(0o755)
     env = dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}", CAMPAIGN_OUT=str(tmp_path / "out"))
     env["CAMPAIGN_KEEP"] = str(tmp_path / "keep")
+    # the blocks alone (two `bench run` calls each); the model-free cells' first pass has its tests
+    env["CAMPAIGN_FIRST"] = ""
     return tmp_path, env
 
 
@@ -242,3 +244,66 @@ def test_a_held_task_waits_and_the_others_run(stand_in):
     assert sorted({c.split()[-1] for c in added if c.startswith("bench run")}) == [
         f"walker2d-gravity-0.1-s{seed}" for seed in (0, 1, 2)
     ]
+
+
+MODEL_FREE = ("iql", "td3bc", "dara")
+
+
+def _ran(root):
+    return [
+        c.split()[1] for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("ran ")
+    ]
+
+
+def test_the_model_free_cells_of_every_block_run_before_any_dynamics_model(stand_in):
+    """By default (CAMPAIGN_FIRST=iql,td3bc,dara) every block's model-free cells run first, each
+    merged and kept; then the blocks whole, each of its cells once."""
+    root, env = stand_in
+    loop = _start({k: v for k, v in env.items() if k != "CAMPAIGN_FIRST"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 0, output
+    ran = _ran(root)
+    assert len(ran) == len(set(ran)) == 54
+    first = [name for name in ran if name.split("-")[0] in MODEL_FREE]
+    assert ran[: len(first)] == first and len(first) == 27  # all 27 before any model's cell
+    runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
+    assert len(runs) == 9 + 2 * 9  # one first call per block, then each block's two
+    assert "=== block hopper-friction-0.1 seed 0: its iql,td3bc,dara cells first" in output
+    assert len(list((root / "keep" / "records").glob("*.json"))) == 54
+    assert len(list((root / "out" / "blocks").glob("*.done"))) == 9
+
+
+def test_two_copies_share_the_model_free_cells_too(stand_in):
+    root, env = stand_in
+    env = {k: v for k, v in env.items() if k != "CAMPAIGN_FIRST"}
+    first, second = _start(env), _start(env)
+    outputs = [p.communicate(timeout=120)[0] for p in (first, second)]
+    assert [first.returncode, second.returncode] == [0, 0], outputs
+    calls = (root / "bin" / "calls.log").read_text().splitlines()
+    assert not [c for c in calls if c.startswith("OVERLAP")], calls
+    ran = _ran(root)
+    assert len(ran) == len(set(ran)) == 54
+    assert len(list((root / "keep" / "records").glob("*.json"))) == 54
+
+
+def test_kept_model_free_cells_are_not_run_or_checked_again(stand_in):
+    """A fresh machine whose kept cells include a block's model-free ones makes no `bench run`
+    call for them; a held task's model-free cells wait too."""
+    root, env = stand_in
+    env = {k: v for k, v in env.items() if k != "CAMPAIGN_FIRST"}
+    keep = root / "keep" / "records"
+    keep.mkdir(parents=True)
+    for algo in MODEL_FREE:
+        (keep / f"{algo}-hopper-friction-0.1-s1.json").write_text("{}")
+    loop = _start(env | {"CAMPAIGN_HOLD": "ant-gravity-5.0"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 1, output  # ant's blocks held
+    calls = (root / "bin" / "calls.log").read_text().splitlines()
+    first = [c for c in calls if c.startswith("bench run")][:5]  # the first pass: 6 blocks, 1 kept
+    assert first == [
+        f"bench run {b}" for b in BLOCKS if "ant-gravity" not in b and b != "hopper-friction-0.1-s1"
+    ]
+    ran = _ran(root)
+    kept = [f"{algo}-hopper-friction-0.1-s1" for algo in MODEL_FREE]
+    assert not [name for name in ran if "ant-gravity" in name or name in kept]
+    assert len(ran) == 36 - 3
