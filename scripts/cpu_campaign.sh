@@ -110,12 +110,6 @@ grid_run() {
   return "$rc"
 }
 
-# block TASK SEED: its cells (on a fresh machine the kept ones merged in first, to be skipped),
-# then merged out, and the reports; then its .done file, which holds its commands and its
-# records: a block whose .done holds the same commands, and whose records are all still there,
-# is finished and not checked again (a check is two `bench run` calls of a few minutes that skip
-# every cell). A block with a failed cell still merges the cells that finished, gets no .done,
-# and returns 1 (the next run of the loop tries it again)
 # block_options TASK SEED: the options every `bench run` of a block shares, into the array
 # `common` (one --set for every call: grid.json keeps it; a call that runs no mopo still names it)
 block_options() {
@@ -144,12 +138,23 @@ first_cells() {
   return "$rc"
 }
 
+# block TASK SEED: its cells (on a fresh machine the kept ones merged in first, to be skipped),
+# one algorithm's model and cells at a time, the cheapest model first, each merged out with the
+# reports as soon as it finishes (so that a cell whose model fits in a session outlives the
+# machine); then its .done file, which holds its commands and its records: a block whose .done
+# holds the same commands, and whose records are all still there, is finished and not checked
+# again (a check is four `bench run` calls of a few minutes that skip every cell). A block with a
+# failed cell still merges the cells that finished, gets no .done, and returns 1 (the next run
+# of the loop tries it again)
 block() {
   local task=$1 seed=$2 dir="$OUT/blocks/$1-s$2" common
   block_options "$task" "$seed"
-  # the five algorithms at their defaults, then MOBODY with the 2025 code's encoder loss (a
-  # sweep point of its own: `mobody[dynamics-variant=encoder_2025]` in the report)
-  local runs=("--algos iql,td3bc,dara,mopo,mobody" "--algos mobody --sweep mobody.dynamics-variant=encoder_2025")
+  # the model-free algorithms, MOPO (its Gaussian ensemble: 1-5 h of one core), MOBODY with the
+  # 2025 code's encoder loss (a sweep point of its own, `mobody[dynamics-variant=encoder_2025]` in
+  # the report; its latent model about 4x faster than the default's) and MOBODY (8-10 h): `bench
+  # run` trains every model of a call before its first cell, so one call per model
+  local runs=("--algos iql,td3bc,dara" "--algos mopo"
+              "--algos mobody --sweep mobody.dynamics-variant=encoder_2025" "--algos mobody")
   local commands; commands=$(printf '%s\n' "${common[*]}" "${runs[@]}")
   if finished "$dir" "$commands"; then
     echo "=== block $task seed $seed: finished ($dir.done)"
@@ -161,12 +166,13 @@ block() {
   for run in "${runs[@]}"; do
     # shellcheck disable=SC2086  # a run's options are words
     grid_run $run "${common[@]}" || failed=1
+    # its dynamics models on the same new target rows (the report's comparable model errors),
+    # while they are in this machine's store; a diagnostic, so its failure does not stop the
+    # campaign (the models already scored are skipped)
+    nice -n "$NICE" mobody bench models "$dir" \
+      || echo "=== block $task seed $seed: scoring its dynamics models failed (above); \`mobody bench models $dir\` retries"
+    must merging finish_block "$dir"
   done
-  # its dynamics models on the same new target rows (the report's comparable model errors), while
-  # they are in this machine's store; a diagnostic, so its failure does not stop the campaign
-  nice -n "$NICE" mobody bench models "$dir" \
-    || echo "=== block $task seed $seed: scoring its dynamics models failed (above); \`mobody bench models $dir\` retries"
-  must merging finish_block "$dir"
   if ((failed)); then
     echo "=== block $task seed $seed: bench run exited 1, a cell or the driver failed (above);" \
       "its finished cells are merged"

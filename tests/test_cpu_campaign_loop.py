@@ -43,6 +43,9 @@ STAND_IN = textwrap.dedent(
         algos = value("--algos").split(",")
         if "--sweep" in args:
             algos = [a + "_dynamics-variant=encoder_2025" for a in algos]
+        if os.environ.get("KILL_CALL") == f"{out.name}:{value('--algos')}" and "--sweep" not in args:
+            busy.unlink()  # this call killed (SIGTERM) before any of its cells finished
+            sys.exit(143)
         failing = os.environ.get("FAIL_BLOCK") == out.name  # its MOPO cell fails (exit 1)
         if failing and os.environ.get("FAIL_CODE", "1") != "1":  # killed, or refused: no cell ran
             busy.unlink()
@@ -89,7 +92,7 @@ def stand_in(tmp_path):
     mobody.chmod(0o755)
     env = dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}", CAMPAIGN_OUT=str(tmp_path / "out"))
     env["CAMPAIGN_KEEP"] = str(tmp_path / "keep")
-    # the blocks alone (two `bench run` calls each); the model-free cells' first pass has its tests
+    # the blocks alone (four `bench run` calls each); the model-free cells' first pass has its tests
     env["CAMPAIGN_FIRST"] = ""
     return tmp_path, env
 
@@ -114,12 +117,12 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     for summary in (root / "out" / "all", root / "keep"):
         assert len(list((summary / "records").glob("*.json"))) == 54
     # a copy skipped a block the other held, then waited for it and found it finished: its
-    # .done file holds its commands, so it was not checked again (two `bench run` calls a block)
+    # .done file holds its commands, so it was not checked again (four `bench run` calls a block)
     assert "=== block hopper-friction-0.1 seed 0: another copy of this loop runs it" in "".join(outputs)
     assert "=== waiting for block hopper-friction-0.1 seed 0" in "".join(outputs)
     assert "=== block hopper-friction-0.1 seed 0: finished" in "".join(outputs)
     runs = [c for c in calls if c.startswith("bench run ")]
-    assert sorted(runs) == sorted(f"bench run {block}" for block in BLOCKS for _ in range(2))
+    assert sorted(runs) == sorted(f"bench run {block}" for block in BLOCKS for _ in range(4))
     for output in outputs:
         assert output.rstrip().splitlines()[-1].startswith("=== campaign done")
     # the loop again on this machine: every block finished, no `bench run` at all
@@ -132,7 +135,7 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     again = _start(env)
     assert again.communicate(timeout=120)[0] and again.returncode == 0
     added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
-    assert added == ["bench run ant-gravity-5.0-s2"] * 2
+    assert added == ["bench run ant-gravity-5.0-s2"] * 4
     # so is a block whose .done lists a record that is gone (here the kept copy has it back)
     records = root / "out" / "blocks" / "hopper-friction-0.1-s1" / "records"
     (records / "iql-hopper-friction-0.1-s1.json").unlink()
@@ -140,7 +143,7 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     again = _start(env)
     assert again.communicate(timeout=120)[0] and again.returncode == 0
     added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
-    assert added == ["bench run hopper-friction-0.1-s1"] * 2
+    assert added == ["bench run hopper-friction-0.1-s1"] * 4
     assert (records / "iql-hopper-friction-0.1-s1.json").exists()
 
 
@@ -155,8 +158,8 @@ def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in
     assert again.returncode == 0, output
     calls = (root / "bin" / "calls.log").read_text().splitlines()
     assert not [c for c in calls if not c.startswith("bench run ")], calls  # no cell ran, no overlap
-    assert len(calls) == 2 * len(BLOCKS)  # each block checked once: no .done on a fresh machine
-    assert calls == [f"bench run {block}" for block in BLOCKS for _ in range(2)]  # seed-major
+    assert len(calls) == 4 * len(BLOCKS)  # each block checked once: no .done on a fresh machine
+    assert calls == [f"bench run {block}" for block in BLOCKS for _ in range(4)]  # seed-major
     assert len(list((root / "out" / "all" / "records").glob("*.json"))) == 54
 
 
@@ -180,7 +183,7 @@ def test_a_block_with_a_failed_cell_lets_the_others_run_and_is_tried_again(stand
     assert again.returncode == 0, output
     added = (root / "bin" / "calls.log").read_text().splitlines()[len(before) :]
     block = "bench run walker2d-gravity-0.1-s1"
-    assert added == [block, "ran mopo-walker2d-gravity-0.1-s1", block]  # its two calls, one cell
+    assert added == [block, block, "ran mopo-walker2d-gravity-0.1-s1", block, block]  # 4 calls, 1 cell
     assert len(list((root / "keep" / "records").glob("*.json"))) == 54
 
 
@@ -192,10 +195,10 @@ def test_a_kill_or_a_refused_command_ends_the_loop(stand_in, code):
     loop = _start(env | {"FAIL_BLOCK": "walker2d-gravity-0.1-s0", "FAIL_CODE": str(code)})
     output = loop.communicate(timeout=120)[0]
     assert loop.returncode == code, output
-    command = "mobody bench run --algos iql,td3bc,dara,mopo,mobody --tasks walker2d-gravity-0.1 --seeds 0"
+    command = "mobody bench run --algos iql,td3bc,dara --tasks walker2d-gravity-0.1 --seeds 0"
     assert f"=== stopped: `{command}" in output
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
-    assert runs == ["bench run hopper-friction-0.1-s0"] * 2 + ["bench run walker2d-gravity-0.1-s0"]
+    assert runs == ["bench run hopper-friction-0.1-s0"] * 4 + ["bench run walker2d-gravity-0.1-s0"]
 
 
 def test_a_failed_merge_stops_the_loop_and_writes_no_done(stand_in):
@@ -208,7 +211,7 @@ def test_a_failed_merge_stops_the_loop_and_writes_no_done(stand_in):
     assert "=== stopped: `merging finish_block" in output  # the first block's cells, merged out
     assert not list((root / "out" / "blocks").glob("*.done"))
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
-    assert runs == ["bench run hopper-friction-0.1-s0"] * 2  # no block after it
+    assert runs == ["bench run hopper-friction-0.1-s0"]  # merged after its first call: no call after it
 
 
 def test_a_failed_scoring_of_the_models_is_reported_and_the_campaign_goes_on(stand_in):
@@ -267,7 +270,7 @@ def test_the_model_free_cells_of_every_block_run_before_any_dynamics_model(stand
     first = [name for name in ran if name.split("-")[0] in MODEL_FREE]
     assert ran[: len(first)] == first and len(first) == 27  # all 27 before any model's cell
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
-    assert len(runs) == 9 + 2 * 9  # one first call per block, then each block's two
+    assert len(runs) == 9 + 4 * 9  # one first call per block, then each block's four
     assert "=== block hopper-friction-0.1 seed 0: its iql,td3bc,dara cells first" in output
     assert len(list((root / "keep" / "records").glob("*.json"))) == 54
     assert len(list((root / "out" / "blocks").glob("*.done"))) == 9
@@ -307,3 +310,15 @@ def test_kept_model_free_cells_are_not_run_or_checked_again(stand_in):
     kept = [f"{algo}-hopper-friction-0.1-s1" for algo in MODEL_FREE]
     assert not [name for name in ran if "ant-gravity" in name or name in kept]
     assert len(ran) == 36 - 3
+
+
+def test_each_model_s_cells_are_kept_before_the_next_model_trains(stand_in):
+    """A block runs one model at a time, the cheapest first, and keeps each one's cells as soon as
+    they finish: killed while MOBODY's default model trains, the block's other five cells are kept."""
+    root, env = stand_in
+    loop = _start(env | {"KILL_CALL": "walker2d-gravity-0.1-s0:mobody"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 143, output
+    kept = sorted(p.name for p in (root / "keep" / "records").glob("*walker2d-gravity-0.1-s0.json"))
+    algos = ["dara", "iql", "mobody_dynamics-variant=encoder_2025", "mopo", "td3bc"]
+    assert kept == [f"{algo}-walker2d-gravity-0.1-s0.json" for algo in algos]
