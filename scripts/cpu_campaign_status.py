@@ -141,8 +141,19 @@ def main(argv: list[str] | None = None) -> int:
             + (f"; {state}" if state else "")
         )
     store = args.root / "store"
-    models = sorted((store / "dynamics").glob("*.msgpack")) if (store / "dynamics").is_dir() else []
-    print(f"dynamics models finished: {len(models)} / {MODELS}")
+    dynamics = store / "dynamics"
+    stored = {p.name for p in dynamics.glob("*.msgpack")} if dynamics.is_dir() else set()
+    # a finished cell's record names its model: a model outlives the machine in the kept records
+    recorded = set()
+    for directory in (args.root / "results" / "all", args.keep):
+        for path in (directory / "records").glob("*.json") if directory.is_dir() else []:
+            models = json.loads(path.read_text()).get("models") or {}
+            recorded |= {m["file"] for m in models.values() if isinstance(m, dict) and m.get("file")}
+    print(
+        f"dynamics models finished: {len(stored | recorded)} / {MODELS}"
+        f" ({len(stored)} in this store, {len(recorded)} used by finished cells,"
+        f" {len(recorded - stored)} of those no longer in this store)"
+    )
     for partial in sorted((store / "dynamics").glob("*.partial")) if (store / "dynamics").is_dir() else []:
         print(f"  training: {_model_progress(partial)}")
     import os

@@ -327,11 +327,19 @@ def test_the_campaign_status_script_counts_cells_and_names_the_campaigns_policie
     (tmp_path / "campaign" / "store" / "dynamics").mkdir(parents=True)
     partial = tmp_path / "campaign" / "store" / "dynamics" / "gaussian-abc.msgpack.partial"
     partial.write_bytes(flax.serialization.msgpack_serialize({"info": info}))
+    # a finished model: one in the store, one that only a kept cell's record names (its machine gone)
+    (partial.parent / "gaussian-done.msgpack").write_bytes(b"")
+    models = {"dynamics": {"file": "latent-gone.msgpack", "holdout_mse": 0.1}}
+    (kept / "records" / "b.json").write_text(json.dumps({"models": models}))
     with open(blocks / "hopper-friction-0.1-s1.claim", "a") as claim:
         fcntl.flock(claim, fcntl.LOCK_EX)
         assert status.main(["--root", str(tmp_path / "campaign"), "--keep", str(kept)]) == 0
     out = capsys.readouterr().out
     assert "block hopper-friction-0.1-s1: 0 / 6 cells finished; held by a copy of the loop" in out
+    assert (
+        "dynamics models finished: 2 / 27 (1 in this store, 1 used by finished cells,"
+        " 1 of those no longer in this store)" in out
+    )
     # a cell that trained is under way; one with only the config.json the grid writes up front is not
     runs = blocks / "walker2d-gravity-0.1-s0" / "runs"
     for cell, files in (("iql-walker2d-gravity-0.1-s0", ("config.json", "metrics.jsonl")),
