@@ -166,6 +166,77 @@ def test_collect_exact_size_grouped_episodes_and_real_terminations():
     assert again.checksum() == dataset.checksum()  # same policy noise and env seeds, same data
 
 
+def _sequential_episodes(policy, env_seed: int, count: int) -> list[dict[str, np.ndarray]]:
+    """The first `count` episodes of one env run alone from `env_seed` (a deterministic policy)."""
+    from mobody.envs import make
+
+    env = make(TASK, "target")
+    obs, episodes = env.reset(seed=env_seed)[0], []
+    while len(episodes) < count:
+        rows = {"observations": [], "rewards": [], "terminals": []}
+        while True:
+            action = np.asarray(policy(obs[None].astype(np.float32)), np.float32)[0]
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            rows["observations"].append(obs.astype(np.float32))
+            rows["rewards"].append(np.float32(reward))
+            rows["terminals"].append(terminated)
+            obs = next_obs
+            if terminated or truncated:
+                break
+        episodes.append({k: np.asarray(v) for k, v in rows.items()})
+        obs = env.reset()[0]
+    env.close()
+    return episodes
+
+
+def test_collect_takes_episodes_in_a_fixed_order_not_as_they_finish():
+    """Episode k of every env before any env's episode k + 1 (env 0, 1, ...), whatever their
+    lengths: the rows are those of each env's own episodes, run alone, in that order, cut to size
+    (taking episodes as they finished favoured the short ones)."""
+    weights = np.linspace(-1.0, 1.0, 11 * 3, dtype=np.float32).reshape(11, 3)
+
+    def policy(obs):  # deterministic, 53-61 steps an episode; row by row (a matmul's rounding
+        return np.tanh(0.05 * (obs[:, :, None] * weights).sum(axis=1) + 0.1)  # depends on the batch)
+
+    num_envs, size, seed = 3, 250, 5
+    dataset = collect(TASK, "target", policy, size, num_envs=num_envs, seed=seed)
+    alone = [_sequential_episodes(policy, seed + i, 4) for i in range(num_envs)]
+    order = [alone[i][k] for k in range(4) for i in range(num_envs)]
+    lengths = [len(e["rewards"]) for e in order]
+    assert len(set(lengths[:num_envs])) > 1, "the envs' first episodes differ in length"
+    expected = {k: np.concatenate([e[k] for e in order])[:size] for k in order[0]}
+    np.testing.assert_array_equal(dataset.observations, expected["observations"])
+    np.testing.assert_array_equal(dataset.rewards, expected["rewards"])
+    np.testing.assert_array_equal(dataset.terminals[:-1], expected["terminals"][:-1])
+    taken = int(np.searchsorted(np.cumsum(lengths), size)) + 1
+    collection = dataset.metadata["collection"]
+    assert collection["order"] == "round_robin" and collection["episodes"] == taken
+    returns = [float(e["rewards"].sum()) for e in order[:taken]]
+    assert collection["episode_return_mean"] == pytest.approx(np.mean(returns), rel=1e-5)
+
+
+def test_data_collected_in_the_order_episodes_finished_is_moved_aside_and_collected_again(data_dir):
+    """Data made before the fixed order (no `collection.order`) is not kept by `make`: it is moved
+    beside itself and collected again from the stored policy, with no training."""
+    from mobody.data.hdf5 import save_hdf5
+    from mobody.data.make import STALE_SUFFIX, collected_in_order
+
+    first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    assert collected_in_order(first.target)
+    old = load_hdf5(first.target_path)
+    del old.metadata["collection"]["order"]  # as mobody wrote it before
+    save_hdf5(old, first.target_path)
+    old_bytes = first.target_path.read_bytes()
+    assert not collected_in_order(load_hdf5(first.target_path))
+    again = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    aside = first.target_path.with_name(first.target_path.name + STALE_SUFFIX)
+    assert again.built == [f"target data collected again (the old rows: {aside.name})", "target data"]
+    assert aside.read_bytes() == old_bytes
+    assert again.target.checksum() == first.target.checksum()  # the same policy, the same rows
+    assert collected_in_order(load_hdf5(first.target_path))
+    assert make_datasets(TASK, preset="tiny", seed=0, config=TINY).built == []
+
+
 def test_make_is_deterministic_and_uses_the_store(data_dir):
     first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     assert first.built == ["source policy", "source data", "target policy", "target data"]

@@ -310,7 +310,7 @@ def test_the_runtime_table_sets_our_wall_times_beside_the_papers():
 
 def test_the_first_rows_of_a_collection_are_the_smaller_collection():
     """`--target-rows N` trains on what `data make --target-size N` would collect: a collection
-    keeps episodes in the order they end, so its first N rows are the collection of N rows."""
+    takes episodes in a fixed order, so its first N rows are the collection of N rows."""
     from mobody.data.collect import collect
 
     weights = np.linspace(-1.0, 1.0, 11 * 3, dtype=np.float32).reshape(11, 3)

@@ -1,9 +1,15 @@
 """Collect a dataset of exactly `size` transitions with a policy on several envs in lockstep.
 
-Each env's episode is kept in its own buffer and appended to the dataset when it ends, so rows
-stay grouped by episode. The last episode is cut to fit `size`; its last row gets
-`timeouts=True` (its next observation is real, so nothing crosses a boundary). Episodes still
-running when the dataset is full are discarded.
+The dataset is what one env run episode after episode would give (D4RL's and ODRL's sequential
+rollouts "until N transitions are reached"): its episodes are taken in a fixed order that does not
+depend on their lengths, the k-th episode of every env before any env's (k+1)-th (env 0, 1, ...),
+until they hold `size` rows; the last one is cut to fit and its last row gets `timeouts=True` (its
+next observation is real, so nothing crosses a boundary). Rows stay grouped by episode. Episodes
+after those are discarded.
+
+(Taking episodes as they finish instead, as mobody did before 2026-12-24, favours short ones: with
+16 envs and 5,000 rows each env runs about 300 steps, so the kept episodes were mostly early
+falls and a hopper or walker2d target dataset sat about 10 normalized points below its policy.)
 """
 
 from __future__ import annotations
@@ -16,6 +22,10 @@ import numpy as np
 from mobody.data.dataset import Dataset
 from mobody.envs import get_task, make
 from mobody.evaluate import Policy
+
+EPISODE_ORDER = "round_robin"
+"""`metadata["collection"]["order"]` of data collected in the order above; data without it was
+collected in the order episodes finished (before 2026-12-24)."""
 
 
 class _Episode:
@@ -63,8 +73,11 @@ def collect(
     obs_dim, act_dim = obs.shape[1], envs[0].action_space.shape[0]
     episode_steps = get_task(task).robot_spec.episode_steps
     running = [_Episode(obs_dim, act_dim, episode_steps) for _ in envs]
-    finished: list[dict[str, np.ndarray]] = []
-    rows, returns = 0, []
+    counts = [0] * num_envs  # each env's episodes finished so far
+    # episode k of env i is episode k * num_envs + i of the dataset's order
+    finished: dict[int, tuple[dict[str, np.ndarray], float]] = {}
+    taken: list[tuple[dict[str, np.ndarray], float]] = []  # the order's finished prefix
+    rows = 0
     while rows < size:
         actions = np.asarray(policy(obs), dtype=np.float32)
         for i, env in enumerate(envs):
@@ -76,27 +89,30 @@ def collect(
             episode.length += 1
             obs[i] = next_obs
             if terminated or truncated:
-                finished.append(episode.rows(terminated))
-                returns.append(float(episode.rewards[: episode.length].sum()))
-                rows += episode.length
+                episode_return = float(episode.rewards[: episode.length].sum())
+                finished[counts[i] * num_envs + i] = (episode.rows(terminated), episode_return)
+                counts[i] += 1
                 episode.length = 0
                 obs[i] = env.reset()[0]
-                if progress is not None:
-                    progress(min(rows, size))
-                if rows >= size:
-                    break
+        while rows < size and len(taken) in finished:  # the prefix grows in order only
+            taken.append(finished.pop(len(taken)))
+            rows += len(taken[-1][0]["rewards"])
+            if progress is not None:
+                progress(min(rows, size))
     for env in envs:
         env.close()
-    arrays = {k: np.concatenate([e[k] for e in finished])[:size] for k in finished[0]}
+    arrays = {k: np.concatenate([e[k] for e, _ in taken])[:size] for k in taken[0][0]}
     if not (arrays["terminals"][-1] or arrays["timeouts"][-1]):
         arrays["timeouts"][-1] = True  # the cut: the next observation is still the real one
+    returns = [r for _, r in taken]
     metadata = {
         "task": task,
         "domain": domain,
         "collection": {
-            "episodes": len(finished),
+            "episodes": len(taken),
             "num_envs": num_envs,
             "seed": seed,
+            "order": EPISODE_ORDER,
             "episode_return_mean": float(np.mean(returns)),
             "episode_return_std": float(np.std(returns)),
             "seconds": time.perf_counter() - start,

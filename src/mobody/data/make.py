@@ -39,7 +39,7 @@ from mobody import sac
 from mobody.checks import Checked
 from mobody.data import store
 from mobody.data.behavior import BehaviorConfig, Level, sampling_policy, train_behavior
-from mobody.data.collect import collect
+from mobody.data.collect import EPISODE_ORDER, collect
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5, save_hdf5
 from mobody.data.levels import behavior_metadata, confirmations, source_level, target_level
@@ -194,23 +194,55 @@ def make_datasets(
     source_path = store.dataset_path(spec.name, spec.robot, "source", name)
     source_state = None
     with store.entry_lock(source_path):
-        if source_path.exists() and not force:
-            source = load_hdf5(source_path, task=spec.name, domain="source")
-        else:
+        source = _fresh_stored(source_path, spec.name, "source", force, build)
+        if source is None:
             source_state, behavior = build.policy("source")
             source = build.collect("source", source_state, behavior, name, source_path)
 
     target_path = store.dataset_path(spec.name, spec.robot, "target", name)
     with store.entry_lock(target_path):
-        if target_path.exists() and not force:
-            target = load_hdf5(target_path, task=spec.name, domain="target")
-        else:
+        target = _fresh_stored(target_path, spec.name, "target", force, build)
+        if target is None:
             warm = None
             if config.warm_start and not build.has_policy("target"):
                 warm = source_state if source_state is not None else build.policy("source")[0]
             target_state, behavior = build.policy("target", warm_start=warm)
             target = build.collect("target", target_state, behavior, name, target_path)
     return MadeDatasets(source_path, target_path, source, target, build.built)
+
+
+STALE_SUFFIX = ".finished-order"
+"""What a dataset collected in the order its episodes finished is renamed to (`collect`'s doc)."""
+
+
+def collected_in_order(dataset: Dataset) -> bool:
+    """Whether made data was collected in `collect`'s length-independent episode order (data made
+    before 2026-12-24 took episodes as they finished, which favours short ones). Imported data: True."""
+    metadata = dataset.metadata if isinstance(dataset.metadata, dict) else {}
+    if metadata.get("origin") != "made":
+        return True
+    collection = metadata.get("collection")
+    return isinstance(collection, dict) and collection.get("order") == EPISODE_ORDER
+
+
+def _fresh_stored(path: Path, task: str, domain: str, force: bool, build: _Build) -> Dataset | None:
+    """The stored dataset at `path` if there is one to keep, else None (to be collected). Made data
+    collected in the order its episodes finished is not kept: it is renamed beside itself (runs
+    that trained on it can still find it) and collected again from the same behaviour policy."""
+    if force or not path.exists():
+        return None
+    dataset = load_hdf5(path, task=task, domain=domain)
+    if collected_in_order(dataset):
+        return dataset
+    aside = path.with_name(path.name + STALE_SUFFIX)
+    path.replace(aside)  # (under the entry's lock; a second one replaces an older copy there)
+    log.warning(
+        "%s data %s was collected in the order its episodes finished (mobody before 2026-12-24),"
+        " which favours short episodes: moved to %s, collecting it again from the same policy",
+        domain, path.name, aside.name,
+    )  # fmt: skip
+    build.built.append(f"{domain} data collected again (the old rows: {aside.name})")
+    return None
 
 
 @dataclasses.dataclass

@@ -13,17 +13,21 @@ A resumed run trains on the pair its own config.json names (`datasets_named`).
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 from mobody.data import store
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5
-from mobody.data.make import PRESETS, Reporter, make_datasets
+from mobody.data.make import PRESETS, Reporter, collected_in_order, make_datasets
 from mobody.envs import get_task
 from mobody.errors import MobodyError
 
 DATA_SEED = 0
 """The seed of the data every run trains on unless it names a pair: a run's own seed is not it."""
+
+
+log = logging.getLogger(__name__)
 
 
 def training_pair(
@@ -71,6 +75,14 @@ def _stored(task: str, name: str) -> dict[str, Dataset]:
     source_path, target_path = _paths(task, name)
     source = load_hdf5(source_path, task=spec.name, domain="source")
     target = load_hdf5(target_path, task=spec.name, domain="target")
+    for domain, dataset in (("source", source), ("target", target)):
+        if not collected_in_order(dataset):
+            log.warning(
+                "the %s data of pair %r of %s was collected in the order its episodes finished"
+                " (mobody before 2026-12-24), which favours short episodes, so its level is low:"
+                " `mobody data make` collects it again from the same behaviour policy",
+                domain, name, spec.name,
+            )  # fmt: skip
     return _with_paths(source, source_path, target, target_path)
 
 
