@@ -491,6 +491,21 @@ def test_a_checkpoint_saved_before_confirmations_resumes(tmp_path, caplog):
     _params_equal(run.resumed.state, run.whole.state)
 
 
+def test_a_checkpoint_saved_before_confirmations_with_an_evaluation_in_band_starts_over(tmp_path, caplog):
+    # its evaluation in the band (here rewritten to be) was never confirmed: this training would
+    # confirm it, so it is not the same training, and it is not resumed
+    def reached_unconfirmed(info):
+        del info["identity"]["config"]["confirm_episodes"]
+        for evaluation in info["evaluations"]:
+            del evaluation["screened"]
+        info["evaluations"][-1]["mean_return"] = NEVER.low
+
+    run = _killed_at_400_and_rewritten(tmp_path, reached_unconfirmed)
+    assert "reached the band unconfirmed" in caplog.text and "starting over" in caplog.text
+    assert run.seen[0] == 100  # from the start
+    _params_equal(run.resumed.state, run.whole.state)
+
+
 def test_a_policy_that_overshot_its_band_is_not_continued(data_dir, caplog):
     # a target at normalized -1000: any return overshoots the band; training on cannot bring it down
     training = dataclasses.replace(TINY.target_training, continue_steps=100)

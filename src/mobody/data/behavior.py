@@ -20,6 +20,7 @@ import functools
 import hashlib
 import json
 import logging
+import math
 import time
 from collections.abc import Callable
 
@@ -393,9 +394,13 @@ def _resume(
     legacy = "identity" not in info
     saved_identity = None if legacy else _without_budget(info["identity"])
     if saved_identity is not None and "confirm_episodes" not in saved_identity["config"]:
-        # saved before confirmations existed: still in progress, so none of its evaluations
-        # reached the band (one would have stopped it), and none would have been confirmed: the
-        # same training under any confirmation
+        # saved before confirmations existed: the same training under any confirmation if none of
+        # its evaluations reached the band (none would have been confirmed). One that did (its
+        # last, which stopped it: a kill before its policy was saved, or an overshoot kept for a
+        # continuation) was not confirmed, and this training would confirm it: not the same
+        reached = any(e.get("mean_return", -math.inf) >= level.low for e in info.get("evaluations", ()))
+        if reached:
+            return refuse("saved before confirmations, with an evaluation that reached the band unconfirmed")
         saved_identity["config"] = saved_identity["config"] | {
             "confirm_episodes": identity["config"]["confirm_episodes"]
         }
