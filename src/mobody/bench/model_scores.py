@@ -154,7 +154,7 @@ def model_parts_table(records: list[dict], scores: dict) -> Table | None:
     """Where each model's one-step error is (`parts`, `dynamics eval --breakdown`), means over
     seeds: on the new target rows and on new source-domain rows, beside predicting no change; a
     latent model's prediction with each domain's action encoder on the other domain's rows, and
-    its reconstruction floor."""
+    its reconstruction."""
     found = {
         k: {seed: e for seed, e in v.items() if "parts" in e}
         for k, v in _scored_models(records, scores).items()
@@ -185,7 +185,7 @@ def model_parts_table(records: list[dict], scores: dict) -> Table | None:
             f"{mean(target, 'no_change')} / {mean(source, 'no_change')}",
         ])  # fmt: skip
     header = ["task", "algorithm", "model", "seeds", "target rows", "source rows",
-              "other domain's action encoder (target / source rows)", "reconstruction floor",
+              "other domain's action encoder (target / source rows)", "reconstruction (target rows)",
               "no change (target / source rows)"]  # fmt: skip
     note = (
         "Where each model's one-step next-state error is, on new rows no model trained on (elites'"
@@ -193,8 +193,8 @@ def model_parts_table(records: list[dict], scores: dict) -> Table | None:
         " source-domain rows of the policy that collected the source data, each predicted as the"
         " model predicts that domain (MOBODY's latent model with that domain's action encoder,"
         " MOPO's pooled ensemble as it is); a latent model's prediction with the other domain's"
-        " encoder (its domains told apart if that is worse), and phi_T(phi_E(s')) against s' (the"
-        " floor its latent puts under any prediction); predicting no change (s' = s), the scale of"
+        " encoder (its domains told apart if that is worse), and phi_T(phi_E(s')) against s' (how"
+        " much its latent loses of a state); predicting no change (s' = s), the scale of"
         " the robot's motion. `mobody dynamics eval MODEL --behaviour-transitions N --breakdown`"
         " gives one model's, with the worst state dims."
     )

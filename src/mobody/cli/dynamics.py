@@ -125,8 +125,8 @@ class DynamicsEval:
     """With --behaviour-transitions N: also say where the model's one-step error comes from, on
     those N new target rows and on N new source-domain rows of the policy that collected the
     source data (elites' means): beside predicting no change, the worst state dims, and for a
-    latent model its source action encoder and the floor its latent's reconstruction puts under
-    any prediction."""
+    latent model its source action encoder and its latent's reconstruction of s' (how much the
+    latent loses of a state)."""
     json: bool = False
     """Print one JSON line."""
 

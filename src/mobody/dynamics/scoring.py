@@ -192,7 +192,7 @@ def error_parts(dynamics: Dynamics, dataset: Dataset, chunk: int = 8192) -> dict
     (the scale of the task's motion); `per_dim`, the model's MSE per state dim. A latent model
     also gives `source_action_encoder` (the same latent transition with the source domain's
     action encoder, which its rollouts never use) and `reconstruction` (phi_T(phi_E(s')) against
-    s', the floor its 16-dim latent puts under any prediction); a latent model with one action
+    s', how much its latent loses of a state, not a bound on its predictions); a latent model with one action
     encoder for both domains (the Table-3 variants) gives only `reconstruction`."""
     latent_model = isinstance(dynamics, latent.LatentDynamics)
     two_encoders = latent_model and not dynamics.model.config.single_action_encoder
