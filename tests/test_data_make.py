@@ -237,6 +237,32 @@ def test_data_collected_in_the_order_episodes_finished_is_moved_aside_and_collec
     assert make_datasets(TASK, preset="tiny", seed=0, config=TINY).built == []
 
 
+def test_a_withdrawn_policy_in_the_store_and_its_data_are_moved_aside_not_used(data_dir, monkeypatch):
+    """A policy file mobody shipped and withdrew (by its sha256: its name is its replacement's) is
+    not used from a store that copied it, nor the data it collected: both moved aside, rebuilt."""
+    import hashlib
+
+    from mobody.data import policy_files
+    from mobody.data.make import WITHDRAWN_SUFFIX
+
+    first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    policy = next(data_dir.rglob(first.source.metadata["behavior"]["policy_file"]))
+    digest = hashlib.sha256(policy.read_bytes()).hexdigest()
+    monkeypatch.setitem(policy_files.WITHDRAWN_POLICIES, digest, "a test's withdrawn policy")
+    again = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    data_aside = first.source_path.name + WITHDRAWN_SUFFIX
+    assert again.built == [
+        f"source data collected again (by a withdrawn policy: {data_aside})",
+        f"source policy replaced (withdrawn: {policy.name + WITHDRAWN_SUFFIX})",
+        "source policy",
+        "source data",
+    ]
+    assert (first.source_path.parent / data_aside).is_file()
+    assert policy.with_name(policy.name + WITHDRAWN_SUFFIX).is_file()
+    assert policy.is_file()  # trained again (the same seed: the same policy, here)
+    assert again.target.checksum() == first.target.checksum()  # the target's policy is not withdrawn
+
+
 def test_make_is_deterministic_and_uses_the_store(data_dir):
     first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     assert first.built == ["source policy", "source data", "target policy", "target data"]

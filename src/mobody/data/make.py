@@ -43,7 +43,14 @@ from mobody.data.collect import EPISODE_ORDER, collect
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5, save_hdf5
 from mobody.data.levels import behavior_metadata, confirmations, source_level, target_level
-from mobody.data.policy_files import load_policy, save_policy, shipped_policy, with_file
+from mobody.data.policy_files import (
+    WITHDRAWN_POLICIES,
+    load_policy,
+    save_policy,
+    shipped_policy,
+    with_file,
+    withdrawn_policy,
+)
 from mobody.data.summary import data_level
 from mobody.envs import get_task
 from mobody.errors import MobodyError
@@ -213,6 +220,8 @@ def make_datasets(
 
 STALE_SUFFIX = ".finished-order"
 """What a dataset collected in the order its episodes finished is renamed to (`collect`'s doc)."""
+WITHDRAWN_SUFFIX = ".withdrawn"
+"""What a stored policy mobody withdrew (`WITHDRAWN_POLICIES`), and data it collected, is renamed to."""
 
 
 def collected_in_order(dataset: Dataset) -> bool:
@@ -232,6 +241,15 @@ def _fresh_stored(path: Path, task: str, domain: str, force: bool, build: _Build
     if force or not path.exists():
         return None
     dataset = load_hdf5(path, task=task, domain=domain)
+    behavior = dataset.metadata.get("behavior") if isinstance(dataset.metadata, dict) else None
+    digest = behavior.get("policy_sha256") if isinstance(behavior, dict) else None
+    if digest in WITHDRAWN_POLICIES:
+        aside = path.with_name(path.name + WITHDRAWN_SUFFIX)
+        path.replace(aside)
+        log.warning("%s data %s was collected by %s: moved to %s", domain, path.name,
+                    WITHDRAWN_POLICIES[digest], aside.name)  # fmt: skip
+        build.built.append(f"{domain} data collected again (by a withdrawn policy: {aside.name})")
+        return None
     if collected_in_order(dataset):
         return dataset
     aside = path.with_name(path.name + STALE_SUFFIX)
@@ -401,6 +419,11 @@ class _Build:
         training = self._training(domain)
         agent = self.agent(domain)
         path = self._policy_path(domain)
+        if self.has_policy(domain) and (why := withdrawn_policy(path)) is not None:
+            aside = path.with_name(path.name + WITHDRAWN_SUFFIX)
+            path.replace(aside)  # (under the policy's lock) kept, as runs name it, but not used
+            log.warning("%s policy %s is %s: moved to %s", domain, path.name, why, aside.name)
+            self.built.append(f"{domain} policy replaced (withdrawn: {aside.name})")
         if self.has_policy(domain):
             state, behavior = load_policy(agent, path)
             if behavior.get("in_band", True):  # a kill between the save and the removal

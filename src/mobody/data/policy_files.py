@@ -24,6 +24,24 @@ from mobody.errors import MobodyError
 SHIPPED_POLICIES = Path(__file__).parent / "policies"
 """Behaviour policies that come with mobody, named like their store files (actor only)."""
 
+WITHDRAWN_POLICIES = {
+    "7a8bf3ce6efa97f96f908d2c26eb4220810f099dfd875bfe17485c251abf290a": (
+        "walker2d's campaign source policy shipped on 2026-12-21, chosen by a lucky 5-episode"
+        " evaluation (its data at normalized 49.8 for a band of 57.1-67.1)"
+    ),
+    "7024d7fcd1070c9c00fdbcc4271cab65dbdadd1a866061c306c08468d4576185": (
+        "walker2d-gravity-0.1's campaign target policy shipped on 2026-12-21, chosen by a lucky"
+        " 5-episode evaluation (50 new episodes at normalized 20.3 for a band of 40-60)"
+    ),
+}
+"""sha256 of policy files mobody shipped and withdrew -> why. A store copied them under the names
+their confirmed replacements ship with now, so the name alone does not tell them apart."""
+
+
+def withdrawn_policy(path: Path) -> str | None:
+    """Why the policy file at `path` was withdrawn, if it is one mobody shipped and withdrew."""
+    return WITHDRAWN_POLICIES.get(hashlib.sha256(path.read_bytes()).hexdigest()) if path.is_file() else None
+
 
 def shipped_policy(store_path: Path) -> Path | None:
     """The shipped copy of the behaviour policy stored at `store_path`, if mobody has one."""
