@@ -789,9 +789,20 @@ def test_cli_make_quick_on_a_tiny_budget_then_list_inspect_validate(data_dir, ca
     assert "200 transitions, obs 11, act 3" in out and "terminals" in out
     assert "MISSED its band [40.0, 60.0]" in " ".join(out.split())
     assert f"the data: {summary.level_text(recorded)}: NOT at that level" in " ".join(out.split())
+    assert "old episode order" not in listed and "order its episodes finished" not in out
     assert main(["data", "validate", str(target), "--task", TASK]) == 0
     assert main(["data", "validate", str(target), "--task", "ant-gravity-0.5"]) == 2
     assert "expects" in capsys.readouterr().err
+    # data collected in the order its episodes finished (before 2026-12-24) is said to be so
+    from mobody.data.hdf5 import save_hdf5
+
+    old = load_hdf5(target)
+    del old.metadata["collection"]["order"]
+    save_hdf5(old, target)
+    assert main(["data", "list"]) == 0
+    assert "made, old episode order" in capsys.readouterr().out
+    assert main(["data", "inspect", str(target)]) == 0
+    assert "collected in the order its episodes finished" in " ".join(capsys.readouterr().out.split())
 
 
 def test_cli_import_odrl_file(data_dir, tmp_path, capsys):

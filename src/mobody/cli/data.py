@@ -330,6 +330,7 @@ class DataList:
         import h5py
 
         from mobody.data import store
+        from mobody.data.collect import EPISODE_ORDER
 
         root = store.data_dir() / "datasets"
         files = sorted(root.glob("*/*.hdf5")) if root.exists() else []
@@ -347,11 +348,14 @@ class DataList:
             except OSError:
                 meta = {"origin": "unreadable"}
             behavior = meta.get("behavior", {})
+            origin = meta.get("origin", "?")
+            if origin == "made" and (meta.get("collection") or {}).get("order") != EPISODE_ORDER:
+                origin = "[bold yellow]made, old episode order[/]"  # `data make` collects it again
             table.add_row(
                 path.parent.name,
                 path.name,
                 str(meta.get("size", "?")),
-                meta.get("origin", "?"),
+                origin,
                 f"{behavior['return']:.1f}" if "return" in behavior else "-",
                 f"{behavior['normalized_score']:.1f}" if "normalized_score" in behavior else "-",
                 ("in" if behavior["in_band"] else "[bold yellow]MISSED[/]") if "in_band" in behavior else "-",
@@ -388,6 +392,7 @@ class DataInspect:
 
     def run(self) -> int:
         from mobody.data import load_hdf5, summarize
+        from mobody.data.make import collected_in_order
         from mobody.data.summary import LEVEL_SE, behaviour_level, data_level, level_text
 
         dataset = load_hdf5(self.file, self.layout, max_episode_steps=self.max_episode_steps)
@@ -416,6 +421,13 @@ class DataInspect:
         for key in ("task", "domain", "origin", "checksum"):
             if key in dataset.metadata:
                 console.print(f"{key}: {dataset.metadata[key]}", highlight=False)
+        if not collected_in_order(dataset):
+            console.print(
+                "collected in the order its episodes finished (mobody before 2026-12-24), which favours"
+                " short episodes: `mobody data make` collects it again from the same policy",
+                style="bold yellow",
+                highlight=False,
+            )
         level = behaviour_level(dataset.metadata)
         if level is not None:
             console.print(level, style=None if "MISSED" not in level else "bold yellow", highlight=False)
