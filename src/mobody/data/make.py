@@ -236,8 +236,9 @@ def collected_in_order(dataset: Dataset) -> bool:
 
 def _fresh_stored(path: Path, task: str, domain: str, force: bool, build: _Build) -> Dataset | None:
     """The stored dataset at `path` if there is one to keep, else None (to be collected). Made data
-    collected in the order its episodes finished is not kept: it is renamed beside itself (runs
-    that trained on it can still find it) and collected again from the same behaviour policy."""
+    collected in the order its episodes finished, or by a withdrawn policy, is not kept: it is
+    renamed beside itself (the rows a run trained on are not lost; a run resumed on the new rows
+    is refused by its checksums) and collected again."""
     if force or not path.exists():
         return None
     dataset = load_hdf5(path, task=task, domain=domain)
