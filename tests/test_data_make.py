@@ -219,7 +219,7 @@ def test_data_collected_in_the_order_episodes_finished_is_moved_aside_and_collec
     """Data made before the fixed order (no `collection.order`) is not kept by `make`: it is moved
     beside itself and collected again from the stored policy, with no training."""
     from mobody.data.hdf5 import save_hdf5
-    from mobody.data.make import STALE_SUFFIX, collected_in_order
+    from mobody.data.stored import STALE_SUFFIX, collected_in_order
 
     first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     assert collected_in_order(first.target)
@@ -243,7 +243,7 @@ def test_a_withdrawn_policy_in_the_store_and_its_data_are_moved_aside_not_used(d
     import hashlib
 
     from mobody.data import policy_files
-    from mobody.data.make import WITHDRAWN_SUFFIX
+    from mobody.data.stored import WITHDRAWN_SUFFIX
 
     first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     policy = next(data_dir.rglob(first.source.metadata["behavior"]["policy_file"]))

@@ -392,7 +392,7 @@ class DataInspect:
 
     def run(self) -> int:
         from mobody.data import load_hdf5, summarize
-        from mobody.data.make import collected_in_order
+        from mobody.data.stored import collected_in_order
         from mobody.data.summary import LEVEL_SE, behaviour_level, data_level, level_text
 
         dataset = load_hdf5(self.file, self.layout, max_episode_steps=self.max_episode_steps)

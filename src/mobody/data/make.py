@@ -39,18 +39,12 @@ from mobody import sac
 from mobody.checks import Checked
 from mobody.data import store
 from mobody.data.behavior import BehaviorConfig, Level, sampling_policy, train_behavior
-from mobody.data.collect import EPISODE_ORDER, collect
+from mobody.data.collect import collect
 from mobody.data.dataset import Dataset
-from mobody.data.hdf5 import load_hdf5, save_hdf5
+from mobody.data.hdf5 import save_hdf5
 from mobody.data.levels import behavior_metadata, confirmations, source_level, target_level
-from mobody.data.policy_files import (
-    WITHDRAWN_POLICIES,
-    load_policy,
-    save_policy,
-    shipped_policy,
-    with_file,
-    withdrawn_policy,
-)
+from mobody.data.policy_files import load_policy, save_policy, shipped_policy, with_file, withdrawn_policy
+from mobody.data.stored import WITHDRAWN_SUFFIX, stored_to_keep
 from mobody.data.summary import data_level
 from mobody.envs import get_task
 from mobody.errors import MobodyError
@@ -201,14 +195,14 @@ def make_datasets(
     source_path = store.dataset_path(spec.name, spec.robot, "source", name)
     source_state = None
     with store.entry_lock(source_path):
-        source = _fresh_stored(source_path, spec.name, "source", force, build)
+        source = None if force else stored_to_keep(source_path, spec.name, "source", build.built)
         if source is None:
             source_state, behavior = build.policy("source")
             source = build.collect("source", source_state, behavior, name, source_path)
 
     target_path = store.dataset_path(spec.name, spec.robot, "target", name)
     with store.entry_lock(target_path):
-        target = _fresh_stored(target_path, spec.name, "target", force, build)
+        target = None if force else stored_to_keep(target_path, spec.name, "target", build.built)
         if target is None:
             warm = None
             if config.warm_start and not build.has_policy("target"):
@@ -216,52 +210,6 @@ def make_datasets(
             target_state, behavior = build.policy("target", warm_start=warm)
             target = build.collect("target", target_state, behavior, name, target_path)
     return MadeDatasets(source_path, target_path, source, target, build.built)
-
-
-STALE_SUFFIX = ".finished-order"
-"""What a dataset collected in the order its episodes finished is renamed to (`collect`'s doc)."""
-WITHDRAWN_SUFFIX = ".withdrawn"
-"""What a stored policy mobody withdrew (`WITHDRAWN_POLICIES`), and data it collected, is renamed to."""
-
-
-def collected_in_order(dataset: Dataset) -> bool:
-    """Whether made data was collected in `collect`'s length-independent episode order (data made
-    before 2026-12-24 took episodes as they finished, which favours short ones). Imported data: True."""
-    metadata = dataset.metadata if isinstance(dataset.metadata, dict) else {}
-    if metadata.get("origin") != "made":
-        return True
-    collection = metadata.get("collection")
-    return isinstance(collection, dict) and collection.get("order") == EPISODE_ORDER
-
-
-def _fresh_stored(path: Path, task: str, domain: str, force: bool, build: _Build) -> Dataset | None:
-    """The stored dataset at `path` if there is one to keep, else None (to be collected). Made data
-    collected in the order its episodes finished, or by a withdrawn policy, is not kept: it is
-    renamed beside itself (the rows a run trained on are not lost; a run resumed on the new rows
-    is refused by its checksums) and collected again."""
-    if force or not path.exists():
-        return None
-    dataset = load_hdf5(path, task=task, domain=domain)
-    behavior = dataset.metadata.get("behavior") if isinstance(dataset.metadata, dict) else None
-    digest = behavior.get("policy_sha256") if isinstance(behavior, dict) else None
-    if digest in WITHDRAWN_POLICIES:
-        aside = path.with_name(path.name + WITHDRAWN_SUFFIX)
-        path.replace(aside)
-        log.warning("%s data %s was collected by %s: moved to %s", domain, path.name,
-                    WITHDRAWN_POLICIES[digest], aside.name)  # fmt: skip
-        build.built.append(f"{domain} data collected again (by a withdrawn policy: {aside.name})")
-        return None
-    if collected_in_order(dataset):
-        return dataset
-    aside = path.with_name(path.name + STALE_SUFFIX)
-    path.replace(aside)  # (under the entry's lock; a second one replaces an older copy there)
-    log.warning(
-        "%s data %s was collected in the order its episodes finished (mobody before 2026-12-24),"
-        " which favours short episodes: moved to %s, collecting it again from the same policy",
-        domain, path.name, aside.name,
-    )  # fmt: skip
-    build.built.append(f"{domain} data collected again (the old rows: {aside.name})")
-    return None
 
 
 @dataclasses.dataclass

@@ -19,7 +19,8 @@ from pathlib import Path
 from mobody.data import store
 from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import load_hdf5
-from mobody.data.make import PRESETS, Reporter, collected_in_order, make_datasets
+from mobody.data.make import PRESETS, Reporter, make_datasets
+from mobody.data.stored import collected_in_order
 from mobody.envs import get_task
 from mobody.errors import MobodyError
 
