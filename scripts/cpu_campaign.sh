@@ -133,8 +133,10 @@ first_cells() {
   if [[ -n ${CAMPAIGN_KEEP:-} ]]; then must merging merge "$CAMPAIGN_KEEP" "$dir"; fi
   block_options "$task" "$seed"
   local rc=0
-  grid_run --algos "$FIRST" "${common[@]}" || rc=$?
-  must merging finish_block "$dir"
+  for algo in ${FIRST//,/ }; do  # one call per cell, each kept as soon as it finishes
+    grid_run --algos "$algo" "${common[@]}" || rc=$?
+    must merging finish_block "$dir"
+  done
   return "$rc"
 }
 
@@ -143,7 +145,7 @@ first_cells() {
 # reports as soon as it finishes (so that a cell whose model fits in a session outlives the
 # machine); then its .done file, which holds its commands and its records: a block whose .done
 # holds the same commands, and whose records are all still there, is finished and not checked
-# again (a check is four `bench run` calls of a few minutes that skip every cell). A block with a
+# again (a check is six `bench run` calls that skip every cell). A block with a
 # failed cell still merges the cells that finished, gets no .done, and returns 1 (the next run
 # of the loop tries it again)
 block() {
@@ -151,9 +153,10 @@ block() {
   block_options "$task" "$seed"
   # the model-free algorithms, MOPO (its Gaussian ensemble: 1-5 h of one core), MOBODY with the
   # 2025 code's encoder loss (a sweep point of its own, `mobody[dynamics-variant=encoder_2025]` in
-  # the report; its latent model about 4x faster than the default's) and MOBODY (8-10 h): `bench
-  # run` trains every model of a call before its first cell, so one call per model
-  local runs=("--algos iql,td3bc,dara" "--algos mopo"
+  # the report; its latent model about 4x faster than the default's) and MOBODY (2-10 h): `bench
+  # run` trains every model of a call before its first cell, so one call per cell, each merged
+  # and kept when it ends (a call whose cell is done checks it in seconds)
+  local runs=("--algos iql" "--algos td3bc" "--algos dara" "--algos mopo"
               "--algos mobody --sweep mobody.dynamics-variant=encoder_2025" "--algos mobody")
   local commands; commands=$(printf '%s\n' "${common[*]}" "${runs[@]}")
   if finished "$dir" "$commands"; then

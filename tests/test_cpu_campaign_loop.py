@@ -92,7 +92,7 @@ def stand_in(tmp_path):
     mobody.chmod(0o755)
     env = dict(os.environ, PATH=f"{bin_dir}:{os.environ['PATH']}", CAMPAIGN_OUT=str(tmp_path / "out"))
     env["CAMPAIGN_KEEP"] = str(tmp_path / "keep")
-    # the blocks alone (four `bench run` calls each); the model-free cells' first pass has its tests
+    # the blocks alone (six `bench run` calls each, one per cell); the first pass has its own tests
     env["CAMPAIGN_FIRST"] = ""
     return tmp_path, env
 
@@ -117,12 +117,12 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     for summary in (root / "out" / "all", root / "keep"):
         assert len(list((summary / "records").glob("*.json"))) == 54
     # a copy skipped a block the other held, then waited for it and found it finished: its
-    # .done file holds its commands, so it was not checked again (four `bench run` calls a block)
+    # .done file holds its commands, so it was not checked again (six `bench run` calls a block)
     assert "=== block hopper-friction-0.1 seed 0: another copy of this loop runs it" in "".join(outputs)
     assert "=== waiting for block hopper-friction-0.1 seed 0" in "".join(outputs)
     assert "=== block hopper-friction-0.1 seed 0: finished" in "".join(outputs)
     runs = [c for c in calls if c.startswith("bench run ")]
-    assert sorted(runs) == sorted(f"bench run {block}" for block in BLOCKS for _ in range(4))
+    assert sorted(runs) == sorted(f"bench run {block}" for block in BLOCKS for _ in range(6))
     for output in outputs:
         assert output.rstrip().splitlines()[-1].startswith("=== campaign done")
     # the loop again on this machine: every block finished, no `bench run` at all
@@ -135,7 +135,7 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     again = _start(env)
     assert again.communicate(timeout=120)[0] and again.returncode == 0
     added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
-    assert added == ["bench run ant-gravity-5.0-s2"] * 4
+    assert added == ["bench run ant-gravity-5.0-s2"] * 6
     # so is a block whose .done lists a record that is gone (here the kept copy has it back)
     records = root / "out" / "blocks" / "hopper-friction-0.1-s1" / "records"
     (records / "iql-hopper-friction-0.1-s1.json").unlink()
@@ -143,7 +143,7 @@ def test_two_copies_share_the_blocks_and_finish_every_one(stand_in):
     again = _start(env)
     assert again.communicate(timeout=120)[0] and again.returncode == 0
     added = (root / "bin" / "calls.log").read_text().splitlines()[len(calls) :]
-    assert added == ["bench run hopper-friction-0.1-s1"] * 4
+    assert added == ["bench run hopper-friction-0.1-s1"] * 6
     assert (records / "iql-hopper-friction-0.1-s1.json").exists()
 
 
@@ -158,8 +158,8 @@ def test_a_fresh_machine_merges_the_kept_cells_back_and_runs_none_again(stand_in
     assert again.returncode == 0, output
     calls = (root / "bin" / "calls.log").read_text().splitlines()
     assert not [c for c in calls if not c.startswith("bench run ")], calls  # no cell ran, no overlap
-    assert len(calls) == 4 * len(BLOCKS)  # each block checked once: no .done on a fresh machine
-    assert calls == [f"bench run {block}" for block in BLOCKS for _ in range(4)]  # seed-major
+    assert len(calls) == 6 * len(BLOCKS)  # each block checked once: no .done on a fresh machine
+    assert calls == [f"bench run {block}" for block in BLOCKS for _ in range(6)]  # seed-major
     assert len(list((root / "out" / "all" / "records").glob("*.json"))) == 54
 
 
@@ -183,7 +183,7 @@ def test_a_block_with_a_failed_cell_lets_the_others_run_and_is_tried_again(stand
     assert again.returncode == 0, output
     added = (root / "bin" / "calls.log").read_text().splitlines()[len(before) :]
     block = "bench run walker2d-gravity-0.1-s1"
-    assert added == [block, block, "ran mopo-walker2d-gravity-0.1-s1", block, block]  # 4 calls, 1 cell
+    assert added == [block] * 4 + ["ran mopo-walker2d-gravity-0.1-s1", block, block]  # 6 calls, 1 cell
     assert len(list((root / "keep" / "records").glob("*.json"))) == 54
 
 
@@ -195,10 +195,10 @@ def test_a_kill_or_a_refused_command_ends_the_loop(stand_in, code):
     loop = _start(env | {"FAIL_BLOCK": "walker2d-gravity-0.1-s0", "FAIL_CODE": str(code)})
     output = loop.communicate(timeout=120)[0]
     assert loop.returncode == code, output
-    command = "mobody bench run --algos iql,td3bc,dara --tasks walker2d-gravity-0.1 --seeds 0"
+    command = "mobody bench run --algos iql --tasks walker2d-gravity-0.1 --seeds 0"
     assert f"=== stopped: `{command}" in output
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
-    assert runs == ["bench run hopper-friction-0.1-s0"] * 4 + ["bench run walker2d-gravity-0.1-s0"]
+    assert runs == ["bench run hopper-friction-0.1-s0"] * 6 + ["bench run walker2d-gravity-0.1-s0"]
 
 
 def test_a_failed_merge_stops_the_loop_and_writes_no_done(stand_in):
@@ -270,7 +270,7 @@ def test_the_model_free_cells_of_every_block_run_before_any_dynamics_model(stand
     first = [name for name in ran if name.split("-")[0] in MODEL_FREE]
     assert ran[: len(first)] == first and len(first) == 27  # all 27 before any model's cell
     runs = [c for c in (root / "bin" / "calls.log").read_text().splitlines() if c.startswith("bench run")]
-    assert len(runs) == 9 + 4 * 9  # one first call per block, then each block's four
+    assert len(runs) == 3 * 9 + 6 * 9  # three first calls per block (a cell each), then its six
     assert "=== block hopper-friction-0.1 seed 0: its iql,td3bc,dara cells first" in output
     assert len(list((root / "keep" / "records").glob("*.json"))) == 54
     assert len(list((root / "out" / "blocks").glob("*.done"))) == 9
@@ -302,10 +302,9 @@ def test_kept_model_free_cells_are_not_run_or_checked_again(stand_in):
     output = loop.communicate(timeout=120)[0]
     assert loop.returncode == 1, output  # ant's blocks held
     calls = (root / "bin" / "calls.log").read_text().splitlines()
-    first = [c for c in calls if c.startswith("bench run")][:5]  # the first pass: 6 blocks, 1 kept
-    assert first == [
-        f"bench run {b}" for b in BLOCKS if "ant-gravity" not in b and b != "hopper-friction-0.1-s1"
-    ]
+    first = [c for c in calls if c.startswith("bench run")][:15]  # first pass: 6 blocks, 1 kept
+    expected = [b for b in BLOCKS if "ant-gravity" not in b and b != "hopper-friction-0.1-s1"]
+    assert first == [f"bench run {b}" for b in expected for _ in range(3)]
     ran = _ran(root)
     kept = [f"{algo}-hopper-friction-0.1-s1" for algo in MODEL_FREE]
     assert not [name for name in ran if "ant-gravity" in name or name in kept]
@@ -322,3 +321,15 @@ def test_each_model_s_cells_are_kept_before_the_next_model_trains(stand_in):
     kept = sorted(p.name for p in (root / "keep" / "records").glob("*walker2d-gravity-0.1-s0.json"))
     algos = ["dara", "iql", "mobody_dynamics-variant=encoder_2025", "mopo", "td3bc"]
     assert kept == [f"{algo}-walker2d-gravity-0.1-s0.json" for algo in algos]
+
+
+def test_a_first_pass_cell_is_kept_as_soon_as_it_finishes(stand_in):
+    """The first pass runs a block's model-free cells one call each: killed in TD3-BC's, the
+    block's IQL cell is kept already."""
+    root, env = stand_in
+    env = {k: v for k, v in env.items() if k != "CAMPAIGN_FIRST"}
+    loop = _start(env | {"KILL_CALL": "hopper-friction-0.1-s0:td3bc"})
+    output = loop.communicate(timeout=120)[0]
+    assert loop.returncode == 143, output
+    kept = [p.name for p in (root / "keep" / "records").glob("*.json")]
+    assert kept == ["iql-hopper-friction-0.1-s0.json"]
