@@ -237,6 +237,23 @@ def test_data_collected_in_the_order_episodes_finished_is_moved_aside_and_collec
     assert make_datasets(TASK, preset="tiny", seed=0, config=TINY).built == []
 
 
+def test_a_run_on_a_named_pair_of_the_old_episode_order_is_warned(data_dir, caplog):
+    from mobody.data.hdf5 import save_hdf5
+    from mobody.data.make import dataset_name
+    from mobody.data.pairs import training_pair
+
+    first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
+    name = dataset_name("tiny", 0, TINY)
+    training_pair(TASK, name=name)
+    assert "order its episodes finished" not in caplog.text
+    old = load_hdf5(first.source_path)
+    del old.metadata["collection"]["order"]
+    save_hdf5(old, first.source_path)
+    pair = training_pair(TASK, name=name)  # trained on as it is (a run may be resuming on it)
+    assert pair["source"].checksum() == first.source.checksum()
+    assert "the source data of pair" in caplog.text and "order its episodes finished" in caplog.text
+
+
 def test_a_withdrawn_policy_in_the_store_and_its_data_are_moved_aside_not_used(data_dir, monkeypatch):
     """A policy file mobody shipped and withdrew (by its sha256: its name is its replacement's) is
     not used from a store that copied it, nor the data it collected: both moved aside, rebuilt."""
