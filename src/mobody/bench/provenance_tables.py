@@ -9,6 +9,7 @@ import numpy as np
 
 from mobody.bench.grid import Cell
 from mobody.bench.tables import Table, display_name
+from mobody.data.summary import LEVEL_SE
 
 
 def model_table(records: list[dict]) -> Table | None:
@@ -99,7 +100,8 @@ def data_table(records: list[dict]) -> Table | None:
         reached = "" if "in_band" not in level else "in" if level["in_band"] else "MISSED"
         mean = number(level.get("normalized"))
         if "complete_normalized" in level:  # its complete episodes, with their standard error
-            mean = f"{number(level['complete_normalized'])} ± {number(level.get('complete_se'))}"
+            se = level.get("complete_se")  # None: one complete episode, no spread
+            mean = number(level["complete_normalized"]) + ("" if se is None else f" ± {number(se)}")
             mean += "" if level.get("data_at_level", True) else " NOT at level"
         if "normalized" not in level:  # imported data: no reference returns recorded with it
             mean = f"{number(level.get('mean_return'))} (return)"
@@ -124,7 +126,7 @@ def data_table(records: list[dict]) -> Table | None:
         " target: ODRL's for the task). Behaviour policy: its evaluation when it was chosen; data"
         " mean: the mean episode return of the rows collected with it (sampled actions): of its"
         " complete episodes ± their standard error where the run recorded them (NOT at level: the"
-        " band lies more than 3 standard errors away), else of every episode; data without a"
+        f" band lies more than {LEVEL_SE:g} standard errors away), else of every episode; data without a"
         " behaviour record (imported) shows its raw mean episode return."
     )
     return Table("Data the runs trained on", header, rows, [[""] * len(header)] * len(rows), note)

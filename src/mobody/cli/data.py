@@ -433,7 +433,8 @@ class DataInspect:
             console.print(level, style=None if "MISSED" not in level else "bold yellow", highlight=False)
         own = data_level(dataset)
         if "data_at_level" in own:
-            verdict = "" if own["data_at_level"] else f": NOT at that level ({LEVEL_SE:g} standard errors)"
+            far = f"more than {LEVEL_SE:g} standard errors from the band"
+            verdict = "" if own["data_at_level"] else f": NOT at that level ({far})"
             style = None if not verdict else "bold yellow"
             console.print(f"the data: {level_text(own)}{verdict}", style=style, highlight=False)
         return 0
