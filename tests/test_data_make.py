@@ -222,18 +222,18 @@ def test_data_collected_in_the_order_episodes_finished_is_moved_aside_and_collec
     from mobody.data.stored import STALE_SUFFIX, collected_in_order
 
     first = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
-    assert collected_in_order(first.target)
+    assert collected_in_order(first.target.metadata)
     old = load_hdf5(first.target_path)
     del old.metadata["collection"]["order"]  # as mobody wrote it before
     save_hdf5(old, first.target_path)
     old_bytes = first.target_path.read_bytes()
-    assert not collected_in_order(load_hdf5(first.target_path))
+    assert not collected_in_order(load_hdf5(first.target_path).metadata)
     again = make_datasets(TASK, preset="tiny", seed=0, config=TINY)
     aside = first.target_path.with_name(first.target_path.name + STALE_SUFFIX)
     assert again.built == [f"target data collected again (the old rows: {aside.name})", "target data"]
     assert aside.read_bytes() == old_bytes
     assert again.target.checksum() == first.target.checksum()  # the same policy, the same rows
-    assert collected_in_order(load_hdf5(first.target_path))
+    assert collected_in_order(load_hdf5(first.target_path).metadata)
     assert make_datasets(TASK, preset="tiny", seed=0, config=TINY).built == []
 
 

@@ -330,7 +330,7 @@ class DataList:
         import h5py
 
         from mobody.data import store
-        from mobody.data.collect import EPISODE_ORDER
+        from mobody.data.stored import collected_in_order
 
         root = store.data_dir() / "datasets"
         files = sorted(root.glob("*/*.hdf5")) if root.exists() else []
@@ -349,7 +349,7 @@ class DataList:
                 meta = {"origin": "unreadable"}
             behavior = meta.get("behavior", {})
             origin = meta.get("origin", "?")
-            if origin == "made" and (meta.get("collection") or {}).get("order") != EPISODE_ORDER:
+            if not collected_in_order(meta):
                 origin = "[bold yellow]made, old episode order[/]"  # `data make` collects it again
             table.add_row(
                 path.parent.name,
@@ -421,7 +421,7 @@ class DataInspect:
         for key in ("task", "domain", "origin", "checksum"):
             if key in dataset.metadata:
                 console.print(f"{key}: {dataset.metadata[key]}", highlight=False)
-        if not collected_in_order(dataset):
+        if not collected_in_order(dataset.metadata):
             console.print(
                 "collected in the order its episodes finished (mobody before 2026-12-24), which favours"
                 " short episodes: `mobody data make` collects it again from the same policy",

@@ -44,7 +44,7 @@ from mobody.data.dataset import Dataset
 from mobody.data.hdf5 import save_hdf5
 from mobody.data.levels import behavior_metadata, confirmations, source_level, target_level
 from mobody.data.policy_files import load_policy, save_policy, shipped_policy, with_file, withdrawn_policy
-from mobody.data.stored import WITHDRAWN_SUFFIX, stored_to_keep
+from mobody.data.stored import WITHDRAWN_SUFFIX, move_aside, stored_to_keep
 from mobody.data.summary import data_level
 from mobody.envs import get_task
 from mobody.errors import MobodyError
@@ -369,8 +369,7 @@ class _Build:
         agent = self.agent(domain)
         path = self._policy_path(domain)
         if self.has_policy(domain) and (why := withdrawn_policy(path)) is not None:
-            aside = path.with_name(path.name + WITHDRAWN_SUFFIX)
-            path.replace(aside)  # (under the policy's lock) kept, as runs name it, but not used
+            aside = move_aside(path, WITHDRAWN_SUFFIX)  # (under the policy's lock) kept, not used
             log.warning("%s policy %s is %s: moved to %s", domain, path.name, why, aside.name)
             self.built.append(f"{domain} policy replaced (withdrawn: {aside.name})")
         if self.has_policy(domain):

@@ -77,7 +77,7 @@ def _stored(task: str, name: str) -> dict[str, Dataset]:
     source = load_hdf5(source_path, task=spec.name, domain="source")
     target = load_hdf5(target_path, task=spec.name, domain="target")
     for domain, dataset in (("source", source), ("target", target)):
-        if not collected_in_order(dataset):
+        if not collected_in_order(dataset.metadata):
             log.warning(
                 "the %s data of pair %r of %s was collected in the order its episodes finished"
                 " (mobody before 2026-12-24), which favours short episodes, so its level is low:"

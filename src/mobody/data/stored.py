@@ -21,14 +21,21 @@ WITHDRAWN_SUFFIX = ".withdrawn"
 """What a stored policy mobody withdrew (`WITHDRAWN_POLICIES`), and data it collected, is renamed to."""
 
 
-def collected_in_order(dataset: Dataset) -> bool:
-    """Whether made data was collected in `collect`'s length-independent episode order (data made
-    before 2026-12-24 took episodes as they finished, which favours short ones). Imported data: True."""
-    metadata = dataset.metadata if isinstance(dataset.metadata, dict) else {}
-    if metadata.get("origin") != "made":
+def collected_in_order(metadata: dict) -> bool:
+    """Whether a dataset's metadata says made data was collected in `collect`'s length-independent
+    episode order (data made before 2026-12-24 took episodes as they finished, which favours short
+    ones). Imported data: True."""
+    if not isinstance(metadata, dict) or metadata.get("origin") != "made":
         return True
     collection = metadata.get("collection")
     return isinstance(collection, dict) and collection.get("order") == EPISODE_ORDER
+
+
+def move_aside(path: Path, suffix: str) -> Path:
+    """Rename mobody's file `path` beside itself (`NAME<suffix>`, replacing an older copy there)."""
+    aside = path.with_name(path.name + suffix)
+    path.replace(aside)
+    return aside
 
 
 def stored_to_keep(path: Path, task: str, domain: str, built: list[str]) -> Dataset | None:
@@ -42,16 +49,14 @@ def stored_to_keep(path: Path, task: str, domain: str, built: list[str]) -> Data
     behavior = dataset.metadata.get("behavior") if isinstance(dataset.metadata, dict) else None
     digest = behavior.get("policy_sha256") if isinstance(behavior, dict) else None
     if digest in WITHDRAWN_POLICIES:
-        aside = path.with_name(path.name + WITHDRAWN_SUFFIX)
-        path.replace(aside)
+        aside = move_aside(path, WITHDRAWN_SUFFIX)
         log.warning("%s data %s was collected by %s: moved to %s", domain, path.name,
                     WITHDRAWN_POLICIES[digest], aside.name)  # fmt: skip
         built.append(f"{domain} data collected again (by a withdrawn policy: {aside.name})")
         return None
-    if collected_in_order(dataset):
+    if collected_in_order(dataset.metadata):
         return dataset
-    aside = path.with_name(path.name + STALE_SUFFIX)
-    path.replace(aside)  # (a second one replaces an older copy there)
+    aside = move_aside(path, STALE_SUFFIX)
     log.warning(
         "%s data %s was collected in the order its episodes finished (mobody before 2026-12-24),"
         " which favours short episodes: moved to %s, collecting it again from the same policy",
